@@ -1,0 +1,388 @@
+"""solve_margin and disturbance_resistance against scipy HiGHS (tests/reference.py).
+
+The shared set (conftest.LP_BATCH instances, exact and paper polyhedra, about a third with
+V* < 0) is solved in one batch; HiGHS solves it one instance at a time.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import jax
+
+from tests import instances as I
+from tests import reference as ref
+from tests.conftest import LP_BATCH, RESIST_BATCH
+
+V_REL = 1e-6  # |V - V_HiGHS| <= V_REL * max(1, |V_HiGHS|)
+SIGN_EPS = 1e-6  # the sign of V must be right wherever |V_HiGHS| > SIGN_EPS
+EQ_REL = 1e-9  # |A_e f - b_e| <= EQ_REL * (|b_e| + |A_e| |f|)
+INSIDE = 1e-7  # each normalized distance of f >= V - INSIDE * max(1, |V|)
+
+
+def _within(V, V_ref):
+    return np.abs(V - V_ref) <= V_REL * np.maximum(1.0, np.abs(V_ref))
+
+
+def _describe(idx, inst, V, V_ref, conv):
+    return "; ".join(
+        f"#{j} {inst.kind[j]}/{inst.mode[j]}/K={inst.K[j]}: V={V[j]:.12g} HiGHS={V_ref[j]:.12g} conv={conv[j]}"
+        for j in idx[:8]
+    )
+
+
+# --------------------------------------------------------------------------- margin vs HiGHS
+
+
+def test_reference_solved_everything(lp_highs):
+    # The shared set is built with torque rows on every finger: bounded, and A_e has rank 6.
+    assert (lp_highs["status"] == "optimal").all(), np.unique(lp_highs["status"], return_counts=True)
+
+
+def test_instance_mix(lp_instances, lp_highs):
+    # The set must exercise both signs and both polyhedron modes.
+    neg = lp_highs["V"] < 0
+    assert 0.1 <= neg.mean() <= 0.6, neg.mean()
+    assert {"exact", "paper"} <= set(lp_instances.mode)
+    assert set(lp_instances.K) == {4, 6, 8, 12}
+
+
+def test_margin_matches_highs(lp_instances, lp_highs, lp_engine):
+    V, V_ref, conv = lp_engine["margin"], lp_highs["V"], lp_engine["converged"]
+    ok = _within(V, V_ref)
+    bad_conv = np.flatnonzero(conv & ~ok)
+    assert bad_conv.size == 0, "converged but off HiGHS: " + _describe(bad_conv, lp_instances, V, V_ref, conv)
+    assert ok.mean() >= 0.99, f"only {ok.mean():.2%} within bound: " + _describe(np.flatnonzero(~ok), lp_instances, V, V_ref, conv)
+
+
+def test_converged_false_wherever_bound_missed(lp_highs, lp_engine):
+    missed = ~_within(lp_engine["margin"], lp_highs["V"])
+    assert not lp_engine["converged"][missed].any()
+    # converged and status agree
+    assert ((lp_engine["status"] == 0) == lp_engine["converged"]).all()
+    assert np.isfinite(lp_engine["margin"][lp_engine["converged"]]).all()
+
+
+def test_margin_sign(lp_instances, lp_highs, lp_engine):
+    V, V_ref = lp_engine["margin"], lp_highs["V"]
+    clear = np.abs(V_ref) > SIGN_EPS
+    wrong = np.flatnonzero(clear & (np.sign(V) != np.sign(V_ref)))
+    assert wrong.size == 0, "wrong sign: " + _describe(wrong, lp_instances, V, V_ref, lp_engine["converged"])
+
+
+def test_forces_in_equilibrium(lp_instances, lp_engine):
+    conv = lp_engine["converged"]
+    f = lp_engine["forces"].reshape(-1, 12)
+    A_e, b_e = lp_instances.A_e, lp_instances.b_e
+    resid = np.abs(np.einsum("nij,nj->ni", A_e, f) - b_e)
+    scale = np.abs(b_e) + np.einsum("nij,nj->ni", np.abs(A_e), np.abs(f))
+    rel = resid / scale
+    assert np.isfinite(f[conv]).all()
+    assert (rel[conv] <= EQ_REL).all(), f"worst relative equilibrium residual {rel[conv].max():.3g}"
+
+
+def test_forces_attain_margin(lp_instances, lp_engine):
+    """The returned forces realize V: every normalized distance >= V - tol (inside the
+    polyhedra when V >= 0), and the smallest one equals V."""
+    conv = lp_engine["converged"]
+    V = lp_engine["margin"]
+    d = ref.normalized_distances(lp_instances.A_f, lp_instances.b_f, lp_engine["forces"]).reshape(len(V), -1)
+    dmin = d.min(axis=1)
+    tol = INSIDE * np.maximum(1.0, np.abs(V))
+    short = np.flatnonzero(conv & (dmin < V - tol))
+    assert short.size == 0, f"forces fall short of V by up to {np.max((V - dmin)[short]):.3g}"
+    pos = conv & (V >= 0)
+    assert pos.sum() > 0.3 * len(V)
+    assert (d[pos] >= V[pos, None] - tol[pos, None]).all()
+    # and V is not under-reported either
+    assert np.all(np.abs(dmin - V)[conv] <= V_REL * np.maximum(1.0, np.abs(V[conv])))
+
+
+def test_duals_certify_optimum(lp_instances, lp_engine):
+    """The duals z (of the normalized rows) are a KKT certificate: z >= 0, sum z = 1, zero on
+    padding, complementary to the slack d_il - V, and sum_il z_il â_il in the row space of A_e."""
+    conv = lp_engine["converged"]
+    z = lp_engine["duals"]
+    V = lp_engine["margin"]
+    A_f = lp_instances.A_f
+    real = ref.real_rows(A_f, lp_instances.b_f)
+    assert (z[conv] >= -1e-9).all()
+    assert np.all(np.abs(z[conv][~real[conv]]) <= 1e-12)
+    assert np.allclose(z[conv].sum(axis=(1, 2)), 1.0, atol=1e-8)
+    d = ref.normalized_distances(A_f, lp_instances.b_f, lp_engine["forces"])
+    slack = np.where(real, d - V[:, None, None], 0.0)
+    comp = np.sum(np.where(real, z * slack, 0.0), axis=(1, 2))
+    assert np.all(np.abs(comp[conv]) <= 1e-7 * np.maximum(1.0, np.abs(V[conv])))
+    nrm = np.linalg.norm(A_f, axis=-1, keepdims=True)
+    a_hat = np.where(nrm > 0, A_f / np.where(nrm > 0, nrm, 1.0), 0.0)
+    g = np.einsum("nir,nirk->nik", z, a_hat).reshape(len(V), 12)  # sum_l z_il â_il per finger
+    for j in np.flatnonzero(conv):
+        lam, *_ = np.linalg.lstsq(lp_instances.A_e[j].T, g[j], rcond=None)
+        assert np.linalg.norm(lp_instances.A_e[j].T @ lam - g[j]) <= 1e-7 * max(1.0, np.linalg.norm(g[j])), j
+
+
+# --------------------------------------------------------------------------- special cases
+
+
+@pytest.fixture(scope="module")
+def special_set():
+    """Cone-only (unbounded), collinear-contact (degenerate A_e) and regular instances, in a
+    batch of a size that falls in the shared set's bucket."""
+    cone = I.cone_only_instances(8, seed=5)
+    coll = I.collinear_instances(8, seed=6)
+    reg = I.random_instances(LP_BATCH - 16 - 40, seed=7)
+    inst = I.Instances.concat([cone, coll, reg])
+    return inst, I.highs_reference(inst)
+
+
+def test_unbounded_and_degenerate(special_set):
+    from jaxgrasp import solve_margin
+
+    inst, h = special_set
+    res = solve_margin(inst.A_e, inst.b_e, inst.A_f, inst.b_f)
+    status, conv, V = np.asarray(res.status), np.asarray(res.converged), np.asarray(res.margin)
+    unb = h["status"] == "unbounded"
+    assert unb[:8].sum() >= 6, h["status"][:8]  # the reference agrees these are unbounded
+    assert (status[unb] == 1).all(), status[unb]
+    assert not conv[unb].any()
+    # all four contacts on a line: A_e rank 5
+    assert (status[8:16] == 3).all(), status[8:16]
+    assert not conv[8:16].any()
+    # regular ones in the same batch are unaffected
+    reg = slice(16, None)
+    assert (h["status"][reg] == "optimal").all()
+    ok = _within(V[reg], h["V"][reg])
+    assert ok[conv[reg]].all() and ok.mean() >= 0.99
+
+
+# --------------------------------------------------------------------------- compilation
+
+
+class _CompileCounter:
+    """Counts JAX tracing/lowering/compilation events (jax.monitoring)."""
+
+    EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/backend_compile_duration")
+
+    def __init__(self):
+        self.events: list[tuple[str, str]] = []
+
+    def __call__(self, event, duration, **kw):
+        if event in self.EVENTS:
+            self.events.append((event.rsplit("/", 1)[-1], str(kw.get("fun_name", "?"))))
+
+    def __enter__(self):
+        jax.monitoring.register_event_duration_secs_listener(self)
+        return self
+
+    def __exit__(self, *exc):
+        jax.monitoring.unregister_event_duration_listener(self)
+
+
+def test_no_recompilation_same_batch(lp_instances, lp_engine):
+    """A second call with the same batch neither traces nor compiles anything."""
+    from jaxgrasp import solve_margin
+
+    with _CompileCounter() as cc:
+        r1 = solve_margin(lp_instances.A_e, lp_instances.b_e, lp_instances.A_f, lp_instances.b_f)
+        jax.block_until_ready(r1)
+    assert cc.events == [], f"recompiled: {cc.events}"
+    assert np.array_equal(np.asarray(r1.margin), lp_engine["margin"])
+
+
+def test_no_recompilation_same_bucket(lp_instances, lp_engine):
+    """A batch of another size in the same bucket reuses the compiled kernel, and the padding
+    and slicing around it compile nothing either (new batch sizes must be free)."""
+    from jaxgrasp import solve_margin
+
+    other = I.random_instances(LP_BATCH - 56, seed=99)  # same bucket as LP_BATCH
+    with _CompileCounter() as cc:
+        r2 = solve_margin(other.A_e, other.b_e, other.A_f, other.b_f)
+        jax.block_until_ready(r2)
+    assert r2.margin.shape == (LP_BATCH - 56,)
+    kernel = [e for e in cc.events if "solve_margin" in e[1]]
+    assert kernel == [], f"the LP kernel recompiled: {kernel}"
+    names = sorted({e[1] for e in cc.events})
+    assert cc.events == [], f"{len(cc.events) // 2} eager ops traced/compiled for the new batch size: {names}"
+
+
+# --------------------------------------------------------------------------- batch shapes
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(shape=st.sampled_from([(), (3,), (2, 5)]), data=st.data())
+def test_batch_shapes(lp_instances, lp_engine, shape, data):
+    """Any leading shape: results equal the ones from the flat batch (per instance)."""
+    from jaxgrasp import solve_margin
+
+    n = int(np.prod(shape))
+    idx = np.array(data.draw(st.lists(st.integers(0, LP_BATCH - 1), min_size=n, max_size=n)), dtype=int)
+    sub = lp_instances.take(idx)
+    res = solve_margin(
+        sub.A_e.reshape(shape + (6, 12)), sub.b_e.reshape(shape + (6,)),
+        sub.A_f.reshape(shape + sub.A_f.shape[1:]), sub.b_f.reshape(shape + sub.b_f.shape[1:]),
+    )
+    assert res.margin.shape == shape
+    assert res.forces.shape == shape + (4, 3)
+    assert res.converged.shape == shape and res.status.shape == shape
+    assert res.duals.shape == shape + sub.b_f.shape[1:]
+    V = np.asarray(res.margin).reshape(n)
+    conv = np.asarray(res.converged).reshape(n)
+    both = conv & lp_engine["converged"][idx]
+    assert np.allclose(V[both], lp_engine["margin"][idx][both], rtol=1e-9, atol=1e-9)
+    assert (conv == lp_engine["converged"][idx]).mean() >= 0.9
+
+
+def test_broadcast_shared_A_e(lp_instances, lp_engine):
+    """Leading shapes broadcast: one A_e/b_e against a (3,) batch of identical polyhedra."""
+    from jaxgrasp import solve_margin
+
+    j = int(np.flatnonzero(lp_engine["converged"])[0])
+    A_f = np.broadcast_to(lp_instances.A_f[j], (3,) + lp_instances.A_f.shape[1:])
+    b_f = np.broadcast_to(lp_instances.b_f[j], (3,) + lp_instances.b_f.shape[1:])
+    res = solve_margin(lp_instances.A_e[j], lp_instances.b_e[j], A_f, b_f)
+    assert res.margin.shape == (3,)
+    assert np.allclose(np.asarray(res.margin), lp_engine["margin"][j], rtol=1e-9, atol=1e-9)
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def _one(lp_instances):
+    j = 0
+    return [np.array(x[j]) for x in (lp_instances.A_e, lp_instances.b_e, lp_instances.A_f, lp_instances.b_f)]
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["nan_A_e", "inf_b_e", "nan_A_f", "neginf_b_f", "posinf_b_on_real_row", "A_e_shape", "A_f_fingers",
+     "rows_mismatch", "batch_mismatch"],
+)
+def test_solve_margin_bad_input(lp_instances, case):
+    from jaxgrasp import solve_margin
+
+    A_e, b_e, A_f, b_f = _one(lp_instances)
+    if case == "nan_A_e":
+        A_e[0, 0] = np.nan
+    elif case == "inf_b_e":
+        b_e[2] = np.inf
+    elif case == "nan_A_f":
+        A_f[1, 2, 0] = np.nan
+    elif case == "neginf_b_f":
+        b_f[0, 1] = -np.inf
+    elif case == "posinf_b_on_real_row":
+        b_f[0, 0] = np.inf  # row 0 is a cone facet (a != 0)
+    elif case == "A_e_shape":
+        A_e = A_e[:, :11]
+    elif case == "A_f_fingers":
+        A_f, b_f = A_f[:3], b_f[:3]
+    elif case == "rows_mismatch":
+        b_f = b_f[:, :-1]
+    elif case == "batch_mismatch":
+        A_e = np.stack([A_e] * 3)
+        b_e = np.stack([b_e] * 4)
+    with pytest.raises(ValueError):
+        solve_margin(A_e, b_e, A_f, b_f)
+
+
+# --------------------------------------------------------------------------- resistance
+
+D_DIRS = 14
+
+
+@pytest.fixture(scope="module")
+def resist_results(resist_instances):
+    from jaxgrasp import disturbance_resistance
+
+    inst = resist_instances
+    dirs = I.directions(D_DIRS)
+    res = disturbance_resistance(inst.A_e, inst.b_e, inst.A_f, inst.b_f, inst.p_m, dirs)
+    t_ref = np.full((len(inst), D_DIRS), np.nan)
+    st_ref = np.empty((len(inst), D_DIRS), dtype=object)
+    for j in range(len(inst)):
+        for k in range(D_DIRS):
+            t_ref[j, k], _, st_ref[j, k] = ref.highs_resistance(
+                inst.A_e[j], inst.b_e[j], inst.A_f[j], inst.b_f[j], inst.p_m[j], dirs[k]
+            )
+    return res, t_ref, st_ref.astype(str), dirs
+
+
+def _resist_expected(resist_instances, t_ref):
+    """The contract: t*(u) where the grasp holds at t = 0 (V* >= 0), and 0 for every direction
+    where it does not (no admissible force without the disturbance)."""
+    V = I.highs_reference(resist_instances)["V"]
+    holds = V >= 0
+    return np.where(holds[:, None], t_ref, 0.0), V
+
+
+def test_resistance_matches_highs(resist_instances, resist_results):
+    res, t_ref, st_ref, dirs = resist_results
+    t = np.asarray(res.resist)
+    assert t.shape == (RESIST_BATCH, D_DIRS)
+    assert np.allclose(np.asarray(res.directions), dirs)
+    want, V = _resist_expected(resist_instances, t_ref)
+    holds = V > SIGN_EPS
+    assert holds.sum() >= 8 and (V < -SIGN_EPS).sum() >= 4  # both cases are exercised
+    assert (st_ref[holds] == "optimal").all(), st_ref[holds]
+    assert (t_ref[holds] >= -1e-9).all()  # t = 0 is feasible there
+    conv = np.asarray(res.converged)
+    assert conv.shape == (RESIST_BATCH,)
+    ok = np.abs(t - want) <= V_REL * np.maximum(1.0, np.abs(want))
+    clear = np.abs(V) > SIGN_EPS
+    bad = np.argwhere(conv[:, None] & clear[:, None] & ~ok)
+    assert bad.size == 0, "converged but off: " + "; ".join(
+        f"#{j} u{k}: resist={t[j, k]:.9g} want={want[j, k]:.9g} (HiGHS t*={t_ref[j, k]:.9g}, {st_ref[j, k]}, V*={V[j]:.3g})"
+        for j, k in bad[:6]
+    )
+    assert ok[clear].mean() >= 0.99
+    assert not conv[~ok.all(axis=1) & clear].any()
+
+
+def test_resistance_zero_where_grasp_fails(resist_instances, resist_results):
+    """V* < 0: no direction may report a positive resistance, including directions along which
+    a push would make the grasp feasible (HiGHS t* > 0 with t = 0 infeasible)."""
+    res, t_ref, _, _ = resist_results
+    t = np.asarray(res.resist)
+    _, V = _resist_expected(resist_instances, t_ref)
+    fails = V < -SIGN_EPS
+    assert np.all(t[fails] == 0.0), [(int(j), float(t[j].max())) for j in np.flatnonzero(fails) if t[j].max() != 0][:6]
+
+
+def test_resistance_min(resist_results):
+    res, _, _, _ = resist_results
+    t = np.asarray(res.resist)
+    assert np.allclose(np.asarray(res.resist_min), t.min(axis=-1), rtol=0, atol=1e-12)
+
+
+def test_resistance_default_directions(resist_instances):
+    from jaxgrasp import disturbance_resistance
+
+    inst = resist_instances.take(np.arange(4))
+    res = disturbance_resistance(inst.A_e, inst.b_e, inst.A_f, inst.b_f, inst.p_m, None)
+    dirs = np.asarray(res.directions)
+    assert dirs.ndim == 2 and dirs.shape[1] == 3 and dirs.shape[0] >= 6
+    assert np.allclose(np.linalg.norm(dirs, axis=1), 1.0)
+    assert np.asarray(res.resist).shape == (4, dirs.shape[0])
+    V = I.highs_reference(inst)["V"]
+    j = int(np.argmax(V))
+    assert V[j] > 0
+    for k in range(0, dirs.shape[0], max(1, dirs.shape[0] // 4)):
+        t_ref, _, s = ref.highs_resistance(inst.A_e[j], inst.b_e[j], inst.A_f[j], inst.b_f[j], inst.p_m[j], dirs[k])
+        assert s == "optimal"
+        assert abs(float(np.asarray(res.resist)[j, k]) - t_ref) <= V_REL * max(1.0, abs(t_ref))
+
+
+def test_resistance_bad_input(resist_instances):
+    from jaxgrasp import disturbance_resistance
+
+    inst = resist_instances.take(np.arange(2))
+    p_m = inst.p_m.copy()
+    p_m[0, 0] = np.nan
+    with pytest.raises(ValueError):
+        disturbance_resistance(inst.A_e, inst.b_e, inst.A_f, inst.b_f, p_m, I.directions(6))
+    with pytest.raises(ValueError):
+        disturbance_resistance(inst.A_e, inst.b_e, inst.A_f, inst.b_f, inst.p_m, np.zeros((6, 2)))
+    with pytest.raises(ValueError):
+        disturbance_resistance(inst.A_e, inst.b_e, inst.A_f, inst.b_f, inst.p_m[:1].repeat(3, 0), I.directions(6))
