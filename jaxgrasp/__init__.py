@@ -1,0 +1,54 @@
+"""jaxgrasp: the numerical core of graspdb (pure functions, no I/O).
+
+The paper's grasp mathematics (Nakashima et al., *Synthesis of Stable Grasp by Four-Fingered
+Robot Hand for Pick-and-Place of Assembling Parts*), batched in JAX:
+
+* hand model and kinematics (§2): :func:`paper_hand`, :func:`finger_fk`, :func:`finger_ik`,
+  :func:`finger_jacobian`;
+* equilibrium (25)-(26): :func:`equilibrium`;
+* constraint polyhedra (27)-(28): :func:`friction_cone`, :func:`paper_polyhedron`,
+  :func:`exact_polyhedron`;
+* the max–min force problem (34)-(36): :func:`solve_margin`;
+* disturbance resistance (39)-(43): :func:`disturbance_ellipsoid`, and the exact
+  per-direction LP :func:`disturbance_resistance`.
+
+Importing the package turns on float64 in JAX (see :mod:`jaxgrasp._jax`).
+"""
+
+from jaxgrasp import _jax  # noqa: F401  (float64 before anything else)
+from jaxgrasp._jax import enable_compilation_cache
+from jaxgrasp.ellipsoid import Ellipsoid, disturbance_ellipsoid
+from jaxgrasp.equilibrium import equilibrium, grasp_map, skew
+from jaxgrasp.lp import MarginResult, Resistance, bucket_size, default_directions, disturbance_resistance, solve_margin
+from jaxgrasp.polyhedron import Cone, exact_polyhedron, friction_cone, paper_polyhedron
+
+try:  # written alongside; keep the LP usable while they land
+    from jaxgrasp.hand import Hand, load_hand, paper_hand
+    from jaxgrasp.kinematics import finger_fk, finger_ik, finger_jacobian
+except ImportError:  # pragma: no cover
+    pass
+
+__all__ = [
+    "Cone",
+    "Ellipsoid",
+    "Hand",
+    "MarginResult",
+    "Resistance",
+    "bucket_size",
+    "default_directions",
+    "disturbance_ellipsoid",
+    "disturbance_resistance",
+    "enable_compilation_cache",
+    "equilibrium",
+    "exact_polyhedron",
+    "finger_fk",
+    "finger_ik",
+    "finger_jacobian",
+    "friction_cone",
+    "grasp_map",
+    "load_hand",
+    "paper_hand",
+    "paper_polyhedron",
+    "skew",
+    "solve_margin",
+]

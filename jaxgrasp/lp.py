@@ -1,0 +1,595 @@
+"""The max–min force problem, solved for many grasps at once.
+
+For one grasp the problem is the LP
+
+    V* = max_{f ∈ R^12, V}  V   s.t.  A_e f = b_e,                       (26)
+                                   (b_il - a_il·f) / ||a_il|| >= V  ∀ i, l   (34)-(36)
+
+i.e. the largest normalized distance of the finger forces from the planes of their
+constraint polyhedra, with the forces in equilibrium. The engine solves it as follows:
+
+1. Rows are normalized (so V is a distance in N) and padding rows (a = 0, b = +inf) masked.
+2. The equalities are eliminated exactly: ``f = f0 + N y`` with ``N`` (12, 6) an orthonormal
+   null-space basis of ``A_e`` and ``f0`` its least-norm solution (Householder QR of A_eᵀ),
+   which leaves an inequality-form LP in w = (y, V) ∈ R^7:  max w_7  s.t.  M w <= c.
+   Forces therefore satisfy the equilibrium to rounding error whatever the LP does.
+3. A Mehrotra predictor–corrector interior-point method runs on the whole batch, written for
+   one grasp and vmapped, with every small linear solve hand-unrolled (XLA then emits
+   straight-line vector code instead of one LAPACK call per grasp). Converged grasps are
+   frozen; the loop stops when every grasp has converged.
+4. A crossover polishes the IPM point to the optimal vertex: the 7 rows with the largest
+   duals are solved as equalities and the vertex is accepted only if it is primal and dual
+   feasible (a KKT certificate), which makes V exact to rounding on non-degenerate problems.
+
+``converged`` is true only with such a certificate or an IPM duality gap below 1e-9
+relative; everything else reports ``converged = False`` (and status 2).
+
+The naive reference is scipy's HiGHS on one grasp at a time (``tests/reference.py``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp import _validate as Val
+from jaxgrasp.equilibrium import grasp_map
+
+OPTIMAL, UNBOUNDED, NOT_CONVERGED, DEGENERATE = 0, 1, 2, 3
+
+MAX_ITERS = 40
+SAME_STEP = True
+#: IPM freezes a grasp at this relative duality gap / residual.
+TOL = 1e-10
+#: Box on the maximized variable (scaled units): reaching it means "unbounded".
+V_CAP = 1e6
+
+
+class MarginResult(NamedTuple):
+    """Result of :func:`solve_margin`; all fields share the batch shape ``…``."""
+
+    margin: jnp.ndarray  #: (…) V* [N]; negative when no admissible force exists, +inf if unbounded
+    forces: jnp.ndarray  #: (…, 4, 3) optimal finger forces f_i in Σ_h [N]
+    converged: jnp.ndarray  #: (…) bool: V* certified to ~1e-9 relative
+    status: jnp.ndarray  #: (…) int32: 0 optimal, 1 unbounded, 2 not converged, 3 degenerate A_e
+    duals: jnp.ndarray  #: (…, 4, R) multipliers of the normalized rows (sum to 1 at the optimum)
+    iterations: jnp.ndarray  #: (…) int32 IPM iterations used
+
+
+# ----------------------------------------------------------------------------------------
+# Small dense linear algebra, unrolled (one grasp; vmap turns every scalar op into a vector op)
+
+
+def _cholesky_solve(H: jnp.ndarray, rhs_list: list[jnp.ndarray]) -> list[jnp.ndarray]:
+    """Solve H x = r for each r in ``rhs_list``; H (n, n) SPD, unrolled Cholesky."""
+    n = H.shape[0]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        s = H[j, j]
+        for k in range(j):
+            s = s - L[j][k] * L[j][k]
+        L[j][j] = jnp.sqrt(jnp.maximum(s, 1e-300))
+        inv = 1.0 / L[j][j]
+        for i in range(j + 1, n):
+            t = H[i, j]
+            for k in range(j):
+                t = t - L[i][k] * L[j][k]
+            L[i][j] = t * inv
+    out = []
+    for r in rhs_list:
+        y = [None] * n
+        for i in range(n):
+            t = r[i]
+            for k in range(i):
+                t = t - L[i][k] * y[k]
+            y[i] = t / L[i][i]
+        x = [None] * n
+        for i in reversed(range(n)):
+            t = y[i]
+            for k in range(i + 1, n):
+                t = t - L[k][i] * x[k]
+            x[i] = t / L[i][i]
+        out.append(jnp.stack(x))
+    return out
+
+
+def _householder(A_e: jnp.ndarray):
+    """Householder QR of A_eᵀ (12, 6) = Q R, unrolled.
+
+    Returns Q (12, 12) orthogonal, R (6, 6) upper triangular, rank_ok (bool: every |R_kk| is
+    above 1e-10 of the largest entry, i.e. the contacts span a full-rank grasp map).
+    """
+    X = A_e.T  # (12, 6)
+    m, n = X.shape
+    vs, diag = [], []
+    scale = jnp.max(jnp.abs(X)) + 1e-300
+    for k in range(n):
+        x = X[k:, k]
+        alpha = -jnp.where(x[0] >= 0, 1.0, -1.0) * jnp.sqrt(jnp.sum(x * x))
+        v = x.at[0].add(-alpha)
+        nv = jnp.sqrt(jnp.sum(v * v))
+        v = v / jnp.where(nv > 0, nv, 1.0)
+        X = X.at[k:, :].add(-2.0 * v[:, None] * jnp.sum(v[:, None] * X[k:, :], axis=0)[None, :])
+        vs.append(v)
+        diag.append(alpha)
+    rank_ok = jnp.min(jnp.abs(jnp.stack(diag))) > 1e-10 * scale
+    Q = jnp.eye(m, dtype=X.dtype)
+    for k in reversed(range(n)):  # Q = H_0 H_1 … H_5
+        v = vs[k]
+        Q = Q.at[k:, :].add(-2.0 * v[:, None] * jnp.sum(v[:, None] * Q[k:, :], axis=0)[None, :])
+    return Q, X[:n, :], rank_ok
+
+
+def _least_norm(Q, R, rank_ok, b):
+    """Least-norm f with A_e f = b, from A_e = Rᵀ Q1ᵀ: f = Q1 R^{-T} b (forward substitution)."""
+    n = R.shape[0]
+    u = []
+    for i in range(n):
+        t = b[i]
+        for k in range(i):
+            t = t - R[k, i] * u[k]
+        u.append(t / jnp.where(rank_ok, R[i, i], 1.0))
+    return jnp.sum(Q[:, :n] * jnp.stack(u)[None, :], axis=1)
+
+
+def _householder_nullspace(A_e: jnp.ndarray, b_e: jnp.ndarray):
+    """Orthonormal null space N (12, 6), least-norm solution f0 (12,) of A_e f = b_e, rank_ok."""
+    Q, R, rank_ok = _householder(A_e)
+    return Q[:, R.shape[0] :], _least_norm(Q, R, rank_ok, b_e), rank_ok
+
+
+# ----------------------------------------------------------------------------------------
+# The IPM, one grasp, on the structured LP
+#
+#     max t   s.t.   Â_i (N_i y) + a_t,r t <= c_r   for every row r of finger i,
+#
+# i.e. the inequality-form LP in w = (y, t) ∈ R^7 with M = [Â N | a_t]. M is never formed:
+# products go through the per-finger blocks Â_i (R, 3) and N_i (3, 6), which halves the
+# memory traffic, and Mᵀ D M is assembled from the 3×3 matrices Σ_r d_r â_r â_rᵀ.
+
+
+class _LP(NamedTuple):
+    Ah: jnp.ndarray  # (4, R, 3) normalized rows (0 for masked rows)
+    N4: jnp.ndarray  # (4, 3, 6) null-space blocks
+    a_t: jnp.ndarray  # (4, R) column of the maximized variable
+    c: jnp.ndarray  # (4, R)
+    mask: jnp.ndarray  # (4, R) bool
+    t_cap: jnp.ndarray  # () upper bound on t (keeps unbounded problems finite)
+
+
+class _State(NamedTuple):
+    y: jnp.ndarray  # (6,)
+    t: jnp.ndarray  # ()
+    s: jnp.ndarray  # (4, R) slacks
+    z: jnp.ndarray  # (4, R) duals
+    s_cap: jnp.ndarray  # () slack of t <= t_cap
+    z_cap: jnp.ndarray  # ()
+    done: jnp.ndarray  # () bool
+    it: jnp.ndarray  # () int32
+
+
+def _Mw(lp: _LP, y, t):
+    df = jnp.sum(lp.N4 * y[None, None, :], axis=-1)  # (4, 3)
+    return jnp.sum(lp.Ah * df[:, None, :], axis=-1) + lp.a_t * t
+
+
+def _MTz(lp: _LP, z, z_cap):
+    u = jnp.sum(lp.Ah * z[..., None], axis=1)  # (4, 3)
+    return jnp.sum(lp.N4 * u[:, :, None], axis=(0, 1)), jnp.sum(lp.a_t * z) + z_cap
+
+
+def _residuals(lp: _LP, st: _State):
+    ry, rt = _MTz(lp, st.z, st.z_cap)
+    rt = rt - 1.0  # g = -e_t
+    r_p = jnp.where(lp.mask, _Mw(lp, st.y, st.t) + st.s - lp.c, 0.0)
+    r_cap = st.t + st.s_cap - lp.t_cap
+    return ry, rt, r_p, r_cap
+
+
+def _normal_matrix(lp: _LP, d, d_cap):
+    """Mᵀ diag(d) M (7, 7) from the finger blocks."""
+    Ad = lp.Ah * d[..., None]  # (4, R, 3)
+    S = jnp.sum(Ad[:, :, :, None] * lp.Ah[:, :, None, :], axis=1)  # (4, 3, 3)
+    SN = jnp.sum(S[:, :, :, None] * lp.N4[:, None, :, :], axis=2)  # (4, 3, 6)
+    Hyy = jnp.sum(lp.N4[:, :, :, None] * SN[:, :, None, :], axis=(0, 1))  # (6, 6)
+    v = jnp.sum(Ad * lp.a_t[..., None], axis=1)  # (4, 3)
+    Hyt = jnp.sum(lp.N4 * v[:, :, None], axis=(0, 1))  # (6,)
+    Htt = jnp.sum(d * lp.a_t * lp.a_t) + d_cap
+    top = jnp.concatenate([Hyy, Hyt[:, None]], axis=1)
+    bot = jnp.concatenate([Hyt, Htt[None]])[None, :]
+    return jnp.concatenate([top, bot], axis=0)
+
+
+def _max_step(x, dx, mask):
+    ratio = jnp.where((dx < 0) & mask, -x / jnp.where(dx < 0, dx, -1.0), jnp.inf)
+    return jnp.min(ratio)
+
+
+def _gap_ok(lp: _LP, st: _State):
+    ry, rt, r_p, r_cap = _residuals(lp, st)
+    gap = jnp.sum(jnp.where(lp.mask, st.s * st.z, 0.0)) + st.s_cap * st.z_cap
+    return (
+        (jnp.maximum(jnp.max(jnp.abs(r_p)), jnp.abs(r_cap)) <= TOL * (1.0 + jnp.max(jnp.abs(lp.c))))
+        & (jnp.maximum(jnp.max(jnp.abs(ry)), jnp.abs(rt)) <= TOL)
+        & (gap <= TOL * (1.0 + jnp.abs(st.t)))
+    )
+
+
+def _ipm_init(lp: _LP) -> _State:
+    m_eff = jnp.sum(lp.mask) + 1.0
+    # w = 0; shift the slacks positive and balance them against uniform duals (Mehrotra).
+    s = jnp.where(lp.mask, lp.c, 1.0)
+    shift = jnp.maximum(-1.5 * jnp.min(jnp.where(lp.mask, s, jnp.inf)), 0.0) + 0.1
+    s = jnp.where(lp.mask, s + shift, 1.0)
+    s_cap = lp.t_cap
+    z = jnp.where(lp.mask, 1.0 / m_eff, 0.0)
+    z_cap = 1.0 / m_eff
+    sz = jnp.sum(s * z) + s_cap * z_cap
+    sum_s = jnp.sum(jnp.where(lp.mask, s, 0.0)) + s_cap
+    sum_z = jnp.sum(z) + z_cap
+    s = jnp.where(lp.mask, s + 0.5 * sz / sum_z, 1.0)
+    s_cap = s_cap + 0.5 * sz / sum_z
+    z = jnp.where(lp.mask, z + 0.5 * sz / sum_s, 0.0)
+    z_cap = z_cap + 0.5 * sz / sum_s
+    zero = jnp.zeros((), lp.c.dtype)
+    return _State(jnp.zeros((6,), lp.c.dtype), zero, s, z, s_cap, z_cap, jnp.asarray(False), jnp.asarray(0, jnp.int32))
+
+
+def _ipm_step(lp: _LP, st: _State) -> _State:
+    """One Mehrotra predictor–corrector step; a converged (done) grasp is left unchanged."""
+    mask = lp.mask
+    m_eff = jnp.sum(mask) + 1.0
+    s, z = st.s, st.z
+    ry, rt, r_p, r_cap = _residuals(lp, st)
+    mu = (jnp.sum(jnp.where(mask, s * z, 0.0)) + st.s_cap * st.z_cap) / m_eff
+    d = jnp.where(mask, z / s, 0.0)
+    d_cap = st.z_cap / st.s_cap
+    H = _normal_matrix(lp, d, d_cap)
+    H = H + (1e-13 * jnp.trace(H) / 7.0 + 1e-30) * jnp.eye(7, dtype=H.dtype)
+
+    def solve(r_sz, r_sz_cap):
+        q = jnp.where(mask, d * r_p - r_sz / s, 0.0)
+        q_cap = d_cap * r_cap - r_sz_cap / st.s_cap
+        qy, qt = _MTz(lp, q, q_cap)
+        rhs = jnp.concatenate([-ry - qy, (-rt - qt)[None]])
+        (dw,) = _cholesky_solve(H, [rhs])
+        dy, dt = dw[:6], dw[6]
+        Mdw = _Mw(lp, dy, dt)
+        ds = jnp.where(mask, -r_p - Mdw, 0.0)
+        dz = jnp.where(mask, d * (Mdw + r_p) - r_sz / s, 0.0)
+        ds_cap = -r_cap - dt
+        dz_cap = d_cap * (dt + r_cap) - r_sz_cap / st.s_cap
+        return dy, dt, ds, dz, ds_cap, dz_cap
+
+    def steps(ds, dz, ds_cap, dz_cap):
+        ap = jnp.minimum(_max_step(s, ds, mask), jnp.where(ds_cap < 0, -st.s_cap / jnp.where(ds_cap < 0, ds_cap, -1.0), jnp.inf))
+        ad = jnp.minimum(_max_step(z, dz, mask), jnp.where(dz_cap < 0, -st.z_cap / jnp.where(dz_cap < 0, dz_cap, -1.0), jnp.inf))
+        return ap, ad
+
+    r_sz = jnp.where(mask, s * z, 0.0)
+    _, _, ds_a, dz_a, dsc_a, dzc_a = solve(r_sz, st.s_cap * st.z_cap)
+    ap, ad = steps(ds_a, dz_a, dsc_a, dzc_a)
+    ap, ad = jnp.minimum(ap, 1.0), jnp.minimum(ad, 1.0)
+    mu_aff = (jnp.sum(jnp.where(mask, (s + ap * ds_a) * (z + ad * dz_a), 0.0)) + (st.s_cap + ap * dsc_a) * (st.z_cap + ad * dzc_a)) / m_eff
+    sigma = jnp.clip((mu_aff / jnp.maximum(mu, 1e-300)) ** 3, 0.0, 1.0)
+    r_sz = jnp.where(mask, s * z + ds_a * dz_a - sigma * mu, 0.0)
+    r_sz_cap = st.s_cap * st.z_cap + dsc_a * dzc_a - sigma * mu
+    dy, dt, ds, dz, ds_cap, dz_cap = solve(r_sz, r_sz_cap)
+    ap, ad = steps(ds, dz, ds_cap, dz_cap)
+    ap, ad = jnp.minimum(1.0, 0.995 * ap), jnp.minimum(1.0, 0.995 * ad)
+    if SAME_STEP:
+        ap = ad = jnp.minimum(ap, ad)
+    new = _State(
+        st.y + ap * dy,
+        st.t + ap * dt,
+        jnp.where(mask, s + ap * ds, 1.0),
+        jnp.where(mask, z + ad * dz, 0.0),
+        st.s_cap + ap * ds_cap,
+        st.z_cap + ad * dz_cap,
+        st.done,
+        st.it + 1,
+    )
+    finite = jnp.isfinite(new.t) & jnp.all(jnp.isfinite(new.y)) & jnp.all(jnp.isfinite(new.s)) & jnp.all(jnp.isfinite(new.z))
+    hold = st.done | ~finite
+    out = jax.tree_util.tree_map(lambda a, b: jnp.where(hold, a, b), st, new)
+    return out._replace(done=hold | _gap_ok(lp, out))
+
+
+def _vertex(Mfull, c, mask, rows, t_ipm, t_cap):
+    """Solve the rows ``rows`` (7,) as equalities; (w, z_B, certified)."""
+    MB, cB = Mfull[rows], c[rows]
+    g = jnp.zeros((7,), c.dtype).at[-1].set(-1.0)
+    w = jnp.linalg.solve(MB, cB)
+    zB = jnp.linalg.solve(MB.T, -g)
+    viol = jnp.max(jnp.where(mask, jnp.sum(Mfull * w[None, :], axis=1) - c, -jnp.inf))
+    cscale = 1.0 + jnp.max(jnp.where(mask, jnp.abs(c), 0.0))
+    ok = (
+        jnp.all(jnp.isfinite(w))
+        & jnp.all(jnp.isfinite(zB))
+        & jnp.all(mask[rows])
+        & (viol <= 1e-9 * cscale)
+        & (w[-1] <= t_cap * (1 - 1e-9))
+        & (jnp.min(zB) >= -1e-9)
+        & (jnp.abs(w[-1] - t_ipm) <= 1e-6 * (1.0 + jnp.abs(t_ipm)))
+    )
+    return w, zB, ok
+
+
+def _crossover(lp: _LP, st: _State):
+    """Polish the IPM point to an optimal vertex, with a KKT certificate.
+
+    Two candidate bases: the 7 rows with the largest duals, and the 7 with the smallest
+    slacks (the IPM's duals can stall on degenerate problems while its primal point is
+    right). A vertex is accepted only if it satisfies every row (primal feasible) and its
+    multipliers are non-negative (dual feasible). Returns (y, t, z, certified).
+    """
+    R = lp.c.shape[1]
+    m = 4 * R
+    Mfull = jnp.concatenate(
+        [jnp.sum(lp.Ah[:, :, :, None] * lp.N4[:, None, :, :], axis=2).reshape(m, 6), lp.a_t.reshape(m, 1)], axis=1
+    )
+    mask = lp.mask.reshape(m)
+    c = lp.c.reshape(m)
+    _, rows_z = jax.lax.top_k(jnp.where(mask, st.z.reshape(m), -1.0), 7)
+    _, rows_s = jax.lax.top_k(jnp.where(mask, -st.s.reshape(m), -jnp.inf), 7)
+    w1, z1, ok1 = _vertex(Mfull, c, mask, rows_z, st.t, lp.t_cap)
+    w2, z2, ok2 = _vertex(Mfull, c, mask, rows_s, st.t, lp.t_cap)
+    w = jnp.where(ok1, w1, w2)
+    rows = jnp.where(ok1, rows_z, rows_s)
+    zB = jnp.where(ok1, z1, z2)
+    ok = ok1 | ok2
+    z = jnp.zeros((m,), c.dtype).at[rows].set(zB).reshape(4, R)
+    return jnp.where(ok, w[:6], st.y), jnp.where(ok, w[-1], st.t), jnp.where(ok, z, st.z), ok
+
+
+#: The first pass stops here; the few grasps still running get a second pass of their own.
+FIRST_PASS_ITERS = 24
+#: Batch sizes of the second pass are multiples of this.
+STRAGGLER_BUCKET = 64
+
+def _run_ipm(lp: _LP, st: _State, max_iters: int) -> _State:
+    """IPM over a batch (leading axis B); stops when every grasp is done or at max_iters."""
+    step = jax.vmap(_ipm_step)
+
+    def cond(carry):
+        st_, k = carry
+        return (k < max_iters) & ~jnp.all(st_.done)
+
+    def body(carry):
+        st_, k = carry
+        return step(lp, st_), k + 1
+
+    return jax.lax.while_loop(cond, body, (st, jnp.asarray(0, jnp.int32)))[0]
+
+
+@jax.jit
+def _ipm_first(lp: _LP):
+    st = jax.vmap(_ipm_init)(lp)
+    return _run_ipm(lp, st, FIRST_PASS_ITERS)
+
+
+@jax.jit
+def _ipm_more(lp: _LP, st: _State):
+    return _run_ipm(lp, st, MAX_ITERS)
+
+
+@jax.jit
+def _finish(lp: _LP, st: _State):
+    return jax.vmap(_crossover)(lp, st)
+
+
+def _solve_lp(lp: _LP):
+    """Batched IPM + crossover. lp leaves have leading axis B.
+
+    Returns (y (B,6), t (B,), z (B,4,R), certified (B,), ipm_done (B,), iterations (B,)).
+    """
+    st = _ipm_first(lp)
+    left = np.flatnonzero(~np.asarray(st.done))
+    if left.size:
+        # Stragglers (degenerate or badly scaled problems) continue in a batch of their own,
+        # so that they do not hold the whole batch in the loop.
+        nb = -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
+        idx = np.concatenate([left, np.full(nb - left.size, left[0])])
+        take = lambda x: x[idx]
+        st2 = _ipm_more(jax.tree_util.tree_map(take, lp), jax.tree_util.tree_map(take, st))
+        st = jax.tree_util.tree_map(lambda a, b: a.at[left].set(b[: left.size]), st, st2)
+    y, t, z, certified = _finish(lp, st)
+    return y, t, z, certified, st.done, st.it
+
+
+def _normalize_rows(A_f, b_f):
+    nrm = jnp.sqrt(jnp.sum(A_f * A_f, axis=-1))  # (4, R)
+    pad = (nrm == 0) | jnp.isinf(b_f)
+    safe = jnp.where(pad, 1.0, nrm)
+    Ah = jnp.where(pad[..., None], 0.0, A_f / safe[..., None])
+    bh = jnp.where(pad, 0.0, b_f / safe)
+    return Ah, bh, ~pad
+
+
+def _margin_lp(A_e, b_e, A_f, b_f):
+    """One grasp → (_LP in scaled units, N (12, 6), f0 (12,), rank_ok, scale)."""
+    Ah, bh, mask = _normalize_rows(A_f, b_f)
+    N, f0, rank_ok = _householder_nullspace(A_e, b_e)
+    c = bh - jnp.sum(Ah * f0.reshape(4, 1, 3), axis=-1)
+    # Work in units where |c| <= 1 so that the tolerances are relative.
+    scale = jnp.maximum(jnp.max(jnp.where(mask, jnp.abs(c), 0.0)), 1e-3)
+    a_t = jnp.where(mask, 1.0, 0.0)
+    lp = _LP(Ah, N.reshape(4, 3, 6), a_t, jnp.where(mask, c / scale, 0.0), mask, jnp.asarray(V_CAP, c.dtype))
+    return lp, N, f0, rank_ok, scale
+
+
+_margin_lp_b = jax.jit(jax.vmap(_margin_lp))
+
+
+@jax.jit
+def _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_done, iters):
+    B = t.shape[0]
+    V = t * scale
+    f = f0 + jnp.sum(N * (y * scale[:, None])[:, None, :], axis=-1)
+    unbounded = t >= 0.5 * V_CAP
+    converged = (certified | ipm_done) & rank_ok & ~unbounded
+    status = jnp.where(~rank_ok, DEGENERATE, jnp.where(unbounded, UNBOUNDED, jnp.where(converged, OPTIMAL, NOT_CONVERGED)))
+    margin = jnp.where(~rank_ok, -jnp.inf, jnp.where(unbounded, jnp.inf, V))
+    return MarginResult(margin, f.reshape(B, 4, 3), converged, status.astype(jnp.int32), z, iters)
+
+
+def _solve_margin_flat(A_e, b_e, A_f, b_f) -> MarginResult:
+    lp, N, f0, rank_ok, scale = _margin_lp_b(A_e, b_e, A_f, b_f)
+    y, t, z, certified, ipm_done, iters = _solve_lp(lp)
+    return _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_done, iters)
+
+
+def bucket_size(n: int, minimum: int = 256) -> int:
+    """Batch sizes are padded up to these buckets so repeated calls reuse compiled code:
+    powers of two from 256 up to 4096, then multiples of 4096."""
+    if n <= minimum:
+        return minimum
+    if n <= 4096:
+        return 1 << (n - 1).bit_length()
+    return -(-n // 4096) * 4096
+
+
+def _pad_batch(arrays, n, nb):
+    """Pad the flat batch (n, …) to nb by repeating the first element (a valid problem)."""
+    if nb == n:
+        return arrays
+    return [jnp.concatenate([a, jnp.broadcast_to(a[:1], (nb - n,) + a.shape[1:])], 0) for a in arrays]
+
+
+def _check_margin_inputs(A_e, b_e, A_f, b_f):
+    A_e = Val.as_float_array("A_e", A_e, (6, 12))
+    b_e = Val.as_float_array("b_e", b_e, (6,))
+    A_f = Val.as_float_array("A_f", A_f, (4, None, 3))
+    b_f = Val.as_float_array("b_f", b_f, (4, None), allow_posinf=True)
+    if A_f.shape[-2] != b_f.shape[-1]:
+        raise ValueError(f"A_f has {A_f.shape[-2]} rows per finger but b_f has {b_f.shape[-1]}")
+    zero = np.all(A_f == 0, axis=-1)
+    if (zero & np.isfinite(b_f) & (b_f < 0)).any():
+        raise ValueError("A_f/b_f: a zero row with b < 0 can never be satisfied (padding rows are a = 0, b = +inf)")
+    if (~zero & np.isinf(b_f)).any():
+        raise ValueError("b_f: +inf on a row whose a is not zero (padding rows are a = 0, b = +inf)")
+    lead = Val.batch_shape({"A_e": A_e.shape[:-2], "b_e": b_e.shape[:-1], "A_f": A_f.shape[:-3], "b_f": b_f.shape[:-2]})
+    return A_e, b_e, A_f, b_f, lead
+
+
+def solve_margin(A_e, b_e, A_f, b_f) -> MarginResult:
+    """Max–min normalized distance of the finger forces from their polyhedra (paper (34)-(36)).
+
+    Problem (per grasp)::
+
+        V* = max_{f, V} V  s.t.  A_e f = b_e,  (b_il - a_il·f)/||a_il|| >= V  for all rows.
+
+    A_e : (…, 6, 12) equilibrium matrix (26);   b_e : (…, 6)
+    A_f : (…, 4, R, 3) polyhedron rows per finger; b_f : (…, 4, R)
+    A padding row has a = 0 and b = +inf. Leading shapes broadcast.
+
+    Returns :class:`MarginResult`. Batches are padded to bucketed sizes
+    (:func:`bucket_size`) so that repeated calls of similar size do not recompile.
+    Raises ValueError on NaN/inf input, mismatched shapes or malformed padding rows.
+    """
+    A_e, b_e, A_f, b_f, lead = _check_margin_inputs(A_e, b_e, A_f, b_f)
+    R = A_f.shape[-2]
+    flat = [
+        np.broadcast_to(A_e, lead + (6, 12)).reshape(-1, 6, 12),
+        np.broadcast_to(b_e, lead + (6,)).reshape(-1, 6),
+        np.broadcast_to(A_f, lead + (4, R, 3)).reshape(-1, 4, R, 3),
+        np.broadcast_to(b_f, lead + (4, R)).reshape(-1, 4, R),
+    ]
+    n = flat[0].shape[0]
+    nb = bucket_size(n)
+    res = _solve_margin_flat(*_pad_batch([jnp.asarray(a) for a in flat], n, nb))
+    return jax.tree_util.tree_map(lambda x: x[:n].reshape(lead + x.shape[1:]), res)
+
+
+# ----------------------------------------------------------------------------------------
+# Exact disturbance resistance: one LP per grasp and direction
+
+
+class Resistance(NamedTuple):
+    """Result of :func:`disturbance_resistance`."""
+
+    resist: jnp.ndarray  #: (…, D) largest disturbance force along each direction [N]
+    resist_min: jnp.ndarray  #: (…) minimum over the directions [N]
+    directions: jnp.ndarray  #: (D, 3) unit directions in Σ_h
+    converged: jnp.ndarray  #: (…) bool: every direction's LP certified
+
+
+def default_directions() -> np.ndarray:
+    """The 26 directions of a cube's faces, edges and corners (unit, (26, 3)).
+
+    Symmetric, deterministic, and it contains ±Y_h, the gravity axis of a pick."""
+    d = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)], float)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _resistance_lps(A_e, b_e, A_f, b_f, p_m, U):
+    """One grasp, D directions → D LPs: max t s.t. A_e f = b_e - G(p_m) u t, A_f f <= b_f."""
+    Ah, bh, mask = _normalize_rows(A_f, b_f)
+    Q, R, rank_ok = _householder(A_e)
+    N = Q[:, 6:]
+    f0 = _least_norm(Q, R, rank_ok, b_e)
+    c = jnp.where(mask, bh - jnp.sum(Ah * f0.reshape(4, 1, 3), axis=-1), 0.0)
+    scale = jnp.maximum(jnp.max(jnp.abs(c)), 1e-3)
+    G = grasp_map(p_m)
+
+    def one(u):
+        f_u = _least_norm(Q, R, rank_ok, -(G @ u))
+        a_t = jnp.where(mask, jnp.sum(Ah * f_u.reshape(4, 1, 3), axis=-1), 0.0)
+        return _LP(Ah, N.reshape(4, 3, 6), a_t, c / scale, mask, jnp.asarray(V_CAP, c.dtype))
+
+    return jax.vmap(one)(U), rank_ok, scale
+
+
+@jax.jit
+def _resistance_problems(A_e, b_e, A_f, b_f, p_m, U):
+    lps, rank_ok, scale = jax.vmap(_resistance_lps, in_axes=(0, 0, 0, 0, 0, None))(A_e, b_e, A_f, b_f, p_m, U)
+    B, D = lps.c.shape[:2]
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((B * D,) + x.shape[2:]), lps)
+    return flat, rank_ok, scale
+
+
+def disturbance_resistance(A_e, b_e, A_f, b_f, p_m, directions=None) -> Resistance:
+    """Largest disturbance force at the centre of mass that the grasp resists, per direction.
+
+    Problem (per grasp and unit direction u)::
+
+        t*(u) = max_{f, t} t  s.t.  A_e f = b_e - G(p_m) u t,   A_f f <= b_f
+
+    i.e. admissible finger forces (raw polyhedron rows) balance gravity plus a force t·u at
+    p_m. Where the grasp cannot hold the object at all (no admissible force at t = 0) the
+    resistance is reported as 0.
+
+    A_e (…, 6, 12), b_e (…, 6), A_f (…, 4, R, 3), b_f (…, 4, R), p_m (…, 3) in Σ_h;
+    directions (D, 3), default :func:`default_directions` (26).
+    """
+    A_e, b_e, A_f, b_f, lead = _check_margin_inputs(A_e, b_e, A_f, b_f)
+    p_m = Val.as_float_array("p_m", p_m, (3,))
+    lead = Val.batch_shape({"A_e..b_f": lead, "p_m": p_m.shape[:-1]})
+    U = default_directions() if directions is None else Val.as_float_array("directions", directions, (3,)).reshape(-1, 3)
+    nrm = np.linalg.norm(U, axis=1)
+    if (nrm < 1e-9).any():
+        raise ValueError("directions: zero-length direction")
+    U = U / nrm[:, None]
+    R = A_f.shape[-2]
+    flat = [
+        np.broadcast_to(A_e, lead + (6, 12)).reshape(-1, 6, 12),
+        np.broadcast_to(b_e, lead + (6,)).reshape(-1, 6),
+        np.broadcast_to(A_f, lead + (4, R, 3)).reshape(-1, 4, R, 3),
+        np.broadcast_to(b_f, lead + (4, R)).reshape(-1, 4, R),
+        np.broadcast_to(p_m, lead + (3,)).reshape(-1, 3),
+    ]
+    n, D = flat[0].shape[0], U.shape[0]
+    nb = bucket_size(n, minimum=8)
+    lps, rank_ok, scale = _resistance_problems(*_pad_batch([jnp.asarray(a) for a in flat], n, nb), jnp.asarray(U))
+    y, t, z, certified, ipm_done, iters = _solve_lp(lps)
+    t = (t * jnp.repeat(scale, D)).reshape(nb, D)
+    ok = ((certified | ipm_done).reshape(nb, D)) & rank_ok[:, None] & (t < 0.5 * V_CAP * jnp.repeat(scale, D).reshape(nb, D))
+    resist = jnp.where(ok, jnp.maximum(t, 0.0), 0.0)
+    # An LP that could not converge at all is an infeasible one: the grasp does not hold.
+    conv = jnp.all(ok, axis=1)
+    out = Resistance(resist[:n].reshape(lead + (D,)), jnp.min(resist, axis=1)[:n].reshape(lead), jnp.asarray(U), conv[:n].reshape(lead))
+    return out

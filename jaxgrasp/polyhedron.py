@@ -1,0 +1,197 @@
+"""Constraint polyhedra of one finger force, paper eqs. (27)-(28).
+
+A finger force ``f`` (3,) in Σ_h is admissible when it lies in the polyhedron ``A f <= b``.
+Two constructions are provided, both starting from the inscribed K-gon friction cone (27):
+
+* :func:`paper_polyhedron` is the paper's: the K cone edges ``v_k`` are cut at the largest force
+  the joints can push along them, ``f_max,k`` (Theorem 3), and the cone is capped by the
+  faces of ``conv{0, f_max,1 v_1, …, f_max,K v_K}`` that do not contain the origin. A convex
+  K-gon's cap has at most K-2 faces, so the polyhedron has ``2K - 2`` rows; unused cap slots
+  are padding rows (``a = 0``, ``b = +inf``).
+* :func:`exact_polyhedron` is the cone intersected with the joint-torque half-spaces
+  ``|J^T f| <= tau_max`` (``K + 8`` rows). The paper's polyhedron is the inscribed subset of it
+  spanned by the edge maxima; this one is the true admissible set under the cone model.
+
+``JT`` (4, 3) maps the finger force to the torques of joints 2..5 (``tau = JT f``), i.e. the
+transpose of the position Jacobian's columns 2..5, expressed for forces in Σ_h.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp import _validate as V
+
+#: Edge maxima above this are clipped (N): a joint that cannot resist a direction at all
+#: (u = 0) would otherwise put a tip at infinity and break the cap's geometry.
+F_MAX_CLIP = 1.0e6
+
+
+class Cone(NamedTuple):
+    A: jnp.ndarray  #: (…, K, 3) unit outward facet normals, A f <= 0
+    b: jnp.ndarray  #: (…, K) zeros
+    edges: jnp.ndarray  #: (…, K, 3) unit edge directions v_k
+
+
+def tangent_basis(n: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Unit normal and two unit tangents (t_x, t_y) with t_x × t_y = n̂. n : (3,)."""
+    n = n / jnp.linalg.norm(n)
+    # Cross with the coordinate axis least aligned with n: never degenerate, branch-free.
+    e = jnp.eye(3, dtype=n.dtype)[jnp.argmin(jnp.abs(n))]
+    t_x = jnp.cross(e, n)
+    t_x = t_x / jnp.linalg.norm(t_x)
+    t_y = jnp.cross(n, t_x)
+    return n, t_x, t_y
+
+
+def _cone_one(n, mu, K: int):
+    n, t_x, t_y = tangent_basis(n)
+    theta = 2.0 * jnp.pi * jnp.arange(K, dtype=n.dtype) / K
+    v = n[None, :] + mu * (jnp.cos(theta)[:, None] * t_x[None, :] + jnp.sin(theta)[:, None] * t_y[None, :])
+    v = v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+    # Facet k spans edges k and k+1; v_k × v_{k+1} points inward for counter-clockwise edges.
+    a = -jnp.cross(v, jnp.roll(v, -1, axis=0))
+    a = a / jnp.linalg.norm(a, axis=-1, keepdims=True)
+    return a, jnp.zeros((K,), n.dtype), v
+
+
+def edge_maxima(JT: jnp.ndarray, tau_max: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
+    """Theorem 3 along each edge: f_max,k = min_j tau_max_j / |(JT v_k)_j|.
+
+    JT : (4, 3), tau_max : (4,), v : (K, 3) unit directions → (K,) in N, clipped to F_MAX_CLIP.
+    """
+    u = jnp.abs(v @ JT.T)  # (K, 4)
+    safe = jnp.where(u > 0, u, 1.0)
+    ratio = jnp.where(u > 0, tau_max[None, :] / safe, jnp.inf)
+    return jnp.minimum(jnp.min(ratio, axis=-1), F_MAX_CLIP)
+
+
+def _triples(K: int) -> np.ndarray:
+    return np.array(list(itertools.combinations(range(K), 3)), dtype=np.int32)
+
+
+def _cap_one(tips: jnp.ndarray, K: int):
+    """Faces of conv{0, tips} not through the origin, as ≤ K-2 rows (a, b) plus padding.
+
+    Every triple of tips spans a candidate plane; it is a face when no tip lies beyond it.
+    Coplanar tips make several triples span one face: only the triple made of the three
+    lowest-indexed tips on that plane is kept, so each face appears once.
+    """
+    tri = _triples(K)  # (T, 3) static
+    P0, P1, P2 = tips[tri[:, 0]], tips[tri[:, 1]], tips[tri[:, 2]]
+    w = jnp.cross(P1 - P0, P2 - P0)  # (T, 3)
+    wn = jnp.linalg.norm(w, axis=-1)
+    scale = jnp.max(jnp.linalg.norm(tips, axis=-1))
+    ok = wn > 1e-12 * scale * scale
+    w = w / jnp.where(ok, wn, 1.0)[:, None]
+    d = jnp.sum(w * P0, axis=-1)
+    flip = jnp.where(d < 0, -1.0, 1.0)  # orient so that the origin is inside
+    w, d = w * flip[:, None], d * flip
+    ok = ok & (d > 1e-12 * scale)
+    h = tips @ w.T - d[None, :]  # (K, T): > 0 beyond the plane
+    tol = 1e-9 * scale
+    valid = ok & jnp.all(h <= tol, axis=0)
+    on_plane = jnp.abs(h) <= tol  # (K, T)
+    idx = jnp.arange(K)[:, None]
+    member = (idx == tri[None, :, 0]) | (idx == tri[None, :, 1]) | (idx == tri[None, :, 2])
+    # Canonical: no other on-plane tip with a lower index than the triple's largest one.
+    lower = idx < tri[None, :, 2]
+    canonical = valid & ~jnp.any(on_plane & ~member & lower, axis=0)
+    n_cap = K - 2
+    score = jnp.where(canonical, 0, 1) * len(tri) + jnp.arange(len(tri))
+    _, pick = jax.lax.top_k(-score, n_cap)
+    keep = canonical[pick]
+    A = jnp.where(keep[:, None], w[pick], 0.0)
+    b = jnp.where(keep, d[pick], jnp.inf)
+    return A, b
+
+
+def _paper_one(n, mu, JT, tau_max, K: int):
+    a, b0, v = _cone_one(n, mu, K)
+    f_max = edge_maxima(JT, tau_max, v)
+    A_cap, b_cap = _cap_one(f_max[:, None] * v, K)
+    return jnp.concatenate([a, A_cap], 0), jnp.concatenate([b0, b_cap], 0)
+
+
+def _exact_one(n, mu, JT, tau_max, K: int):
+    a, b0, _ = _cone_one(n, mu, K)
+    return jnp.concatenate([a, JT, -JT], 0), jnp.concatenate([b0, tau_max, tau_max], 0)
+
+
+def _batched(fn, n_core: int):
+    """vmap ``fn`` over any common leading shape of its first ``n_core`` array arguments."""
+
+    def call(arrays, core_ndims, K):
+        shapes = [x.shape[: x.ndim - c] for x, c in zip(arrays, core_ndims)]
+        lead = np.broadcast_shapes(*shapes)
+        flat = [jnp.broadcast_to(x, lead + x.shape[x.ndim - c :]).reshape((-1,) + x.shape[x.ndim - c :]) for x, c in zip(arrays, core_ndims)]
+        out = jax.vmap(lambda *xs: fn(*xs, K))(*flat)
+        return tuple(o.reshape(lead + o.shape[1:]) for o in out)
+
+    return call
+
+
+_cone_b = _batched(_cone_one, 2)
+_paper_b = _batched(_paper_one, 4)
+_exact_b = _batched(_exact_one, 4)
+
+
+def _check(n, mu, K, JT=None, tau_max=None):
+    K = V.check_K(K)
+    if V.is_concrete(n, mu, JT, tau_max):
+        n_ = V.as_float_array("n", n, (3,))
+        V.check_normals("n", n_)
+        mu_ = V.as_float_array("mu", mu)
+        V.check_friction(mu_)
+        shapes = {"n": n_.shape[:-1], "mu": mu_.shape}
+        if JT is not None:
+            JT_ = V.as_float_array("JT", JT, (4, 3))
+            tm = V.as_float_array("tau_max", tau_max, (4,))
+            if (tm <= 0).any():
+                raise ValueError(f"tau_max: joint limits must be > 0, got {float(tm.min())}")
+            shapes.update({"JT": JT_.shape[:-2], "tau_max": tm.shape[:-1]})
+        V.batch_shape(shapes)
+    return K
+
+
+def friction_cone(n, mu, K: int) -> Cone:
+    """Inscribed K-gon friction cone (27): ``A f <= 0`` ⇒ ``|t·f| <= mu n·f`` approximately.
+
+    Problem: the polyhedral cone spanned by K unit edges ``v_k ∝ n + mu (cos θ_k t_x +
+    sin θ_k t_y)``, θ_k = 2πk/K, which touches the circular cone from inside.
+
+    n  : (…, 3) inward contact normal (the finger pushes along +n); normalized here.
+    mu : (…) friction coefficient > 0.
+    K  : number of edges >= 3 (static).
+    Returns :class:`Cone` with A (…, K, 3), b (…, K), edges (…, K, 3).
+    """
+    K = _check(n, mu, K)
+    n, mu = jnp.asarray(n, jnp.float64), jnp.asarray(mu, jnp.float64)
+    return Cone(*_cone_b((n, mu), (1, 0), K))
+
+
+def paper_polyhedron(n, mu, K: int, JT, tau_max) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The paper's constraint polyhedron (28): the cone capped at Theorem 3's edge maxima.
+
+    n (…, 3), mu (…), JT (…, 4, 3), tau_max (…, 4) → A (…, 2K-2, 3), b (…, 2K-2).
+    Rows 0..K-1 are the cone facets (b = 0), rows K.. the cap faces, padded with a = 0, b = +inf.
+    """
+    K = _check(n, mu, K, JT, tau_max)
+    args = tuple(jnp.asarray(x, jnp.float64) for x in (n, mu, JT, tau_max))
+    return _paper_b(args, (1, 0, 2, 1), K)
+
+
+def exact_polyhedron(n, mu, K: int, JT, tau_max) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Cone (27) ∩ {|JT f| <= tau_max}: the admissible forces under the K-gon cone model.
+
+    n (…, 3), mu (…), JT (…, 4, 3), tau_max (…, 4) → A (…, K+8, 3), b (…, K+8).
+    """
+    K = _check(n, mu, K, JT, tau_max)
+    args = tuple(jnp.asarray(x, jnp.float64) for x in (n, mu, JT, tau_max))
+    return _exact_b(args, (1, 0, 2, 1), K)
