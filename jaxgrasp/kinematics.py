@@ -1,0 +1,470 @@
+"""Finger kinematics and statics of the paper's hand (Sec. 2.2): FK, closed-form IK, Jacobian, Theorem 3.
+
+Every function is written for ONE finger ``i`` (a static Python int 0..3) and broadcasts over
+leading batch axes; wrap with ``jax.jit(fn, static_argnums=1)`` or ``vmap`` as needed. Positions
+and directions are in the finger's base frame Σ_i0 unless a name says ``_hand`` (Σ_h). SI units.
+
+- :func:`finger_fk`        eq. (1) in the corrected form of errata item 1 (= matrix form (15)).
+- :func:`finger_frames`    the joint-5 axis X5 and the pad normal Z5 (outward of the pad).
+- :func:`finger_jacobian`  J = dp/dq by forward-mode autodiff, (…, 3, 5).
+- :func:`finger_ik`        Theorems 1-2 with errata items 2-4: all four (q2, q4) branches and a
+                           validity mask (joint limits, |q3+q4| <= pi/2, constraint (2)).
+- :func:`finger_torques`   eq. (18): τ = J[:, 1:5]ᵀ f for joints 2..5.
+- :func:`f_max_along`      Theorem 3: the largest force along n_f within the joint limits.
+
+Public functions check concrete (non-traced) inputs for shape, NaN/inf and zero normals and
+raise ``ValueError``; the traced core has no Python checks and never produces NaN (a "safe
+where" guards every atan2/acos/sqrt/division, so gradients stay finite as well).
+
+Example data (Examples 1 and 3 of the paper): see :data:`EXAMPLE_R_HM`, :data:`EXAMPLE_P_M_XZ`,
+:data:`EXAMPLE_P_M_Y`, :func:`example_p_m` and :func:`example_contacts_in_hand`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp.hand import N_FINGERS, Hand
+
+__all__ = [
+    "IKSolution",
+    "finger_fk",
+    "finger_fk_hand",
+    "finger_frames",
+    "finger_jacobian",
+    "finger_ik",
+    "finger_ik_hand",
+    "finger_torques",
+    "f_max_along",
+    "point_finger_to_hand",
+    "point_hand_to_finger",
+    "dir_finger_to_hand",
+    "dir_hand_to_finger",
+    "EXAMPLE_R_HM",
+    "EXAMPLE_P_M_XZ",
+    "EXAMPLE_P_M_Y",
+    "example_p_m",
+    "example_contacts_in_hand",
+    "IK_TOL",
+]
+
+#: Tolerance of the IK validity checks: joint limits [rad, m], |X5·n|, the FK round trip [m].
+IK_TOL = 1e-9
+
+
+class IKSolution(NamedTuple):
+    """All branches of the closed-form IK (a pytree).
+
+    q     : (…, 4, 5) joints (q1..q5) per branch; invalid branches hold the joint-range
+            midpoints (finite filler), never NaN.
+    valid : (…, 4) bool, the branch reaches p with X5·n = 0, Z5·n >= cos θ̄ and all joint limits.
+
+    Branch k = 2*b2 + b4: b2 = 0/1 takes q2 = ψ2 ± acos(Z45/r) (eq. 11), b4 = 0/1 takes
+    q4 = -β ± acos(l/R) (the (12)/(13) pair; derivation in ``_ik_branches``).
+    """
+
+    q: jax.Array
+    valid: jax.Array
+
+
+class _Finger(NamedTuple):
+    z12: jax.Array
+    x34: jax.Array
+    y34: jax.Array
+    x45: jax.Array
+    y45: jax.Array
+    z45: jax.Array
+    s: jax.Array  # pad sign
+    lo: jax.Array  # (5,)
+    hi: jax.Array  # (5,)
+    q34_max: jax.Array
+    tau_max: jax.Array  # (4,)
+    cos_tb: jax.Array
+
+
+def _finger(hand: Hand, i: int) -> _Finger:
+    return _Finger(
+        hand.z12[i], hand.x34[i], hand.y34[i], hand.x45[i], hand.y45[i], hand.z45[i], hand.pad_sign[i],
+        hand.q_lower[i], hand.q_upper[i], hand.q34_max[i], hand.tau_max[i], jnp.cos(hand.theta_bar[i]),
+    )  # fmt: skip
+
+
+# --------------------------------------------------------------------------- safe primitives
+
+
+def _safe_atan2(y, x):
+    """atan2 with 0 (and zero gradient) at (0, 0) instead of a NaN gradient."""
+    zero = (x == 0) & (y == 0)
+    return jnp.where(zero, 0.0, jnp.arctan2(y, jnp.where(zero, 1.0, x)))
+
+
+def _safe_norm(x, axis=-1):
+    sq = jnp.sum(x * x, axis=axis)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def _safe_acos(x):
+    """acos on |x| < 1; the boundary value (0 or pi, zero gradient) outside, never NaN."""
+    inside = jnp.abs(x) < 1
+    edge = jax.lax.stop_gradient(jnp.where(x > 0, 0.0, jnp.pi))
+    return jnp.where(inside, jnp.arccos(jnp.where(inside, x, 0.0)), edge)
+
+
+def _wrap(a):
+    """Angle wrapped to [-pi, pi]."""
+    return a - (2 * jnp.pi) * jnp.round(a / (2 * jnp.pi))
+
+
+def _unit(v):
+    n = _safe_norm(v)[..., None]
+    return jnp.where(n > 0, v / jnp.where(n > 0, n, 1.0), 0.0)
+
+
+# --------------------------------------------------------------------------- traced core
+
+
+def _fk(F: _Finger, q):
+    q1, q2, q3, q4, q5 = (q[..., k] for k in range(5))
+    c2, s2, c3, s3 = jnp.cos(q2), jnp.sin(q2), jnp.cos(q3), jnp.sin(q3)
+    c34, s34 = jnp.cos(q3 + q4), jnp.sin(q3 + q4)
+    qb5 = F.x45 + q5
+    a = F.y45 * c34 + qb5 * s34 + F.x34 * s3 + F.y34 * c3
+    px = c2 * a + s2 * F.z45
+    py = qb5 * c34 - F.y45 * s34 + F.x34 * c3 - F.y34 * s3 + F.z12
+    pz = q1 + s2 * a - c2 * F.z45
+    return jnp.stack([px, py, pz], axis=-1)
+
+
+def _frames(F: _Finger, q):
+    q2, q34 = q[..., 1], q[..., 2] + q[..., 3]
+    c2, s2, c34, s34 = jnp.cos(q2), jnp.sin(q2), jnp.cos(q34), jnp.sin(q34)
+    x5 = jnp.stack([c2 * s34, c34, s2 * s34], axis=-1)
+    z5 = F.s[..., None] * jnp.stack([c2 * c34, -s34, s2 * c34], axis=-1)
+    return x5, z5
+
+
+def _jacobian(F: _Finger, q):
+    return jnp.vectorize(jax.jacfwd(lambda qq: _fk(F, qq)), signature="(5)->(3,5)")(q)
+
+
+def _ik_branches(F: _Finger, p, n, q1):
+    """Closed-form IK of one finger, before the limit checks; p, n (…, 3), q1 (…) broadcast.
+
+    Returns (q (…, 4, 5), solvable (…, 4) bool, z5n (…, 4) = Z5·n̂, n̂ (…, 3)); q is finite
+    everywhere (safe primitives), and meaningful where ``solvable``.
+
+    Derivation (errata items 1-4 applied, no division by cos(q3+q4)):
+    - (15), 2nd row: s2 p_x - c2 (p_z - q1) = Z45  ->  q2 = ψ2 ± acos(Z45/r), ψ2 = atan2(p_x, q1 - p_z),
+      r = |(p_x, p_z - q1)|  (eq. 11, both branches).
+    - Theorem 1: X5·n = 0 and Z5·n > 0 with |q3+q4| <= pi/2 give q3 + q4 = Q34 =
+      atan2(-s n_y, s w), w = n_x c2 + n_z s2, s = pad sign: this is -φ34 for s = +1 and
+      sgn(φ34)·pi - φ34 for s = -1 (errata item 2), and Z5·n = sqrt(w² + n_y²) (eq. 7).
+      (If s·w < 0 no angle with |q3+q4| <= pi/2 exists; the result then fails the q34 check.)
+    - (15), 1st row, a := c2 p_x + s2 (p_z - q1) = Y45 c34 + q̄5 s34 + X34 s3 + Y34 c3, and
+      (1) p_y - Z12 = q̄5 c34 - Y45 s34 + X34 c3 - Y34 s3. Eliminating q̄5 (a c34 - (p_y-Z12) s34)
+      gives Y34 cos q4 - X34 sin q4 = l := a c34 - (p_y - Z12) s34 - Y45, i.e. eq. (17) with the
+      corrected l3 (errata item 3) multiplied by c34: q4 = -β ± acos(l/R), R = |(X34, Y34)|,
+      β = atan2(X34, Y34); q3 = Q34 - q4 (eq. 13).
+    - q̄5 = a s34 + (p_y - Z12) c34 - X34 cos q4 - Y34 sin q4 (eq. 14 without the 1/c34).
+    """
+    p = jnp.asarray(p)
+    n = _unit(jnp.asarray(n))
+    q1 = jnp.asarray(q1, dtype=p.dtype)
+    batch = jnp.broadcast_shapes(p.shape[:-1], n.shape[:-1], q1.shape)
+    p = jnp.broadcast_to(p, batch + (3,))
+    n = jnp.broadcast_to(n, batch + (3,))
+    q1 = jnp.broadcast_to(q1, batch)
+
+    px, py, pz = p[..., 0], p[..., 1], p[..., 2]
+    nx, ny, nz = n[..., 0], n[..., 1], n[..., 2]
+    dz = pz - q1
+    r = _safe_norm(jnp.stack([px, dz], axis=-1))
+    arg2 = F.z45 / jnp.where(r > 0, r, 1.0)
+    ok2 = (r > 0) & (jnp.abs(arg2) <= 1.0)
+    psi2 = _safe_atan2(px, -dz)
+    sign = jnp.array([1.0, -1.0])
+    q2 = _wrap(psi2[..., None] + sign * _safe_acos(arg2)[..., None])  # (…, 2)
+
+    c2, s2 = jnp.cos(q2), jnp.sin(q2)
+    w = nx[..., None] * c2 + nz[..., None] * s2
+    ny2 = ny[..., None]
+    q34 = _safe_atan2(-F.s * ny2, F.s * w)  # (…, 2)
+    c34, s34 = jnp.cos(q34), jnp.sin(q34)
+    a = c2 * px[..., None] + s2 * dz[..., None]
+    yy = py[..., None] - F.z12
+    l = a * c34 - yy * s34 - F.y45
+    R = jnp.hypot(F.x34, F.y34)
+    beta = jnp.arctan2(F.x34, F.y34)
+    arg4 = l / R
+    ok4 = jnp.abs(arg4) <= 1.0
+    q4 = _wrap(-beta + sign * _safe_acos(arg4)[..., None])  # (…, 2, 2)
+    q3 = _wrap(q34[..., None] - q4)
+    q5 = (a * s34 + yy * c34)[..., None] - F.x34 * jnp.cos(q4) - F.y34 * jnp.sin(q4) - F.x45
+
+    shp = batch + (2, 2)
+    q = jnp.stack(
+        [jnp.broadcast_to(q1[..., None, None], shp), jnp.broadcast_to(q2[..., None], shp), q3, q4, q5], axis=-1
+    ).reshape(batch + (4, 5))
+    ok = (jnp.broadcast_to(ok2[..., None, None], shp) & jnp.broadcast_to(ok4[..., None], shp)).reshape(batch + (4,))
+    _, z5 = _frames(F, q)
+    z5n = jnp.sum(z5 * n[..., None, :], axis=-1)
+    return q, ok, z5n, n, p
+
+
+def _ik(F: _Finger, p, n, q1) -> IKSolution:
+    """:func:`_ik_branches` plus the validity mask and the finite filler for invalid branches."""
+    q, ok, z5n, n, p = _ik_branches(F, p, n, q1)
+    tol = IK_TOL
+    in_lim = jnp.all((q >= F.lo - tol) & (q <= F.hi + tol), axis=-1)
+    q34_ok = jnp.abs(q[..., 2] + q[..., 3]) <= F.q34_max + tol
+    x5, _ = _frames(F, q)
+    x5n = jnp.sum(x5 * n[..., None, :], axis=-1)
+    resid = _safe_norm(_fk(F, q) - p[..., None, :])
+    valid = (
+        ok
+        & in_lim
+        & q34_ok
+        & (jnp.abs(x5n) <= tol)
+        & (z5n >= F.cos_tb - 1e-12)
+        & (resid <= tol)
+        & jnp.all(jnp.isfinite(q), axis=-1)
+        & (_safe_norm(n) > 0)[..., None]
+    )
+    filler = 0.5 * (F.lo + F.hi)
+    return IKSolution(q=jnp.where(valid[..., None], q, filler), valid=valid)
+
+
+def _torques(F: _Finger, q, f):
+    J = _jacobian(F, q)[..., :, 1:]
+    return jnp.einsum("...ij,...i->...j", J, f)
+
+
+def _f_max(F: _Finger, q, n_f):
+    u = jnp.abs(_torques(F, q, _unit(n_f)))
+    pos = u > 0
+    ratio = jnp.where(pos, F.tau_max / jnp.where(pos, u, 1.0), jnp.inf)
+    return jnp.min(ratio, axis=-1)
+
+
+# Jitted cores: eager calls of the public functions compile once per input shape; inside a
+# caller's jit they are inlined.
+_fk_jit = jax.jit(_fk)
+_frames_jit = jax.jit(_frames)
+_jacobian_jit = jax.jit(_jacobian)
+_ik_jit = jax.jit(_ik)
+_torques_jit = jax.jit(_torques)
+_f_max_jit = jax.jit(_f_max)
+
+
+# --------------------------------------------------------------------------- boundary checks
+
+
+def _is_traced(*xs) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def _check_index(hand, i) -> None:
+    if not isinstance(hand, Hand):
+        raise ValueError(f"hand: expected a jaxgrasp Hand, got {type(hand).__name__}")
+    if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= int(i) < N_FINGERS:
+        raise ValueError(f"i: finger index must be a Python int in 0..{N_FINGERS - 1}, got {i!r}")
+
+
+def _arr(name: str, x, last: int | None):
+    """Check a concrete input (float, trailing dimension ``last``, finite); tracers pass through."""
+    if _is_traced(x):
+        return x
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a float array, got {type(x).__name__}") from None
+    if last is not None and (a.ndim < 1 or a.shape[-1] != last):
+        raise ValueError(f"{name}: expected shape (..., {last}), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains NaN or inf")
+    return jnp.asarray(a)
+
+
+def _nonzero(name: str, v):
+    if not _is_traced(v) and np.any(np.linalg.norm(np.asarray(v), axis=-1) < 1e-12):
+        raise ValueError(f"{name}: zero-length direction vector")
+    return v
+
+
+def _batch(**shapes) -> None:
+    try:
+        np.broadcast_shapes(*shapes.values())
+    except ValueError:
+        desc = ", ".join(f"{k} batch {v}" for k, v in shapes.items())
+        raise ValueError(f"mismatched batch shapes: {desc}") from None
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def finger_fk(hand: Hand, i: int, q) -> jax.Array:
+    """Pad origin of finger i in Σ_i0 (eq. 1, errata item 1 form).
+
+    q : (…, 5) joints (q1..q5) [m, rad, rad, rad, m]. Returns p : (…, 3) [m].
+    """
+    _check_index(hand, i)
+    return _fk_jit(_finger(hand, i), _arr("q", q, 5))
+
+
+def finger_frames(hand: Hand, i: int, q) -> tuple[jax.Array, jax.Array]:
+    """Unit axes X5 (joint-5 axis, = dp/dq5) and Z5 (pad normal, outward of the pad) in Σ_i0.
+
+    q : (…, 5). Returns (X5, Z5), each (…, 3). Z5 = -(c2 c34, -s34, s2 c34) for fingers 0, 2 and
+    +(c2 c34, -s34, s2 c34) for fingers 1, 3 (the hand's ``pad_sign``).
+    """
+    _check_index(hand, i)
+    return _frames_jit(_finger(hand, i), _arr("q", q, 5))
+
+
+def finger_jacobian(hand: Hand, i: int, q) -> jax.Array:
+    """J = dp/dq of :func:`finger_fk` by ``jax.jacfwd``. q : (…, 5). Returns (…, 3, 5)."""
+    _check_index(hand, i)
+    return _jacobian_jit(_finger(hand, i), _arr("q", q, 5))
+
+
+def finger_ik(hand: Hand, i: int, p, n, q1=0.0) -> IKSolution:
+    """All closed-form IK branches of finger i for a contact point and normal in Σ_i0.
+
+    Solves (Theorems 1-2, errata items 2-4) for q = (q1, q2..q5) with the given prismatic q1:
+        FK(q) = p,  X5·n = 0,  Z5·n >= cos θ̄,  q_lower <= q <= q_upper,  |q3 + q4| <= q34_max.
+
+    p  : (…, 3) contact point [m] in Σ_i0.
+    n  : (…, 3) contact normal pointing INTO the object (the pad pushes along it), any length > 0.
+    q1 : (…) or scalar, the first (prismatic) joint [m]; must be 0 for fingers 2, 3.
+    Returns :class:`IKSolution` with q (…, 4, 5) and valid (…, 4). Angles are wrapped to
+    [-pi, pi]. The form used avoids the 1/cos(q3+q4) of (12), (14) and equals them (tested).
+    Validity also requires the FK round trip and |X5·n| within :data:`IK_TOL`.
+    """
+    _check_index(hand, i)
+    p = _arr("p", p, 3)
+    n = _nonzero("n", _arr("n", n, 3))
+    q1 = _arr("q1", q1, None)
+    _batch(p=jnp.shape(p)[:-1], n=jnp.shape(n)[:-1], q1=jnp.shape(q1))
+    return _ik_jit(_finger(hand, i), p, n, q1)
+
+
+def finger_torques(hand: Hand, i: int, q, f) -> jax.Array:
+    """Joint torques/force of joints 2..5, τ = J[:, 1:5]ᵀ f (eq. 18).
+
+    q : (…, 5); f : (…, 3) force [N] that the finger applies on the object, in Σ_i0.
+    Returns (…, 4): (τ2, τ3, τ4 [N·m], f5 [N]).
+    """
+    _check_index(hand, i)
+    q, f = _arr("q", q, 5), _arr("f", f, 3)
+    _batch(q=jnp.shape(q)[:-1], f=jnp.shape(f)[:-1])
+    return _torques_jit(_finger(hand, i), q, f)
+
+
+def f_max_along(hand: Hand, i: int, q, n_f) -> jax.Array:
+    """Theorem 3: the largest force magnitude along n_f that joints 2..5 can hold at q.
+
+        f_max = max f  s.t.  |τ_j(f n̂_f)| <= τ_max,j  (j = 2..5)  =  min_j τ_max,j / |u_j|,
+        u = J[:, 1:5]ᵀ n̂_f,  n̂_f = n_f/|n_f|;  a joint with u_j = 0 does not bound f (inf).
+
+    q : (…, 5); n_f : (…, 3) force direction in Σ_i0 (normalized here). Returns (…,) [N].
+    """
+    _check_index(hand, i)
+    q, n_f = _arr("q", q, 5), _nonzero("n_f", _arr("n_f", n_f, 3))
+    _batch(q=jnp.shape(q)[:-1], n_f=jnp.shape(n_f)[:-1])
+    return _f_max_jit(_finger(hand, i), q, n_f)
+
+
+def point_finger_to_hand(hand: Hand, i: int, p) -> jax.Array:
+    """Point (…, 3) in Σ_i0 -> Σ_h: p_h = p_h_i0 + R_h_i0 p."""
+    _check_index(hand, i)
+    return hand.p_h_i0[i] + _arr("p", p, 3) @ hand.R_h_i0[i].T
+
+
+def point_hand_to_finger(hand: Hand, i: int, p_h) -> jax.Array:
+    """Point (…, 3) in Σ_h -> Σ_i0: p = R_h_i0ᵀ (p_h - p_h_i0)."""
+    _check_index(hand, i)
+    return (_arr("p_h", p_h, 3) - hand.p_h_i0[i]) @ hand.R_h_i0[i]
+
+
+def dir_finger_to_hand(hand: Hand, i: int, v) -> jax.Array:
+    """Direction/force (…, 3) in Σ_i0 -> Σ_h: R_h_i0 v."""
+    _check_index(hand, i)
+    return _arr("v", v, 3) @ hand.R_h_i0[i].T
+
+
+def dir_hand_to_finger(hand: Hand, i: int, v_h) -> jax.Array:
+    """Direction/force (…, 3) in Σ_h -> Σ_i0: R_h_i0ᵀ v_h."""
+    _check_index(hand, i)
+    return _arr("v_h", v_h, 3) @ hand.R_h_i0[i]
+
+
+def finger_fk_hand(hand: Hand, i: int, q) -> jax.Array:
+    """Pad origin of finger i in Σ_h. q : (…, 5). Returns (…, 3) [m]."""
+    return point_finger_to_hand(hand, i, finger_fk(hand, i, q))
+
+
+def finger_ik_hand(hand: Hand, i: int, p_h, n_h, q1=0.0) -> IKSolution:
+    """:func:`finger_ik` for a contact point p_h and inward normal n_h given in Σ_h (…, 3)."""
+    _check_index(hand, i)
+    p_h = _arr("p_h", p_h, 3)
+    n_h = _nonzero("n_h", _arr("n_h", n_h, 3))
+    return finger_ik(hand, i, point_hand_to_finger(hand, i, p_h), dir_hand_to_finger(hand, i, n_h), q1)
+
+
+# --------------------------------------------------------------------------- paper examples
+# The paper's Examples 1 and 3 place the door mirror in Σ_h; these constants give our reading of
+# them (the contacts/normals themselves are data: seed/examples.json, mirror frame Σ_m, mm).
+# Found and checked by bench/search_hand_layout.py; see also jaxgrasp/data/paper_hand.yaml.
+
+#: Rotation Σ_m -> Σ_h for Examples 1 and 3: (X_h, Y_h, Z_h) = (Z_m, Y_m, -X_m). The paper prints
+#: "(X_h, Y_h, Z_h) coincides with (Z_m, Y_m, X_m)", a reflection (det -1) that two right-handed
+#: frames cannot satisfy; negating Z keeps X_h, Y_h (gravity along +Y_h) and Example 3's p_m,xz
+#: as printed.
+EXAMPLE_R_HM = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+
+#: Object position p_m,xz = (x, z) in Σ_h [m], all with q_s = (q11, q21) = 0 except "optimized".
+#: Example 3 as printed. Example 1's printed (5, -35) mm (a note on Fig. 9, whose axes are the
+#: mirror's) is used with z = +35 mm: with the printed sign no base layout reaches both examples
+#: (the best finger-0 axis for Example 1 alone would sit 75 mm from Example 3's in Z), with
+#: +35 mm the two examples' best layouts agree within 4 mm.
+EXAMPLE_P_M_XZ: dict[str, tuple[float, float]] = {
+    "example_1": (0.005, 0.035),
+    "example_3_initial": (0.010, 0.063),
+    "example_3_optimized": (-0.0028, 0.076),
+}
+
+#: p_m,y [m] (object centre of mass along Y_h from the base plane), not printed in the paper,
+#: chosen per example by bench/search_hand_layout.py to keep the pads inside the q5 range with the
+#: most margin ("the distance of the contact points from the hand in Y_h should be middle within
+#: the red area"). The optimized Example 3 pose keeps the initial height (the paper optimizes x, z only).
+EXAMPLE_P_M_Y: dict[str, float] = {
+    "example_1": 0.3195,
+    "example_3_initial": 0.3295,
+    "example_3_optimized": 0.3295,
+}
+
+
+def example_p_m(key: str) -> np.ndarray:
+    """p_m (3,) [m] in Σ_h for ``key`` in :data:`EXAMPLE_P_M_XZ` (our reading of the paper's example)."""
+    if key not in EXAMPLE_P_M_XZ:
+        raise ValueError(f"key: unknown example {key!r} (known: {', '.join(EXAMPLE_P_M_XZ)})")
+    x, z = EXAMPLE_P_M_XZ[key]
+    return np.array([x, EXAMPLE_P_M_Y[key], z])
+
+
+def example_contacts_in_hand(contacts_m, normals_m, p_m) -> tuple[np.ndarray, np.ndarray]:
+    """Map an example's contacts (4, 3) [m] and normals (4, 3) from Σ_m to Σ_h (eq. 23, R_m = EXAMPLE_R_HM).
+
+    p_m : (3,) object position in Σ_h [m], e.g. :func:`example_p_m`.
+    Returns (contacts_h (4, 3) [m], unit normals_h (4, 3)); normal i is touched by finger i.
+    """
+    c = np.asarray(contacts_m, dtype=np.float64)
+    nm = np.asarray(normals_m, dtype=np.float64)
+    nh = nm @ EXAMPLE_R_HM.T
+    return np.asarray(p_m, dtype=np.float64) + c @ EXAMPLE_R_HM.T, nh / np.linalg.norm(nh, axis=-1, keepdims=True)
