@@ -432,7 +432,9 @@ EXAMPLE_R_HM = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
 #: Example 3 as printed. Example 1's printed (5, -35) mm (a note on Fig. 9, whose axes are the
 #: mirror's) is used with z = +35 mm: with the printed sign no base layout reaches both examples
 #: (the best finger-0 axis for Example 1 alone would sit 75 mm from Example 3's in Z), with
-#: +35 mm the two examples' best layouts agree within 4 mm.
+#: +35 mm the two examples' best layouts agree within 4 mm. At "example_3_optimized" (q_s = (36,
+#: 13) mm in the paper) only C and D are the printed contacts (the paper moved A and B); C is
+#: reachable there, D needs a 47.5 deg tilt (> theta_bar = 40 deg).
 EXAMPLE_P_M_XZ: dict[str, tuple[float, float]] = {
     "example_1": (0.005, 0.035),
     "example_3_initial": (0.010, 0.063),

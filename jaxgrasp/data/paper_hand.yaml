@@ -66,9 +66,15 @@ drives:
 #   q5: -0.054..0 m.  |q3 + q4| <= pi/2 (q34_max).
 # theta_bar (constraint (2), Z5·n >= cos theta_bar): NOT GIVEN. INFERRED 40 deg, the smallest
 #   round value that reaches all four contacts of Example 1 AND of Example 3's initial
-#   configuration (q_s = 0) with margin (bench/search_hand_layout.py: Example 3 initial needs
-#   >= 34 deg, Example 1 >= 22 deg).
-# base_origin: INFERRED from bench/search_hand_layout.py (see its report for the margins).
+#   configuration (q_s = 0) with margin. From bench/search_hand_layout.py: Example 1 alone needs
+#   about 22 deg, Example 3's initial pose alone about 34 deg (at q_s = 0 its fingers 0/3 are
+#   48 mm apart; its contacts fit best about 84 mm apart), both with one layout about 37 deg.
+# base_origin: INFERRED by bench/search_hand_layout.py: the q2 axis of finger 0 at
+#   (X, Z) = (18, -50) mm, the others from L1 and L2_min. Margins left there (tightest first):
+#   Example 3 finger 3 tilt 36.6 of 40 deg, Example 3 finger 1 q5 3.7 mm from -54 mm, Example 1
+#   finger 3 q5 4.0 mm; every other slack >= 4.7 deg / mm. (The best unrounded origin, (17.5, -50),
+#   gives 3.9.) The Sigma_h origin is therefore not the hand centre: that is where the
+#   printed object positions put it.
 # link_com: centres of mass of links 3, 4, 5 in their own frames (paper: (X3c, Y3c),
 #   (X4c, Y4c), X5c; unprinted coordinates are 0). link_mass: m3, m4, m5.
 fingers:
