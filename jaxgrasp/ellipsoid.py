@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp import _linalg
 from jaxgrasp import _validate as Val
 from jaxgrasp.equilibrium import equilibrium, grasp_map
 
@@ -61,7 +62,7 @@ def _ellipsoid_one(contacts, p_m, margin):
     A_e, _ = equilibrium(contacts, p_m, jnp.zeros(3, contacts.dtype))
     G = grasp_map(p_m)  # (6, 3)
     GtG = G.T @ G  # I + SᵀS: eigenvalues >= 1, so the explicit inverse is safe
-    W = jnp.linalg.solve(GtG, G.T @ A_e)  # G^+ A_e (3, 12)
+    W = _linalg.lu_solve(GtG, G.T @ A_e)  # G^+ A_e (3, 12)
     lam, U = _sym3_eigh(W @ W.T)
     sigma = jnp.sqrt(jnp.maximum(lam, 0.0))
     return Ellipsoid(sigma, U, margin * sigma[-1])

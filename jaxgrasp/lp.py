@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp import _linalg, simplex
 from jaxgrasp import _validate as Val
 from jaxgrasp.equilibrium import grasp_map
 
@@ -303,8 +304,8 @@ def _vertex(Mfull, c, mask, rows, t_ipm, t_cap):
     """Solve the rows ``rows`` (7,) as equalities; (w, z_B, certified)."""
     MB, cB = Mfull[rows], c[rows]
     g = jnp.zeros((7,), c.dtype).at[-1].set(-1.0)
-    w = jnp.linalg.solve(MB, cB)
-    zB = jnp.linalg.solve(MB.T, -g)
+    w = _linalg.solve(MB, cB)
+    zB = _linalg.solve(MB.T, -g)
     viol = jnp.max(jnp.where(mask, jnp.sum(Mfull * w[None, :], axis=1) - c, -jnp.inf))
     cscale = 1.0 + jnp.max(jnp.where(mask, jnp.abs(c), 0.0))
     ok = (
@@ -382,7 +383,53 @@ def _finish(lp: _LP, st: _State):
     return jax.vmap(_crossover)(lp, st)
 
 
-def _solve_lp(lp: _LP):
+#: Pivot budget of the simplex fast path; the few LPs that need more go to the IPM.
+SIMPLEX_PIVOTS = 32
+
+
+def _dense(lp: _LP):
+    """Dense inequality form of one LP for the simplex: M (m+1, 7), c, mask; last row t <= cap."""
+    R = lp.c.shape[1]
+    m = 4 * R
+    M = jnp.concatenate([jnp.sum(lp.Ah[:, :, :, None] * lp.N4[:, None, :, :], axis=2).reshape(m, 6), lp.a_t.reshape(m, 1)], axis=1)
+    M = jnp.concatenate([M, jnp.zeros((1, 7), M.dtype).at[0, 6].set(1.0)], axis=0)
+    c = jnp.concatenate([lp.c.reshape(m), lp.t_cap[None]])
+    mask = jnp.concatenate([lp.mask.reshape(m), jnp.ones((1,), bool)])
+    return M, c, mask
+
+
+@jax.jit
+def _simplex_pass(lp: _LP, w0):
+    M, c, mask = jax.vmap(_dense)(lp)
+    cnorm = 1.0 + jnp.max(jnp.where(lp.mask, jnp.abs(lp.c), 0.0), axis=(1, 2))
+    res = simplex.solve(M, c, mask, w0, cnorm, SIMPLEX_PIVOTS)
+    B, R = lp.c.shape[0], lp.c.shape[2]
+    return res.w[:, :6], res.w[:, 6], res.z[:, :-1].reshape(B, 4, R), res.certified, res.pivots
+
+
+def _solve_lp(lp: _LP, w0):
+    """Batched LP solve: simplex fast path, IPM + crossover for what it leaves.
+
+    lp leaves have leading axis B; w0 (B, 7) are feasible starting points.
+    Returns (y (B,6), t (B,), z (B,4,R), certified (B,), ipm_done (B,), steps (B,)).
+    """
+    y, t, z, certified, steps = _simplex_pass(lp, w0)
+    ipm_done = jnp.zeros_like(certified)
+    left = np.flatnonzero(~np.asarray(certified))
+    if left.size:
+        # LPs the simplex did not certify within its budget (long pivot paths, trouble at
+        # degenerate vertices) are solved by the interior-point method, in a bucket of their own.
+        nb = -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
+        idx = np.concatenate([left, np.full(nb - left.size, left[0])])
+        sub = jax.tree_util.tree_map(lambda x: x[idx], lp)
+        yi, ti, zi, ci, di, ii = _solve_lp_ipm(sub)
+        put = lambda a, b: a.at[left].set(b[: left.size])
+        y, t, z, certified = put(y, yi), put(t, ti), put(z, zi), put(certified, ci)
+        ipm_done, steps = put(ipm_done, di), put(steps, ii + SIMPLEX_PIVOTS)
+    return y, t, z, certified, ipm_done, steps
+
+
+def _solve_lp_ipm(lp: _LP):
     """Batched IPM + crossover. lp leaves have leading axis B.
 
     Returns (y (B,6), t (B,), z (B,4,R), certified (B,), ipm_done (B,), iterations (B,)).
@@ -426,6 +473,15 @@ _margin_lp_b = jax.jit(jax.vmap(_margin_lp))
 
 
 @jax.jit
+def _margin_start(lp: _LP):
+    """A feasible point of every margin LP: f = f0 (y = 0) and V just below the smallest c."""
+    B = lp.c.shape[0]
+    cmin = jnp.min(jnp.where(lp.mask, lp.c, jnp.inf).reshape(B, -1), axis=1)
+    cmin = jnp.where(jnp.isfinite(cmin), cmin, 0.0)
+    return jnp.zeros((B, 7), lp.c.dtype).at[:, 6].set(cmin - 1e-3)
+
+
+@jax.jit
 def _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_done, iters):
     B = t.shape[0]
     V = t * scale
@@ -439,7 +495,7 @@ def _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_done, iter
 
 def _solve_margin_flat(A_e, b_e, A_f, b_f) -> MarginResult:
     lp, N, f0, rank_ok, scale = _margin_lp_b(A_e, b_e, A_f, b_f)
-    y, t, z, certified, ipm_done, iters = _solve_lp(lp)
+    y, t, z, certified, ipm_done, iters = _solve_lp(lp, _margin_start(lp))
     return _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_done, iters)
 
 
@@ -584,12 +640,34 @@ def disturbance_resistance(A_e, b_e, A_f, b_f, p_m, directions=None) -> Resistan
     ]
     n, D = flat[0].shape[0], U.shape[0]
     nb = bucket_size(n, minimum=8)
-    lps, rank_ok, scale = _resistance_problems(*_pad_batch([jnp.asarray(a) for a in flat], n, nb), jnp.asarray(U))
-    y, t, z, certified, ipm_done, iters = _solve_lp(lps)
-    t = (t * jnp.repeat(scale, D)).reshape(nb, D)
-    ok = ((certified | ipm_done).reshape(nb, D)) & rank_ok[:, None] & (t < 0.5 * V_CAP * jnp.repeat(scale, D).reshape(nb, D))
-    resist = jnp.where(ok, jnp.maximum(t, 0.0), 0.0)
-    # An LP that could not converge at all is an infeasible one: the grasp does not hold.
-    conv = jnp.all(ok, axis=1)
-    out = Resistance(resist[:n].reshape(lead + (D,)), jnp.min(resist, axis=1)[:n].reshape(lead), jnp.asarray(U), conv[:n].reshape(lead))
-    return out
+    padded = _pad_batch([jnp.asarray(a) for a in flat], n, nb)
+    # The margin LP first: its optimal forces are a feasible start (t = 0) of every
+    # direction's LP whenever the grasp holds the object at all (V* >= 0).
+    lp_m, _, _, _, _ = _margin_lp_b(*padded[:4])
+    y_m, t_m, _, cert_m, done_m, _ = _solve_lp(lp_m, _margin_start(lp_m))
+    holds = np.asarray(t_m >= 0)
+    lps, rank_ok, scale = _resistance_problems(*padded, jnp.asarray(U))
+    w0 = jnp.repeat(jnp.concatenate([y_m, jnp.zeros_like(t_m)[:, None]], axis=1), D, axis=0)
+    keep = np.flatnonzero(np.repeat(holds, D))
+    t = np.zeros(nb * D)
+    ok = np.zeros(nb * D, bool)
+    if keep.size:
+        kb = bucket_size(keep.size, minimum=64)
+        idx = np.concatenate([keep, np.full(kb - keep.size, keep[0])])
+        sub = jax.tree_util.tree_map(lambda x: x[idx], lps)
+        _, t_k, _, cert_k, done_k, _ = _solve_lp(sub, w0[idx])
+        t[keep] = np.asarray(t_k)[: keep.size]
+        ok[keep] = np.asarray(cert_k | done_k)[: keep.size]
+    sc = np.repeat(np.asarray(scale), D)
+    t = (t * sc).reshape(nb, D)
+    hit_cap = t >= 0.5 * V_CAP * sc.reshape(nb, D)
+    ok = ok.reshape(nb, D) & ~hit_cap
+    holds_ok = np.asarray(cert_m | done_m) & np.asarray(rank_ok)
+    resist = np.where(holds[:, None], np.where(ok, np.maximum(t, 0.0), 0.0), 0.0)
+    conv = holds_ok & np.where(holds, np.all(ok, axis=1), True)
+    return Resistance(
+        jnp.asarray(resist[:n].reshape(lead + (D,))),
+        jnp.asarray(resist.min(axis=1)[:n].reshape(lead)),
+        jnp.asarray(U),
+        jnp.asarray(conv[:n].reshape(lead)),
+    )
