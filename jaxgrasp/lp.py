@@ -350,7 +350,7 @@ def _crossover(lp: _LP, st: _State):
 #: The first pass stops here; the few grasps still running get a second pass of their own.
 FIRST_PASS_ITERS = 24
 #: Batch sizes of the second pass are multiples of this.
-STRAGGLER_BUCKET = 64
+STRAGGLER_BUCKET = 128
 
 def _run_ipm(lp: _LP, st: _State, max_iters: int) -> _State:
     """IPM over a batch (leading axis B); stops when every grasp is done or at max_iters."""
@@ -493,20 +493,54 @@ def _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_done, iter
     return MarginResult(margin, f.reshape(B, 4, 3), converged, status.astype(jnp.int32), z, iters)
 
 
+def _margin_fast_one(A_e, b_e, A_f, b_f):
+    """Build, simplex and result for a batch; jitted, or pmapped across CPU devices."""
+    lp, N, f0, rank_ok, scale = jax.vmap(_margin_lp)(A_e, b_e, A_f, b_f)
+    y, t, z, certified, steps = _simplex_pass.__wrapped__(lp, _margin_start.__wrapped__(lp))
+    res = _margin_result.__wrapped__(lp, N, f0, rank_ok, scale, y, t, z, certified, jnp.zeros_like(certified), steps)
+    return res, certified
+
+
+_margin_fast_jit = jax.jit(_margin_fast_one)
+_margin_fast_pmap = jax.pmap(_margin_fast_one)
+
+
+def _on_devices(fn_jit, fn_pmap, arrays, B):
+    """Run a batch function on all local CPU devices (one per core, see :mod:`jaxgrasp._jax`)
+    by splitting the batch, or on the default device when that does not apply."""
+    devs = jax.local_devices()
+    nd = len(devs)
+    if nd > 1 and devs[0].platform == "cpu" and B % (nd * simplex.CHUNK) == 0:
+        split = [a.reshape((nd, B // nd) + a.shape[1:]) for a in arrays]
+        out = fn_pmap(*split)
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x).reshape((B,) + x.shape[2:])), out)
+    return fn_jit(*arrays)
+
+
 def _solve_margin_flat(A_e, b_e, A_f, b_f) -> MarginResult:
-    lp, N, f0, rank_ok, scale = _margin_lp_b(A_e, b_e, A_f, b_f)
-    y, t, z, certified, ipm_done, iters = _solve_lp(lp, _margin_start(lp))
-    return _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_done, iters)
+    B = A_e.shape[0]
+    res, certified = _on_devices(_margin_fast_jit, _margin_fast_pmap, (A_e, b_e, A_f, b_f), B)
+    left = np.flatnonzero(~np.asarray(certified))
+    if left.size:
+        # What the simplex did not certify within its pivot budget: the IPM, in a bucket of its own.
+        nb = -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
+        idx = np.concatenate([left, np.full(nb - left.size, left[0])])
+        lp, N, f0, rank_ok, scale = _margin_lp_b(A_e[idx], b_e[idx], A_f[idx], b_f[idx])
+        y, t, z, cert, done, it = _solve_lp_ipm(lp)
+        sub = _margin_result(lp, N, f0, rank_ok, scale, y, t, z, cert, done, it + SIMPLEX_PIVOTS)
+        res = jax.tree_util.tree_map(lambda a, b: a.at[left].set(b[: left.size]), res, sub)
+    return res
+
 
 
 def bucket_size(n: int, minimum: int = 256) -> int:
     """Batch sizes are padded up to these buckets so repeated calls reuse compiled code:
-    powers of two from 256 up to 4096, then multiples of 4096."""
+    ``minimum``, then powers of two up to 4096, then multiples of 2048."""
     if n <= minimum:
         return minimum
     if n <= 4096:
         return 1 << (n - 1).bit_length()
-    return -(-n // 4096) * 4096
+    return -(-n // 2048) * 2048
 
 
 def _pad_batch(arrays, n, nb):
@@ -639,7 +673,7 @@ def disturbance_resistance(A_e, b_e, A_f, b_f, p_m, directions=None) -> Resistan
         np.broadcast_to(p_m, lead + (3,)).reshape(-1, 3),
     ]
     n, D = flat[0].shape[0], U.shape[0]
-    nb = bucket_size(n, minimum=8)
+    nb = bucket_size(n, minimum=8)  # (resistance LPs are n·D: keep n small)
     padded = _pad_batch([jnp.asarray(a) for a in flat], n, nb)
     # The margin LP first: its optimal forces are a feasible start (t = 0) of every
     # direction's LP whenever the grasp holds the object at all (V* >= 0).
@@ -652,7 +686,7 @@ def disturbance_resistance(A_e, b_e, A_f, b_f, p_m, directions=None) -> Resistan
     t = np.zeros(nb * D)
     ok = np.zeros(nb * D, bool)
     if keep.size:
-        kb = bucket_size(keep.size, minimum=64)
+        kb = bucket_size(keep.size, minimum=128)
         idx = np.concatenate([keep, np.full(kb - keep.size, keep[0])])
         sub = jax.tree_util.tree_map(lambda x: x[idx], lps)
         _, t_k, _, cert_k, done_k, _ = _solve_lp(sub, w0[idx])
