@@ -14,12 +14,13 @@ HiGHS (tight 1e-10 feasibility tolerances), and prints:
 Exit status 1 if the bar fails: >= 99.9 % within bound, zero wrong signs, converged False
 wherever the bound is missed.
 
-Usage: python bench/accuracy.py [--n 10000] [--seed 1] [--R 20]
+Usage: python bench/accuracy.py [--n 10000] [--seed 1] [--R 20] [--watchdog 1800]
 """
 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import sys
 import time
 from collections import Counter
@@ -47,7 +48,10 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=10_000)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--R", type=int, default=20, help="rows per finger (padding to this)")
+    ap.add_argument("--watchdog", type=float, default=1800, help="abort with a traceback after this many s (0: off)")
     args = ap.parse_args(argv)
+    if args.watchdog > 0:  # a wedged XLA thread pool must fail loudly, not hang the bench
+        faulthandler.dump_traceback_later(args.watchdog, exit=True)
 
     t0 = time.perf_counter()
     inst = I.random_instances(args.n, seed=args.seed, R=args.R)

@@ -13,12 +13,13 @@ On the same N seeded random instances (tests/instances.py) in one process:
    engine, and reports the peak RSS minus the post-import baseline.
 
 Usage: python bench/bench_engine.py [--n 10000] [--repeat 5] [--highs-n N] [--quick]
-       [--mem-n 100000] [--no-mem]
+       [--mem-n 100000] [--no-mem] [--watchdog 1800]
 """
 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import datetime as _dt
 import json
 import os
@@ -130,7 +131,10 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="n=2000, HiGHS on 500, repeat 3, memory on 20000")
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--_mem-child", dest="mem_child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--watchdog", type=float, default=1800, help="abort with a traceback after this many s (0: off)")
     args = ap.parse_args(argv)
+    if args.watchdog > 0:  # a wedged XLA thread pool must fail loudly, not hang the bench
+        faulthandler.dump_traceback_later(args.watchdog, exit=True)
     if args.quick:
         args.n, args.repeat = min(args.n, 2000), min(args.repeat, 3)
         args.highs_n = args.highs_n or 500
@@ -193,7 +197,7 @@ def main(argv=None) -> int:
     mem_line = "memory: skipped"
     if not args.no_mem:
         cmd = [sys.executable, str(Path(__file__).resolve()), "--_mem-child", "--mem-n", str(args.mem_n),
-               "--n", str(args.n), "--seed", str(args.seed)]
+               "--n", str(args.n), "--seed", str(args.seed), "--watchdog", str(args.watchdog)]
         t0 = time.perf_counter()
         p = subprocess.run(cmd, capture_output=True, text=True)
         if p.returncode != 0:

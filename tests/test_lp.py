@@ -124,6 +124,32 @@ def test_duals_certify_optimum(lp_instances, lp_engine):
         assert np.linalg.norm(lp_instances.A_e[j].T @ lam - g[j]) <= 1e-7 * max(1.0, np.linalg.norm(g[j])), j
 
 
+@pytest.fixture(scope="module")
+def hard_set():
+    """A batch of the kinds where the IPM has the most trouble: every normal on one side
+    (V* < 0, degenerate optima) and random-ish normals. Same bucket as the shared set."""
+    inst = I.random_instances(LP_BATCH, seed=31337, kinds=("same_side", "random_normals"))
+    return inst, I.highs_reference(inst)
+
+
+def test_margin_hard_set(hard_set):
+    """converged ⇒ within 1e-6 of HiGHS and the forces attain V; >= 99 % within; no wrong sign."""
+    from jaxgrasp import solve_margin
+
+    inst, h = hard_set
+    res = solve_margin(inst.A_e, inst.b_e, inst.A_f, inst.b_f)
+    V, conv, F = np.asarray(res.margin), np.asarray(res.converged), np.asarray(res.forces)
+    ok = _within(V, h["V"])
+    bad = np.flatnonzero(conv & ~ok)
+    assert bad.size == 0, "converged but off HiGHS: " + _describe(bad, inst, V, h["V"], conv)
+    assert ok.mean() >= 0.99
+    clear = np.abs(h["V"]) > SIGN_EPS
+    assert not np.any(clear & (np.sign(V) != np.sign(h["V"])))
+    dmin = ref.normalized_distances(inst.A_f, inst.b_f, F).reshape(len(V), -1).min(axis=1)
+    short = np.flatnonzero(conv & (dmin < V - INSIDE * np.maximum(1.0, np.abs(V))))
+    assert short.size == 0, f"forces fall short of V: " + "; ".join(f"#{j}: V={V[j]:.10g} attained {dmin[j]:.10g}" for j in short[:6])
+
+
 # --------------------------------------------------------------------------- special cases
 
 
@@ -206,6 +232,20 @@ def test_no_recompilation_same_bucket(lp_instances, lp_engine):
     assert kernel == [], f"the LP kernel recompiled: {kernel}"
     names = sorted({e[1] for e in cc.events})
     assert cc.events == [], f"{len(cc.events) // 2} eager ops traced/compiled for the new batch size: {names}"
+
+
+def test_no_recompilation_new_data(lp_engine):
+    """Same batch size, new data: after a warm-up on a few batches nothing compiles, whatever
+    the data (e.g. however many grasps need a second solver pass)."""
+    from jaxgrasp import solve_margin
+
+    sets = [I.random_instances(LP_BATCH, seed=500 + k, kinds=("same_side", "random_normals", "opposing")) for k in range(6)]
+    for x in sets[:3]:
+        jax.block_until_ready(solve_margin(x.A_e, x.b_e, x.A_f, x.b_f))
+    with _CompileCounter() as cc:
+        for x in sets[3:]:
+            jax.block_until_ready(solve_margin(x.A_e, x.b_e, x.A_f, x.b_f))
+    assert cc.events == [], f"{len(cc.events) // 2} traces/compiles for new data: {sorted({e[1] for e in cc.events})}"
 
 
 # --------------------------------------------------------------------------- batch shapes
