@@ -16,11 +16,13 @@ def is_concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
-def as_float_array(name: str, x, trailing: tuple[int | None, ...] | None = None, *, allow_posinf: bool = False) -> np.ndarray:
+def as_float_array(
+    name: str, x, trailing: tuple[int | None, ...] | None = None, *, allow_posinf: bool = False, allow_inf: bool = False
+) -> np.ndarray:
     """Concrete float64 view of ``x`` with its trailing shape and finiteness checked.
 
     trailing : expected trailing dimensions (None = any size), e.g. ``(4, None, 3)``.
-    allow_posinf : accept +inf (padding rows' b); NaN and -inf are always rejected.
+    allow_posinf : accept +inf (padding rows' b); allow_inf : accept ±inf. NaN is always rejected.
     """
     try:
         arr = np.asarray(x, dtype=np.float64)
@@ -33,6 +35,8 @@ def as_float_array(name: str, x, trailing: tuple[int | None, ...] | None = None,
             raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
     if np.isnan(arr).any():
         raise ValueError(f"{name}: contains NaN")
+    if allow_inf:
+        return arr
     bad = np.isneginf(arr) if allow_posinf else ~np.isfinite(arr)
     if bad.any():
         raise ValueError(f"{name}: contains {'-inf' if allow_posinf else 'inf'}")

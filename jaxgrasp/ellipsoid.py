@@ -80,7 +80,7 @@ def disturbance_ellipsoid(contacts, p_m, margin) -> Ellipsoid:
     """
     contacts = Val.as_float_array("contacts", contacts, (4, 3))
     p_m = Val.as_float_array("p_m", p_m, (3,))
-    margin = Val.as_float_array("margin", margin, allow_posinf=True)
+    margin = Val.as_float_array("margin", margin, allow_inf=True)  # ±inf: unbounded / degenerate
     lead = Val.batch_shape({"contacts": contacts.shape[:-2], "p_m": p_m.shape[:-1], "margin": margin.shape})
     flat = [
         np.broadcast_to(contacts, lead + (4, 3)).reshape(-1, 4, 3),

@@ -221,7 +221,7 @@ def _gap_ok(lp: _LP, st: _State):
 
 
 def _ipm_init(lp: _LP) -> _State:
-    m_eff = jnp.sum(lp.mask) + 1.0
+    m_eff = jnp.sum(lp.mask, dtype=lp.c.dtype) + 1.0
     # w = 0; shift the slacks positive and balance them against uniform duals (Mehrotra).
     s = jnp.where(lp.mask, lp.c, 1.0)
     shift = jnp.maximum(-1.5 * jnp.min(jnp.where(lp.mask, s, jnp.inf)), 0.0) + 0.1
@@ -243,7 +243,7 @@ def _ipm_init(lp: _LP) -> _State:
 def _ipm_step(lp: _LP, st: _State) -> _State:
     """One Mehrotra predictor–corrector step; a converged (done) grasp is left unchanged."""
     mask = lp.mask
-    m_eff = jnp.sum(mask) + 1.0
+    m_eff = jnp.sum(mask, dtype=lp.c.dtype) + 1.0
     s, z = st.s, st.z
     ry, rt, r_p, r_cap = _residuals(lp, st)
     mu = (jnp.sum(jnp.where(mask, s * z, 0.0)) + st.s_cap * st.z_cap) / m_eff

@@ -73,7 +73,7 @@ def edge_maxima(JT: jnp.ndarray, tau_max: jnp.ndarray, v: jnp.ndarray) -> jnp.nd
 
 
 def _triples(K: int) -> np.ndarray:
-    return np.array(list(itertools.combinations(range(K), 3)), dtype=np.int32)
+    return np.array(list(itertools.combinations(range(K), 3)), dtype=np.int64)
 
 
 def _cap_one(tips: jnp.ndarray, K: int):

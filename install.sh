@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Install graspdb into ./.venv (system libraries first, where missing) and run the main job.
+#   bash install.sh            install, then run `graspdb demo`
+#   bash install.sh --no-demo  install only (CI)
+set -euo pipefail
+cd "$(dirname "$0")"
+
+demo=1
+[ "${1:-}" = "--no-demo" ] && demo=0
+
+# open3d's wheel links libGL, libEGL and libusb-1.0 (Debian: libgl1 libegl1 libusb-1.0-0).
+missing=()
+for pair in libGL.so.1:libgl1 libEGL.so.1:libegl1 libusb-1.0.so.0:libusb-1.0-0; do
+  lib=${pair%%:*}; pkg=${pair##*:}
+  ldconfig -p 2>/dev/null | grep -q "$lib" || missing+=("$pkg")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "install.sh: installing system libraries: ${missing[*]}"
+  if [ "$(id -u)" -ne 0 ]; then
+    echo "install.sh: need root for apt-get (missing: ${missing[*]})" >&2; exit 1
+  fi
+  DEBIAN_FRONTEND=noninteractive apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}"
+fi
+
+py=${PYTHON:-python3}
+"$py" -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "install.sh: Python >= 3.11 required" >&2; exit 1; }
+[ -x .venv/bin/python ] || "$py" -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip
+.venv/bin/python -m pip install -q -e '.[test]'
+echo "install.sh: installed graspdb into $(pwd)/.venv"
+
+if [ $demo -eq 1 ]; then
+  .venv/bin/graspdb demo
+fi

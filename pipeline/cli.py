@@ -1,0 +1,107 @@
+"""The ``graspdb`` command line.
+
+    graspdb demo              the main job on the built-in default (today: Example 3's forces)
+    graspdb example3 [--json] the paper's Example 3 beside the paper's numbers
+
+Errors in the input end the command with a one-line message (exit code 2), never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+
+def _fmt_vec(v, unit="", nd=2):
+    return "(" + ", ".join(f"{x:+.{nd}f}" for x in v) + ")" + (f" {unit}" if unit else "")
+
+
+def _example3_report(K: int, mode: str) -> dict:
+    from pipeline.examples import example3_forces, example3_sensitivity
+
+    r = example3_forces(K=K, mode=mode)
+    ours = r["ours"]
+    out = {
+        "paper": r["paper"],
+        "ours": {"initial": ours, "optimized": None},
+        "choices": dict(r["choices"], optimized="not computed yet: the synthesis of Sec. 3.4 is the next issue"),
+        "sensitivity": example3_sensitivity(K=K),
+    }
+    return out
+
+
+def _print_example3(rep: dict) -> None:
+    p, o = rep["paper"], rep["ours"]["initial"]
+    print("Example 3 (Nakashima et al.), initial configuration: forces only")
+    print(f"  q_s = {p['q_s_mm']} mm, p_m,xz = {p['p_m_xz_mm']} mm, m = {rep['choices']['mass_kg']} kg, mu = {rep['choices']['mu']}")
+    print(f"  {'':28s} {'paper':>10s} {'ours':>10s}")
+    print(f"  {'xi [N]':28s} {p['xi_N']:>10.2f} {o['xi_N']:>10.2f}")
+    print(f"  {'d_min = V* [N]':28s} {'-':>10s} {o['margin_N']:>10.2f}")
+    print(f"  {'d_min*sigma_1..3 [N]':28s} {'-':>10s} {_fmt_vec(o['dmin_sigma_N'])}")
+    print(f"  {'  same, lengths in mm':28s} {'-':>10s} {_fmt_vec(o['dmin_sigma_mm_units_N'])}")
+    print(f"  {'exact resistance min [N]':28s} {'-':>10s} {o['resist_min_N']:>10.2f}")
+    print("  forces f_i [N], mirror axes (paper)  |  ours, mirror axes  |  ours, hand frame")
+    for i, L in enumerate("ABCD"):
+        print(f"   {i} ({L}) {_fmt_vec(p['forces_N'][i], nd=1):>22s}  |  {_fmt_vec(o['forces_part_N'][i], nd=1)}  |  {_fmt_vec(o['forces_hand_N'][i], nd=1)}")
+    print("  joint torques tau_2..4 [N·m], f_5 [N]:")
+    for i in range(4):
+        print(f"   finger {i}: {_fmt_vec(o['torques'][i])}")
+    print("  why they differ: the joint-side limits are inferred (motor torque x gear ratio); xi scales with them:")
+    for name, s in rep["sensitivity"].items():
+        print(f"   {name:32s} tau_max = {s['tau_max_finger0']} -> xi = {s['xi_N']:.2f} N")
+    print(f"  choices: {rep['choices']['polyhedron']}; IK branch: {rep['choices']['ik_branch']}")
+    print(f"           frames: {rep['choices']['frame_map']}; p_m,y = {rep['choices']['p_m_y_m']} m")
+
+
+def cmd_example3(args) -> int:
+    rep = _example3_report(args.K, args.mode)
+    if args.json:
+        print(json.dumps(rep, indent=2, default=lambda x: np.asarray(x).tolist()))
+    else:
+        _print_example3(rep)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    t0 = time.perf_counter()
+    print("graspdb demo: the engine on the paper's Example 3 (the catalog batch lands with the pipeline)")
+    rep = _example3_report(8, "paper")
+    _print_example3(rep)
+    print(f"done in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="graspdb", description="Grasp database for a four-fingered hand (Nakashima et al.).")
+    sub = ap.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("demo", help="run the main job on the built-in default")
+    d.set_defaults(func=cmd_demo)
+    e = sub.add_parser("example3", help="reproduce the paper's Example 3 beside the paper's numbers")
+    e.add_argument("--json", action="store_true", help="print JSON")
+    e.add_argument("--K", type=int, default=8, help="friction-cone edges (default 8)")
+    e.add_argument("--mode", choices=("paper", "exact"), default="paper", help="constraint polyhedron")
+    e.set_defaults(func=cmd_example3)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        import jaxgrasp
+
+        jaxgrasp.enable_compilation_cache()
+        return args.func(args)
+    except (ValueError, FileNotFoundError, OSError) as exc:
+        print(f"graspdb: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("graspdb: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
