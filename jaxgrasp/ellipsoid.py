@@ -76,7 +76,7 @@ def disturbance_ellipsoid(contacts, p_m, margin) -> Ellipsoid:
 
     contacts : (…, 4, 3) contact points in Σ_h [m];  p_m : (…, 3) centre of mass in Σ_h [m]
     margin   : (…) d_min = V* from :func:`solve_margin` [N]
-    Returns :class:`Ellipsoid` (sigma descending, axes U as columns, xi = margin·σ_min).
+    Returns :class:`Ellipsoid` of numpy arrays (sigma descending, axes U as columns, xi = margin·σ_min).
     """
     contacts = Val.as_float_array("contacts", contacts, (4, 3))
     p_m = Val.as_float_array("p_m", p_m, (3,))
@@ -87,8 +87,8 @@ def disturbance_ellipsoid(contacts, p_m, margin) -> Ellipsoid:
         np.broadcast_to(p_m, lead + (3,)).reshape(-1, 3),
         np.broadcast_to(margin, lead).reshape(-1),
     ]
-    from jaxgrasp.lp import _pad_batch, bucket_size
+    from jaxgrasp.lp import _host, _pad_batch, bucket_size
 
     n = flat[0].shape[0]
-    res = _ellipsoid_flat(*_pad_batch([jnp.asarray(a) for a in flat], n, bucket_size(n)))
+    res = _host(_ellipsoid_flat(*_pad_batch(flat, n, bucket_size(n))))
     return jax.tree_util.tree_map(lambda x: x[:n].reshape(lead + x.shape[1:]), res)

@@ -413,20 +413,17 @@ def _solve_lp(lp: _LP, w0):
     lp leaves have leading axis B; w0 (B, 7) are feasible starting points.
     Returns (y (B,6), t (B,), z (B,4,R), certified (B,), ipm_done (B,), steps (B,)).
     """
-    y, t, z, certified, steps = _simplex_pass(lp, w0)
-    ipm_done = jnp.zeros_like(certified)
-    left = np.flatnonzero(~np.asarray(certified))
+    y, t, z, certified, steps = _host(_simplex_pass(lp, w0))
+    out = (y, t, z, certified, np.zeros_like(certified), steps)
+    left = np.flatnonzero(~certified)
     if left.size:
         # LPs the simplex did not certify within its budget (long pivot paths, trouble at
         # degenerate vertices) are solved by the interior-point method, in a bucket of their own.
-        nb = -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
-        idx = np.concatenate([left, np.full(nb - left.size, left[0])])
-        sub = jax.tree_util.tree_map(lambda x: x[idx], lp)
+        idx = _bucket_idx(left)
+        sub = jax.tree_util.tree_map(lambda x: jax.device_put(np.asarray(x)[idx]), lp)
         yi, ti, zi, ci, di, ii = _solve_lp_ipm(sub)
-        put = lambda a, b: a.at[left].set(b[: left.size])
-        y, t, z, certified = put(y, yi), put(t, ti), put(z, zi), put(certified, ci)
-        ipm_done, steps = put(ipm_done, di), put(steps, ii + SIMPLEX_PIVOTS)
-    return y, t, z, certified, ipm_done, steps
+        out = _merge(out, (yi, ti, zi, ci, di, ii + SIMPLEX_PIVOTS), left)
+    return out
 
 
 def _solve_lp_ipm(lp: _LP):
@@ -434,17 +431,16 @@ def _solve_lp_ipm(lp: _LP):
 
     Returns (y (B,6), t (B,), z (B,4,R), certified (B,), ipm_done (B,), iterations (B,)).
     """
-    st = _ipm_first(lp)
-    left = np.flatnonzero(~np.asarray(st.done))
+    st = _host(_ipm_first(lp))
+    left = np.flatnonzero(~st.done)
     if left.size:
         # Stragglers (degenerate or badly scaled problems) continue in a batch of their own,
         # so that they do not hold the whole batch in the loop.
-        nb = -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
-        idx = np.concatenate([left, np.full(nb - left.size, left[0])])
-        take = lambda x: x[idx]
+        idx = _bucket_idx(left)
+        take = lambda x: jax.device_put(np.asarray(x)[idx])
         st2 = _ipm_more(jax.tree_util.tree_map(take, lp), jax.tree_util.tree_map(take, st))
-        st = jax.tree_util.tree_map(lambda a, b: a.at[left].set(b[: left.size]), st, st2)
-    y, t, z, certified = _finish(lp, st)
+        st = _merge(st, _host(st2), left)
+    y, t, z, certified = _host(_finish(lp, jax.device_put(st)))
     return y, t, z, certified, st.done, st.it
 
 
@@ -511,24 +507,24 @@ def _on_devices(fn_jit, fn_pmap, arrays, B):
     devs = jax.local_devices()
     nd = len(devs)
     if nd > 1 and devs[0].platform == "cpu" and B % (nd * simplex.CHUNK) == 0:
-        split = [a.reshape((nd, B // nd) + a.shape[1:]) for a in arrays]
-        out = fn_pmap(*split)
-        return jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x).reshape((B,) + x.shape[2:])), out)
-    return fn_jit(*arrays)
+        split = [np.asarray(a).reshape((nd, B // nd) + a.shape[1:]) for a in arrays]
+        out = _host(fn_pmap(*split))
+        return jax.tree_util.tree_map(lambda x: x.reshape((B,) + x.shape[2:]), out)
+    return _host(fn_jit(*arrays))
 
 
 def _solve_margin_flat(A_e, b_e, A_f, b_f) -> MarginResult:
     B = A_e.shape[0]
     res, certified = _on_devices(_margin_fast_jit, _margin_fast_pmap, (A_e, b_e, A_f, b_f), B)
-    left = np.flatnonzero(~np.asarray(certified))
+    left = np.flatnonzero(~certified)
     if left.size:
         # What the simplex did not certify within its pivot budget: the IPM, in a bucket of its own.
-        nb = -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
-        idx = np.concatenate([left, np.full(nb - left.size, left[0])])
-        lp, N, f0, rank_ok, scale = _margin_lp_b(A_e[idx], b_e[idx], A_f[idx], b_f[idx])
+        idx = _bucket_idx(left)
+        sub_in = [jax.device_put(np.asarray(a)[idx]) for a in (A_e, b_e, A_f, b_f)]
+        lp, N, f0, rank_ok, scale = _margin_lp_b(*sub_in)
         y, t, z, cert, done, it = _solve_lp_ipm(lp)
         sub = _margin_result(lp, N, f0, rank_ok, scale, y, t, z, cert, done, it + SIMPLEX_PIVOTS)
-        res = jax.tree_util.tree_map(lambda a, b: a.at[left].set(b[: left.size]), res, sub)
+        res = _merge(res, _host(sub), left)
     return res
 
 
@@ -544,10 +540,39 @@ def bucket_size(n: int, minimum: int = 256) -> int:
 
 
 def _pad_batch(arrays, n, nb):
-    """Pad the flat batch (n, …) to nb by repeating the first element (a valid problem)."""
-    if nb == n:
-        return arrays
-    return [jnp.concatenate([a, jnp.broadcast_to(a[:1], (nb - n,) + a.shape[1:])], 0) for a in arrays]
+    """Pad the flat batch (n, …) to nb by repeating the first element (a valid problem).
+
+    Host-side (numpy), then one ``device_put``: eager jnp padding would compile a new small
+    program for every batch size."""
+    out = []
+    for a in arrays:
+        a = np.asarray(a)
+        if nb != n:
+            a = np.concatenate([a, np.broadcast_to(a[:1], (nb - n,) + a.shape[1:])], 0)
+        out.append(jax.device_put(np.ascontiguousarray(a)))
+    return out
+
+
+def _host(tree):
+    """Device → host (numpy) for a pytree: merges and slicing then compile nothing."""
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def _bucket_idx(left: np.ndarray) -> np.ndarray:
+    """Indices ``left`` padded (repeating the first) to a multiple of STRAGGLER_BUCKET."""
+    nb = -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
+    return np.concatenate([left, np.full(nb - left.size, left[0])])
+
+
+def _merge(full, part, left):
+    """full[left] = part[:len(left)] for every leaf (numpy, in place on copies)."""
+
+    def put(a, b):
+        a = np.array(a)
+        a[left] = np.asarray(b)[: left.size]
+        return a
+
+    return jax.tree_util.tree_map(put, full, part)
 
 
 def _check_margin_inputs(A_e, b_e, A_f, b_f):
@@ -577,7 +602,7 @@ def solve_margin(A_e, b_e, A_f, b_f) -> MarginResult:
     A_f : (…, 4, R, 3) polyhedron rows per finger; b_f : (…, 4, R)
     A padding row has a = 0 and b = +inf. Leading shapes broadcast.
 
-    Returns :class:`MarginResult`. Batches are padded to bucketed sizes
+    Returns :class:`MarginResult` of numpy arrays. Batches are padded to bucketed sizes
     (:func:`bucket_size`) so that repeated calls of similar size do not recompile.
     Raises ValueError on NaN/inf input, mismatched shapes or malformed padding rows.
     """
@@ -591,7 +616,7 @@ def solve_margin(A_e, b_e, A_f, b_f) -> MarginResult:
     ]
     n = flat[0].shape[0]
     nb = bucket_size(n)
-    res = _solve_margin_flat(*_pad_batch([jnp.asarray(a) for a in flat], n, nb))
+    res = _solve_margin_flat(*_pad_batch(flat, n, nb))
     return jax.tree_util.tree_map(lambda x: x[:n].reshape(lead + x.shape[1:]), res)
 
 
@@ -674,34 +699,29 @@ def disturbance_resistance(A_e, b_e, A_f, b_f, p_m, directions=None) -> Resistan
     ]
     n, D = flat[0].shape[0], U.shape[0]
     nb = bucket_size(n, minimum=8)  # (resistance LPs are n·D: keep n small)
-    padded = _pad_batch([jnp.asarray(a) for a in flat], n, nb)
+    padded = _pad_batch(flat, n, nb)
     # The margin LP first: its optimal forces are a feasible start (t = 0) of every
     # direction's LP whenever the grasp holds the object at all (V* >= 0).
     lp_m, _, _, _, _ = _margin_lp_b(*padded[:4])
     y_m, t_m, _, cert_m, done_m, _ = _solve_lp(lp_m, _margin_start(lp_m))
-    holds = np.asarray(t_m >= 0)
-    lps, rank_ok, scale = _resistance_problems(*padded, jnp.asarray(U))
-    w0 = jnp.repeat(jnp.concatenate([y_m, jnp.zeros_like(t_m)[:, None]], axis=1), D, axis=0)
+    holds = t_m >= 0
+    lps, rank_ok, scale = _host(_resistance_problems(*padded, jax.device_put(U)))
+    w0 = np.repeat(np.concatenate([y_m, np.zeros((nb, 1))], axis=1), D, axis=0)
     keep = np.flatnonzero(np.repeat(holds, D))
     t = np.zeros(nb * D)
     ok = np.zeros(nb * D, bool)
     if keep.size:
         kb = bucket_size(keep.size, minimum=128)
         idx = np.concatenate([keep, np.full(kb - keep.size, keep[0])])
-        sub = jax.tree_util.tree_map(lambda x: x[idx], lps)
-        _, t_k, _, cert_k, done_k, _ = _solve_lp(sub, w0[idx])
-        t[keep] = np.asarray(t_k)[: keep.size]
-        ok[keep] = np.asarray(cert_k | done_k)[: keep.size]
-    sc = np.repeat(np.asarray(scale), D)
+        sub = jax.tree_util.tree_map(lambda x: jax.device_put(x[idx]), lps)
+        _, t_k, _, cert_k, done_k, _ = _solve_lp(sub, jax.device_put(w0[idx]))
+        t[keep] = t_k[: keep.size]
+        ok[keep] = (cert_k | done_k)[: keep.size]
+    sc = np.repeat(scale, D)
     t = (t * sc).reshape(nb, D)
     hit_cap = t >= 0.5 * V_CAP * sc.reshape(nb, D)
     ok = ok.reshape(nb, D) & ~hit_cap
-    holds_ok = np.asarray(cert_m | done_m) & np.asarray(rank_ok)
+    holds_ok = (cert_m | done_m) & rank_ok
     resist = np.where(holds[:, None], np.where(ok, np.maximum(t, 0.0), 0.0), 0.0)
     conv = holds_ok & np.where(holds, np.all(ok, axis=1), True)
-    return Resistance(
-        jnp.asarray(resist[:n].reshape(lead + (D,))),
-        jnp.asarray(resist.min(axis=1)[:n].reshape(lead)),
-        jnp.asarray(U),
-        jnp.asarray(conv[:n].reshape(lead)),
-    )
+    return Resistance(resist[:n].reshape(lead + (D,)), resist.min(axis=1)[:n].reshape(lead), U, conv[:n].reshape(lead))

@@ -18,6 +18,7 @@ transpose of the position Jacobian's columns 2..5, expressed for forces in Σ_h.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from typing import NamedTuple
 
@@ -125,11 +126,27 @@ def _exact_one(n, mu, JT, tau_max, K: int):
 
 
 def _batched(fn, n_core: int):
-    """vmap ``fn`` over any common leading shape of its first ``n_core`` array arguments."""
+    """vmap ``fn`` over any common leading shape of its first ``n_core`` array arguments.
+
+    Concrete inputs are flattened and padded to a bucketed batch on the host and run through
+    one jitted kernel per (K, bucket); traced inputs (inside the caller's jit) take the jnp path.
+    """
+
+    @functools.lru_cache(maxsize=None)
+    def kernel(K):
+        return jax.jit(jax.vmap(lambda *xs: fn(*xs, K)))
 
     def call(arrays, core_ndims, K):
-        shapes = [x.shape[: x.ndim - c] for x, c in zip(arrays, core_ndims)]
+        shapes = [np.shape(x)[: np.ndim(x) - c] for x, c in zip(arrays, core_ndims)]
         lead = np.broadcast_shapes(*shapes)
+        if V.is_concrete(*arrays):
+            from jaxgrasp.lp import _host, _pad_batch, bucket_size
+
+            flat = [np.broadcast_to(np.asarray(x, np.float64), lead + np.shape(x)[np.ndim(x) - c :]).reshape((-1,) + np.shape(x)[np.ndim(x) - c :]) for x, c in zip(arrays, core_ndims)]
+            n = flat[0].shape[0]
+            out = _host(kernel(K)(*_pad_batch(flat, n, bucket_size(n, minimum=8))))
+            return tuple(o[:n].reshape(lead + o.shape[1:]) for o in out)
+        arrays = [jnp.asarray(x, jnp.float64) for x in arrays]
         flat = [jnp.broadcast_to(x, lead + x.shape[x.ndim - c :]).reshape((-1,) + x.shape[x.ndim - c :]) for x, c in zip(arrays, core_ndims)]
         out = jax.vmap(lambda *xs: fn(*xs, K))(*flat)
         return tuple(o.reshape(lead + o.shape[1:]) for o in out)
@@ -172,7 +189,6 @@ def friction_cone(n, mu, K: int) -> Cone:
     Returns :class:`Cone` with A (…, K, 3), b (…, K), edges (…, K, 3).
     """
     K = _check(n, mu, K)
-    n, mu = jnp.asarray(n, jnp.float64), jnp.asarray(mu, jnp.float64)
     return Cone(*_cone_b((n, mu), (1, 0), K))
 
 
@@ -183,8 +199,7 @@ def paper_polyhedron(n, mu, K: int, JT, tau_max) -> tuple[jnp.ndarray, jnp.ndarr
     Rows 0..K-1 are the cone facets (b = 0), rows K.. the cap faces, padded with a = 0, b = +inf.
     """
     K = _check(n, mu, K, JT, tau_max)
-    args = tuple(jnp.asarray(x, jnp.float64) for x in (n, mu, JT, tau_max))
-    return _paper_b(args, (1, 0, 2, 1), K)
+    return _paper_b((n, mu, JT, tau_max), (1, 0, 2, 1), K)
 
 
 def exact_polyhedron(n, mu, K: int, JT, tau_max) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -193,5 +208,4 @@ def exact_polyhedron(n, mu, K: int, JT, tau_max) -> tuple[jnp.ndarray, jnp.ndarr
     n (…, 3), mu (…), JT (…, 4, 3), tau_max (…, 4) → A (…, K+8, 3), b (…, K+8).
     """
     K = _check(n, mu, K, JT, tau_max)
-    args = tuple(jnp.asarray(x, jnp.float64) for x in (n, mu, JT, tau_max))
-    return _exact_b(args, (1, 0, 2, 1), K)
+    return _exact_b((n, mu, JT, tau_max), (1, 0, 2, 1), K)
