@@ -8,9 +8,38 @@ relative) is out of reach in float32. Importing :mod:`jaxgrasp` therefore turns 
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
-import jax
+
+def _cpu_devices() -> None:
+    """One XLA CPU device per core, so batched kernels can be split across the cores.
+
+    XLA:CPU runs one small-op-heavy program (our simplex) mostly on one thread; with one
+    device per core, :func:`jaxgrasp.lp.solve_margin` runs half the batch on each (measured
+    1.3-1.6× on 2 cores). Only set when the process has not chosen itself: an explicit
+    ``--xla_force_host_platform_device_count`` in XLA_FLAGS wins, ``GRASPDB_CPU_DEVICES=1``
+    turns it off, and nothing changes once JAX's backends are up (the flag is read then).
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags:
+        return
+    if "jax" in sys.modules:
+        try:
+            from jax._src import xla_bridge
+
+            if xla_bridge.backends_are_initialized():
+                return
+        except Exception:  # pragma: no cover - private API moved; leave the process alone
+            return
+    n = os.environ.get("GRASPDB_CPU_DEVICES") or str(os.cpu_count() or 1)
+    if n.isdigit() and int(n) > 1:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={int(n)}".strip()
+
+
+_cpu_devices()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

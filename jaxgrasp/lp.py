@@ -29,6 +29,7 @@ The naive reference is scipy's HiGHS on one grasp at a time (``tests/reference.p
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -383,8 +384,12 @@ def _finish(lp: _LP, st: _State):
     return jax.vmap(_crossover)(lp, st)
 
 
-#: Pivot budget of the simplex fast path; the few LPs that need more go to the IPM.
-SIMPLEX_PIVOTS = 32
+#: Pivot budgets of the simplex passes. A chunk's loop runs as long as its slowest LP, and
+#: the pivot counts are skewed (measured on the benchmark instances: mean 12, p90 18, p99 27, max ~45), so
+#: a short first pass over everything, then a longer one over the few LPs it left (restarted
+#: in a batch of their own), wastes far fewer idle lanes than one long pass. What the second
+#: pass leaves goes to the IPM.
+SIMPLEX_PIVOTS = (24, 48)
 
 
 def _dense(lp: _LP):
@@ -398,11 +403,11 @@ def _dense(lp: _LP):
     return M, c, mask
 
 
-@jax.jit
-def _simplex_pass(lp: _LP, w0):
+@functools.partial(jax.jit, static_argnums=2)
+def _simplex_pass(lp: _LP, w0, max_pivots: int):
     M, c, mask = jax.vmap(_dense)(lp)
     cnorm = 1.0 + jnp.max(jnp.where(lp.mask, jnp.abs(lp.c), 0.0), axis=(1, 2))
-    res = simplex.solve(M, c, mask, w0, cnorm, SIMPLEX_PIVOTS)
+    res = simplex.solve(M, c, mask, w0, cnorm, max_pivots)
     B, R = lp.c.shape[0], lp.c.shape[2]
     return res.w[:, :6], res.w[:, 6], res.z[:, :-1].reshape(B, 4, R), res.certified, res.pivots
 
@@ -413,16 +418,23 @@ def _solve_lp(lp: _LP, w0):
     lp leaves have leading axis B; w0 (B, 7) are feasible starting points.
     Returns (y (B,6), t (B,), z (B,4,R), certified (B,), ipm_done (B,), steps (B,)).
     """
-    y, t, z, certified, steps = _host(_simplex_pass(lp, w0))
+    first, second = SIMPLEX_PIVOTS
+    y, t, z, certified, steps = _host(_simplex_pass(lp, w0, first))
     out = (y, t, z, certified, np.zeros_like(certified), steps)
     left = np.flatnonzero(~certified)
+    if left.size:
+        idx = _bucket_idx(left, pow2=True)
+        sub = jax.tree_util.tree_map(lambda x: jax.device_put(np.asarray(x)[idx]), lp)
+        y2, t2, z2, c2, s2 = _host(_simplex_pass(sub, jax.device_put(np.asarray(w0)[idx]), second))
+        out = _merge(out, (y2, t2, z2, c2, np.zeros_like(c2), s2 + first), left)
+        left = np.flatnonzero(~out[3])
     if left.size:
         # LPs the simplex did not certify within its budget (long pivot paths, trouble at
         # degenerate vertices) are solved by the interior-point method, in a bucket of their own.
         idx = _bucket_idx(left)
         sub = jax.tree_util.tree_map(lambda x: jax.device_put(np.asarray(x)[idx]), lp)
         yi, ti, zi, ci, di, ii = _solve_lp_ipm(sub)
-        out = _merge(out, (yi, ti, zi, ci, di, ii + SIMPLEX_PIVOTS), left)
+        out = _merge(out, (yi, ti, zi, ci, di, ii + first + second), left)
     return out
 
 
@@ -489,41 +501,53 @@ def _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_done, iter
     return MarginResult(margin, f.reshape(B, 4, 3), converged, status.astype(jnp.int32), z, iters)
 
 
-def _margin_fast_one(A_e, b_e, A_f, b_f):
+def _margin_fast_one(A_e, b_e, A_f, b_f, max_pivots: int):
     """Build, simplex and result for a batch; jitted, or pmapped across CPU devices."""
     lp, N, f0, rank_ok, scale = jax.vmap(_margin_lp)(A_e, b_e, A_f, b_f)
-    y, t, z, certified, steps = _simplex_pass.__wrapped__(lp, _margin_start.__wrapped__(lp))
+    y, t, z, certified, steps = _simplex_pass.__wrapped__(lp, _margin_start.__wrapped__(lp), max_pivots)
     res = _margin_result.__wrapped__(lp, N, f0, rank_ok, scale, y, t, z, certified, jnp.zeros_like(certified), steps)
     return res, certified
 
 
-_margin_fast_jit = jax.jit(_margin_fast_one)
-_margin_fast_pmap = jax.pmap(_margin_fast_one)
+@functools.lru_cache(maxsize=None)
+def _margin_fast(max_pivots: int, parallel: bool):
+    fn = functools.partial(_margin_fast_one, max_pivots=max_pivots)
+    return jax.pmap(fn) if parallel else jax.jit(fn)
 
 
-def _on_devices(fn_jit, fn_pmap, arrays, B):
+def _on_devices(make, arrays, B):
     """Run a batch function on all local CPU devices (one per core, see :mod:`jaxgrasp._jax`)
     by splitting the batch, or on the default device when that does not apply."""
     devs = jax.local_devices()
     nd = len(devs)
     if nd > 1 and devs[0].platform == "cpu" and B % (nd * simplex.CHUNK) == 0:
         split = [np.asarray(a).reshape((nd, B // nd) + a.shape[1:]) for a in arrays]
-        out = _host(fn_pmap(*split))
+        out = _host(make(True)(*split))
         return jax.tree_util.tree_map(lambda x: x.reshape((B,) + x.shape[2:]), out)
-    return _host(fn_jit(*arrays))
+    return _host(make(False)(*arrays))
 
 
 def _solve_margin_flat(A_e, b_e, A_f, b_f) -> MarginResult:
     B = A_e.shape[0]
-    res, certified = _on_devices(_margin_fast_jit, _margin_fast_pmap, (A_e, b_e, A_f, b_f), B)
+    first, second = SIMPLEX_PIVOTS
+    res, certified = _on_devices(lambda par: _margin_fast(first, par), (A_e, b_e, A_f, b_f), B)
     left = np.flatnonzero(~certified)
+    if left.size:
+        # A longer simplex pass over what the first one left, restarted in a batch of its own.
+        idx = _bucket_idx(left, pow2=True)
+        sub_in = [np.asarray(a)[idx] for a in (A_e, b_e, A_f, b_f)]
+        res2, cert2 = _on_devices(lambda par: _margin_fast(second, par), sub_in, idx.size)
+        res2 = res2._replace(iterations=res2.iterations + first)
+        res = _merge(res, res2, left)
+        certified = _merge(certified, cert2, left)
+        left = np.flatnonzero(~certified)
     if left.size:
         # What the simplex did not certify within its pivot budget: the IPM, in a bucket of its own.
         idx = _bucket_idx(left)
         sub_in = [jax.device_put(np.asarray(a)[idx]) for a in (A_e, b_e, A_f, b_f)]
         lp, N, f0, rank_ok, scale = _margin_lp_b(*sub_in)
         y, t, z, cert, done, it = _solve_lp_ipm(lp)
-        sub = _margin_result(lp, N, f0, rank_ok, scale, y, t, z, cert, done, it + SIMPLEX_PIVOTS)
+        sub = _margin_result(lp, N, f0, rank_ok, scale, y, t, z, cert, done, it + first + second)
         res = _merge(res, _host(sub), left)
     return res
 
@@ -558,9 +582,10 @@ def _host(tree):
     return jax.tree_util.tree_map(np.asarray, tree)
 
 
-def _bucket_idx(left: np.ndarray) -> np.ndarray:
-    """Indices ``left`` padded (repeating the first) to a multiple of STRAGGLER_BUCKET."""
-    nb = -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
+def _bucket_idx(left: np.ndarray, pow2: bool = False) -> np.ndarray:
+    """Indices ``left`` padded (repeating the first) to a multiple of STRAGGLER_BUCKET, or
+    (pow2) to :func:`bucket_size` — fewer distinct shapes, for subsets that can be large."""
+    nb = bucket_size(left.size, minimum=STRAGGLER_BUCKET) if pow2 else -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
     return np.concatenate([left, np.full(nb - left.size, left[0])])
 
 

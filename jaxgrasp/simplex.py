@@ -64,9 +64,13 @@ def pivot(M, mask, st: _SState, tol: float = 1e-12) -> _SState:
     z = st.Binv[N_VAR - 1, :]  # multipliers of the basic rows: z_B = B^{-T} e_t
     virtual = st.basis < 0
     any_virtual = jnp.any(virtual)
-    # Leaving position: the first virtual row while there are any; then Dantzig's rule.
-    p_virtual = jnp.argmax(virtual)
-    p_real = jnp.argmin(jnp.where(virtual, jnp.inf, z))
+    # Leaving position, by steepest edge: the edge d_p = ∓B^{-1} e_p whose objective rate
+    # |z_p| / ||d_p|| is largest (cheap here: 7 column norms), first among the virtual rows
+    # while there are any, then among the real rows with z_p < 0.
+    dnorm = jnp.sqrt(jnp.sum(st.Binv * st.Binv, axis=0)) + 1e-300
+    rate = jnp.abs(z) / dnorm
+    p_virtual = jnp.argmax(jnp.where(virtual, rate, -1.0))
+    p_real = jnp.argmax(jnp.where(~virtual & (z < -tol), rate, -1.0))
     optimal = ~any_virtual & (z[p_real] >= -tol)
     p = jnp.where(any_virtual, p_virtual, p_real)
     # Edge direction d with B d = sign·e_p: relaxing (−) a real row; a virtual row is free,
