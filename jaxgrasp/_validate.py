@@ -33,13 +33,15 @@ def as_float_array(
         if arr.ndim < nt or any(t is not None and s != t for s, t in zip(arr.shape[arr.ndim - nt :], trailing)):
             want = "(…, " + ", ".join("R" if t is None else str(t) for t in trailing) + ")"
             raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
+    if np.isfinite(arr).all():  # the common case: one pass
+        return arr
     if np.isnan(arr).any():
-        raise ValueError(f"{name}: contains NaN")
+        raise ValueError(f"{name}: contains NaN at index {np.argwhere(np.isnan(arr))[0].tolist()}")
     if allow_inf:
         return arr
     bad = np.isneginf(arr) if allow_posinf else ~np.isfinite(arr)
     if bad.any():
-        raise ValueError(f"{name}: contains {'-inf' if allow_posinf else 'inf'}")
+        raise ValueError(f"{name}: contains {'-inf' if allow_posinf else 'inf'} at index {np.argwhere(bad)[0].tolist()}")
     return arr
 
 

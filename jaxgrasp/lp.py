@@ -607,11 +607,14 @@ def _check_margin_inputs(A_e, b_e, A_f, b_f):
     b_f = Val.as_float_array("b_f", b_f, (4, None), allow_posinf=True)
     if A_f.shape[-2] != b_f.shape[-1]:
         raise ValueError(f"A_f has {A_f.shape[-2]} rows per finger but b_f has {b_f.shape[-1]}")
-    zero = np.all(A_f == 0, axis=-1)
-    if (zero & np.isfinite(b_f) & (b_f < 0)).any():
-        raise ValueError("A_f/b_f: a zero row with b < 0 can never be satisfied (padding rows are a = 0, b = +inf)")
-    if (~zero & np.isinf(b_f)).any():
-        raise ValueError("b_f: +inf on a row whose a is not zero (padding rows are a = 0, b = +inf)")
+    inf_b = np.isinf(b_f)
+    zero_or_inf = inf_b | (b_f < 0)  # only these rows need the (costlier) zero-row test
+    if zero_or_inf.any():
+        zero = np.all(A_f == 0, axis=-1)
+        if (zero & ~inf_b & (b_f < 0)).any():
+            raise ValueError("A_f/b_f: a zero row with b < 0 can never be satisfied (padding rows are a = 0, b = +inf)")
+        if (~zero & inf_b).any():
+            raise ValueError("b_f: +inf on a row whose a is not zero (padding rows are a = 0, b = +inf)")
     lead = Val.batch_shape({"A_e": A_e.shape[:-2], "b_e": b_e.shape[:-1], "A_f": A_f.shape[:-3], "b_f": b_f.shape[:-2]})
     return A_e, b_e, A_f, b_f, lead
 
