@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp._validate import check_K
 from jaxgrasp.equilibrium import equilibrium
 from jaxgrasp.hand import Hand
 from jaxgrasp.kinematics import _finger, _ik, _jacobian
@@ -59,6 +60,7 @@ def finger_constraints(hand: Hand, contacts_h, normals_h, q_s, mu, K: int = 8, m
     """
     if mode not in ("paper", "exact"):
         raise ValueError(f"mode: expected 'paper' or 'exact', got {mode!r}")
+    K = check_K(K)
     parts = []
     for i in range(4):
         q1 = q_s[i] if i < 2 else jnp.zeros((), contacts_h.dtype)
