@@ -87,8 +87,13 @@ def disturbance_ellipsoid(contacts, p_m, margin) -> Ellipsoid:
         np.broadcast_to(p_m, lead + (3,)).reshape(-1, 3),
         np.broadcast_to(margin, lead).reshape(-1),
     ]
-    from jaxgrasp.lp import _host, _pad_batch, bucket_size
+    from jaxgrasp.lp import MAX_SLICE, _host, _pad_batch, bucket_size
 
     n = flat[0].shape[0]
-    res = _host(_ellipsoid_flat(*_pad_batch(flat, n, bucket_size(n))))
-    return jax.tree_util.tree_map(lambda x: x[:n].reshape(lead + x.shape[1:]), res)
+    parts = []
+    for lo in range(0, n, MAX_SLICE):  # bounded working memory for large batches
+        sl = [a[lo : lo + MAX_SLICE] for a in flat]
+        k = sl[0].shape[0]
+        parts.append(jax.tree_util.tree_map(lambda x: x[:k], _host(_ellipsoid_flat(*_pad_batch(sl, k, bucket_size(k))))))
+    res = parts[0] if len(parts) == 1 else jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, 0), *parts)
+    return jax.tree_util.tree_map(lambda x: x.reshape(lead + x.shape[1:]), res)

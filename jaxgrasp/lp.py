@@ -553,6 +553,10 @@ def _solve_margin_flat(A_e, b_e, A_f, b_f) -> MarginResult:
 
 
 
+#: Largest batch solved in one go (a bucket size); larger ones are sliced.
+MAX_SLICE = 16384
+
+
 def bucket_size(n: int, minimum: int = 256) -> int:
     """Batch sizes are padded up to these buckets so repeated calls reuse compiled code:
     ``minimum``, then powers of two up to 4096, then multiples of 2048."""
@@ -643,9 +647,15 @@ def solve_margin(A_e, b_e, A_f, b_f) -> MarginResult:
         np.broadcast_to(b_f, lead + (4, R)).reshape(-1, 4, R),
     ]
     n = flat[0].shape[0]
-    nb = bucket_size(n)
-    res = _solve_margin_flat(*_pad_batch(flat, n, nb))
-    return jax.tree_util.tree_map(lambda x: x[:n].reshape(lead + x.shape[1:]), res)
+    parts = []
+    # Large batches go through in slices: same throughput, bounded working memory.
+    for lo in range(0, n, MAX_SLICE):
+        sl = [a[lo : lo + MAX_SLICE] for a in flat]
+        k = sl[0].shape[0]
+        res = _solve_margin_flat(*_pad_batch(sl, k, bucket_size(k)))
+        parts.append(jax.tree_util.tree_map(lambda x: x[:k], res))
+    res = parts[0] if len(parts) == 1 else jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, 0), *parts)
+    return jax.tree_util.tree_map(lambda x: x.reshape(lead + x.shape[1:]), res)
 
 
 # ----------------------------------------------------------------------------------------
