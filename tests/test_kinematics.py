@@ -392,8 +392,8 @@ def _examples_path() -> Path | None:
 @pytest.fixture(scope="module")
 def examples():
     path = _examples_path()
-    if path is None:
-        pytest.skip("seed/examples.json not found (set GRASPDB_SEED to the seed folder)")
+    if path is None:  # no seed beside the checkout: the package's verbatim copy (tested equal)
+        path = Path(__file__).resolve().parent.parent / "pipeline" / "data" / "paper_examples.json"
     return json.loads(path.read_text())
 
 
