@@ -604,6 +604,15 @@ def _merge(full, part, left):
     return jax.tree_util.tree_map(put, full, part)
 
 
+def _flatten(lead, *arrays_core):
+    """Broadcast each (array, core ndim) to the batch shape ``lead`` and flatten it: (n, *core)."""
+    out = []
+    for a, c in arrays_core:
+        core = a.shape[a.ndim - c :]
+        out.append(np.broadcast_to(a, lead + core).reshape((-1,) + core))
+    return out
+
+
 def _check_margin_inputs(A_e, b_e, A_f, b_f):
     A_e = Val.as_float_array("A_e", A_e, (6, 12))
     b_e = Val.as_float_array("b_e", b_e, (6,))
@@ -639,13 +648,7 @@ def solve_margin(A_e, b_e, A_f, b_f) -> MarginResult:
     Raises ValueError on NaN/inf input, mismatched shapes or malformed padding rows.
     """
     A_e, b_e, A_f, b_f, lead = _check_margin_inputs(A_e, b_e, A_f, b_f)
-    R = A_f.shape[-2]
-    flat = [
-        np.broadcast_to(A_e, lead + (6, 12)).reshape(-1, 6, 12),
-        np.broadcast_to(b_e, lead + (6,)).reshape(-1, 6),
-        np.broadcast_to(A_f, lead + (4, R, 3)).reshape(-1, 4, R, 3),
-        np.broadcast_to(b_f, lead + (4, R)).reshape(-1, 4, R),
-    ]
+    flat = _flatten(lead, (A_e, 2), (b_e, 1), (A_f, 3), (b_f, 2))
     n = flat[0].shape[0]
     parts = []
     # Large batches go through in slices: same throughput, bounded working memory.
@@ -727,14 +730,7 @@ def disturbance_resistance(A_e, b_e, A_f, b_f, p_m, directions=None) -> Resistan
     if (nrm < 1e-9).any():
         raise ValueError("directions: zero-length direction")
     U = U / nrm[:, None]
-    R = A_f.shape[-2]
-    flat = [
-        np.broadcast_to(A_e, lead + (6, 12)).reshape(-1, 6, 12),
-        np.broadcast_to(b_e, lead + (6,)).reshape(-1, 6),
-        np.broadcast_to(A_f, lead + (4, R, 3)).reshape(-1, 4, R, 3),
-        np.broadcast_to(b_f, lead + (4, R)).reshape(-1, 4, R),
-        np.broadcast_to(p_m, lead + (3,)).reshape(-1, 3),
-    ]
+    flat = _flatten(lead, (A_e, 2), (b_e, 1), (A_f, 3), (b_f, 2), (p_m, 1))
     n, D = flat[0].shape[0], U.shape[0]
     nb = bucket_size(n, minimum=8)  # (resistance LPs are n·D: keep n small)
     padded = _pad_batch(flat, n, nb)

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -27,6 +28,19 @@ enable_compilation_cache(ROOT / ".jax_cache")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 from tests import instances as inst_mod  # noqa: E402
+
+def examples_json_path() -> Path:
+    """The paper's numbers: the seed's examples.json ($GRASPDB_SEED, or shared/seed beside the
+    checkout), else the package's verbatim copy (a test checks they are equal)."""
+    env = os.environ.get("GRASPDB_SEED")
+    for c in ([Path(env) / "examples.json"] if env else []) + [
+        ROOT / "shared" / "seed" / "examples.json",
+        ROOT.parent / "shared" / "seed" / "examples.json",
+    ]:
+        if c.exists():
+            return c
+    return ROOT / "pipeline" / "data" / "paper_examples.json"
+
 
 #: The batch size of the shared LP set; tests that call the engine on other batches use this
 #: size too, so the LP kernel compiles once per session.

@@ -7,13 +7,13 @@ import dataclasses
 import importlib.resources
 import json
 import math
-import os
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
+from tests.conftest import examples_json_path
 import yaml
 
 from jaxgrasp.hand import Hand, hand_from_dict, load_hand, paper_hand
@@ -22,24 +22,11 @@ MM, DEG = 1e-3, math.pi / 180
 T02, T13 = (0, 2), (1, 3)  # finger groups of the paper's "(i = 0, 2)" / "(i = 1, 3)"
 
 
-def _examples_path() -> Path | None:
-    env = os.environ.get("GRASPDB_SEED")
-    root = Path(__file__).resolve().parent.parent
-    for c in ([Path(env) / "examples.json"] if env else []) + [
-        root / "shared" / "seed" / "examples.json",
-        root.parent / "shared" / "seed" / "examples.json",
-    ]:
-        if c.exists():
-            return c
-    return None
 
 
 @pytest.fixture(scope="module")
 def sec21():
-    path = _examples_path()
-    if path is None:  # no seed beside the checkout: the package's verbatim copy (tested equal)
-        path = Path(__file__).resolve().parent.parent / "pipeline" / "data" / "paper_examples.json"
-    return json.loads(path.read_text())["hand_sec_2_1"]
+    return json.loads(examples_json_path().read_text())["hand_sec_2_1"]
 
 
 @pytest.fixture(scope="module")

@@ -10,13 +10,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
+from tests.conftest import examples_json_path
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -377,24 +377,11 @@ def test_errata_q34_form_equals_atan2_form():
 # --------------------------------------------------------------------------- paper examples
 
 
-def _examples_path() -> Path | None:
-    env = os.environ.get("GRASPDB_SEED")
-    root = Path(__file__).resolve().parent.parent
-    for c in ([Path(env) / "examples.json"] if env else []) + [
-        root / "shared" / "seed" / "examples.json",
-        root.parent / "shared" / "seed" / "examples.json",
-    ]:
-        if c.exists():
-            return c
-    return None
 
 
 @pytest.fixture(scope="module")
 def examples():
-    path = _examples_path()
-    if path is None:  # no seed beside the checkout: the package's verbatim copy (tested equal)
-        path = Path(__file__).resolve().parent.parent / "pipeline" / "data" / "paper_examples.json"
-    return json.loads(path.read_text())
+    return json.loads(examples_json_path().read_text())
 
 
 def _example_ik(examples, key, ex_key, hand=HAND, q_s=(0.0, 0.0)):

@@ -147,7 +147,7 @@ def test_margin_hard_set(hard_set):
     assert not np.any(clear & (np.sign(V) != np.sign(h["V"])))
     dmin = ref.normalized_distances(inst.A_f, inst.b_f, F).reshape(len(V), -1).min(axis=1)
     short = np.flatnonzero(conv & (dmin < V - INSIDE * np.maximum(1.0, np.abs(V))))
-    assert short.size == 0, f"forces fall short of V: " + "; ".join(f"#{j}: V={V[j]:.10g} attained {dmin[j]:.10g}" for j in short[:6])
+    assert short.size == 0, "forces fall short of V: " + "; ".join(f"#{j}: V={V[j]:.10g} attained {dmin[j]:.10g}" for j in short[:6])
 
 
 # --------------------------------------------------------------------------- special cases

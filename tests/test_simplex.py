@@ -8,7 +8,6 @@ would cycle.
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 
 import jaxgrasp.lp as L
