@@ -58,7 +58,8 @@ def check_normals(name: str, n: np.ndarray) -> None:
     """Normals must have a usable length (we normalize them, but not from ~0)."""
     norms = np.linalg.norm(n, axis=-1)
     if (norms < 1e-9).any():
-        raise ValueError(f"{name}: zero-length normal at index {np.argwhere(norms < 1e-9)[0].tolist()}")
+        where = f" at index {np.argwhere(norms < 1e-9)[0].tolist()}" if norms.ndim else ""
+        raise ValueError(f"{name}: zero-length normal{where}")
 
 
 def check_friction(mu: np.ndarray, name: str = "mu") -> None:

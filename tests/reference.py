@@ -175,6 +175,20 @@ def normalized_distances(A_f: np.ndarray, b_f: np.ndarray, forces: np.ndarray) -
 # --------------------------------------------------------------------------- LPs
 
 
+def _highs_max_t(rows, rhs, A_eq, b_eq) -> tuple[float, np.ndarray, str]:
+    """HiGHS on max x[12] s.t. rows·x <= rhs, A_eq x = b_eq, x ∈ R^13 free; (t, f (4, 3), status)."""
+    c = np.zeros(13)
+    c[12] = -1.0
+    res = linprog(
+        c, A_ub=np.array(rows), b_ub=np.array(rhs), A_eq=A_eq, b_eq=b_eq,
+        bounds=[(None, None)] * 13, method="highs", options=HIGHS_OPTIONS,
+    )  # fmt: skip
+    status = _LINPROG_STATUS.get(res.status, "error")
+    if status != "optimal":
+        return float("nan"), np.full((4, 3), np.nan), status
+    return float(res.x[12]), res.x[:12].reshape(4, 3), status
+
+
 def highs_margin(
     A_e: np.ndarray, b_e: np.ndarray, A_f: np.ndarray, b_f: np.ndarray
 ) -> tuple[float, np.ndarray, str]:
@@ -197,22 +211,7 @@ def highs_margin(
             r[12] = 1.0
             rows.append(r)
             rhs.append(b / nrm)
-    c = np.zeros(13)
-    c[12] = -1.0
-    res = linprog(
-        c,
-        A_ub=np.array(rows),
-        b_ub=np.array(rhs),
-        A_eq=np.hstack([A_e, np.zeros((6, 1))]),
-        b_eq=b_e,
-        bounds=[(None, None)] * 13,
-        method="highs",
-        options=HIGHS_OPTIONS,
-    )
-    status = _LINPROG_STATUS.get(res.status, "error")
-    if status != "optimal":
-        return float("nan"), np.full((4, 3), np.nan), status
-    return float(res.x[12]), res.x[:12].reshape(4, 3), status
+    return _highs_max_t(rows, rhs, np.hstack([A_e, np.zeros((6, 1))]), b_e)
 
 
 def highs_resistance(
@@ -233,22 +232,7 @@ def highs_resistance(
             rows.append(r)
             rhs.append(b)
     w = np_grasp_map(p_m) @ np.asarray(u, dtype=np.float64)
-    c = np.zeros(13)
-    c[12] = -1.0
-    res = linprog(
-        c,
-        A_ub=np.array(rows),
-        b_ub=np.array(rhs),
-        A_eq=np.hstack([A_e, w[:, None]]),
-        b_eq=np.asarray(b_e, dtype=np.float64),
-        bounds=[(None, None)] * 13,
-        method="highs",
-        options=HIGHS_OPTIONS,
-    )
-    status = _LINPROG_STATUS.get(res.status, "error")
-    if status != "optimal":
-        return float("nan"), np.full((4, 3), np.nan), status
-    return float(res.x[12]), res.x[:12].reshape(4, 3), status
+    return _highs_max_t(rows, rhs, np.hstack([A_e, w[:, None]]), np.asarray(b_e, dtype=np.float64))
 
 
 # --------------------------------------------------------------------------- ellipsoid
