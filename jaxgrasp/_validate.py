@@ -35,6 +35,8 @@ def as_float_array(
             raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
     if np.isfinite(arr).all():  # the common case: one pass
         return arr
+    if allow_posinf and (arr > -np.inf).all():  # padding (+inf) but no NaN, no -inf: one pass
+        return arr
     if np.isnan(arr).any():
         raise ValueError(f"{name}: contains NaN at index {np.argwhere(np.isnan(arr))[0].tolist()}")
     if allow_inf:

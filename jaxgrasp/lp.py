@@ -99,34 +99,44 @@ def _cholesky_solve(H: jnp.ndarray, rhs_list: list[jnp.ndarray]) -> list[jnp.nda
 
 
 def _householder(A_e: jnp.ndarray):
-    """Householder QR of A_eᵀ (12, 6) = Q R, unrolled.
+    """Householder QR of A_eᵀ (12, 6) = Q R, unrolled, Q kept as its six reflections.
 
-    Returns Q (12, 12) orthogonal, R (6, 6) upper triangular, rank_ok (bool: every |R_kk| is
-    above 1e-10 of the largest entry, i.e. the contacts span a full-rank grasp map).
+    Returns vs (six unit vectors, lengths 12…7), R (6, 6) upper triangular, rank_ok (bool:
+    every |R_kk| is above 1e-10 of the largest entry, i.e. the contacts span a full-rank
+    grasp map). Column-wise updates and never forming the full Q measured 2.1× faster than
+    updating (12, 6)/(12, 12) arrays in place (less memory traffic per batch element).
+    LAPACK's QR is not an option: its custom call wedged XLA:CPU under pmap.
     """
-    X = A_e.T  # (12, 6)
+    X = A_e.T
     m, n = X.shape
+    cols = [X[:, j] for j in range(n)]
     vs, diag = [], []
     scale = jnp.max(jnp.abs(X)) + 1e-300
     for k in range(n):
-        x = X[k:, k]
+        x = cols[k][k:]
         alpha = -jnp.where(x[0] >= 0, 1.0, -1.0) * jnp.sqrt(jnp.sum(x * x))
         v = x.at[0].add(-alpha)
         nv = jnp.sqrt(jnp.sum(v * v))
         v = v / jnp.where(nv > 0, nv, 1.0)
-        X = X.at[k:, :].add(-2.0 * v[:, None] * jnp.sum(v[:, None] * X[k:, :], axis=0)[None, :])
+        for j in range(k, n):
+            cj = cols[j]
+            cols[j] = jnp.concatenate([cj[:k], cj[k:] - 2.0 * v * jnp.sum(v * cj[k:])])
         vs.append(v)
         diag.append(alpha)
     rank_ok = jnp.min(jnp.abs(jnp.stack(diag))) > 1e-10 * scale
-    Q = jnp.eye(m, dtype=X.dtype)
-    for k in reversed(range(n)):  # Q = H_0 H_1 … H_5
-        v = vs[k]
-        Q = Q.at[k:, :].add(-2.0 * v[:, None] * jnp.sum(v[:, None] * Q[k:, :], axis=0)[None, :])
-    return Q, X[:n, :], rank_ok
+    return vs, jnp.stack(cols, axis=1)[:n], rank_ok
 
 
-def _least_norm(Q, R, rank_ok, b):
-    """Least-norm f with A_e f = b, from A_e = Rᵀ Q1ᵀ: f = Q1 R^{-T} b (forward substitution)."""
+def _q_apply(vs, Y: jnp.ndarray) -> jnp.ndarray:
+    """Q Y = H_0 H_1 … H_5 Y for Y (12, c)."""
+    for k in reversed(range(len(vs))):
+        v, Yk = vs[k], Y[k:]
+        Y = jnp.concatenate([Y[:k], Yk - 2.0 * v[:, None] * jnp.sum(v[:, None] * Yk, axis=0)[None, :]], 0)
+    return Y
+
+
+def _forward_sub(R, rank_ok, b):
+    """u = R^{-T} b (6,), forward substitution."""
     n = R.shape[0]
     u = []
     for i in range(n):
@@ -134,13 +144,25 @@ def _least_norm(Q, R, rank_ok, b):
         for k in range(i):
             t = t - R[k, i] * u[k]
         u.append(t / jnp.where(rank_ok, R[i, i], 1.0))
-    return jnp.sum(Q[:, :n] * jnp.stack(u)[None, :], axis=1)
+    return jnp.stack(u)
+
+
+def _least_norm(vs, R, rank_ok, b):
+    """Least-norm f with A_e f = b, from A_e = Rᵀ Q1ᵀ: f = Q1 R^{-T} b = Q [u; 0]."""
+    u = _forward_sub(R, rank_ok, b)
+    pad = jnp.zeros((vs[0].shape[0] - u.shape[0],), u.dtype)
+    return _q_apply(vs, jnp.concatenate([u, pad])[:, None])[:, 0]
 
 
 def _householder_nullspace(A_e: jnp.ndarray, b_e: jnp.ndarray):
     """Orthonormal null space N (12, 6), least-norm solution f0 (12,) of A_e f = b_e, rank_ok."""
-    Q, R, rank_ok = _householder(A_e)
-    return Q[:, R.shape[0] :], _least_norm(Q, R, rank_ok, b_e), rank_ok
+    vs, R, rank_ok = _householder(A_e)
+    m, n = A_e.shape[1], R.shape[0]
+    u = _forward_sub(R, rank_ok, b_e)
+    # One pass of the reflections over [u; 0 | I[:, n:]] gives f0 and N together.
+    Y = jnp.concatenate([jnp.concatenate([u, jnp.zeros((m - n,), u.dtype)])[:, None], jnp.eye(m, dtype=u.dtype)[:, n:]], 1)
+    Y = _q_apply(vs, Y)
+    return Y[:, 1:], Y[:, 0], rank_ok
 
 
 # ----------------------------------------------------------------------------------------
@@ -384,31 +406,55 @@ def _finish(lp: _LP, st: _State):
 
 
 #: Pivot budgets of the simplex passes. A chunk's loop runs as long as its slowest LP, and
-#: the pivot counts are skewed (measured on the benchmark instances: mean 12, p90 18, p99 27, max ~45), so
-#: a short first pass over everything, then a longer one over the few LPs it left (restarted
-#: in a batch of their own), wastes far fewer idle lanes than one long pass. What the second
-#: pass leaves goes to the IPM.
-SIMPLEX_PIVOTS = (24, 48)
+#: the pivot counts are skewed (measured on the benchmark instances: median 11, p75 14,
+#: p90 18, p99 ~50), so a short first pass over everything, then passes that *resume* the LPs
+#: still pivoting (compacted into batches of their own, their basis carried over) waste far
+#: fewer idle lanes than one long pass. What the passes leave goes to the IPM.
+SIMPLEX_PIVOTS = (13, 7, 8, 40)
 
 
-def _dense(lp: _LP):
-    """Dense inequality form of one LP for the simplex: M (m+1, 7), c, mask; last row t <= cap."""
-    R = lp.c.shape[1]
-    m = 4 * R
-    M = jnp.concatenate([jnp.sum(lp.Ah[:, :, :, None] * lp.N4[:, None, :, :], axis=2).reshape(m, 6), lp.a_t.reshape(m, 1)], axis=1)
-    M = jnp.concatenate([M, jnp.zeros((1, 7), M.dtype).at[0, 6].set(1.0)], axis=0)
-    c = jnp.concatenate([lp.c.reshape(m), lp.t_cap[None]])
-    mask = jnp.concatenate([lp.mask.reshape(m), jnp.ones((1,), bool)])
-    return M, c, mask
+def _simplex_rows(lp: _LP):
+    """One LP in the simplex's form: rows M = :class:`simplex.Blocks` (4R rows, then the cap
+    t <= t_cap), right-hand side c (4R+1,) and mask (4R+1,)."""
+    c = jnp.concatenate([lp.c.reshape(-1), lp.t_cap[None]])
+    mask = jnp.concatenate([lp.mask.reshape(-1), jnp.ones((1,), bool)])
+    return simplex.Blocks(lp.Ah, lp.N4, lp.a_t), c, mask
 
 
-@functools.partial(jax.jit, static_argnums=2)
-def _simplex_pass(lp: _LP, w0, max_pivots: int):
-    M, c, mask = jax.vmap(_dense)(lp)
+def _simplex_pass_core(lp: _LP, start: simplex.Resume, max_pivots: int):
+    """One simplex pass. Returns ((y (B,6), t (B,), z (B,4,R), certified, pivots), active, resume)."""
+    M, c, mask = jax.vmap(_simplex_rows)(lp)
     cnorm = 1.0 + jnp.max(jnp.where(lp.mask, jnp.abs(lp.c), 0.0), axis=(1, 2))
-    res = simplex.solve(M, c, mask, w0, cnorm, max_pivots)
+    res = simplex.solve(M, c, mask, start, cnorm, max_pivots)
     B, R = lp.c.shape[0], lp.c.shape[2]
-    return res.w[:, :6], res.w[:, 6], res.z[:, :-1].reshape(B, 4, R), res.certified, res.pivots
+    out = (res.w[:, :6], res.w[:, 6], res.z[:, :-1].reshape(B, 4, R), res.certified, res.pivots)
+    return out, res.active, res.resume
+
+
+_simplex_pass = jax.jit(_simplex_pass_core, static_argnums=2)
+
+
+def _take(tree, idx):
+    """tree[idx] for every leaf, on the device (numpy gather, then one transfer per leaf)."""
+    return jax.tree_util.tree_map(lambda x: jax.device_put(np.asarray(x)[idx]), tree)
+
+
+def _simplex_passes(run, n: int):
+    """Drive the passes of :data:`SIMPLEX_PIVOTS` on the host.
+
+    ``run(idx, start, max_pivots)`` solves the subset ``idx`` (None: all n) from ``start``
+    (None: fresh) and returns (out, certified, active, resume) as numpy trees, out's leaves
+    with leading axis len(idx). Returns (out, certified) merged over the passes."""
+    first, *more = SIMPLEX_PIVOTS
+    out, certified, active, resume = run(None, None, first)
+    for budget in more:
+        left = np.flatnonzero(active & ~certified)
+        if not left.size:
+            break
+        idx = _bucket_idx(left, pow2=True)
+        o2, c2, a2, r2 = run(idx, jax.tree_util.tree_map(lambda x: x[idx], resume), budget)
+        out, certified, active, resume = (_merge(x, y, left) for x, y in ((out, o2), (certified, c2), (active, a2), (resume, r2)))
+    return out, certified
 
 
 def _solve_lp(lp: _LP, w0):
@@ -417,23 +463,22 @@ def _solve_lp(lp: _LP, w0):
     lp leaves have leading axis B; w0 (B, 7) are feasible starting points.
     Returns (y (B,6), t (B,), z (B,4,R), certified (B,), ipm_done (B,), steps (B,)).
     """
-    first, second = SIMPLEX_PIVOTS
-    y, t, z, certified, steps = _host(_simplex_pass(lp, w0, first))
+
+    def run(idx, start, budget):
+        sub = lp if idx is None else _take(lp, idx)
+        start = simplex.fresh(jax.device_put(w0)) if start is None else jax.device_put(start)
+        out, active, resume = _host(_simplex_pass(sub, start, budget))
+        return out, out[3], active, resume
+
+    (y, t, z, certified, steps), certified = _simplex_passes(run, w0.shape[0])
     out = (y, t, z, certified, np.zeros_like(certified), steps)
     left = np.flatnonzero(~certified)
-    if left.size:
-        idx = _bucket_idx(left, pow2=True)
-        sub = jax.tree_util.tree_map(lambda x: jax.device_put(np.asarray(x)[idx]), lp)
-        y2, t2, z2, c2, s2 = _host(_simplex_pass(sub, jax.device_put(np.asarray(w0)[idx]), second))
-        out = _merge(out, (y2, t2, z2, c2, np.zeros_like(c2), s2 + first), left)
-        left = np.flatnonzero(~out[3])
     if left.size:
         # LPs the simplex did not certify within its budget (long pivot paths, trouble at
         # degenerate vertices) are solved by the interior-point method, in a bucket of their own.
         idx = _bucket_idx(left)
-        sub = jax.tree_util.tree_map(lambda x: jax.device_put(np.asarray(x)[idx]), lp)
-        yi, ti, zi, ci, di, ii = _solve_lp_ipm(sub)
-        out = _merge(out, (yi, ti, zi, ci, di, ii + first + second), left)
+        yi, ti, zi, ci, di, ii = _solve_lp_ipm(_take(lp, idx))
+        out = _merge(out, (yi, ti, zi, ci, di, ii + sum(SIMPLEX_PIVOTS)), left)
     return out
 
 
@@ -500,17 +545,24 @@ def _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_done, iter
     return MarginResult(margin, f.reshape(B, 4, 3), converged, status.astype(jnp.int32), z, iters)
 
 
-def _margin_fast_one(A_e, b_e, A_f, b_f, max_pivots: int):
-    """Build, simplex and result for a batch; jitted, or pmapped across CPU devices."""
+def _margin_fast_one(A_e, b_e, A_f, b_f, start, max_pivots: int):
+    """Build, simplex pass and result for a batch; jitted, or pmapped across CPU devices.
+
+    start: None (a fresh start at f = f0) or a previous pass's :class:`simplex.Resume`."""
     lp, N, f0, rank_ok, scale = jax.vmap(_margin_lp)(A_e, b_e, A_f, b_f)
-    y, t, z, certified, steps = _simplex_pass.__wrapped__(lp, _margin_start.__wrapped__(lp), max_pivots)
+    if start is None:
+        start = simplex.fresh(_margin_start.__wrapped__(lp))
+    (y, t, z, certified, steps), active, resume = _simplex_pass_core(lp, start, max_pivots)
     res = _margin_result.__wrapped__(lp, N, f0, rank_ok, scale, y, t, z, certified, jnp.zeros_like(certified), steps)
-    return res, certified
+    return res, certified, active, resume
 
 
 @functools.lru_cache(maxsize=None)
-def _margin_fast(max_pivots: int, parallel: bool):
-    fn = functools.partial(_margin_fast_one, max_pivots=max_pivots)
+def _margin_fast(max_pivots: int, parallel: bool, resume: bool):
+    if resume:
+        fn = functools.partial(_margin_fast_one, max_pivots=max_pivots)
+    else:
+        fn = lambda A_e, b_e, A_f, b_f: _margin_fast_one(A_e, b_e, A_f, b_f, None, max_pivots)
     return jax.pmap(fn) if parallel else jax.jit(fn)
 
 
@@ -520,7 +572,7 @@ def _on_devices(make, arrays, B):
     devs = jax.local_devices()
     nd = len(devs)
     if nd > 1 and devs[0].platform == "cpu" and B % (nd * simplex.CHUNK) == 0:
-        split = [np.asarray(a).reshape((nd, B // nd) + a.shape[1:]) for a in arrays]
+        split = jax.tree_util.tree_map(lambda a: np.asarray(a).reshape((nd, B // nd) + a.shape[1:]), arrays)
         out = _host(make(True)(*split))
         return jax.tree_util.tree_map(lambda x: x.reshape((B,) + x.shape[2:]), out)
     return _host(make(False)(*arrays))
@@ -528,28 +580,25 @@ def _on_devices(make, arrays, B):
 
 def _solve_margin_flat(A_e, b_e, A_f, b_f) -> MarginResult:
     B = A_e.shape[0]
-    first, second = SIMPLEX_PIVOTS
-    res, certified = _on_devices(lambda par: _margin_fast(first, par), (A_e, b_e, A_f, b_f), B)
+    inputs = (A_e, b_e, A_f, b_f)
+
+    def run(idx, start, budget):
+        if idx is None:
+            return _on_devices(lambda par: _margin_fast(budget, par, False), inputs, B)
+        sub = [np.asarray(a)[idx] for a in inputs]
+        return _on_devices(lambda par: _margin_fast(budget, par, True), (*sub, start), idx.size)
+
+    res, certified = _simplex_passes(run, B)
     left = np.flatnonzero(~certified)
-    if left.size:
-        # A longer simplex pass over what the first one left, restarted in a batch of its own.
-        idx = _bucket_idx(left, pow2=True)
-        sub_in = [np.asarray(a)[idx] for a in (A_e, b_e, A_f, b_f)]
-        res2, cert2 = _on_devices(lambda par: _margin_fast(second, par), sub_in, idx.size)
-        res2 = res2._replace(iterations=res2.iterations + first)
-        res = _merge(res, res2, left)
-        certified = _merge(certified, cert2, left)
-        left = np.flatnonzero(~certified)
     if left.size:
         # What the simplex did not certify within its pivot budget: the IPM, in a bucket of its own.
         idx = _bucket_idx(left)
-        sub_in = [jax.device_put(np.asarray(a)[idx]) for a in (A_e, b_e, A_f, b_f)]
+        sub_in = [jax.device_put(np.asarray(a)[idx]) for a in inputs]
         lp, N, f0, rank_ok, scale = _margin_lp_b(*sub_in)
         y, t, z, cert, done, it = _solve_lp_ipm(lp)
-        sub = _margin_result(lp, N, f0, rank_ok, scale, y, t, z, cert, done, it + first + second)
+        sub = _margin_result(lp, N, f0, rank_ok, scale, y, t, z, cert, done, it + sum(SIMPLEX_PIVOTS))
         res = _merge(res, _host(sub), left)
     return res
-
 
 
 #: Largest batch solved in one go (a bucket size); larger ones are sliced.
@@ -619,11 +668,11 @@ def _check_margin_inputs(A_e, b_e, A_f, b_f):
     b_f = Val.as_float_array("b_f", b_f, (4, None), allow_posinf=True)
     if A_f.shape[-2] != b_f.shape[-1]:
         raise ValueError(f"A_f has {A_f.shape[-2]} rows per finger but b_f has {b_f.shape[-1]}")
-    inf_b = np.isinf(b_f)
-    zero_or_inf = inf_b | (b_f < 0)  # only these rows need the (costlier) zero-row test
-    if zero_or_inf.any():
-        zero = np.all(A_f == 0, axis=-1)
-        if (zero & ~inf_b & (b_f < 0)).any():
+    inf_b = b_f == np.inf
+    if inf_b.any() or (b_f < 0).any():
+        # Component-wise, not .all(axis=-1): numpy reduces over a length-3 axis ~20× slower.
+        zero = (A_f[..., 0] == 0) & (A_f[..., 1] == 0) & (A_f[..., 2] == 0)
+        if (zero & (b_f < 0)).any():
             raise ValueError("A_f/b_f: a zero row with b < 0 can never be satisfied (padding rows are a = 0, b = +inf)")
         if (~zero & inf_b).any():
             raise ValueError("b_f: +inf on a row whose a is not zero (padding rows are a = 0, b = +inf)")
@@ -684,15 +733,14 @@ def default_directions() -> np.ndarray:
 def _resistance_lps(A_e, b_e, A_f, b_f, p_m, U):
     """One grasp, D directions → D LPs: max t s.t. A_e f = b_e - G(p_m) u t, A_f f <= b_f."""
     Ah, bh, mask = _normalize_rows(A_f, b_f)
-    Q, R, rank_ok = _householder(A_e)
-    N = Q[:, 6:]
-    f0 = _least_norm(Q, R, rank_ok, b_e)
+    vs, R, rank_ok = _householder(A_e)
+    N, f0, _ = _householder_nullspace(A_e, b_e)
     c = jnp.where(mask, bh - jnp.sum(Ah * f0.reshape(4, 1, 3), axis=-1), 0.0)
     scale = jnp.maximum(jnp.max(jnp.abs(c)), 1e-3)
     G = grasp_map(p_m)
 
     def one(u):
-        f_u = _least_norm(Q, R, rank_ok, -(G @ u))
+        f_u = _least_norm(vs, R, rank_ok, -(G @ u))
         a_t = jnp.where(mask, jnp.sum(Ah * f_u.reshape(4, 1, 3), axis=-1), 0.0)
         return _LP(Ah, N.reshape(4, 3, 6), a_t, c / scale, mask, jnp.asarray(V_CAP, c.dtype))
 

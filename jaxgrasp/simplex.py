@@ -2,8 +2,8 @@
 
 This is the fast path of :mod:`jaxgrasp.lp`. The LP has only 7 variables and ~60 rows, so a
 vertex method is far cheaper per step than an interior-point iteration: a pivot costs one
-product M·d (7×m) and a rank-one update of the 7×7 basis inverse, against the IPM's normal
-matrix (7×7×m) and several products.
+product M·d (7×m, through the factored :class:`Blocks`) and a rank-one update of the 7×7
+basis inverse, against the IPM's normal matrix (7×7×m) and several products.
 
 * Phase 0 starts from a feasible point with seven *virtual* rows e_j·w = w0_j (basis inverse
   = I) and pivots each of them out, moving so that the objective never decreases, until the
@@ -16,7 +16,8 @@ matrix (7×7×m) and several products.
 
 Written for one LP and vmapped; a grasp whose loop has finished is frozen. Grasps that do
 not finish within the pivot budget are handed back uncertified (the caller falls back to
-the IPM for them).
+the IPM for them). A pass stops at its pivot budget and hands back a :class:`Resume` per LP,
+so the caller can continue just the unfinished LPs in a compacted batch.
 """
 
 from __future__ import annotations
@@ -32,6 +33,47 @@ from jaxgrasp import _linalg
 N_VAR = 7
 
 
+class Blocks(NamedTuple):
+    """The constraint matrix M (4R+1, 7) of the grasp LPs, kept in factored form.
+
+    Row r = i·R + j is [Â_ij N_i, a_t,ij] (finger i's normalized polyhedron row times its
+    null-space block); the last row is the cap t <= t_cap, i.e. e_7. Products go through
+    the blocks: M d costs 4·3·6 + 4R·3 multiplies and reads 2.5 kB, against 7(4R+1) and
+    4.5 kB for the dense M, and the simplex is bound by that memory traffic.
+    """
+
+    Ah: jnp.ndarray  # (4, R, 3)
+    N4: jnp.ndarray  # (4, 3, 6)
+    a_t: jnp.ndarray  # (4, R)
+
+
+def _matvec(M, d):
+    """M d (m,) for a dense M (m, 7) or :class:`Blocks`."""
+    if not isinstance(M, Blocks):
+        return M @ d
+    # Sums over the short axes written out: XLA:CPU reduces a length-3/6 minor axis slowly.
+    Nd = sum(M.N4[:, :, k] * d[k] for k in range(6))  # (4, 3)
+    Md = sum(M.Ah[:, :, k] * Nd[:, None, k] for k in range(3)) + M.a_t * d[6]  # (4, R)
+    return jnp.concatenate([Md.reshape(-1), d[6:7]])
+
+
+def _rows(M, q):
+    """M[q] (…, 7) for integer indices q (…)."""
+    if not isinstance(M, Blocks):
+        return M[q]
+    R = M.Ah.shape[1]
+    cap = q >= 4 * R
+    qq = jnp.where(cap, 0, q)
+    i, j = qq // R, qq % R
+    a = jnp.sum(M.Ah[i, j][..., :, None] * M.N4[i], axis=-2)  # (…, 6)
+    row = jnp.concatenate([a, M.a_t[i, j][..., None]], axis=-1)
+    return jnp.where(cap[..., None], jnp.zeros_like(row).at[..., 6].set(1.0), row)
+
+
+def _nrows(M) -> int:
+    return M.Ah.shape[0] * M.Ah.shape[1] + 1 if isinstance(M, Blocks) else M.shape[0]
+
+
 class _SState(NamedTuple):
     w: jnp.ndarray  # (7,) current vertex
     s: jnp.ndarray  # (m,) slacks c - M w (perturbed c)
@@ -43,20 +85,34 @@ class _SState(NamedTuple):
     pivots: jnp.ndarray  # () int32
 
 
-def init(M, c, mask, w0) -> _SState:
-    """M (m, 7), c (m,), mask (m,) bool, w0 (7,) a feasible point (M w0 <= c on masked rows)."""
-    m = M.shape[0]
-    s = jnp.where(mask, c - M @ w0, jnp.inf)
-    return _SState(
+class Resume(NamedTuple):
+    """Where a pass left an LP: enough to continue it in a later pass (batched: leading B)."""
+
+    w: jnp.ndarray  # (7,) current point (feasible)
+    Binv: jnp.ndarray  # (7, 7) basis inverse
+    basis: jnp.ndarray  # (7,) int32 row per basis position, -1 = virtual
+    pivots: jnp.ndarray  # () int32 pivots so far
+
+
+def fresh(w0) -> Resume:
+    """The start of phase 0 at the feasible points w0 (B, 7): all seven rows virtual."""
+    B = w0.shape[0]
+    return Resume(
         w0,
-        s,
-        jnp.eye(N_VAR, dtype=M.dtype),
-        jnp.full((N_VAR,), -1, jnp.int32),
-        jnp.zeros((m,), bool),
-        jnp.asarray(False),
-        jnp.asarray(False),
-        jnp.asarray(0, jnp.int32),
+        jnp.broadcast_to(jnp.eye(N_VAR, dtype=w0.dtype), (B, N_VAR, N_VAR)),
+        jnp.full((B, N_VAR), -1, jnp.int32),
+        jnp.zeros((B,), jnp.int32),
     )
+
+
+def init(M, c, mask, r: Resume) -> _SState:
+    """M (m, 7) or :class:`Blocks`, c (m,), mask (m,) bool; r a feasible point (M w <= c on
+    masked rows) with its basis. The slacks are recomputed from the data, so a resumed LP
+    does not carry the drift of the incremental updates."""
+    m = _nrows(M)
+    s = jnp.where(mask, c - _matvec(M, r.w), jnp.inf)
+    in_basis = jnp.zeros((m,), bool).at[jnp.where(r.basis >= 0, r.basis, m)].set(True, mode="drop")
+    return _SState(r.w, s, r.Binv, r.basis, in_basis, jnp.asarray(False), jnp.asarray(False), r.pivots)
 
 
 def pivot(M, mask, st: _SState, tol: float = 1e-12) -> _SState:
@@ -77,14 +133,14 @@ def pivot(M, mask, st: _SState, tol: float = 1e-12) -> _SState:
     # so we go whichever way does not decrease the objective (Δt = sign·z_p).
     sign = jnp.where(any_virtual & (z[p] > 0), 1.0, -1.0)
     d = sign * st.Binv[:, p]
-    Md = M @ d
+    Md = _matvec(M, d)
     blocking = mask & ~st.in_basis & (Md > 1e-14 * (1.0 + jnp.max(jnp.abs(Md))))
     ratio = jnp.where(blocking, jnp.maximum(st.s, 0.0) / jnp.where(blocking, Md, 1.0), jnp.inf)
     q = jnp.argmin(ratio)
     alpha = ratio[q]
     unbounded = ~jnp.isfinite(alpha)
     # Sherman–Morrison: replace basis row p by a = M[q].
-    a = M[q]
+    a = _rows(M, q)
     u = a @ st.Binv  # (7,)
     piv = u[p]
     ok_piv = jnp.abs(piv) > 1e-12
@@ -113,6 +169,8 @@ class SimplexResult(NamedTuple):
     z: jnp.ndarray  # (B, m) multipliers (zero off the basis)
     certified: jnp.ndarray  # (B,) KKT: primal feasible and z >= 0
     pivots: jnp.ndarray  # (B,)
+    active: jnp.ndarray  # (B,) bool: still pivoting when the budget ran out (resumable)
+    resume: Resume  # (B, …) the state to continue from
 
 
 #: LPs per chunk: a chunk's data (~4.5 kB per LP) stays in the L2 cache through its pivots,
@@ -121,28 +179,34 @@ class SimplexResult(NamedTuple):
 CHUNK = 128
 
 
-def solve(M, c, mask, w0, cnorm, max_pivots: int) -> SimplexResult:
-    """Batched over chunks of :data:`CHUNK` (B must be a multiple of it, or smaller)."""
-    B = M.shape[0]
+def solve(M, c, mask, start: Resume, cnorm, max_pivots: int) -> SimplexResult:
+    """Batched over chunks of :data:`CHUNK` (B must be a multiple of it, or smaller).
+
+    ``start`` is :func:`fresh` (feasible points) or a previous pass's ``resume``; the budget
+    ``max_pivots`` is per pass."""
+    B = c.shape[0]
     ch = min(CHUNK, B)
     if B % ch:
         raise ValueError(f"batch {B} is not a multiple of the simplex chunk {ch}")
     split = lambda x: x.reshape((B // ch, ch) + x.shape[1:])
-    out = jax.lax.map(lambda a: _solve_chunk(*a, max_pivots), tuple(split(x) for x in (M, c, mask, w0, cnorm)))
+    args = jax.tree_util.tree_map(split, (M, c, mask, start, cnorm))
+    out = jax.lax.map(lambda a: _solve_chunk(*a, max_pivots), args)
     return jax.tree_util.tree_map(lambda x: x.reshape((B,) + x.shape[2:]), out)
 
 
-def _solve_chunk(M, c, mask, w0, cnorm, max_pivots: int, key_seed: int = 0) -> SimplexResult:
-    """Batched: M (B, m, 7), c (B, m), mask (B, m), w0 (B, 7) feasible starts.
+def _solve_chunk(M, c, mask, start: Resume, cnorm, max_pivots: int, key_seed: int = 0) -> SimplexResult:
+    """Batched: M (B, m, 7) or :class:`Blocks` (B, …), c (B, m), mask (B, m), start (B, …)
+    feasible starts.
 
     cnorm (B,) is the size of the data (1 + max |c| over the real rows, excluding any box
     row on the objective): the perturbation and the feasibility tolerance are relative to it.
     """
-    B, m, n = M.shape
+    B, m = c.shape
+    n = N_VAR
     # Deterministic tiny perturbation against cycling at degenerate vertices.
-    eps = jax.random.uniform(jax.random.PRNGKey(key_seed), (m,), M.dtype, 1e-11, 2e-11)
+    eps = jax.random.uniform(jax.random.PRNGKey(key_seed), (m,), c.dtype, 1e-11, 2e-11)
     c_pert = c + eps[None, :] * cnorm[:, None]
-    st = jax.vmap(init)(M, c_pert, mask, w0)
+    st = jax.vmap(init)(M, c_pert, mask, start)
     step = jax.vmap(pivot)
 
     def cond(carry):
@@ -157,11 +221,11 @@ def _solve_chunk(M, c, mask, w0, cnorm, max_pivots: int, key_seed: int = 0) -> S
 
     def final(M_, c_, mask_, sc, st_):
         rows = jnp.maximum(st_.basis, 0)
-        MB = M_[rows]
+        MB = _rows(M_, rows)
         X = _linalg.lu_solve(MB, c_[rows][:, None])
         w = X[:, 0]
-        zB = _linalg.solve(MB.T, jnp.zeros((n,), M_.dtype).at[-1].set(1.0))
-        viol = jnp.max(jnp.where(mask_, M_ @ w - c_, -jnp.inf))
+        zB = _linalg.solve(MB.T, jnp.zeros((n,), c_.dtype).at[-1].set(1.0))
+        viol = jnp.max(jnp.where(mask_, _matvec(M_, w) - c_, -jnp.inf))
         ok = (
             st_.done
             & ~st_.failed
@@ -170,8 +234,9 @@ def _solve_chunk(M, c, mask, w0, cnorm, max_pivots: int, key_seed: int = 0) -> S
             & (viol <= 1e-9 * sc)
             & (jnp.min(zB) >= -1e-9)
         )
-        z = jnp.zeros((m,), M_.dtype).at[rows].set(jnp.where(ok, zB, 0.0))
+        z = jnp.zeros((m,), c_.dtype).at[rows].set(jnp.where(ok, zB, 0.0))
         return w, z, ok
 
     w, z, ok = jax.vmap(final)(M, c, mask, cnorm, st)
-    return SimplexResult(w, z, ok, st.pivots)
+    active = ~(st.done | st.failed)
+    return SimplexResult(w, z, ok, st.pivots, active, Resume(st.w, st.Binv, st.basis, st.pivots))

@@ -22,8 +22,7 @@ def _lp(inst):
 
 def test_simplex_equals_ipm(lp_instances):
     lp, scale, rank_ok = _lp(lp_instances)
-    first, second = L.SIMPLEX_PIVOTS
-    y_s, t_s, z_s, cert_s, piv = L._host(L._simplex_pass(lp, L._margin_start(lp), first + second))
+    (y_s, t_s, z_s, cert_s, piv), _, _ = L._host(L._simplex_pass(lp, L.simplex.fresh(L._margin_start(lp)), sum(L.SIMPLEX_PIVOTS)))
     y_i, t_i, z_i, cert_i, done_i, it = L._solve_lp_ipm(lp)
     both = cert_s & (cert_i | done_i) & rank_ok
     assert both.mean() > 0.95, f"only {both.mean():.3f} certified by both paths"
@@ -33,6 +32,20 @@ def test_simplex_equals_ipm(lp_instances):
     # The certified simplex duals are a distribution over the rows (Σz = 1 for the margin LP).
     assert np.allclose(z_s[cert_s].reshape(cert_s.sum(), -1).sum(axis=1), 1.0, atol=1e-8)
     assert (z_s[cert_s] >= -1e-9).all()
+
+
+def test_resumed_passes_equal_one_pass(lp_instances):
+    """Stopping a pass and resuming from its basis ends where one uninterrupted pass ends."""
+    lp, scale, rank_ok = _lp(lp_instances)
+    start = L.simplex.fresh(L._margin_start(lp))
+    (_, t1, _, c1, p1), _, _ = L._host(L._simplex_pass(lp, start, 60))
+    (_, _, _, c_a, p_a), active, resume = L._host(L._simplex_pass(lp, start, 5))
+    assert active.mean() > 0.5  # the short pass really stopped most LPs mid-way
+    (_, t2, _, c2, p2), _, _ = L._host(L._simplex_pass(lp, resume, 55))
+    done = c1 & c2
+    assert done.mean() > 0.95
+    assert np.array_equal(p1[done], p2[done])  # the same pivot path
+    assert np.abs(t1[done] - t2[done]).max() <= 1e-10
 
 
 def test_degenerate_symmetric_grasp():
