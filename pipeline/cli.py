@@ -1,6 +1,6 @@
 """The ``graspdb`` command line.
 
-    graspdb demo              the main job on the built-in default (today: Example 3's forces)
+    graspdb demo              the main job on the built-in default (today: Example 3, forces and synthesis)
     graspdb example3 [--json] the paper's Example 3 beside the paper's numbers
 
 Errors in the input end the command with a one-line message (exit code 2), never a traceback.
@@ -20,17 +20,24 @@ def _fmt_vec(v, unit="", nd=2):
     return "(" + ", ".join(f"{x:+.{nd}f}" for x in v) + ")" + (f" {unit}" if unit else "")
 
 
-def _example3_report(K: int, mode: str) -> dict:
-    from pipeline.examples import example3_forces, example3_sensitivity
+def _example3_report(K: int, mode: str, optimize: bool = True) -> dict:
+    from pipeline.examples import example3_forces, example3_optimized_summary, example3_sensitivity, paper_examples
 
     r = example3_forces(K=K, mode=mode)
     ours = r["ours"]
+    opt = paper_examples()["example_3"]["optimized"]
+    paper = dict(r["paper"], optimized={"xi_N": opt["xi_N"], "q_s_mm": opt["q_s_mm"], "p_m_xz_mm": opt["p_m_xz_mm"], "forces_N": opt["forces_N"]})
     out = {
-        "paper": r["paper"],
-        "ours": {"initial": ours, "optimized": None},
-        "choices": dict(r["choices"], optimized="not computed yet: the synthesis of Sec. 3.4 is the next issue"),
+        "paper": paper,
+        "ours": {"initial": ours, "optimized": None, "optimized_extended": None},
+        "choices": dict(r["choices"]),
         "sensitivity": example3_sensitivity(K=K),
     }
+    if optimize:
+        s = example3_optimized_summary(K=K, mode=mode, initial_xi=ours["xi_N"])
+        out["ours"]["optimized"] = s["paper_scope"]
+        out["ours"]["optimized_extended"] = s["extended"]
+        out["choices"].update(s["choices"])
     return out
 
 
@@ -55,10 +62,29 @@ def _print_example3(rep: dict) -> None:
         print(f"   {name:32s} tau_max = {s['tau_max_finger0']} -> xi = {s['xi_N']:.2f} N")
     print(f"  choices: {rep['choices']['polyhedron']}; IK branch: {rep['choices']['ik_branch']}")
     print(f"           frames: {rep['choices']['frame_map']}; p_m,y = {rep['choices']['p_m_y_m']} m")
+    opt = rep["ours"].get("optimized")
+    if not opt:
+        return
+    po = rep["paper"]["optimized"]
+    ext = rep["ours"]["optimized_extended"]
+    print()
+    print("Example 3 optimized (Sec. 3.4: problems (44) and (45) by turns, from the initial values above)")
+    print(f"  point set: {rep['choices']['point_set']}")
+    print(f"  {'':28s} {'paper':>16s} {'ours (paper scope)':>22s} {'ours (+ p_m,y, psi)':>22s}")
+    print(f"  {'xi [N]':28s} {po['xi_N']:>16.2f} {opt['xi_N']:>22.2f} {ext['xi_N']:>22.2f}")
+    print(f"  {'xi gain over initial':28s} {po['xi_N'] / rep['paper']['xi_N']:>15.2f}x {opt['xi_gain']:>21.2f}x {ext['xi_gain']:>21.2f}x")
+    print(f"  {'d_min = V* [N]':28s} {'-':>16s} {opt['margin_N']:>22.2f} {ext['margin_N']:>22.2f}")
+    print(f"  {'q_s [mm]':28s} {str(po['q_s_mm']):>16s} {_fmt_vec(np.array(opt['q_s_m']) * 1e3, nd=1):>22s} {_fmt_vec(np.array(ext['q_s_m']) * 1e3, nd=1):>22s}")
+    print(f"  {'p_m,xz [mm]':28s} {str(po['p_m_xz_mm']):>16s} {_fmt_vec(np.array(opt['p_m_xz_m']) * 1e3, nd=1):>22s} {_fmt_vec(np.array(ext['p_m_xz_m']) * 1e3, nd=1):>22s}")
+    print(f"  {'d_min*sigma max/min':28s} {'almost same':>16s} {opt['dmin_sigma_ratio']:>22.3f} {ext['dmin_sigma_ratio']:>22.3f}")
+    print(f"  {'inside object area':28s} {'-':>16s} {str(opt['inside_object_area']):>22s} {str(ext['inside_object_area']):>22s}")
+    print(f"  {'exact resistance min [N]':28s} {'-':>16s} {opt['resist_min_N']:>22.2f} {ext['resist_min_N']:>22.2f}")
+    print(f"  {'grasps evaluated':28s} {'-':>16s} {opt['grasps_evaluated']:>22d} {ext['grasps_evaluated']:>22d}")
+    print(f"  why xi gains less than the paper's 3.1x: {rep['choices']['why_gain']}")
 
 
 def cmd_example3(args) -> int:
-    rep = _example3_report(args.K, args.mode)
+    rep = _example3_report(args.K, args.mode, args.optimize)
     if args.json:
         print(json.dumps(rep, indent=2, default=lambda x: np.asarray(x).tolist()))
     else:
@@ -84,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true", help="print JSON")
     e.add_argument("--K", type=int, default=8, help="friction-cone edges (default 8)")
     e.add_argument("--mode", choices=("paper", "exact"), default="paper", help="constraint polyhedron")
+    e.add_argument("--no-optimize", dest="optimize", action="store_false", help="forces at the initial configuration only")
     e.set_defaults(func=cmd_example3)
     return ap
 

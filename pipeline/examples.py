@@ -140,3 +140,138 @@ def example3_sensitivity(K: int = 8) -> dict:
         r = example3_forces(K=K, hand=h)["ours"]
         out[name] = {"xi_N": r["xi_N"], "margin_N": r["margin_N"], "tau_max_finger0": np.asarray(h.tau_max)[0].tolist()}
     return out
+
+
+# ----------------------------------------------------------------------------------------
+# Example 3 optimized: a mirror-like point set through the paper's contacts, then synthesis
+
+
+def mirror_point_set(patch_radius: float = 0.03, curvature_radius: float = 0.12, spacing: float = 0.002):
+    """A door-mirror-like point set in Σ_m that passes through Example 3's contacts A-D.
+
+    The paper's point cloud (Fig. 8) is not available, so we build one (returns points (P, 3)
+    [m], inward unit normals (P, 3), and the indices (4,) of A-D in it):
+
+    * around each printed contact, a spherical cap of radius ``curvature_radius`` tangent to
+      the surface there: its centre lies on the inward normal, so the cap passes through the
+      contact with exactly the printed normal, and its normals turn as a convex housing's do
+      (1 rad per 0.12 m); the cap extends ``patch_radius`` along the surface, sampled on a
+      ``spacing`` grid;
+    * the rest of the body is an ellipsoid shell through the contacts' extent (semi-axes
+      90, 45 and 60 mm along X_m, Y_m, Z_m), with the shell points within ``patch_radius``
+      + 5 mm of a contact removed, so only cap points lie near the contacts.
+    """
+    ex = paper_examples()["example_3"]
+    c_m = np.array([ex["contacts_m_mm"][k] for k in LETTERS], float) * 1e-3
+    n_m = np.array([ex["normals_m"][k] for k in LETTERS], float)
+    n_m /= np.linalg.norm(n_m, axis=1, keepdims=True)
+    pts, nrm, idx = [], [], []
+    u = np.arange(-patch_radius, patch_radius + 1e-12, spacing)
+    U, W = np.meshgrid(u, u, indexing="ij")
+    disc = U**2 + W**2 <= patch_radius**2
+    U, W = U[disc], W[disc]
+    for p, n in zip(c_m, n_m):
+        t1 = np.cross(n, [0.0, 1.0, 0.0] if abs(n[1]) < 0.9 else [1.0, 0.0, 0.0])
+        t1 /= np.linalg.norm(t1)
+        t2 = np.cross(n, t1)
+        centre = p + curvature_radius * n
+        ang_u, ang_w = U / curvature_radius, W / curvature_radius
+        d = np.cos(np.hypot(ang_u, ang_w))[:, None] * n + np.sin(ang_u)[:, None] * t1 + np.sin(ang_w)[:, None] * t2
+        d /= np.linalg.norm(d, axis=1, keepdims=True)  # inward normal at each cap point
+        idx.append(sum(len(x) for x in pts) + int(np.argmin(U**2 + W**2)))
+        pts.append(centre - curvature_radius * d)
+        nrm.append(d)
+    # Ellipsoid body (Fibonacci sphere, scaled); normals from the implicit function.
+    semi = np.array([0.090, 0.045, 0.060])
+    k = np.arange(3000) + 0.5
+    phi = np.arccos(1 - 2 * k / len(k))
+    th = np.pi * (1 + 5**0.5) * k
+    s = np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], axis=1)
+    body = s * semi
+    bn = -body / semi**2
+    bn /= np.linalg.norm(bn, axis=1, keepdims=True)
+    far = np.min(np.linalg.norm(body[:, None, :] - c_m[None], axis=2), axis=1) > patch_radius + 0.005
+    pts.append(body[far])
+    nrm.append(bn[far])
+    return np.concatenate(pts), np.concatenate(nrm), np.array(idx)
+
+
+def example3_optimized(K: int = 8, mode: str = "paper", extended: bool = False, options=None) -> dict:
+    """Example 3 optimized from the paper's initial values on :func:`mirror_point_set`.
+
+    ``extended=False`` is the paper's problem: x = (p_m,xz, q_s) and the contacts, with the
+    orientation and p_m,y fixed. ``extended=True`` also searches p_m,y and ψ about Y_h.
+    Returns a JSON-able dict (the optimized grasp, stage times, choices).
+    """
+    from jaxgrasp.synthesis import ObjectModel, SynthesisOptions, synthesize
+
+    ex = paper_examples()["example_3"]
+    pts, nrm, idx = mirror_point_set()
+    mass = float(ex["derived_not_printed"]["mass_kg"])
+    mu = float(paper_examples()["hand_sec_2_1"]["friction_mu_urethane_mirror"])
+    obj = ObjectModel(pts, nrm, mass, mu, name="example-3 mirror")
+    opt = options or SynthesisOptions(K=K, mode=mode, **({} if extended else {"grid_y": (0.0,), "grid_psi": (0.0,)}))
+    p_m0 = example_p_m("example_3_initial")
+    res = synthesize(jg.paper_hand(), obj, EXAMPLE_R_HM, idx, p_m0, (0.0, 0.0), opt)
+    if not res.grasps:
+        raise ValueError(f"example 3: synthesis found no grasp: {res.reason}")
+    g = res.grasps[0]
+    return {"grasp": g, "stats": res.stats, "n_points": len(pts), "contact_idx_initial": idx.tolist()}
+
+
+def _summary(g, initial_xi: float, stats: dict, hand) -> dict:
+    from jaxgrasp import reach
+
+    ds = g.margin * g.sigma
+    rel = g.R_hm @ EXAMPLE_R_HM.T
+    off = (g.contacts_m @ g.R_hm.T)[:, [0, 2]]
+    x = np.array([g.p_m[0], g.p_m[2], g.q_s[0], g.q_s[1]])
+    contacts_h = g.p_m + g.contacts_m @ g.R_hm.T
+    normals_h = g.normals_m @ g.R_hm.T
+    q1 = [g.q_s[0], g.q_s[1], 0.0, 0.0]
+    inside = all(len(reach.containing(reach.finger_area(hand, i, contacts_h[i], normals_h[i], q1=q1[i]), i, x, off[i])) > 0 for i in range(4))
+    q_hi = np.asarray(hand.q_upper)[:2, 0]
+    inside = bool(inside and np.all(g.q_s >= -1e-12) and np.all(g.q_s <= q_hi + 1e-12))
+    return {
+        "xi_N": g.xi,
+        "q_s_m": g.q_s.tolist(),
+        "p_m_xz_m": [float(g.p_m[0]), float(g.p_m[2])],
+        "dmin_sigma_N": ds.tolist(),
+        "p_m_y_m": float(g.p_m[1]),
+        "psi_rad": float(np.arctan2(rel[0, 2], rel[0, 0])),  # rel = rot_y(psi)
+        "margin_N": g.margin,
+        "xi_gain": g.xi / initial_xi,
+        "dmin_sigma_ratio": float(ds.max() / ds.min()),
+        "inside_object_area": inside,
+        "resist_min_N": g.resist_min,
+        "contacts_part_m": g.contacts_m.tolist(),
+        "normals_part": g.normals_m.tolist(),
+        "forces_hand_N": g.forces_h.tolist(),
+        "joints": g.joints.tolist(),
+        "torques": g.torques.tolist(),
+        "converged": g.converged,
+        "grasps_evaluated": int(stats["grasps_evaluated"]),
+        "seconds": stats["seconds"],
+    }
+
+
+def example3_optimized_summary(K: int = 8, mode: str = "paper", initial_xi: float | None = None) -> dict:
+    """Both optimizations of Example 3 (paper scope and extended) as JSON-able summaries."""
+    hand = jg.paper_hand()
+    if initial_xi is None:
+        initial_xi = example3_forces(K=K, mode=mode)["ours"]["xi_N"]
+    out = {}
+    for key, ext in (("paper_scope", False), ("extended", True)):
+        r = example3_optimized(K=K, mode=mode, extended=ext)
+        out[key] = _summary(r["grasp"], initial_xi, r["stats"], hand)
+    out["choices"] = {
+        "point_set": "door-mirror-like (pipeline.examples.mirror_point_set): spherical caps (R = 0.12 m, 30 mm) tangent at A-D "
+        "with the printed normals, on an ellipsoid body (90/45/60 mm)",
+        "synthesis": "grid of starts -> projected gradient (44) (envelope-theorem gradient, exact projection) <-> contact search (45), "
+        "see jaxgrasp/synthesis.py",
+        "why_gain": "our inferred joint limits (motor torque x gear) already give xi = 3.3x the paper's at the initial pose, and the "
+        "reachable set around it is small (theta_bar = 40 deg, q5 ranges): a random search of 20,000 placements finds no higher V*. "
+        "With the motor torques taken as joint limits (xi_0 = 2.1 N, the paper's regime) the same synthesis gains ~1.8-2x "
+        "(bench/bench_synthesis.py).",
+    }
+    return out

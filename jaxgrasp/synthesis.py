@@ -1,0 +1,599 @@
+"""Grasp synthesis: the paper's problem (24), solved as (44) and (45) by turns (Sec. 3.4), and past it.
+
+Given an object as a point set 𝒞 in Σ_m (points with inward normals), its mass and friction,
+and one or more approach orientations R_hm (Σ_m → Σ_h), find grasps that maximize the
+max–min margin V* (34)-(36):
+
+* **(44)** over x = (p_m,x, p_m,z, q11, q21) at fixed contacts: projected-gradient ascent in
+  the object area (32) (:mod:`jaxgrasp.reach`). The gradient is the envelope theorem on the
+  force LP: with the optimal forces f and the duals z of the normalized rows (Σz = 1),
+  ∂V*/∂x = Σ_r z_r ∂/∂x[(b_r(x) - a_r(x)·f)/||a_r(x)||]: the rows' dependence on x (IK →
+  Jacobian → joint-torque facets) is differentiated by JAX, the LP is not. The equalities do
+  not contribute: translating the object leaves the set {f : A_e f = b_e} unchanged. The step
+  is projected exactly (:func:`jaxgrasp.qp.project_polytope`) onto the product set β of the
+  rectangles that hold the current contacts (re-chosen every step, the one with the longest run
+  along the gradient), then the exact IK is re-checked and the step is accepted only when V*
+  does not decrease (backtracking otherwise): every iterate is feasible and V is monotone.
+  Multi-start: a grid of starts is evaluated as one batch; the best few are optimized as a batch.
+* **(45)** over the contacts at fixed x: for each finger, up to ``n_candidates`` points of 𝒞
+  within ``r_contact`` of its current contact (the current one included), every combination
+  evaluated as one batch of LPs (each with its IK-branch combinations). The current
+  combination is in the batch, so V never decreases.
+* Rounds of (44) and (45) alternate until V improves by less than ``tol_N``.
+* **Past the paper** (its Sec. 6 names the fixed orientation and height as limitations): the
+  starts also range over p_m,y (the height along the approach axis) and a rotation ψ of the
+  object about the approach axis Y_h, and the caller passes any number of approach
+  orientations (the pipeline passes the part's stable resting poses).
+
+Everything is SI and in the paper's frames; the result records carry what DESIGN.md's grasp
+record needs. The LPs go through :func:`jaxgrasp.solve_margin` (certified simplex); the
+ellipsoid and the exact resistance are computed for the returned grasps only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp import reach
+from jaxgrasp._validate import as_float_array, check_K
+from jaxgrasp.ellipsoid import disturbance_ellipsoid
+from jaxgrasp.equilibrium import equilibrium
+from jaxgrasp.grasp import finger_constraints
+from jaxgrasp.hand import Hand
+from jaxgrasp.lp import bucket_size, disturbance_resistance, solve_margin
+from jaxgrasp.qp import project_polytope
+
+G_MS2 = 9.81
+GRAVITY_H = np.array([0.0, 1.0, 0.0])  #: gravity direction in Σ_h: the fingers point down (+Y_h)
+
+
+# ----------------------------------------------------------------------------------------
+# Inputs and outputs
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectModel:
+    """An object to grasp, in its own frame Σ_m (origin at the centre of mass).
+
+    points  : (P, 3) float, the point set 𝒞 [m], P >= 4
+    normals : (P, 3) float, unit inward normals (the finger pushes along +n)
+    mass_kg : float > 0;  mu : float > 0 friction between the pads and the part
+    name    : label used in error messages
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    mass_kg: float
+    mu: float
+    name: str = "object"
+
+    def __post_init__(self):
+        P = as_float_array(f"{self.name}: points", self.points, (3,))
+        N = as_float_array(f"{self.name}: normals", self.normals, (3,))
+        if P.ndim != 2 or P.shape[0] < 4:
+            raise ValueError(f"{self.name}: points: need a point set (P, 3) with P >= 4, got shape {P.shape}")
+        if N.shape != P.shape:
+            raise ValueError(f"{self.name}: normals: shape {N.shape} does not match points {P.shape}")
+        nrm = np.linalg.norm(N, axis=1)
+        if (nrm < 1e-6).any():
+            raise ValueError(f"{self.name}: normals: zero-length normal at point {int(np.argmax(nrm < 1e-6))}")
+        if not (np.isfinite(self.mass_kg) and self.mass_kg > 0):
+            raise ValueError(f"{self.name}: mass_kg: must be > 0, got {self.mass_kg!r}")
+        if not (np.isfinite(self.mu) and self.mu > 0):
+            raise ValueError(f"{self.name}: mu: friction coefficient must be > 0, got {self.mu!r}")
+        object.__setattr__(self, "points", P)
+        object.__setattr__(self, "normals", N / nrm[:, None])
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthesisOptions:
+    """Knobs of :func:`synthesize` (defaults are the ones measured in bench/README.md)."""
+
+    K: int = 8  #: friction-cone edges
+    mode: str = "paper"  #: polyhedron: "paper" (eq. 28) or "exact"
+    grid_xz: tuple = (-0.015, -0.0075, 0.0, 0.0075, 0.015)  #: start offsets of p_m,x and p_m,z [m]
+    grid_qs: tuple = (0.0, 0.02, 0.04, 0.06)  #: start values of q11 and q21 [m]
+    grid_y: tuple = (-0.01, 0.0, 0.01)  #: start offsets of p_m,y [m] (past the paper)
+    grid_psi: tuple = (-0.1745, 0.0, 0.1745)  #: rotations about Y_h [rad] (past the paper)
+    n_starts: int = 6  #: best starts optimized by projected gradient
+    pg_iters: int = 25  #: projected-gradient iterations per round
+    pg_step_m: float = 0.004  #: first step length [m] in x
+    pg_min_step_m: float = 5e-5  #: stop when the step is shorter [m]
+    r_contact: float = 0.015  #: search radius r_ci of (33) [m]
+    n_candidates: int = 6  #: candidate points per finger and round of (45)
+    rounds: int = 4  #: at most this many (44)/(45) rounds
+    tol_N: float = 1e-3  #: stop the rounds when V improves by less [N]
+    n_results: int = 5  #: grasps returned per orientation
+    reach_half_width: float = 0.06  #: raster half-width around a contact [m]
+    reach_step: float = 0.001  #: raster step [m]
+
+    def __post_init__(self):
+        check_K(self.K)
+        if self.mode not in ("paper", "exact"):
+            raise ValueError(f"mode: expected 'paper' or 'exact', got {self.mode!r}")
+        for name in ("n_starts", "pg_iters", "n_candidates", "rounds", "n_results"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)!r}")
+
+
+class Grasp(NamedTuple):
+    """One synthesized grasp (SI, Σ_h unless named otherwise)."""
+
+    contact_idx: np.ndarray  #: (4,) indices into the object's point set
+    contacts_m: np.ndarray  #: (4, 3) contacts in Σ_m [m]
+    normals_m: np.ndarray  #: (4, 3) inward normals in Σ_m
+    R_hm: np.ndarray  #: (3, 3) object orientation: x_h = R_hm x_m + p_m
+    p_m: np.ndarray  #: (3,) object position (centre of mass) in Σ_h [m]
+    q_s: np.ndarray  #: (2,) prismatic joints q11, q21 [m]
+    joints: np.ndarray  #: (4, 5) every finger's joints from IK [m, rad]
+    branches: np.ndarray  #: (4,) IK branch per finger
+    forces_h: np.ndarray  #: (4, 3) finger forces in Σ_h [N]
+    torques: np.ndarray  #: (4, 4) τ = Jᵀf, joints 2..5 [N·m, N]
+    margin: float  #: V* = d_min [N]
+    sigma: np.ndarray  #: (3,) singular values of G⁺A_e
+    xi: float  #: ξ = d_min·σ_min [N]
+    resist_min: float  #: exact disturbance resistance, min over 26 directions [N]
+    converged: bool  #: the LP was certified
+    status: str  #: "optimal" or the reason it is not
+    orientation: int  #: index of the approach orientation it came from
+    mg_h: np.ndarray  #: (3,) m·g in Σ_h [N]
+
+    def record(self) -> dict:
+        """The grasp in DESIGN.md's record form (without part_id, stable_pose, rank)."""
+        return {
+            "quality": {"margin_N": self.margin, "xi_N": self.xi, "sigma": self.sigma.tolist(), "resist_min_N": self.resist_min},
+            "object_in_hand": {"position_m": self.p_m.tolist(), "rotation": self.R_hm.tolist()},
+            "gravity_hand_N": self.mg_h.tolist(),
+            "prismatic_m": self.q_s.tolist(),
+            "fingers": [
+                {
+                    "contact_part_m": self.contacts_m[i].tolist(),
+                    "normal_part": self.normals_m[i].tolist(),
+                    "force_hand_N": self.forces_h[i].tolist(),
+                    "joints": self.joints[i].tolist(),
+                    "torques_Nm": self.torques[i].tolist(),
+                }
+                for i in range(4)
+            ],
+            "solver_status": self.status,
+        }
+
+
+class SynthesisResult(NamedTuple):
+    grasps: list  #: ranked :class:`Grasp` (best V first), over all orientations
+    reason: str  #: "" or why nothing (or less than asked) came back
+    stats: dict  #: grasps evaluated and seconds per stage
+
+
+# ----------------------------------------------------------------------------------------
+# Batched evaluation of configurations: IK branches → polyhedra → LPs → best branch combination
+
+
+@functools.lru_cache(maxsize=None)
+def _fc_batch(K: int, mode: str):
+    return jax.jit(jax.vmap(lambda hand, c, n, qs, mu: finger_constraints(hand, c, n, qs, mu, K=K, mode=mode), in_axes=(None, 0, 0, 0, None)))
+
+
+class _Eval(NamedTuple):
+    margin: np.ndarray  # (C,) best V* (-inf: unreachable or no admissible force)
+    branches: np.ndarray  # (C, 4)
+    forces: np.ndarray  # (C, 4, 3)
+    duals: np.ndarray  # (C, 4, R)
+    converged: np.ndarray  # (C,)
+    joints: np.ndarray  # (C, 4, 5)
+    JT: np.ndarray  # (C, 4, 4, 3)
+    reachable: np.ndarray  # (C,) every finger has a valid IK branch
+    n_lps: int
+
+
+def _pad_rows(x: np.ndarray, nb: int) -> np.ndarray:
+    return np.concatenate([x, np.broadcast_to(x[:1], (nb - len(x),) + x.shape[1:])]) if nb > len(x) else x
+
+
+def _constraints(hand: Hand, contacts_h, normals_h, q_s, mu, K: int, mode: str):
+    """finger_constraints of C configurations as numpy (the batch bucketed, so shapes repeat)."""
+    C = len(contacts_h)
+    nb = bucket_size(C, minimum=8)
+    args = [_pad_rows(np.asarray(a, float), nb) for a in (contacts_h, normals_h, q_s)]
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[:C], _fc_batch(K, mode)(hand, *args, jnp.float64(mu)))
+
+
+def _solve_rows(fc, pick, contacts_h, p_m, mg, branches=None, max_combos: int = 64) -> _Eval:
+    """V* of N grasps whose finger i takes its IK branches and polyhedra from configuration
+    ``pick[n, i]`` of ``fc`` (so per-finger results are shared between grasps), each at its
+    best IK-branch combination; all combinations of all grasps are one LP batch.
+
+    pick (N, 4) int; contacts_h (N, 4, 3), p_m (N, 3), mg (3,) in Σ_h; branches (N, 4) fixes
+    branches (-1: free).
+    """
+    N = len(pick)
+    fing = np.arange(4)[None, :]
+    valid = fc.valid[pick, fing]  # (N, 4, 4)
+    if branches is not None:
+        br = np.asarray(branches)
+        fixed = br >= 0
+        sel = np.zeros_like(valid)
+        ni, fi = np.nonzero(fixed)
+        sel[ni, fi, br[ni, fi]] = True
+        valid = np.where(fixed[:, :, None], valid & sel, valid)
+    reachable = valid.any(axis=2).all(axis=1)
+    owners, combos = [], []
+    for n in np.flatnonzero(reachable):
+        choices = [np.flatnonzero(valid[n, i]) for i in range(4)]
+        for k, combo in enumerate(itertools.product(*choices)):
+            if k >= max_combos:
+                break
+            owners.append(n)
+            combos.append(combo)
+    R = fc.A.shape[3]
+    out = _Eval(np.full(N, -np.inf), np.zeros((N, 4), int), np.zeros((N, 4, 3)), np.zeros((N, 4, R)), np.zeros(N, bool),
+                np.zeros((N, 4, 5)), np.zeros((N, 4, 4, 3)), reachable, len(owners))  # fmt: skip
+    if not owners:
+        return out
+    owners = np.asarray(owners)
+    combos = np.asarray(combos)
+    cfg = pick[owners]  # (L, 4)
+    A_f = fc.A[cfg, fing, combos]  # (L, 4, R, 3)
+    b_f = fc.b[cfg, fing, combos]
+    A_e, b_e = equilibrium(np.asarray(contacts_h)[owners], np.asarray(p_m)[owners], np.broadcast_to(mg, (len(owners), 3)))
+    res = solve_margin(np.asarray(A_e), np.asarray(b_e), A_f, b_f)
+    V = np.where(res.converged, res.margin, -np.inf)
+    order = np.lexsort((-V, owners))  # per owner, best V first
+    first = order[np.r_[True, owners[order][1:] != owners[order][:-1]]]
+    n = owners[first]
+    out.margin[n] = V[first]
+    out.branches[n] = combos[first]
+    out.forces[n] = res.forces[first]
+    out.duals[n] = res.duals[first]
+    out.converged[n] = res.converged[first]
+    out.joints[n] = fc.q[cfg[first], fing, combos[first]]
+    out.JT[n] = fc.JT[cfg[first], fing, combos[first]]
+    return out
+
+
+def evaluate(hand: Hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, mode="paper", branches=None, max_combos: int = 64) -> _Eval:
+    """V* of C grasp configurations, each at its best IK-branch combination (one LP batch).
+
+    contacts_h, normals_h (C, 4, 3), q_s (C, 2), p_m (C, 3), mg (3,) in Σ_h. ``branches``
+    (C, 4) fixes the branches (-1 entries: free). Configurations with more than
+    ``max_combos`` valid combinations keep the first ones (in order of branch index).
+    """
+    fc = _constraints(hand, contacts_h, normals_h, q_s, mu, K, mode)
+    C = len(contacts_h)
+    return _solve_rows(fc, np.repeat(np.arange(C)[:, None], 4, axis=1), contacts_h, p_m, mg, branches, max_combos)
+
+
+# ----------------------------------------------------------------------------------------
+# The gradient of V* in x = (p_m,x, p_m,z, q11, q21) by the envelope theorem
+
+
+def _weighted_distance(hand, x, p_y, c_m, n_m, R_hm, branches, f, z, mu, K: int, mode: str):
+    """Σ_r z_r (b_r - a_r·f)/||a_r|| at x with f, z held fixed (one grasp)."""
+    p_m = jnp.stack([x[0], p_y, x[1]])
+    contacts = p_m + c_m @ R_hm.T
+    normals = n_m @ R_hm.T
+    fc = finger_constraints(hand, contacts, normals, x[2:], mu, K=K, mode=mode)
+    A = fc.A[jnp.arange(4), branches]  # (4, R, 3)
+    b = fc.b[jnp.arange(4), branches]
+    nrm = jnp.sqrt(jnp.sum(A * A, axis=-1))
+    live = (nrm > 0) & jnp.isfinite(b)
+    d = jnp.where(live, (jnp.where(live, b, 0.0) - jnp.sum(A * f[:, None, :], axis=-1)) / jnp.where(live, nrm, 1.0), 0.0)
+    return jnp.sum(z * d)
+
+
+@functools.lru_cache(maxsize=None)
+def _grad_batch(K: int, mode: str):
+    g = jax.grad(_weighted_distance, argnums=1)
+    return jax.jit(jax.vmap(lambda hand, *a: g(hand, *a, K=K, mode=mode), in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, None)))
+
+
+def margin_gradient(hand, x, p_y, c_m, n_m, R_hm, branches, forces, duals, mu, K=8, mode="paper") -> np.ndarray:
+    """∂V*/∂x (C, 4) for C grasps by the envelope theorem (see the module docstring).
+
+    x (C, 4), p_y (C,), c_m, n_m (C, 4, 3) contacts/normals in Σ_m, R_hm (C, 3, 3), branches
+    (C, 4), forces (C, 4, 3) and duals (C, 4, R) from :func:`jaxgrasp.solve_margin`.
+    """
+    C = len(x)
+    nb = bucket_size(C, minimum=8)
+    a = [_pad_rows(np.asarray(v), nb) for v in (x, p_y, c_m, n_m, R_hm, branches, forces, duals)]
+    return np.asarray(_grad_batch(K, mode)(hand, *a, jnp.float64(mu)))[:C]
+
+
+# ----------------------------------------------------------------------------------------
+# One orientation: starts, (44) projected gradient, (45) contact rounds
+
+
+def rot_y(psi: float) -> np.ndarray:
+    """Rotation by psi about Y_h (the approach axis)."""
+    c, s = np.cos(psi), np.sin(psi)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+@dataclasses.dataclass
+class _Start:
+    idx: np.ndarray  # (4,) contact indices
+    R: np.ndarray  # (3, 3)
+    p_y: float
+    x: np.ndarray  # (4,)
+    V: float
+    branches: np.ndarray
+    forces: np.ndarray
+    duals: np.ndarray
+    areas: list | None = None
+
+
+class _Problem:
+    """Shared data of one synthesis call (object, hand, options, counters)."""
+
+    def __init__(self, hand: Hand, obj: ObjectModel, opt: SynthesisOptions):
+        self.hand, self.obj, self.opt = hand, obj, opt
+        self.mg = obj.mass_kg * G_MS2 * GRAVITY_H
+        self.q_s_max = np.asarray(hand.q_upper)[:2, 0]
+        self.n_evals = 0
+        self.times: dict[str, float] = {}
+
+    def place(self, idx, R, p_y, x):
+        """Contacts/normals in Σ_h, q_s, p_m for batches: idx (C,4), R (C,3,3), p_y (C,), x (C,4)."""
+        c_m = self.obj.points[idx]
+        n_m = self.obj.normals[idx]
+        p_m = np.stack([x[:, 0], p_y, x[:, 1]], axis=1)
+        ch = p_m[:, None, :] + np.einsum("cij,ckj->cki", R, c_m)
+        nh = np.einsum("cij,ckj->cki", R, n_m)
+        return ch, nh, x[:, 2:], p_m
+
+    def evaluate(self, idx, R, p_y, x, branches=None) -> _Eval:
+        ch, nh, qs, pm = self.place(idx, R, p_y, x)
+        ev = evaluate(self.hand, ch, nh, qs, pm, self.mg, self.obj.mu, self.opt.K, self.opt.mode, branches)
+        self.n_evals += ev.n_lps
+        return ev
+
+    def tick(self, stage: str, t0: float) -> float:
+        t = time.perf_counter()
+        self.times[stage] = self.times.get(stage, 0.0) + t - t0
+        return t
+
+
+def _areas(pb: _Problem, s: _Start) -> list:
+    ch, nh, _, _ = pb.place(s.idx[None], s.R[None], np.array([s.p_y]), s.x[None])
+    q1 = [s.x[2], s.x[3], 0.0, 0.0]
+    return [reach.finger_area(pb.hand, i, ch[0, i], nh[0, i], pb.opt.reach_half_width, pb.opt.reach_step, q1[i]) for i in range(4)]
+
+
+def _offsets(pb: _Problem, s: _Start) -> np.ndarray:
+    off = pb.obj.points[s.idx] @ s.R.T
+    return off[:, [0, 2]]
+
+
+def _polytope(pb: _Problem, s: _Start, g: np.ndarray):
+    """The product set β (32) holding the current contacts, pieces chosen along g."""
+    off = _offsets(pb, s)
+    choice = []
+    for i in range(4):
+        inside = reach.containing(s.areas[i], i, s.x, off[i])
+        if inside.size == 0:
+            return None
+        run = reach.ray_length(s.areas[i], i, inside, s.x, g, off[i])
+        choice.append(int(inside[np.argmax(run)]))
+    return reach.object_area(s.areas, off, choice, pb.q_s_max)
+
+
+def _gradient_ascent(pb: _Problem, starts: list[_Start]) -> None:
+    """Problem (44) for a batch of starts, in place: projected gradient with backtracking."""
+    opt = pb.opt
+    active = [s for s in starts if np.isfinite(s.V)]
+    for s in active:
+        if s.areas is None:
+            s.areas = _areas(pb, s)
+    step = {id(s): opt.pg_step_m for s in active}
+    for _ in range(opt.pg_iters):
+        active = [s for s in active if step[id(s)] >= opt.pg_min_step_m]
+        if not active:
+            break
+        g = margin_gradient(pb.hand, np.stack([s.x for s in active]), np.array([s.p_y for s in active]),
+                            pb.obj.points[np.stack([s.idx for s in active])], pb.obj.normals[np.stack([s.idx for s in active])],
+                            np.stack([s.R for s in active]), np.stack([s.branches for s in active]),
+                            np.stack([s.forces for s in active]), np.stack([s.duals for s in active]), pb.obj.mu, opt.K, opt.mode)  # fmt: skip
+        trial = []
+        for s, gs in zip(active, g):
+            gn = np.linalg.norm(gs)
+            if not np.isfinite(gn) or gn == 0:
+                step[id(s)] = 0.0
+                continue
+            poly = _polytope(pb, s, gs)
+            if poly is None:
+                step[id(s)] = 0.0
+                continue
+            y = project_polytope(s.x + step[id(s)] * gs / gn, *poly, x0=s.x)
+            if np.linalg.norm(y - s.x) < 1e-9:
+                step[id(s)] = 0.0  # a vertex of the object area: stationary
+                continue
+            trial.append((s, y))
+        if not trial:
+            break
+        ss = [t[0] for t in trial]
+        ev = pb.evaluate(np.stack([s.idx for s in ss]), np.stack([s.R for s in ss]), np.array([s.p_y for s in ss]), np.stack([t[1] for t in trial]))
+        for k, (s, y) in enumerate(trial):
+            if ev.margin[k] > s.V:  # feasible (exact IK valid) and better: accept, lengthen
+                s.x, s.V = y, float(ev.margin[k])
+                s.branches, s.forces, s.duals = ev.branches[k], ev.forces[k], ev.duals[k]
+                step[id(s)] *= 1.5
+            else:
+                step[id(s)] *= 0.5
+
+
+def _neighbours(pb: _Problem, centre: int, k: int) -> np.ndarray:
+    """Up to k points of 𝒞 within r_contact of point ``centre`` (33), spread out (farthest-point
+    order from the centre), the centre first."""
+    P = pb.obj.points
+    d = np.linalg.norm(P - P[centre], axis=1)
+    near = np.flatnonzero(d <= pb.opt.r_contact)
+    chosen = [centre]
+    dist = np.linalg.norm(P[near] - P[centre], axis=1)
+    for _ in range(min(k, len(near)) - 1):
+        j = int(np.argmax(dist))
+        if dist[j] <= 0:
+            break
+        chosen.append(int(near[j]))
+        dist = np.minimum(dist, np.linalg.norm(P[near] - P[near[j]], axis=1))
+    return np.array(chosen)
+
+
+def _contact_round(pb: _Problem, starts: list[_Start]) -> bool:
+    """Problem (45) for each start, in place, all combinations of all starts in one batch.
+
+    Each finger's candidates are evaluated once (IK branches, polyhedra); the k⁴ combinations
+    reuse them and only their LPs are solved. Returns True when some start improved."""
+    opt = pb.opt
+    live = [s for s in starts if np.isfinite(s.V)]
+    if not live:
+        return False
+    k = opt.n_candidates
+    cand = []  # per start: (4, k) point indices, padded by repeating the current contact
+    for s in live:
+        c = [_neighbours(pb, int(s.idx[i]), k) for i in range(4)]
+        cand.append(np.stack([np.concatenate([ci, np.full(k - len(ci), ci[0])]) for ci in c]))
+    cand = np.stack(cand)  # (S, 4, k)
+    S = len(live)
+    # Option configurations: slot j of start s puts candidate j on every finger.
+    opt_idx = np.swapaxes(cand, 1, 2).reshape(S * k, 4)
+    R = np.repeat(np.stack([s.R for s in live]), k, axis=0)
+    p_y = np.repeat([s.p_y for s in live], k)
+    x = np.repeat(np.stack([s.x for s in live]), k, axis=0)
+    ch, nh, qs, pm = pb.place(opt_idx, R, p_y, x)
+    fc = _constraints(pb.hand, ch, nh, qs, pb.obj.mu, opt.K, opt.mode)
+    slots = np.array(list(itertools.product(range(k), repeat=4)))  # (k⁴, 4)
+    owner = np.repeat(np.arange(S), len(slots))
+    sl = np.tile(slots, (S, 1))
+    pick = owner[:, None] * k + sl  # option configuration per finger
+    rows = cand[owner[:, None], np.arange(4)[None, :], sl]  # (S·k⁴, 4) point indices
+    contacts = ch[pick, np.arange(4)[None, :]]
+    ev = _solve_rows(fc, pick, contacts, pm[owner * k], pb.mg)
+    pb.n_evals += ev.n_lps
+    improved = False
+    for si, s in enumerate(live):
+        mine = np.flatnonzero(owner == si)
+        j = mine[int(np.argmax(ev.margin[mine]))]
+        if ev.margin[j] > s.V + opt.tol_N:
+            s.idx, s.V = rows[j].copy(), float(ev.margin[j])
+            s.branches, s.forces, s.duals = ev.branches[j], ev.forces[j], ev.duals[j]
+            s.areas = None  # new contacts: new reachable areas
+            improved = True
+    return improved
+
+
+def _initial_starts(pb: _Problem, idx0: np.ndarray, R0: np.ndarray, p_m0: np.ndarray, q_s0) -> list[_Start]:
+    """The multi-start grid (one batch): offsets of p_m,xz, q_s values, p_m,y offsets, ψ."""
+    opt = pb.opt
+    q0 = np.asarray(q_s0, float)
+    combos = list(itertools.product(opt.grid_psi, opt.grid_y, opt.grid_xz, opt.grid_xz, opt.grid_qs, opt.grid_qs))
+    R = np.stack([rot_y(c[0]) @ R0 for c in combos])
+    p_y = np.array([p_m0[1] + c[1] for c in combos])
+    x = np.array([[p_m0[0] + c[2], p_m0[2] + c[3], c[4], c[5]] for c in combos])
+    # The caller's own start is always one of them.
+    R = np.concatenate([R0[None], R])
+    p_y = np.concatenate([[p_m0[1]], p_y])
+    x = np.concatenate([[[p_m0[0], p_m0[2], q0[0], q0[1]]], x])
+    x[:, 2:] = np.clip(x[:, 2:], 0.0, pb.q_s_max)
+    idx = np.broadcast_to(idx0, (len(x), 4))
+    ev = pb.evaluate(idx, R, p_y, x)
+    return [_Start(idx[c].copy(), R[c], float(p_y[c]), x[c], float(ev.margin[c]), ev.branches[c], ev.forces[c], ev.duals[c]) for c in range(len(x))]
+
+
+def _distinct_best(starts: list[_Start], n: int) -> list[_Start]:
+    """The n best finite starts, skipping near-duplicates (same contacts, x within 2 mm)."""
+    out: list[_Start] = []
+    for s in sorted((s for s in starts if np.isfinite(s.V)), key=lambda s: -s.V):
+        if any(np.array_equal(s.idx, o.idx) and np.allclose(s.R, o.R) and abs(s.p_y - o.p_y) < 1e-9 and np.abs(s.x - o.x).max() < 0.002 for o in out):
+            continue
+        out.append(s)
+        if len(out) == n:
+            break
+    return out
+
+
+def _finish(pb: _Problem, s: _Start, orientation: int) -> Grasp:
+    """Recompute everything at the final configuration (one evaluation, all branches), plus
+    the ellipsoid, the exact resistance and the joint torques."""
+    ev = pb.evaluate(s.idx[None], s.R[None], np.array([s.p_y]), s.x[None])
+    ch, nh, qs, pm = pb.place(s.idx[None], s.R[None], np.array([s.p_y]), s.x[None])
+    margin = float(ev.margin[0])
+    ell = disturbance_ellipsoid(ch[0], pm[0], margin)
+    fc = _fc_batch(pb.opt.K, pb.opt.mode)(pb.hand, *[_pad_rows(a, 8) for a in (ch, nh, qs)], jnp.float64(pb.obj.mu))
+    br = ev.branches[0]
+    A_f = np.asarray(fc.A)[0, np.arange(4), br]
+    b_f = np.asarray(fc.b)[0, np.arange(4), br]
+    A_e, b_e = equilibrium(ch[0], pm[0], pb.mg)
+    res = disturbance_resistance(np.asarray(A_e), np.asarray(b_e), A_f, b_f, pm[0])
+    torques = np.einsum("ijk,ik->ij", ev.JT[0], ev.forces[0])  # τ = Jᵀ f, joints 2..5
+    return Grasp(
+        contact_idx=s.idx.copy(), contacts_m=pb.obj.points[s.idx], normals_m=pb.obj.normals[s.idx], R_hm=s.R.copy(), p_m=pm[0], q_s=qs[0].copy(),
+        joints=ev.joints[0], branches=br, forces_h=ev.forces[0], torques=torques, margin=margin, sigma=np.asarray(ell.sigma),
+        xi=float(ell.xi), resist_min=float(res.resist_min), converged=bool(ev.converged[0]),
+        status="optimal" if ev.converged[0] else "not certified", orientation=orientation, mg_h=pb.mg.copy(),
+    )  # fmt: skip
+
+
+def synthesize(hand: Hand, obj: ObjectModel, orientations, contacts, p_m0, q_s0=(0.0, 0.0), options: SynthesisOptions | None = None) -> SynthesisResult:
+    """Optimize grasps of ``obj`` for each approach orientation (problems (44)/(45) by turns).
+
+    hand : the hand model;  obj : :class:`ObjectModel`
+    orientations : (O, 3, 3) or (3, 3) rotations Σ_m → Σ_h (e.g. the part's stable poses)
+    contacts : (4,) or (O, 4) int, initial contact indices into obj.points (finger i touches
+               contacts[i]); p_m0 : (3,) or (O, 3) initial object position in Σ_h [m]
+    q_s0 : (2,) initial prismatic joints [m]
+    Returns :class:`SynthesisResult` with the grasps ranked by V* (best first) and, when
+    nothing is graspable, the reason. Raises ValueError for malformed input.
+    """
+    opt = options or SynthesisOptions()
+    R_all = as_float_array("orientations", orientations, (3, 3)).reshape(-1, 3, 3)
+    dets = np.linalg.det(R_all)
+    if np.abs(R_all @ np.swapaxes(R_all, 1, 2) - np.eye(3)).max() > 1e-6 or (dets < 0).any():
+        raise ValueError("orientations: every entry must be a rotation matrix (orthonormal, det +1)")
+    O = len(R_all)
+    idx_all = np.asarray(contacts)
+    if idx_all.dtype.kind not in "iu":
+        raise ValueError(f"contacts: expected integer indices into {obj.name}'s points, got dtype {idx_all.dtype}")
+    if idx_all.shape not in ((4,), (O, 4)):
+        raise ValueError(f"contacts: expected shape (4,) or ({O}, 4), got {idx_all.shape}")
+    idx_all = np.broadcast_to(idx_all, (O, 4))
+    if (idx_all < 0).any() or (idx_all >= len(obj.points)).any():
+        raise ValueError(f"contacts: index out of range for {obj.name}'s {len(obj.points)} points")
+    p_all = np.broadcast_to(as_float_array("p_m0", p_m0, (3,)), (O, 3))
+    pb = _Problem(hand, obj, opt)
+    t_all = time.perf_counter()
+    grasps: list[Grasp] = []
+    reasons = []
+    for o in range(O):
+        t0 = time.perf_counter()
+        starts = _initial_starts(pb, idx_all[o], R_all[o], p_all[o], q_s0)
+        t0 = pb.tick("grid", t0)
+        best = _distinct_best(starts, opt.n_starts)
+        if not best:
+            reasons.append(f"orientation {o}: no start reaches all four contacts with an admissible force "
+                           f"(some contact is outside its finger's reachable area, or V* < 0 everywhere on the grid)")  # fmt: skip
+            continue
+        V_prev = max(s.V for s in best)
+        for _ in range(opt.rounds):
+            _gradient_ascent(pb, best)
+            t0 = pb.tick("gradient (44)", t0)
+            _contact_round(pb, best)
+            t0 = pb.tick("contacts (45)", t0)
+            V_now = max(s.V for s in best)
+            if V_now - V_prev < opt.tol_N:
+                break
+            V_prev = V_now
+        for s in _distinct_best(best, opt.n_results):
+            grasps.append(_finish(pb, s, o))
+        pb.tick("finish", t0)
+    grasps.sort(key=lambda g: -g.margin)
+    stats = {"grasps_evaluated": pb.n_evals, "seconds": dict(pb.times), "total_s": time.perf_counter() - t_all}
+    return SynthesisResult(grasps, "; ".join(reasons), stats)
