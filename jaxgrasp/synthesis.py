@@ -171,7 +171,7 @@ class Grasp(NamedTuple):
 class SynthesisResult(NamedTuple):
     grasps: list  #: ranked :class:`Grasp` (best V first), over all orientations
     reason: str  #: "" or why nothing (or less than asked) came back
-    stats: dict  #: grasps evaluated and seconds per stage
+    stats: dict  #: grasps evaluated (LPs solved), seconds per stage, best V after each stage per orientation
 
 
 # ----------------------------------------------------------------------------------------
@@ -571,7 +571,8 @@ def synthesize(hand: Hand, obj: ObjectModel, orientations, contacts, p_m0, q_s0=
     pb = _Problem(hand, obj, opt)
     t_all = time.perf_counter()
     grasps: list[Grasp] = []
-    reasons = []
+    reasons: list[str] = []
+    histories: list = []
     for o in range(O):
         t0 = time.perf_counter()
         starts = _initial_starts(pb, idx_all[o], R_all[o], p_all[o], q_s0)
@@ -582,18 +583,23 @@ def synthesize(hand: Hand, obj: ObjectModel, orientations, contacts, p_m0, q_s0=
                            f"(some contact is outside its finger's reachable area, or V* < 0 everywhere on the grid)")  # fmt: skip
             continue
         V_prev = max(s.V for s in best)
+        history = [("grid", V_prev)]
         for _ in range(opt.rounds):
             _gradient_ascent(pb, best)
             t0 = pb.tick("gradient (44)", t0)
+            history.append(("gradient (44)", max(s.V for s in best)))
             _contact_round(pb, best)
             t0 = pb.tick("contacts (45)", t0)
             V_now = max(s.V for s in best)
+            history.append(("contacts (45)", V_now))
             if V_now - V_prev < opt.tol_N:
                 break
             V_prev = V_now
         for s in _distinct_best(best, opt.n_results):
             grasps.append(_finish(pb, s, o))
         pb.tick("finish", t0)
+        histories.append(history)
     grasps.sort(key=lambda g: -g.margin)
-    stats = {"grasps_evaluated": pb.n_evals, "seconds": dict(pb.times), "total_s": time.perf_counter() - t_all}
+    stats = {"grasps_evaluated": pb.n_evals, "seconds": dict(pb.times), "total_s": time.perf_counter() - t_all,
+             "history": histories}  # fmt: skip
     return SynthesisResult(grasps, "; ".join(reasons), stats)

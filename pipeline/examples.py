@@ -256,7 +256,15 @@ def _summary(g, initial_xi: float, stats: dict, hand) -> dict:
 
 
 def example3_optimized_summary(K: int = 8, mode: str = "paper", initial_xi: float | None = None) -> dict:
-    """Both optimizations of Example 3 (paper scope and extended) as JSON-able summaries."""
+    """Both optimizations of Example 3 (paper scope and extended) as JSON-able summaries
+    (computed once per process and (K, mode): the synthesis is deterministic)."""
+    import copy
+
+    return copy.deepcopy(_example3_optimized_summary(K, mode, initial_xi))
+
+
+@lru_cache(maxsize=8)
+def _example3_optimized_summary(K: int, mode: str, initial_xi: float | None) -> dict:
     hand = jg.paper_hand()
     if initial_xi is None:
         initial_xi = example3_forces(K=K, mode=mode)["ours"]["xi_N"]

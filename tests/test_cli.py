@@ -48,8 +48,14 @@ def _check_report(rep: dict, xi_ours: float) -> None:
     assert {"initial", "optimized"} <= set(rep["ours"])
     init = rep["ours"]["initial"]
     assert INITIAL_KEYS <= set(init)
-    if rep["ours"]["optimized"] is not None:
-        assert INITIAL_KEYS <= set(rep["ours"]["optimized"])
+    opt = rep["ours"]["optimized"]
+    assert opt is not None
+    assert INITIAL_KEYS <= set(opt)
+    assert opt["inside_object_area"] is True
+    assert opt["xi_N"] > init["xi_N"]  # the synthesis raised ξ (the figures are in bench/README.md)
+    assert opt["dmin_sigma_ratio"] <= 1.5
+    assert min(opt["dmin_sigma_N"]) == pytest.approx(opt["xi_N"], rel=1e-12)
+    assert rep["paper"]["optimized"]["xi_N"] == 22
     assert init["xi_N"] == pytest.approx(xi_ours, rel=1e-12)
     assert len(init["q_s_m"]) == 2 and len(init["p_m_xz_m"]) == 2 and len(init["dmin_sigma_N"]) == 3
     assert min(init["dmin_sigma_N"]) == pytest.approx(init["xi_N"], rel=1e-12)
@@ -66,8 +72,9 @@ def test_example3_json(capsys, xi_ours):
 def test_example3_text(capsys, xi_ours):
     rc, out, err = _run(capsys, ["example3"])
     assert rc == 0, err
-    assert "7.10" in out
+    assert "7.10" in out and "22.00" in out
     assert f"{xi_ours:.2f}" in out
+    assert "Example 3 optimized" in out
     assert "Traceback" not in out + err
 
 
