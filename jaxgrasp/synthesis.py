@@ -329,6 +329,7 @@ class _Start:
     forces: np.ndarray
     duals: np.ndarray
     areas: list | None = None
+    base: bool = True  # at the caller's orientation and height (the paper's scope)
 
 
 class _Problem:
@@ -503,9 +504,11 @@ def _initial_starts(pb: _Problem, idx0: np.ndarray, R0: np.ndarray, p_m0: np.nda
     p_y = np.concatenate([[p_m0[1]], p_y])
     x = np.concatenate([[[p_m0[0], p_m0[2], q0[0], q0[1]]], x])
     x[:, 2:] = np.clip(x[:, 2:], 0.0, pb.q_s_max)
+    base = np.concatenate([[True], [c[0] == 0 and c[1] == 0 for c in combos]])
     idx = np.broadcast_to(idx0, (len(x), 4))
     ev = pb.evaluate(idx, R, p_y, x)
-    return [_Start(idx[c].copy(), R[c], float(p_y[c]), x[c], float(ev.margin[c]), ev.branches[c], ev.forces[c], ev.duals[c]) for c in range(len(x))]
+    return [_Start(idx[c].copy(), R[c], float(p_y[c]), x[c], float(ev.margin[c]), ev.branches[c], ev.forces[c], ev.duals[c], base=bool(base[c]))
+            for c in range(len(x))]  # fmt: skip
 
 
 def _distinct_best(starts: list[_Start], n: int) -> list[_Start]:
@@ -577,7 +580,11 @@ def synthesize(hand: Hand, obj: ObjectModel, orientations, contacts, p_m0, q_s0=
         t0 = time.perf_counter()
         starts = _initial_starts(pb, idx_all[o], R_all[o], p_all[o], q_s0)
         t0 = pb.tick("grid", t0)
-        best = _distinct_best(starts, opt.n_starts)
+        # Half the optimized starts come from the caller's orientation and height (the
+        # paper's scope), so the extended search never ends below the paper-scope one.
+        n_base = -(-opt.n_starts // 2)
+        best = _distinct_best([s for s in starts if s.base], n_base)
+        best += _distinct_best([s for s in starts if not s.base], opt.n_starts - len(best))
         if not best:
             reasons.append(f"orientation {o}: no start reaches all four contacts with an admissible force "
                            f"(some contact is outside its finger's reachable area, or V* < 0 everywhere on the grid)")  # fmt: skip
