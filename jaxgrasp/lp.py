@@ -65,6 +65,15 @@ class MarginResult(NamedTuple):
 # Small dense linear algebra, unrolled (one grasp; vmap turns every scalar op into a vector op)
 
 
+def _sum_minor(x: jnp.ndarray) -> jnp.ndarray:
+    """Sum over a short last axis as explicit adds: XLA:CPU reduces a minor axis of length
+    3..12 of a batched array several times slower than it adds strided slices."""
+    out = x[..., 0]
+    for k in range(1, x.shape[-1]):
+        out = out + x[..., k]
+    return out
+
+
 def _cholesky_solve(H: jnp.ndarray, rhs_list: list[jnp.ndarray]) -> list[jnp.ndarray]:
     """Solve H x = r for each r in ``rhs_list``; H (n, n) SPD, unrolled Cholesky."""
     n = H.shape[0]
@@ -114,13 +123,13 @@ def _householder(A_e: jnp.ndarray):
     scale = jnp.max(jnp.abs(X)) + 1e-300
     for k in range(n):
         x = cols[k][k:]
-        alpha = -jnp.where(x[0] >= 0, 1.0, -1.0) * jnp.sqrt(jnp.sum(x * x))
+        alpha = -jnp.where(x[0] >= 0, 1.0, -1.0) * jnp.sqrt(_sum_minor(x * x))
         v = x.at[0].add(-alpha)
-        nv = jnp.sqrt(jnp.sum(v * v))
+        nv = jnp.sqrt(_sum_minor(v * v))
         v = v / jnp.where(nv > 0, nv, 1.0)
         for j in range(k, n):
             cj = cols[j]
-            cols[j] = jnp.concatenate([cj[:k], cj[k:] - 2.0 * v * jnp.sum(v * cj[k:])])
+            cols[j] = jnp.concatenate([cj[:k], cj[k:] - 2.0 * v * _sum_minor(v * cj[k:])])
         vs.append(v)
         diag.append(alpha)
     rank_ok = jnp.min(jnp.abs(jnp.stack(diag))) > 1e-10 * scale
@@ -131,7 +140,7 @@ def _q_apply(vs, Y: jnp.ndarray) -> jnp.ndarray:
     """Q Y = H_0 H_1 … H_5 Y for Y (12, c)."""
     for k in reversed(range(len(vs))):
         v, Yk = vs[k], Y[k:]
-        Y = jnp.concatenate([Y[:k], Yk - 2.0 * v[:, None] * jnp.sum(v[:, None] * Yk, axis=0)[None, :]], 0)
+        Y = jnp.concatenate([Y[:k], Yk - 2.0 * v[:, None] * _sum_minor((v[:, None] * Yk).T)[None, :]], 0)
     return Y
 
 
@@ -501,7 +510,7 @@ def _solve_lp_ipm(lp: _LP):
 
 
 def _normalize_rows(A_f, b_f):
-    nrm = jnp.sqrt(jnp.sum(A_f * A_f, axis=-1))  # (4, R)
+    nrm = jnp.sqrt(_sum_minor(A_f * A_f))  # (4, R)
     pad = (nrm == 0) | jnp.isinf(b_f)
     safe = jnp.where(pad, 1.0, nrm)
     Ah = jnp.where(pad[..., None], 0.0, A_f / safe[..., None])
@@ -513,7 +522,7 @@ def _margin_lp(A_e, b_e, A_f, b_f):
     """One grasp → (_LP in scaled units, N (12, 6), f0 (12,), rank_ok, scale)."""
     Ah, bh, mask = _normalize_rows(A_f, b_f)
     N, f0, rank_ok = _householder_nullspace(A_e, b_e)
-    c = bh - jnp.sum(Ah * f0.reshape(4, 1, 3), axis=-1)
+    c = bh - _sum_minor(Ah * f0.reshape(4, 1, 3))
     # Work in units where |c| <= 1 so that the tolerances are relative.
     scale = jnp.maximum(jnp.max(jnp.where(mask, jnp.abs(c), 0.0)), 1e-3)
     a_t = jnp.where(mask, 1.0, 0.0)
@@ -537,7 +546,7 @@ def _margin_start(lp: _LP):
 def _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_done, iters):
     B = t.shape[0]
     V = t * scale
-    f = f0 + jnp.sum(N * (y * scale[:, None])[:, None, :], axis=-1)
+    f = f0 + _sum_minor(N * (y * scale[:, None])[:, None, :])
     unbounded = t >= 0.5 * V_CAP
     converged = (certified | ipm_done) & rank_ok & ~unbounded
     status = jnp.where(~rank_ok, DEGENERATE, jnp.where(unbounded, UNBOUNDED, jnp.where(converged, OPTIMAL, NOT_CONVERGED)))

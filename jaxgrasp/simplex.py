@@ -220,18 +220,30 @@ def _solve_chunk(M, c, mask, start: Resume, cnorm, max_pivots: int, key_seed: in
     st, _ = jax.lax.while_loop(cond, body, (st, jnp.asarray(0, jnp.int32)))
 
     def final(M_, c_, mask_, sc, st_):
+        # The vertex and multipliers from the unperturbed data, through the pivots' basis
+        # inverse plus one step of iterative refinement (cheaper than two fresh LU solves);
+        # the certificate below checks the residuals, so drift in Binv cannot pass unseen.
         rows = jnp.maximum(st_.basis, 0)
         MB = _rows(M_, rows)
-        X = _linalg.lu_solve(MB, c_[rows][:, None])
-        w = X[:, 0]
-        zB = _linalg.solve(MB.T, jnp.zeros((n,), c_.dtype).at[-1].set(1.0))
+        cB = c_[rows]
+        e = jnp.zeros((n,), c_.dtype).at[-1].set(1.0)
+        Bi = st_.Binv
+        w = Bi @ cB
+        w = w + Bi @ (cB - MB @ w)
+        zB = Bi.T @ e
+        zB = zB + Bi.T @ (e - MB.T @ zB)
+        res_p = jnp.max(jnp.abs(MB @ w - cB))
+        res_d = jnp.max(jnp.abs(MB.T @ zB - e))
         viol = jnp.max(jnp.where(mask_, _matvec(M_, w) - c_, -jnp.inf))
         ok = (
             st_.done
             & ~st_.failed
             & jnp.all(st_.basis >= 0)
             & jnp.all(jnp.isfinite(w))
+            & jnp.all(jnp.isfinite(zB))
             & (viol <= 1e-9 * sc)
+            & (res_p <= 1e-10 * sc)
+            & (res_d <= 1e-10 * (1.0 + jnp.max(jnp.abs(zB))))
             & (jnp.min(zB) >= -1e-9)
         )
         z = jnp.zeros((m,), c_.dtype).at[rows].set(jnp.where(ok, zB, 0.0))
