@@ -179,34 +179,34 @@ class SimplexResult(NamedTuple):
 CHUNK = 128
 
 
-def solve(M, c, mask, start: Resume, cnorm, max_pivots: int) -> SimplexResult:
-    """Batched over chunks of :data:`CHUNK` (B must be a multiple of it, or smaller).
-
-    ``start`` is :func:`fresh` (feasible points) or a previous pass's ``resume``; the budget
-    ``max_pivots`` is per pass."""
-    B = c.shape[0]
-    ch = min(CHUNK, B)
-    if B % ch:
-        raise ValueError(f"batch {B} is not a multiple of the simplex chunk {ch}")
-    split = lambda x: x.reshape((B // ch, ch) + x.shape[1:])
-    args = jax.tree_util.tree_map(split, (M, c, mask, start, cnorm))
-    out = jax.lax.map(lambda a: _solve_chunk(*a, max_pivots), args)
-    return jax.tree_util.tree_map(lambda x: x.reshape((B,) + x.shape[2:]), out)
-
-
-def _solve_chunk(M, c, mask, start: Resume, cnorm, max_pivots: int, key_seed: int = 0) -> SimplexResult:
+def solve(M, c, mask, start: Resume, cnorm, max_pivots: int, key_seed: int = 0) -> SimplexResult:
     """Batched: M (B, m, 7) or :class:`Blocks` (B, …), c (B, m), mask (B, m), start (B, …)
-    feasible starts.
+    feasible starts (:func:`fresh` or a previous pass's ``resume``); the budget
+    ``max_pivots`` is per pass. B must be a multiple of :data:`CHUNK`, or smaller.
 
     cnorm (B,) is the size of the data (1 + max |c| over the real rows, excluding any box
     row on the objective): the perturbation and the feasibility tolerance are relative to it.
+
+    Only the pivot loop runs chunk by chunk (its working set stays in L2); the set-up and
+    the final certificate run over the whole batch, as fewer, larger XLA kernels.
     """
     B, m = c.shape
-    n = N_VAR
+    ch = min(CHUNK, B)
+    if B % ch:
+        raise ValueError(f"batch {B} is not a multiple of the simplex chunk {ch}")
     # Deterministic tiny perturbation against cycling at degenerate vertices.
     eps = jax.random.uniform(jax.random.PRNGKey(key_seed), (m,), c.dtype, 1e-11, 2e-11)
     c_pert = c + eps[None, :] * cnorm[:, None]
     st = jax.vmap(init)(M, c_pert, mask, start)
+    split = lambda x: x.reshape((B // ch, ch) + x.shape[1:])
+    merge = lambda x: x.reshape((B,) + x.shape[2:])
+    chunks = jax.tree_util.tree_map(split, (M, mask, st))
+    st = jax.tree_util.tree_map(merge, jax.lax.map(lambda a: _pivot_loop(*a, max_pivots), chunks))
+    return _certify(M, c, mask, cnorm, st)
+
+
+def _pivot_loop(M, mask, st: _SState, max_pivots: int) -> _SState:
+    """Pivot a chunk of LPs until all are done or the budget is spent."""
     step = jax.vmap(pivot)
 
     def cond(carry):
@@ -218,6 +218,12 @@ def _solve_chunk(M, c, mask, start: Resume, cnorm, max_pivots: int, key_seed: in
         return step(M, mask, st_), k + 1
 
     st, _ = jax.lax.while_loop(cond, body, (st, jnp.asarray(0, jnp.int32)))
+    return st
+
+
+def _certify(M, c, mask, cnorm, st: _SState) -> SimplexResult:
+    n = N_VAR
+    m = c.shape[1]
 
     def final(M_, c_, mask_, sc, st_):
         # The vertex and multipliers from the unperturbed data, through the pivots' basis
