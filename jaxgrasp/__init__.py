@@ -10,7 +10,9 @@ Robot Hand for Pick-and-Place of Assembling Parts*), batched in JAX:
   :func:`exact_polyhedron`;
 * the max–min force problem (34)-(36): :func:`solve_margin`;
 * disturbance resistance (39)-(43): :func:`disturbance_ellipsoid`, and the exact
-  per-direction LP :func:`disturbance_resistance`.
+  per-direction LP :func:`disturbance_resistance`;
+* grasp synthesis (Sec. 3.2-3.4): :func:`synthesize` over an :class:`ObjectModel`
+  (:mod:`jaxgrasp.reach` for the reachable/object areas, :mod:`jaxgrasp.qp` for the projection).
 
 Importing the package turns on float64 in JAX (see :mod:`jaxgrasp._jax`).
 """
@@ -25,15 +27,20 @@ from jaxgrasp.polyhedron import Cone, exact_polyhedron, friction_cone, paper_pol
 try:  # written alongside; keep the LP usable while they land
     from jaxgrasp.hand import Hand, load_hand, paper_hand
     from jaxgrasp.kinematics import finger_fk, finger_ik, finger_jacobian
+    from jaxgrasp.synthesis import Grasp, ObjectModel, SynthesisOptions, SynthesisResult, synthesize
 except ImportError:  # pragma: no cover
     pass
 
 __all__ = [
     "Cone",
     "Ellipsoid",
+    "Grasp",
     "Hand",
     "MarginResult",
+    "ObjectModel",
     "Resistance",
+    "SynthesisOptions",
+    "SynthesisResult",
     "bucket_size",
     "default_directions",
     "disturbance_ellipsoid",
@@ -51,4 +58,5 @@ __all__ = [
     "paper_polyhedron",
     "skew",
     "solve_margin",
+    "synthesize",
 ]

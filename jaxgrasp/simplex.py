@@ -28,7 +28,6 @@ import jax
 import jax.numpy as jnp
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
-from jaxgrasp import _linalg
 
 N_VAR = 7
 

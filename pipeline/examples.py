@@ -32,6 +32,14 @@ def paper_examples() -> dict:
         return json.load(f)
 
 
+def example3_contacts_m() -> tuple[np.ndarray, np.ndarray]:
+    """Example 3's initial contacts A-D (4, 3) [m] and inward unit normals (4, 3), in Σ_m."""
+    ex = paper_examples()["example_3"]
+    c_m = np.array([ex["contacts_m_mm"][k] for k in LETTERS], float) * 1e-3
+    n_m = np.array([ex["normals_m"][k] for k in LETTERS], float)
+    return c_m, n_m / np.linalg.norm(n_m, axis=1, keepdims=True)
+
+
 _constraints = jax.jit(finger_constraints, static_argnames=("K", "mode"))
 
 
@@ -73,8 +81,7 @@ def example3_forces(K: int = 8, mode: str = "paper", hand=None) -> dict:
     ex = paper_examples()["example_3"]
     init = ex["initial"]
     hand = jg.paper_hand() if hand is None else hand
-    c_m = np.array([ex["contacts_m_mm"][k] for k in LETTERS], float) * 1e-3
-    n_m = np.array([ex["normals_m"][k] for k in LETTERS], float)
+    c_m, n_m = example3_contacts_m()
     p_m = example_p_m("example_3_initial")
     contacts_h, normals_h = example_contacts_in_hand(c_m, n_m, p_m)
     mass = float(ex["derived_not_printed"]["mass_kg"])
@@ -161,10 +168,7 @@ def mirror_point_set(patch_radius: float = 0.03, curvature_radius: float = 0.12,
       90, 45 and 60 mm along X_m, Y_m, Z_m), with the shell points within ``patch_radius``
       + 5 mm of a contact removed, so only cap points lie near the contacts.
     """
-    ex = paper_examples()["example_3"]
-    c_m = np.array([ex["contacts_m_mm"][k] for k in LETTERS], float) * 1e-3
-    n_m = np.array([ex["normals_m"][k] for k in LETTERS], float)
-    n_m /= np.linalg.norm(n_m, axis=1, keepdims=True)
+    c_m, n_m = example3_contacts_m()
     pts, nrm, idx = [], [], []
     u = np.arange(-patch_radius, patch_radius + 1e-12, spacing)
     U, W = np.meshgrid(u, u, indexing="ij")

@@ -18,7 +18,7 @@ import pytest
 import jaxgrasp as jg
 from jaxgrasp.grasp import branch_combinations, branch_problems, finger_constraints
 from jaxgrasp.kinematics import finger_fk_hand
-from pipeline.examples import G_MS2, LETTERS, example_contacts_in_hand, example_p_m, paper_examples
+from pipeline.examples import G_MS2, example3_contacts_m, example_contacts_in_hand, example_p_m, paper_examples
 
 HAND = jg.paper_hand()
 K = 8
@@ -28,8 +28,7 @@ constraints = jax.jit(finger_constraints, static_argnames=("K", "mode"))
 @pytest.fixture(scope="module")
 def config():
     ex = paper_examples()["example_3"]
-    c_m = np.array([ex["contacts_m_mm"][k] for k in LETTERS], float) * 1e-3
-    n_m = np.array([ex["normals_m"][k] for k in LETTERS], float)
+    c_m, n_m = example3_contacts_m()
     p_m = example_p_m("example_3_initial")
     contacts_h, normals_h = example_contacts_in_hand(c_m, n_m, p_m)
     mu = np.float64(paper_examples()["hand_sec_2_1"]["friction_mu_urethane_mirror"])

@@ -13,16 +13,14 @@ import pytest
 import jaxgrasp as jg
 from jaxgrasp import reach
 from jaxgrasp.kinematics import example_contacts_in_hand, example_p_m, finger_ik_hand
-from pipeline.examples import LETTERS, paper_examples
+from pipeline.examples import example3_contacts_m
 
 HAND = jg.paper_hand()
 
 
 @pytest.fixture(scope="module")
 def example3():
-    ex = paper_examples()["example_3"]
-    c_m = np.array([ex["contacts_m_mm"][k] for k in LETTERS], float) * 1e-3
-    n_m = np.array([ex["normals_m"][k] for k in LETTERS], float)
+    c_m, n_m = example3_contacts_m()
     p_m = example_p_m("example_3_initial")
     ch, nh = example_contacts_in_hand(c_m, n_m, p_m)
     areas = [reach.finger_area(HAND, i, ch[i], nh[i]) for i in range(4)]
