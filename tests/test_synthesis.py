@@ -207,3 +207,19 @@ def test_grasp_record_has_the_design_fields(result):
     assert len(rec["fingers"]) == 4
     assert set(rec["fingers"][0]) == {"contact_part_m", "normal_part", "force_hand_N", "joints", "torques_Nm"}
     assert len(rec["fingers"][0]["joints"]) == 5 and len(rec["fingers"][0]["torques_Nm"]) == 4
+
+
+def test_several_orientations_are_ranked_together(mirror):
+    """Two approach orientations in one call: each grasp says which it came from, every
+    grasp's object rotation is its orientation's (the paper scope keeps ψ = 0), and the
+    ranking runs across both."""
+    obj, idx = mirror
+    R2 = S.rot_y(np.deg2rad(3.0)) @ EXAMPLE_R_HM
+    res = S.synthesize(HAND, obj, np.stack([EXAMPLE_R_HM, R2]), idx, example_p_m("example_3_initial"), (0.0, 0.0), PAPER_SCOPE)
+    assert res.grasps, res.reason
+    seen = {g.orientation for g in res.grasps}
+    assert seen <= {0, 1} and 0 in seen
+    for g in res.grasps:
+        assert np.allclose(g.R_hm, [EXAMPLE_R_HM, R2][g.orientation], atol=1e-12)
+    V = [g.margin for g in res.grasps]
+    assert V == sorted(V, reverse=True)
