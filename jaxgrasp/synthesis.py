@@ -523,6 +523,17 @@ def _distinct_best(starts: list[_Start], n: int) -> list[_Start]:
     return out
 
 
+def _why_not(pb: _Problem, s: _Start) -> str:
+    """Why the caller's own start fails: the fingers that cannot reach their contact, or V* < 0."""
+    ch, nh, qs, _ = pb.place(s.idx[None], s.R[None], np.array([s.p_y]), s.x[None])
+    fc = _constraints(pb.hand, ch, nh, qs, pb.obj.mu, pb.opt.K, pb.opt.mode)
+    bad = [i for i in range(4) if not fc.valid[0, i].any()]
+    if bad:
+        which = ", ".join(f"finger {i} (point {int(s.idx[i])})" for i in bad)
+        return f"at the given start {which} cannot reach its contact; nor at any grid start"
+    return "at the given start every finger reaches its contact, but no admissible force holds the object (V* < 0), nor at any grid start"
+
+
 def _finish(pb: _Problem, s: _Start, orientation: int) -> Grasp:
     """Recompute everything at the final configuration (one evaluation, all branches), plus
     the ellipsoid, the exact resistance and the joint torques."""
@@ -586,8 +597,7 @@ def synthesize(hand: Hand, obj: ObjectModel, orientations, contacts, p_m0, q_s0=
         best = _distinct_best([s for s in starts if s.base], n_base)
         best += _distinct_best([s for s in starts if not s.base], opt.n_starts - len(best))
         if not best:
-            reasons.append(f"orientation {o}: no start reaches all four contacts with an admissible force "
-                           f"(some contact is outside its finger's reachable area, or V* < 0 everywhere on the grid)")  # fmt: skip
+            reasons.append(f"orientation {o}: no start reaches all four contacts with an admissible force ({_why_not(pb, starts[0])})")
             continue
         V_prev = max(s.V for s in best)
         history = [("grid", V_prev)]
