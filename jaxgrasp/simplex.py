@@ -115,43 +115,56 @@ def init(M, c, mask, r: Resume) -> _SState:
 
 
 def pivot(M, mask, st: _SState, tol: float = 1e-12) -> _SState:
-    """One simplex pivot (or a no-op for a finished LP)."""
-    z = st.Binv[N_VAR - 1, :]  # multipliers of the basic rows: z_B = B^{-T} e_t
+    """One simplex pivot (or a no-op for a finished LP).
+
+    Written with one-hot selections instead of dynamic gathers and scatters: under vmap
+    those become generic batched gather/scatter kernels, which XLA:CPU runs several times
+    slower than the equivalent elementwise selects on these 7- and m-vectors.
+    """
+    Binv = st.Binv
+    n = N_VAR
+    iota = jnp.arange(n)
+    z = Binv[n - 1, :]  # multipliers of the basic rows: z_B = B^{-T} e_t
     virtual = st.basis < 0
     any_virtual = jnp.any(virtual)
     # Leaving position, by steepest edge: the edge d_p = ∓B^{-1} e_p whose objective rate
     # |z_p| / ||d_p|| is largest (cheap here: 7 column norms), first among the virtual rows
     # while there are any, then among the real rows with z_p < 0.
-    dnorm = jnp.sqrt(jnp.sum(st.Binv * st.Binv, axis=0)) + 1e-300
+    sq = Binv * Binv
+    dnorm = jnp.sqrt(sum(sq[k] for k in range(n))) + 1e-300
     rate = jnp.abs(z) / dnorm
     p_virtual = jnp.argmax(jnp.where(virtual, rate, -1.0))
     p_real = jnp.argmax(jnp.where(~virtual & (z < -tol), rate, -1.0))
-    optimal = ~any_virtual & (z[p_real] >= -tol)
+    optimal = ~any_virtual & ~jnp.any(~virtual & (z < -tol))
     p = jnp.where(any_virtual, p_virtual, p_real)
+    e_p = iota == p
+    z_p = jnp.sum(jnp.where(e_p, z, 0.0))
+    col_p = sum(jnp.where(e_p[j], Binv[:, j], 0.0) for j in range(n))  # Binv[:, p]
     # Edge direction d with B d = sign·e_p: relaxing (−) a real row; a virtual row is free,
     # so we go whichever way does not decrease the objective (Δt = sign·z_p).
-    sign = jnp.where(any_virtual & (z[p] > 0), 1.0, -1.0)
-    d = sign * st.Binv[:, p]
+    sign = jnp.where(any_virtual & (z_p > 0), 1.0, -1.0)
+    d = sign * col_p
     Md = _matvec(M, d)
     blocking = mask & ~st.in_basis & (Md > 1e-14 * (1.0 + jnp.max(jnp.abs(Md))))
     ratio = jnp.where(blocking, jnp.maximum(st.s, 0.0) / jnp.where(blocking, Md, 1.0), jnp.inf)
     q = jnp.argmin(ratio)
-    alpha = ratio[q]
+    alpha = jnp.min(ratio)
     unbounded = ~jnp.isfinite(alpha)
+    alpha = jnp.where(unbounded, 0.0, alpha)
     # Sherman–Morrison: replace basis row p by a = M[q].
     a = _rows(M, q)
-    u = a @ st.Binv  # (7,)
-    piv = u[p]
+    u = sum(a[k] * Binv[k] for k in range(n))  # a @ Binv, (7,)
+    piv = jnp.sum(jnp.where(e_p, u, 0.0))
     ok_piv = jnp.abs(piv) > 1e-12
-    Binv_new = st.Binv - jnp.outer(st.Binv[:, p], u - jnp.zeros_like(u).at[p].set(1.0)) / jnp.where(ok_piv, piv, 1.0)
-    old_row = st.basis[p]
-    in_basis = st.in_basis.at[q].set(True)
-    in_basis = jnp.where(old_row >= 0, in_basis.at[jnp.maximum(old_row, 0)].set(False), in_basis)
+    Binv_new = Binv - col_p[:, None] * ((u - e_p.astype(u.dtype)) / jnp.where(ok_piv, piv, 1.0))[None, :]
+    old_row = jnp.sum(jnp.where(e_p, st.basis, 0))
+    rows_m = jnp.arange(st.s.shape[0])
+    in_basis = (st.in_basis | (rows_m == q)) & ~((rows_m == old_row) & (old_row >= 0))
     new = _SState(
         st.w + alpha * d,
         st.s - alpha * Md,
         Binv_new,
-        st.basis.at[p].set(q.astype(jnp.int32)),
+        jnp.where(e_p, q.astype(jnp.int32), st.basis),
         in_basis,
         st.done,
         st.failed,
