@@ -1,0 +1,375 @@
+"""The grasp store: SQLite schema, migrations, and the atomic reads and writes of ranked grasps.
+
+One file per database, opened in WAL mode with foreign keys on. The schema version lives in
+``PRAGMA user_version``; :data:`MIGRATIONS` are applied in order, each in its own transaction,
+so an old file is brought forward on open and a new one is created from scratch.
+
+Model (DESIGN.md):
+
+* ``parts``: one row per part type (``id`` from the catalog, ``source`` mesh | capture, mass,
+  friction, ``part_in_world`` for captures) and a pointer to its *current* version;
+* ``part_versions``: one row per distinct input (``inputs_hash`` covers the part's files, the
+  hand model, the parameters and the code version), with its stable poses;
+* ``grasps``: the ranked grasps of a version and stable pose, each stored as its JSON record;
+* ``runs``: precompute runs and their progress.
+
+A part's grasp set is replaced by :meth:`Store.replace_part` in **one transaction**: the new
+version, its poses and grasps are written and the part's pointer moves to it, or nothing
+happens. Readers (WAL) see the old set or the new one, never a mix. :meth:`Store.has_version`
+lets a batch skip unchanged parts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import os
+import sqlite3
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+SCHEMA_VERSION = 1
+
+#: Migration k brings user_version k-1 to k.
+MIGRATIONS: list[str] = [
+    """
+    CREATE TABLE parts (
+        id TEXT PRIMARY KEY CHECK (id GLOB '[a-z0-9]*' AND id NOT GLOB '*[^a-z0-9-]*'),
+        source TEXT NOT NULL CHECK (source IN ('mesh', 'capture')),
+        mass_kg REAL NOT NULL CHECK (mass_kg > 0),
+        friction REAL NOT NULL CHECK (friction > 0),
+        part_in_world TEXT,                       -- JSON 4x4 (world from part frame), captures only
+        status TEXT NOT NULL DEFAULT 'pending',   -- pending | ok | failed
+        message TEXT NOT NULL DEFAULT '',
+        current_version INTEGER REFERENCES part_versions(id) ON DELETE SET NULL,
+        updated_at TEXT NOT NULL
+    );
+    CREATE TABLE part_versions (
+        id INTEGER PRIMARY KEY,
+        part_id TEXT NOT NULL REFERENCES parts(id) ON DELETE CASCADE,
+        inputs_hash TEXT NOT NULL,
+        hand_model TEXT NOT NULL,
+        params TEXT NOT NULL,                     -- JSON
+        created_at TEXT NOT NULL,
+        UNIQUE (part_id, inputs_hash)
+    );
+    CREATE TABLE stable_poses (
+        version_id INTEGER NOT NULL REFERENCES part_versions(id) ON DELETE CASCADE,
+        pose INTEGER NOT NULL CHECK (pose >= 0),
+        rotation TEXT NOT NULL,                   -- JSON 3x3, hand-independent resting pose
+        probability REAL NOT NULL CHECK (probability >= 0 AND probability <= 1),
+        PRIMARY KEY (version_id, pose)
+    );
+    CREATE TABLE grasps (
+        id INTEGER PRIMARY KEY,
+        version_id INTEGER NOT NULL,
+        pose INTEGER NOT NULL,
+        rank INTEGER NOT NULL CHECK (rank >= 1),
+        xi_N REAL NOT NULL,
+        margin_N REAL NOT NULL,
+        record TEXT NOT NULL,                     -- JSON grasp record (DESIGN.md)
+        FOREIGN KEY (version_id, pose) REFERENCES stable_poses(version_id, pose) ON DELETE CASCADE,
+        UNIQUE (version_id, pose, rank)
+    );
+    CREATE INDEX grasps_by_version ON grasps(version_id, pose, rank);
+    CREATE TABLE runs (
+        id INTEGER PRIMARY KEY,
+        catalog TEXT NOT NULL,
+        status TEXT NOT NULL DEFAULT 'running',   -- running | done | failed
+        parts_total INTEGER NOT NULL DEFAULT 0,
+        parts_done INTEGER NOT NULL DEFAULT 0,
+        parts_failed INTEGER NOT NULL DEFAULT 0,
+        started_at TEXT NOT NULL,
+        finished_at TEXT
+    );
+    """,
+]
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+class StoreError(ValueError):
+    """Bad input to the store (names the part or field), or a database it cannot use."""
+
+
+class Store:
+    """A grasp database file. Use as a context manager or call :meth:`close`.
+
+    path : the SQLite file (created with its folder if missing). ``readonly=True`` opens an
+    existing file for reading only (the service), and refuses a file whose schema is newer
+    than this code's.
+    """
+
+    def __init__(self, path: str | os.PathLike, readonly: bool = False, timeout_s: float = 30.0):
+        self.path = Path(path)
+        if readonly:
+            if not self.path.exists():
+                raise StoreError(f"{self.path}: no such database")
+            self.con = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, timeout=timeout_s, isolation_level=None)
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.con = sqlite3.connect(self.path, timeout=timeout_s, isolation_level=None)
+        self.con.row_factory = sqlite3.Row
+        try:
+            self.con.execute("PRAGMA foreign_keys = ON")
+            if not readonly:
+                self.con.execute("PRAGMA journal_mode = WAL")
+                self.con.execute("PRAGMA synchronous = NORMAL")
+            version = self.con.execute("PRAGMA user_version").fetchone()[0]
+        except sqlite3.DatabaseError as exc:
+            self.con.close()
+            raise StoreError(f"{self.path}: not a graspdb database ({exc})") from None
+        if version > SCHEMA_VERSION:
+            self.con.close()
+            raise StoreError(f"{self.path}: schema version {version} is newer than this graspdb ({SCHEMA_VERSION}); upgrade graspdb")
+        if version < SCHEMA_VERSION:
+            if readonly:
+                self.con.close()
+                raise StoreError(f"{self.path}: schema version {version}, expected {SCHEMA_VERSION}; run a precompute to migrate it")
+            self._migrate(version)
+
+    # ------------------------------------------------------------------ plumbing
+
+    def _migrate(self, version: int) -> None:
+        for k in range(version, SCHEMA_VERSION):
+            with self.transaction():
+                # statement by statement: executescript() would COMMIT our transaction first
+                for stmt in _statements(MIGRATIONS[k]):
+                    self.con.execute(stmt)
+                self.con.execute(f"PRAGMA user_version = {k + 1}")
+
+    @contextlib.contextmanager
+    def transaction(self):
+        """BEGIN IMMEDIATE … COMMIT, or ROLLBACK on any exception (then re-raised)."""
+        self.con.execute("BEGIN IMMEDIATE")
+        try:
+            yield self.con
+        except BaseException:
+            self.con.execute("ROLLBACK")
+            raise
+        else:
+            self.con.execute("COMMIT")
+
+    def close(self) -> None:
+        self.con.close()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def integrity_check(self) -> str:
+        """SQLite's ``PRAGMA integrity_check`` plus the foreign-key check: "ok" or the problems."""
+        rows = [r[0] for r in self.con.execute("PRAGMA integrity_check")]
+        fk = self.con.execute("PRAGMA foreign_key_check").fetchall()
+        problems = [r for r in rows if r != "ok"] + [f"foreign key: {tuple(r)}" for r in fk]
+        return "ok" if not problems else "; ".join(problems)
+
+    # ------------------------------------------------------------------ writes
+
+    def upsert_part(self, part_id: str, source: str, mass_kg: float, friction: float, part_in_world=None) -> None:
+        """Create or update a part type's catalog data (its grasps are left alone)."""
+        _check_part(part_id, source, mass_kg, friction, part_in_world)
+        piw = None if part_in_world is None else json.dumps(_matrix(part_in_world, (4, 4), f"{part_id}: part_in_world"))
+        with self.transaction():
+            self.con.execute(
+                """INSERT INTO parts (id, source, mass_kg, friction, part_in_world, updated_at) VALUES (?, ?, ?, ?, ?, ?)
+                   ON CONFLICT(id) DO UPDATE SET source = excluded.source, mass_kg = excluded.mass_kg,
+                   friction = excluded.friction, part_in_world = excluded.part_in_world, updated_at = excluded.updated_at""",
+                (part_id, source, float(mass_kg), float(friction), piw, _now()),
+            )
+
+    def set_status(self, part_id: str, status: str, message: str = "") -> None:
+        if status not in ("pending", "ok", "failed"):
+            raise StoreError(f"{part_id}: status: expected pending | ok | failed, got {status!r}")
+        with self.transaction():
+            cur = self.con.execute("UPDATE parts SET status = ?, message = ?, updated_at = ? WHERE id = ?", (status, message, _now(), part_id))
+            if cur.rowcount == 0:
+                raise StoreError(f"{part_id}: unknown part")
+
+    def has_version(self, part_id: str, inputs_hash: str) -> bool:
+        """True when the part's *current* grasp set was computed from exactly these inputs."""
+        row = self.con.execute(
+            "SELECT 1 FROM parts p JOIN part_versions v ON v.id = p.current_version WHERE p.id = ? AND v.inputs_hash = ?",
+            (part_id, inputs_hash),
+        ).fetchone()
+        return row is not None
+
+    def replace_part(self, part_id: str, inputs_hash: str, hand_model: str, params: dict, poses: Sequence[dict],
+                     grasps: Iterable[dict]) -> int:  # fmt: skip
+        """Store a part's new grasp set atomically; returns the new version id.
+
+        poses  : [{"rotation": 3x3, "probability": p}] in pose order (index = stable_pose)
+        grasps : records (DESIGN.md) with "stable_pose", "quality": {"xi_N", "margin_N", …}
+                 and everything else; ranks are assigned here per pose, by ξ descending.
+        In one transaction: the version (a previous one with the same hash is replaced), its
+        poses and grasps, the part's current pointer, status "ok"; the part's older versions
+        are deleted. On any error nothing changes.
+        """
+        grasps = list(grasps)
+        by_pose: dict[int, list[dict]] = {}
+        for k, g in enumerate(grasps):
+            try:
+                pose = int(g["stable_pose"])
+                xi, margin = float(g["quality"]["xi_N"]), float(g["quality"]["margin_N"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise StoreError(f"{part_id}: grasp {k}: missing or bad field {exc}") from None
+            if not (0 <= pose < len(poses)):
+                raise StoreError(f"{part_id}: grasp {k}: stable_pose {pose} not among the {len(poses)} poses")
+            if not (xi == xi and margin == margin):
+                raise StoreError(f"{part_id}: grasp {k}: quality is NaN")
+            by_pose.setdefault(pose, []).append(g)
+        with self.transaction():
+            if self.con.execute("SELECT 1 FROM parts WHERE id = ?", (part_id,)).fetchone() is None:
+                raise StoreError(f"{part_id}: unknown part (upsert_part first)")
+            self.con.execute("DELETE FROM part_versions WHERE part_id = ? AND inputs_hash = ?", (part_id, inputs_hash))
+            cur = self.con.execute(
+                "INSERT INTO part_versions (part_id, inputs_hash, hand_model, params, created_at) VALUES (?, ?, ?, ?, ?)",
+                (part_id, inputs_hash, hand_model, json.dumps(params, sort_keys=True), _now()),
+            )
+            vid = cur.lastrowid
+            for k, p in enumerate(poses):
+                rot = _matrix(p["rotation"], (3, 3), f"{part_id}: stable pose {k}: rotation")
+                self.con.execute("INSERT INTO stable_poses (version_id, pose, rotation, probability) VALUES (?, ?, ?, ?)",
+                                 (vid, k, json.dumps(rot), float(p["probability"])))  # fmt: skip
+            created = _now()
+            for pose, gs in by_pose.items():
+                gs.sort(key=lambda g: -float(g["quality"]["xi_N"]))
+                for rank, g in enumerate(gs, start=1):
+                    rec = dict(g, part_id=part_id, stable_pose=pose, rank=rank, hand_model=hand_model,
+                               inputs_hash=inputs_hash, created_at=created)  # fmt: skip
+                    rec.pop("grasp_id", None)
+                    self.con.execute(
+                        "INSERT INTO grasps (version_id, pose, rank, xi_N, margin_N, record) VALUES (?, ?, ?, ?, ?, ?)",
+                        (vid, pose, rank, float(g["quality"]["xi_N"]), float(g["quality"]["margin_N"]), json.dumps(rec)),
+                    )
+            self.con.execute("UPDATE parts SET current_version = ?, status = 'ok', message = '', updated_at = ? WHERE id = ?", (vid, created, part_id))
+            self.con.execute("DELETE FROM part_versions WHERE part_id = ? AND id != ?", (part_id, vid))
+        return vid
+
+    def start_run(self, catalog: str, parts_total: int) -> int:
+        with self.transaction():
+            return self.con.execute("INSERT INTO runs (catalog, parts_total, started_at) VALUES (?, ?, ?)", (catalog, parts_total, _now())).lastrowid
+
+    def update_run(self, run_id: int, parts_done: int, parts_failed: int, status: str | None = None) -> None:
+        if status is not None and status not in ("running", "done", "failed"):
+            raise StoreError(f"run {run_id}: status: expected running | done | failed, got {status!r}")
+        with self.transaction():
+            self.con.execute(
+                "UPDATE runs SET parts_done = ?, parts_failed = ?, status = COALESCE(?, status), "
+                "finished_at = CASE WHEN ? IN ('done', 'failed') THEN ? ELSE finished_at END WHERE id = ?",
+                (parts_done, parts_failed, status, status, _now(), run_id),
+            )
+
+    # ------------------------------------------------------------------ reads
+
+    def parts(self) -> list[dict]:
+        """One record per part type (DESIGN.md ``graspdb parts``), ordered by id."""
+        rows = self.con.execute(
+            """SELECT p.*, (SELECT COUNT(*) FROM stable_poses s WHERE s.version_id = p.current_version) AS n_poses,
+                      (SELECT COUNT(*) FROM grasps g WHERE g.version_id = p.current_version) AS n_grasps
+               FROM parts p ORDER BY p.id"""
+        ).fetchall()
+        return [self._part_record(r) for r in rows]
+
+    def part(self, part_id: str) -> dict | None:
+        r = self.con.execute(
+            """SELECT p.*, (SELECT COUNT(*) FROM stable_poses s WHERE s.version_id = p.current_version) AS n_poses,
+                      (SELECT COUNT(*) FROM grasps g WHERE g.version_id = p.current_version) AS n_grasps
+               FROM parts p WHERE p.id = ?""",
+            (part_id,),
+        ).fetchone()
+        return None if r is None else self._part_record(r)
+
+    @staticmethod
+    def _part_record(r: sqlite3.Row) -> dict:
+        out = {"id": r["id"], "source": r["source"], "mass_kg": r["mass_kg"], "friction": r["friction"],
+               "stable_poses": r["n_poses"], "grasps": r["n_grasps"], "status": r["status"]}  # fmt: skip
+        if r["message"]:
+            out["message"] = r["message"]
+        if r["part_in_world"] is not None:
+            out["part_in_world"] = json.loads(r["part_in_world"])
+        return out
+
+    def grasps(self, part_id: str, stable_pose: int | None = None, limit: int | None = None, offset: int = 0) -> list[dict]:
+        """The part's current ranked grasps (records with ``grasp_id``), by pose then rank.
+
+        Raises StoreError for an unknown part; [] when it has no grasps (yet)."""
+        if limit is not None and limit < 0 or offset < 0:
+            raise StoreError(f"limit/offset: must be >= 0, got {limit}/{offset}")
+        if self.con.execute("SELECT 1 FROM parts WHERE id = ?", (part_id,)).fetchone() is None:
+            raise StoreError(f"{part_id}: unknown part")
+        sql = "SELECT g.id, g.record FROM grasps g JOIN parts p ON g.version_id = p.current_version WHERE p.id = ?"
+        args: list = [part_id]
+        if stable_pose is not None:
+            sql += " AND g.pose = ?"
+            args.append(int(stable_pose))
+        sql += " ORDER BY g.pose, g.rank LIMIT ? OFFSET ?"
+        args += [-1 if limit is None else int(limit), int(offset)]
+        return [dict(json.loads(rec), grasp_id=gid) for gid, rec in self.con.execute(sql, args)]
+
+    def grasp(self, grasp_id: int) -> dict | None:
+        """One grasp of a current set by id, or None."""
+        r = self.con.execute(
+            "SELECT g.id, g.record FROM grasps g JOIN parts p ON g.version_id = p.current_version WHERE g.id = ?", (int(grasp_id),)
+        ).fetchone()
+        return None if r is None else dict(json.loads(r["record"]), grasp_id=r["id"])
+
+    def stable_poses(self, part_id: str) -> list[dict]:
+        rows = self.con.execute(
+            "SELECT s.pose, s.rotation, s.probability FROM stable_poses s JOIN parts p ON s.version_id = p.current_version "
+            "WHERE p.id = ? ORDER BY s.pose",
+            (part_id,),
+        ).fetchall()
+        return [{"stable_pose": r["pose"], "rotation": json.loads(r["rotation"]), "probability": r["probability"]} for r in rows]
+
+    def run(self, run_id: int) -> dict | None:
+        r = self.con.execute("SELECT * FROM runs WHERE id = ?", (int(run_id),)).fetchone()
+        return None if r is None else dict(r)
+
+
+# ---------------------------------------------------------------------- helpers
+
+
+def _statements(script: str) -> list[str]:
+    """Split a migration into statements (none of ours contains a ';' inside a literal)."""
+    out, buf = [], []
+    for line in script.splitlines():
+        line = line.split("--", 1)[0]
+        buf.append(line)
+        if line.rstrip().endswith(";"):
+            stmt = "\n".join(buf).strip()
+            if stmt.strip(";").strip():
+                out.append(stmt)
+            buf = []
+    if "\n".join(buf).strip():
+        out.append("\n".join(buf).strip())
+    return out
+
+
+def _check_part(part_id, source, mass_kg, friction, part_in_world) -> None:
+    import re
+
+    if not isinstance(part_id, str) or not re.fullmatch(r"[a-z0-9][a-z0-9-]*", part_id):
+        raise StoreError(f"id: part ids are [a-z0-9-]+, got {part_id!r}")
+    if source not in ("mesh", "capture"):
+        raise StoreError(f"{part_id}: source: expected mesh | capture, got {source!r}")
+    for name, v in (("mass_kg", mass_kg), ("friction", friction)):
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not (v > 0) or v != v or v == float("inf"):
+            raise StoreError(f"{part_id}: {name}: must be a number > 0, got {v!r}")
+    if source == "capture" and part_in_world is None:
+        raise StoreError(f"{part_id}: part_in_world: required for a capture")
+
+
+def _matrix(m, shape, name) -> list:
+    try:
+        rows = [[float(x) for x in row] for row in m]
+    except (TypeError, ValueError):
+        raise StoreError(f"{name}: expected a {shape[0]}x{shape[1]} matrix of numbers") from None
+    if len(rows) != shape[0] or any(len(r) != shape[1] for r in rows) or any(x != x or abs(x) == float("inf") for r in rows for x in r):
+        raise StoreError(f"{name}: expected a finite {shape[0]}x{shape[1]} matrix")
+    return rows
