@@ -1,0 +1,138 @@
+"""The part catalog (YAML, DESIGN.md): loading and validation.
+
+    hand: paper            # or a path to a hand YAML
+    parts:
+      - id: door-mirror-l  # [a-z0-9-]+, unique
+        mesh: parts/mirror.stl        # exactly one of mesh | capture
+        unit: mm           # m (default) | mm
+        mass_kg: 2.32      # optional for meshes (then density_kg_m3 is required)
+        friction: 2.86     # mu between the finger pads and this part
+
+Every problem is a :class:`CatalogError` naming the catalog file, the part (index and id) and
+the field. :func:`load_catalog` collects the per-part problems instead of stopping at the
+first, so a batch can report and skip bad parts while it processes the rest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from pathlib import Path
+
+import yaml
+
+PART_KEYS = {"id", "mesh", "capture", "unit", "mass_kg", "density_kg_m3", "friction"}
+TOP_KEYS = {"hand", "parts"}
+ID_RE = re.compile(r"[a-z0-9][a-z0-9-]*")
+
+
+class CatalogError(ValueError):
+    """A problem with the catalog file or one of its parts (the message names both)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PartSpec:
+    """One catalog entry, validated; paths are absolute."""
+
+    id: str
+    source: str  #: "mesh" | "capture"
+    path: Path  #: the mesh file or the capture folder
+    unit: str  #: "m" | "mm" (scale of the mesh / capture geometry)
+    friction: float
+    mass_kg: float | None = None
+    density_kg_m3: float | None = None
+
+    @property
+    def scale(self) -> float:
+        return 1e-3 if self.unit == "mm" else 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Catalog:
+    path: Path
+    hand: str  #: "paper" or an absolute path to a hand YAML
+    parts: tuple  #: valid :class:`PartSpec` entries, in file order
+    errors: tuple  #: (part label, message) for every entry that failed validation
+
+
+def _positive(where: str, key: str, v) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise CatalogError(f"{where}: {key}: must be a number > 0, got {v!r}")
+    return float(v)
+
+
+def _part(where: str, entry, base: Path, seen: set) -> PartSpec:
+    if not isinstance(entry, dict):
+        raise CatalogError(f"{where}: expected a mapping with id, mesh|capture, friction, got {type(entry).__name__}")
+    unknown = sorted(set(entry) - PART_KEYS)
+    if unknown:
+        raise CatalogError(f"{where}: unknown key(s) {', '.join(unknown)} (allowed: {', '.join(sorted(PART_KEYS))})")
+    pid = entry.get("id")
+    if not isinstance(pid, str) or not ID_RE.fullmatch(pid):
+        raise CatalogError(f"{where}: id: must match [a-z0-9-]+, got {pid!r}")
+    if pid in seen:
+        raise CatalogError(f"{where}: id: duplicate part id {pid!r}")
+    has = [k for k in ("mesh", "capture") if k in entry]
+    if len(has) != 1:
+        raise CatalogError(f"{where}: exactly one of mesh | capture is required, got {has or 'neither'}")
+    source = has[0]
+    raw = entry[source]
+    if not isinstance(raw, str) or not raw:
+        raise CatalogError(f"{where}: {source}: expected a path, got {raw!r}")
+    path = (base / raw).resolve()
+    if source == "mesh" and not path.is_file():
+        raise CatalogError(f"{where}: mesh: file not found: {path}")
+    if source == "capture" and not path.is_dir():
+        raise CatalogError(f"{where}: capture: folder not found: {path}")
+    unit = entry.get("unit", "m")
+    if unit not in ("m", "mm"):
+        raise CatalogError(f"{where}: unit: expected m or mm, got {unit!r}")
+    if "friction" not in entry:
+        raise CatalogError(f"{where}: friction: missing (the pad-part friction coefficient mu)")
+    friction = _positive(where, "friction", entry["friction"])
+    mass = _positive(where, "mass_kg", entry["mass_kg"]) if "mass_kg" in entry else None
+    density = _positive(where, "density_kg_m3", entry["density_kg_m3"]) if "density_kg_m3" in entry else None
+    if mass is None and (source == "capture" or density is None):
+        need = "mass_kg" if source == "capture" else "mass_kg or density_kg_m3"
+        raise CatalogError(f"{where}: {need}: missing")
+    return PartSpec(pid, source, path, unit, friction, mass, density)
+
+
+def load_catalog(path) -> Catalog:
+    """Read and validate a catalog. Raises CatalogError when the file itself is unusable;
+    problems of single parts land in ``Catalog.errors`` and the part is left out."""
+    path = Path(path)
+    if not path.is_file():
+        raise CatalogError(f"{path}: catalog file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise CatalogError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise CatalogError(f"{path}: expected a mapping with 'hand' and 'parts'")
+    unknown = sorted(set(data) - TOP_KEYS)
+    if unknown:
+        raise CatalogError(f"{path}: unknown key(s) {', '.join(unknown)} (allowed: hand, parts)")
+    hand = data.get("hand", "paper")
+    if not isinstance(hand, str) or not hand:
+        raise CatalogError(f"{path}: hand: expected 'paper' or a path to a hand YAML, got {hand!r}")
+    if hand != "paper":
+        hp = (path.parent / hand).resolve()
+        if not hp.is_file():
+            raise CatalogError(f"{path}: hand: file not found: {hp}")
+        hand = str(hp)
+    entries = data.get("parts")
+    if not isinstance(entries, list) or not entries:
+        raise CatalogError(f"{path}: parts: expected a non-empty list")
+    parts, errors, seen = [], [], set()
+    for k, entry in enumerate(entries):
+        label = f"parts[{k}]" + (f" ({entry['id']})" if isinstance(entry, dict) and isinstance(entry.get("id"), str) else "")
+        try:
+            spec = _part(f"{path}: {label}", entry, path.parent, seen)
+        except CatalogError as exc:
+            errors.append((label, str(exc)))
+            continue
+        seen.add(spec.id)
+        parts.append(spec)
+    return Catalog(path, hand, tuple(parts), tuple(errors))
