@@ -101,6 +101,53 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_precompute(args) -> int:
+    from pipeline.precompute import PrecomputeOptions, precompute
+
+    opt = PrecomputeOptions(max_poses=args.max_poses, n_candidates=args.candidates)
+    summary = precompute(args.catalog, args.db, opt)
+    print()
+    print(f"{'part':24s} {'status':22s} {'poses':>5s} {'grasps':>6s} {'best xi [N]':>11s} {'evaluated':>10s} {'s':>6s}")
+    for r in summary["parts"]:
+        xi = f"{r['best_xi_N']:.1f}" if "best_xi_N" in r else ""
+        secs = f"{r['seconds']:.1f}" if "seconds" in r else ""
+        print(f"{r['part'][:24]:24s} {r['status'][:22]:22s} {r.get('poses', ''):>5} {r.get('grasps', ''):>6} {xi:>11s} {r.get('evaluated', ''):>10} {secs:>6s}")
+        if r.get("message"):
+            print(f"    {r['message']}")
+    print(f"{len(summary['parts'])} parts, {summary['failed']} failed, {summary['seconds']:.1f} s; database {args.db}")
+    return 1 if summary["failed"] else 0
+
+
+def cmd_parts(args) -> int:
+    from db.store import Store
+
+    with Store(args.db, readonly=True) as st:
+        parts = st.parts()
+    if args.json:
+        print(json.dumps(parts, indent=2))
+    else:
+        for p in parts:
+            print(f"{p['id']:24s} {p['source']:8s} {p['mass_kg']:8.3f} kg  mu {p['friction']:.2f}  {p['stable_poses']} poses  {p['grasps']} grasps  {p['status']}")
+    return 0
+
+
+def cmd_grasps(args) -> int:
+    from db.store import Store
+
+    with Store(args.db, readonly=True) as st:
+        gs = st.grasps(args.part_id, stable_pose=args.stable_pose, limit=args.top)
+    if args.json:
+        print(json.dumps(gs, indent=2))
+    else:
+        for g in gs:
+            q = g["quality"]
+            print(f"pose {g['stable_pose']} rank {g['rank']:3d}  xi {q['xi_N']:7.2f} N  V* {q['margin_N']:7.2f} N  "
+                  f"resist {q['resist_min_N']:7.1f} N  q_s {[round(x * 1e3, 1) for x in g['prismatic_m']]} mm  (id {g['grasp_id']})")  # fmt: skip
+        if not gs:
+            print(f"{args.part_id}: no grasps stored")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="graspdb", description="Grasp database for a four-fingered hand (Nakashima et al.).")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -112,6 +159,23 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--mode", choices=("paper", "exact"), default="paper", help="constraint polyhedron")
     e.add_argument("--no-optimize", dest="optimize", action="store_false", help="forces at the initial configuration only")
     e.set_defaults(func=cmd_example3)
+    p = sub.add_parser("precompute", help="run the batch over a catalog into a grasp database")
+    p.add_argument("catalog", help="catalog YAML (DESIGN.md)")
+    p.add_argument("--db", required=True, help="SQLite file (created if missing)")
+    p.add_argument("--max-poses", type=int, default=4, help="stable poses per part (default 4)")
+    p.add_argument("--candidates", type=int, default=3000, help="contact candidates per pose and yaw (default 3000)")
+    p.set_defaults(func=cmd_precompute)
+    q = sub.add_parser("parts", help="list the part types in a grasp database")
+    q.add_argument("--db", required=True)
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_parts)
+    g = sub.add_parser("grasps", help="list a part's ranked grasps")
+    g.add_argument("--db", required=True)
+    g.add_argument("part_id")
+    g.add_argument("--stable-pose", type=int, default=None)
+    g.add_argument("--top", type=int, default=None)
+    g.add_argument("--json", action="store_true")
+    g.set_defaults(func=cmd_grasps)
     return ap
 
 
@@ -122,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
 
         jaxgrasp.enable_compilation_cache()
         return args.func(args)
-    except (ValueError, FileNotFoundError, OSError) as exc:
+    except (ValueError, FileNotFoundError, OSError) as exc:  # includes CatalogError, StoreError
         print(f"graspdb: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

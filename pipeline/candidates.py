@@ -1,0 +1,80 @@
+"""Contact candidates: four-finger contact sets drawn from a part's surface points, for one
+orientation, evaluated as one engine batch; the synthesis starts from the best.
+
+Pre-filters (cheap, numpy) before the engine sees a candidate:
+
+* opposition: fingers 0 and 3 push along +Z_h and fingers 1 and 2 along -Z_h (the inferred
+  layout of ``jaxgrasp/data/paper_hand.yaml``), so their contacts' inward normals must be
+  within 60° of those directions;
+* geometry of the hand: fingers 0/1 sit at +X_h of fingers 3/2 (L2 = 48..158 mm between the
+  pairs), each pair's two contacts at about the same X_h and Y_h.
+
+Each candidate is placed so that its contacts' centroid sits where Example 3's initial
+contacts have theirs in Σ_h (a pose the hand is known to reach), then evaluated exactly
+(IK of every branch, polyhedra, LP) in one batch by :func:`jaxgrasp.synthesis.evaluate`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from jaxgrasp import synthesis as S
+
+#: Σ_h seen from a world frame with +Z up: the fingers point down (+Y_h = -Z_w), X_h = X_w.
+R_WH = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+R_HW = R_WH.T
+
+PUSH = np.array([[0, 0, 1.0], [0, 0, -1.0], [0, 0, -1.0], [0, 0, 1.0]])  #: push direction of finger i in Σ_h
+
+
+def sweet_spot() -> np.ndarray:
+    """Centroid (3,) in Σ_h [m] of Example 3's initial contacts (a reachable working point)."""
+    from jaxgrasp.kinematics import example_contacts_in_hand, example_p_m
+    from pipeline.examples import example3_contacts_m
+
+    c_m, n_m = example3_contacts_m()
+    ch, _ = example_contacts_in_hand(c_m, n_m, example_p_m("example_3_initial"))
+    return ch.mean(axis=0)
+
+
+def sample_candidates(points_m, normals_m, R_hm, n: int = 4000, seed: int = 0, cos_max: float = 0.5):
+    """Up to n contact index sets (C, 4) passing the pre-filters for orientation R_hm."""
+    rng = np.random.default_rng(seed)
+    P = np.asarray(points_m) @ np.asarray(R_hm).T
+    N = np.asarray(normals_m) @ np.asarray(R_hm).T
+    pool = [np.flatnonzero(N @ PUSH[i] >= cos_max) for i in range(4)]
+    if any(len(p) == 0 for p in pool):
+        return np.zeros((0, 4), int)
+    out = []
+    tries = 0
+    while sum(len(o) for o in out) < n and tries < 20:
+        tries += 1
+        m = 4 * n
+        idx = np.stack([rng.choice(pool[i], m) for i in range(4)], axis=1)
+        X, Y = P[idx, 0], P[idx, 1]
+        ok = (np.abs(X[:, 0] - X[:, 1]) < 0.03) & (np.abs(X[:, 3] - X[:, 2]) < 0.03)
+        dx = 0.5 * (X[:, 0] + X[:, 1]) - 0.5 * (X[:, 3] + X[:, 2])
+        ok &= (dx > 0.03) & (dx < 0.16)
+        ok &= (np.ptp(Y, axis=1) < 0.03)
+        out.append(idx[ok])
+    cand = np.unique(np.concatenate(out), axis=0)
+    return cand[:n]
+
+
+def best_candidates(hand, obj: S.ObjectModel, R_hm, n: int = 4000, keep: int = 3, seed: int = 0, K: int = 8, mode: str = "paper"):
+    """Evaluate sampled candidates in one batch; returns (starts, n_evaluated) where starts is
+    a list of (contact idx (4,), p_m (3,), V*) for the ``keep`` best with V* > -inf."""
+    cand = sample_candidates(obj.points, obj.normals, R_hm, n, seed)
+    if len(cand) == 0:
+        return [], 0
+    R = np.asarray(R_hm)
+    target = sweet_spot()
+    ch_rel = np.einsum("ij,ckj->cki", R, obj.points[cand])  # contact offsets from p_m in Σ_h
+    p_m = target - ch_rel.mean(axis=1)
+    ch = p_m[:, None, :] + ch_rel
+    nh = np.einsum("ij,ckj->cki", R, obj.normals[cand])
+    mg = obj.mass_kg * S.G_MS2 * S.GRAVITY_H
+    ev = S.evaluate(hand, ch, nh, np.zeros((len(cand), 2)), p_m, mg, obj.mu, K=K, mode=mode)
+    order = np.argsort(-ev.margin)
+    starts = [(cand[k], p_m[k], float(ev.margin[k])) for k in order[:keep] if np.isfinite(ev.margin[k])]
+    return starts, len(cand)

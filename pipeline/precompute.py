@@ -1,0 +1,141 @@
+"""The batch: catalog → parts → stable poses → contact candidates → synthesis → ranked grasps in SQLite.
+
+For each part of the catalog (mesh sources; stereo captures are not implemented yet and are
+reported as failed parts):
+
+1. the inputs hash (mesh bytes, catalog entry, hand model, parameters, code version); a part
+   whose current grasp set has the same hash is skipped;
+2. the mesh (:mod:`pipeline.mesh`): Σ_m, mass, surface points, stable poses;
+3. per stable pose, per yaw of the part about the vertical: sampled contact candidates
+   evaluated in one engine batch (:mod:`pipeline.candidates`), the best as the start;
+4. :func:`jaxgrasp.synthesize` over the pose's yaws (ranked grasps);
+5. :meth:`db.store.Store.replace_part`: the part's new grasp set in one transaction.
+
+A part that fails is reported (one line naming the part and the file or field), marked
+failed in the store, and the batch goes on. Interrupting the batch loses at most the part
+in progress: finished parts are committed, and a rerun skips them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+CODE_VERSION = "0.1.0"
+
+
+@dataclasses.dataclass(frozen=True)
+class PrecomputeOptions:
+    n_points: int = 4000  #: surface samples per part
+    max_poses: int = 4  #: stable poses kept per part (most likely first)
+    yaws: tuple = (0.0, 1.5707963267948966)  #: rotations of the resting part about the vertical [rad]
+    n_candidates: int = 3000  #: contact candidates per pose and yaw
+    K: int = 8
+    mode: str = "paper"
+    extended: bool = False  #: also search p_m,y and ψ in the synthesis
+
+    def params(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def inputs_hash(spec, hand_name: str, opt: PrecomputeOptions) -> str:
+    h = hashlib.sha256()
+    h.update(Path(spec.path).read_bytes() if spec.source == "mesh" else b"capture:" + str(spec.path).encode())
+    meta = {"id": spec.id, "source": spec.source, "unit": spec.unit, "mass_kg": spec.mass_kg, "density": spec.density_kg_m3,
+            "friction": spec.friction, "hand": hand_name, "params": opt.params(), "code": CODE_VERSION}  # fmt: skip
+    h.update(json.dumps(meta, sort_keys=True).encode())
+    return h.hexdigest()[:32]
+
+
+def _part_grasps(hand, spec, opt: PrecomputeOptions):
+    """(poses for the store, grasp records, candidates evaluated) of one mesh part."""
+    from jaxgrasp import synthesis as S
+    from pipeline import candidates as C
+    from pipeline.mesh import load_mesh_part, stable_poses
+
+    part = load_mesh_part(spec.id, spec.path, spec.scale, spec.mass_kg, spec.density_kg_m3, opt.n_points)
+    obj = S.ObjectModel(part.points, part.normals, part.mass_kg, spec.friction, name=spec.id)
+    poses = stable_poses(part, opt.max_poses)
+    records, n_eval = [], 0
+    sopt = S.SynthesisOptions(K=opt.K, mode=opt.mode, **({} if opt.extended else {"grid_y": (0.0,), "grid_psi": (0.0,)}))
+    for k, (R_wm, _prob) in enumerate(poses):
+        Rs, idx, p0 = [], [], []
+        for yaw in opt.yaws:
+            R_hm = S.rot_y(yaw) @ C.R_HW @ R_wm
+            starts, ne = C.best_candidates(hand, obj, R_hm, opt.n_candidates, keep=1, K=opt.K, mode=opt.mode)
+            n_eval += ne
+            if starts:
+                Rs.append(R_hm)
+                idx.append(starts[0][0])
+                p0.append(starts[0][1])
+        if not Rs:
+            continue
+        res = S.synthesize(hand, obj, np.stack(Rs), np.stack(idx), np.stack(p0), (0.0, 0.0), sopt)
+        n_eval += res.stats["grasps_evaluated"]
+        for g in res.grasps:
+            records.append(dict(g.record(), stable_pose=k))
+    store_poses = [{"rotation": R.tolist(), "probability": p} for R, p in poses]
+    return part, store_poses, records, n_eval
+
+
+def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=sys.stdout) -> dict:
+    """Run the batch; returns a summary {"parts": [...], "failed": n, "skipped": n, "seconds": s}."""
+    import jaxgrasp as jg
+    from db.store import Store
+    from pipeline.catalog import load_catalog
+
+    opt = opt or PrecomputeOptions()
+    t_all = time.perf_counter()
+    cat = load_catalog(catalog_path)
+    hand = jg.paper_hand() if cat.hand == "paper" else jg.load_hand(cat.hand)
+    hand_name = hand.name
+    rows = []
+    for label, msg in cat.errors:
+        print(f"FAILED {label}: {msg}", file=out, flush=True)
+        rows.append({"part": label, "status": "failed", "message": msg})
+    total = len(cat.parts)
+    with Store(db_path) as st:
+        run = st.start_run(str(Path(catalog_path).resolve()), total + len(cat.errors))
+        failed, done = len(cat.errors), 0
+        for n, spec in enumerate(cat.parts, start=1):
+            t0 = time.perf_counter()
+            try:
+                h = inputs_hash(spec, hand_name, opt)
+                if st.has_version(spec.id, h):
+                    rows.append({"part": spec.id, "status": "skipped (unchanged)", "grasps": st.part(spec.id)["grasps"]})
+                    print(f"[{n}/{total}] {spec.id}: unchanged, skipped", file=out, flush=True)
+                    done += 1
+                    continue
+                if spec.source != "mesh":
+                    raise ValueError(f"{spec.id}: {spec.path}: stereo capture sources are not implemented yet")
+                part, poses, records, n_eval = _part_grasps(hand, spec, opt)
+                st.upsert_part(spec.id, "mesh", part.mass_kg, spec.friction)
+                if not records:
+                    raise ValueError(f"{spec.id}: no grasp found in {len(poses)} stable poses ({n_eval} candidates evaluated)")
+                st.replace_part(spec.id, h, hand_name, opt.params(), poses, records)
+                dt = time.perf_counter() - t0
+                best = max(r["quality"]["xi_N"] for r in records)
+                rows.append({"part": spec.id, "status": "ok", "poses": len(poses), "grasps": len(records), "best_xi_N": best,
+                             "evaluated": n_eval, "seconds": dt})  # fmt: skip
+                print(f"[{n}/{total}] {spec.id}: {len(poses)} poses, {len(records)} grasps (best xi {best:.1f} N), "
+                      f"{n_eval:,} grasps evaluated in {dt:.1f} s ({n_eval / dt:,.0f}/s)", file=out, flush=True)  # fmt: skip
+                done += 1
+            except (ValueError, OSError) as exc:
+                failed += 1
+                msg = str(exc).splitlines()[0]
+                print(f"[{n}/{total}] FAILED {msg}", file=out, flush=True)
+                rows.append({"part": spec.id, "status": "failed", "message": msg})
+                try:
+                    if st.part(spec.id) is not None:
+                        st.set_status(spec.id, "failed", msg)
+                except ValueError:
+                    pass
+            st.update_run(run, done, failed)
+        st.update_run(run, done, failed, status="failed" if failed else "done")
+    return {"parts": rows, "failed": failed, "seconds": time.perf_counter() - t_all}

@@ -1,0 +1,103 @@
+"""pipeline.precompute end to end on a small catalog: stored grasps checked independently.
+
+The checks use only the stored records, numpy and the box's geometry: forces balance the
+stored gravity (forces and moments), lie in the friction cone |f_t| <= μ f_n, joint torques
+within the hand's limits, contacts on the box surface with the face normals, ξ = d_min·min σ,
+ranks by ξ. Also: unchanged parts are skipped, a bad part is reported and the rest kept.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+import jaxgrasp as jg
+from db.store import Store
+from pipeline.cli import main
+from pipeline.precompute import PrecomputeOptions, precompute
+
+BOX_MM = (100.0, 60.0, 150.0)
+OPT = PrecomputeOptions(max_poses=1, yaws=(0.0,), n_candidates=800)
+
+
+@pytest.fixture(scope="module")
+def batch(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cat")
+    trimesh.creation.box(BOX_MM).export(d / "box.stl")
+    (d / "catalog.yaml").write_text(
+        "hand: paper\nparts:\n"
+        "  - {id: box-part, mesh: box.stl, unit: mm, mass_kg: 0.5, friction: 1.0}\n"
+        "  - {id: broken, mesh: missing.stl, mass_kg: 1, friction: 1}\n"
+    )
+    out = io.StringIO()
+    summary = precompute(d / "catalog.yaml", d / "g.db", OPT, out=out)
+    return d, summary, out.getvalue()
+
+
+def test_bad_part_reported_rest_kept(batch):
+    d, summary, log = batch
+    assert summary["failed"] == 1
+    assert "broken" in log and "missing.stl" in log and "Traceback" not in log
+    with Store(d / "g.db") as st:
+        (p,) = st.parts()
+        assert p["id"] == "box-part" and p["status"] == "ok" and p["grasps"] > 0 and p["stable_poses"] == 1
+
+
+def test_stored_grasps_hold_independently(batch):
+    d, _, _ = batch
+    hand = jg.paper_hand()
+    tau_max = np.asarray(hand.tau_max)
+    half = np.array(BOX_MM) * 1e-3 / 2
+    with Store(d / "g.db") as st:
+        gs = st.grasps("box-part")
+    assert gs
+    for g in gs:
+        R = np.array(g["object_in_hand"]["rotation"])
+        p = np.array(g["object_in_hand"]["position_m"])
+        mg = np.array(g["gravity_hand_N"])
+        assert np.allclose(mg, [0.0, 0.5 * 9.81, 0.0])
+        c_m = np.array([f["contact_part_m"] for f in g["fingers"]])
+        n_m = np.array([f["normal_part"] for f in g["fingers"]])
+        f_h = np.array([f["force_hand_N"] for f in g["fingers"]])
+        c_h = p + c_m @ R.T
+        n_h = n_m @ R.T
+        scale = 1.0 + np.abs(f_h).max()
+        assert np.abs(f_h.sum(axis=0) + mg).max() <= 1e-6 * scale
+        assert np.abs(np.cross(c_h - p, f_h).sum(axis=0)).max() <= 1e-6 * scale
+        fn = np.einsum("ij,ij->i", f_h, n_h)
+        ft = np.linalg.norm(f_h - fn[:, None] * n_h, axis=1)
+        assert np.all(fn > 0) and np.all(ft <= 1.0 * fn + 1e-9)
+        tau = np.array([f["torques_Nm"] for f in g["fingers"]])
+        assert np.all(np.abs(tau) <= tau_max + 1e-9)
+        # On the box: each contact on a face, its normal that face's inward normal.
+        k = np.argmax(np.abs(n_m), axis=1)
+        r = np.arange(4)
+        assert np.allclose(np.abs(c_m[r, k]), half[k], atol=1e-9)
+        assert np.allclose(np.abs(n_m[r, k]), 1.0, atol=1e-9) and np.all(n_m[r, k] * c_m[r, k] < 0)
+        q = g["quality"]
+        assert q["xi_N"] == pytest.approx(q["margin_N"] * min(q["sigma"]), rel=1e-12)
+    xi = [g["quality"]["xi_N"] for g in gs]
+    assert xi == sorted(xi, reverse=True) and [g["rank"] for g in gs] == list(range(1, len(gs) + 1))
+
+
+def test_unchanged_parts_are_skipped_and_cli_reads(batch, capsys):
+    d, _, _ = batch
+    with Store(d / "g.db") as st:
+        before = st.grasps("box-part")
+    out = io.StringIO()
+    summary = precompute(d / "catalog.yaml", d / "g.db", OPT, out=out)
+    assert "box-part: unchanged, skipped" in out.getvalue()
+    with Store(d / "g.db") as st:
+        assert st.grasps("box-part") == before
+    assert main(["grasps", "--db", str(d / "g.db"), "box-part", "--top", "2", "--json"]) == 0
+    top = json.loads(capsys.readouterr().out)
+    assert [g["rank"] for g in top] == list(range(1, min(2, len(before)) + 1))
+    assert main(["grasps", "--db", str(d / "g.db"), "no-such-part"]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == "graspdb: error: no-such-part: unknown part"
+    assert main(["parts", "--db", str(d / "missing.db")]) == 2
+    assert summary["failed"] == 1
