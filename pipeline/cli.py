@@ -1,6 +1,9 @@
 """The ``graspdb`` command line.
 
-    graspdb demo              the main job on the built-in default (today: Example 3, forces and synthesis)
+    graspdb demo              the main job: the bundled sample catalog into SQLite, then Example 3
+    graspdb precompute CATALOG --db PATH    the batch over a catalog (mesh parts)
+    graspdb parts --db PATH [--json]        the part types stored
+    graspdb grasps --db PATH PART_ID [--stable-pose K] [--top N] [--json]
     graspdb example3 [--json] the paper's Example 3 beside the paper's numbers
 
 Errors in the input end the command with a one-line message (exit code 2), never a traceback.
@@ -93,12 +96,33 @@ def cmd_example3(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    from pathlib import Path
+
+    from db.store import Store
+    from pipeline.precompute import PrecomputeOptions, precompute
+    from pipeline.samples import write_sample_catalog
+
     t0 = time.perf_counter()
-    print("graspdb demo: the engine on the paper's Example 3 (the catalog batch lands with the pipeline)")
+    out = Path(args.out)
+    cat = write_sample_catalog(out)
+    db = out / "grasps.db"
+    print(f"graspdb demo: the bundled sample catalog ({cat}) into {db}")
+    summary = precompute(cat, db, PrecomputeOptions(max_poses=2, yaws=(0.0,), n_candidates=1500))
+    print()
+    with Store(db, readonly=True) as st:
+        for p in st.parts():
+            top = st.grasps(p["id"], limit=3)
+            print(f"{p['id']}: {p['stable_poses']} stable poses, {p['grasps']} grasps, status {p['status']}")
+            for g in top:
+                q = g["quality"]
+                print(f"   pose {g['stable_pose']} rank {g['rank']}: xi {q['xi_N']:.2f} N, V* {q['margin_N']:.2f} N, "
+                      f"exact resistance {q['resist_min_N']:.1f} N")  # fmt: skip
+    print()
+    print("and the paper's Example 3 beside the paper:")
     rep = _example3_report(8, "paper")
     _print_example3(rep)
-    print(f"done in {time.perf_counter() - t0:.1f} s")
-    return 0
+    print(f"done in {time.perf_counter() - t0:.1f} s ({summary['failed']} failed parts); inspect with: graspdb grasps --db {db} PART_ID")
+    return 1 if summary["failed"] else 0
 
 
 def cmd_precompute(args) -> int:
@@ -151,7 +175,8 @@ def cmd_grasps(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="graspdb", description="Grasp database for a four-fingered hand (Nakashima et al.).")
     sub = ap.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("demo", help="run the main job on the built-in default")
+    d = sub.add_parser("demo", help="run the main job on the built-in default (the sample catalog, then Example 3)")
+    d.add_argument("--out", default="graspdb-demo", help="folder for the sample catalog and its database (default ./graspdb-demo)")
     d.set_defaults(func=cmd_demo)
     e = sub.add_parser("example3", help="reproduce the paper's Example 3 beside the paper's numbers")
     e.add_argument("--json", action="store_true", help="print JSON")

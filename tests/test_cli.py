@@ -78,11 +78,17 @@ def test_example3_text(capsys, xi_ours):
     assert "Traceback" not in out + err
 
 
-def test_demo(capsys, xi_ours):
-    rc, out, err = _run(capsys, ["demo"])
+def test_demo(capsys, xi_ours, tmp_path):
+    rc, out, err = _run(capsys, ["demo", "--out", str(tmp_path)])
     assert rc == 0, err
     assert "xi" in out
     assert f"{xi_ours:.2f}" in out
+    from db.store import Store
+
+    with Store(tmp_path / "grasps.db", readonly=True) as st:
+        parts = st.parts()
+    assert {p["id"] for p in parts} == {"mirror-shell", "l-bracket", "flanged-sleeve", "housing-box"}
+    assert all(p["status"] == "ok" and p["grasps"] > 0 for p in parts)
 
 
 def test_bad_K_is_one_line_exit_2(capsys):
