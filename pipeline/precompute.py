@@ -137,5 +137,9 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
                 except ValueError:
                     pass
             st.update_run(run, done, failed)
+            left = total - n
+            if left:
+                eta = (time.perf_counter() - t_all) / n * left
+                print(f"    progress: {n}/{total} parts, ETA {int(eta // 60)}m{int(eta % 60):02d}s", file=out, flush=True)
         st.update_run(run, done, failed, status="failed" if failed else "done")
     return {"parts": rows, "failed": failed, "seconds": time.perf_counter() - t_all}

@@ -101,3 +101,62 @@ def test_unchanged_parts_are_skipped_and_cli_reads(batch, capsys):
     assert err.strip() == "graspdb: error: no-such-part: unknown part"
     assert main(["parts", "--db", str(d / "missing.db")]) == 2
     assert summary["failed"] == 1
+
+
+_RUN = r"""
+import sys
+sys.path.insert(0, {root!r})
+from jaxgrasp._jax import enable_compilation_cache
+enable_compilation_cache({root!r} + "/.jax_cache")  # the tests' cache: no recompilation
+from pipeline.precompute import PrecomputeOptions, precompute
+precompute({cat!r}, {db!r}, PrecomputeOptions(max_poses=1, yaws=(0.0,), n_candidates=800))
+"""
+
+
+def test_kill_9_during_a_run_then_rerun_completes(tmp_path):
+    """A run is killed (SIGKILL) after its first part is committed, while it works on the
+    second; the rerun skips the first, finishes the second; the file is intact and no part
+    holds a partial or duplicated set."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    for name, dims in (("a", (100.0, 60.0, 150.0)), ("b", (110.0, 70.0, 140.0))):
+        trimesh.creation.box(dims).export(tmp_path / f"{name}.stl")
+    cat = tmp_path / "catalog.yaml"
+    cat.write_text("parts:\n  - {id: part-a, mesh: a.stl, unit: mm, mass_kg: 0.5, friction: 1.0}\n"
+                   "  - {id: part-b, mesh: b.stl, unit: mm, mass_kg: 0.6, friction: 1.0}\n")  # fmt: skip
+    db = tmp_path / "g.db"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-c", _RUN.format(root=str(root), cat=str(cat), db=str(db))],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)  # fmt: skip
+    try:
+        for line in proc.stdout:
+            if line.startswith("[1/2] part-a:"):
+                break
+        os.kill(proc.pid, signal.SIGKILL)  # part-b is in progress
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    with Store(db) as st:
+        assert st.integrity_check() == "ok"
+        got = {p["id"]: p for p in st.parts()}
+        assert got["part-a"]["status"] == "ok" and got["part-a"]["grasps"] > 0
+        assert "part-b" not in got or got["part-b"]["grasps"] == 0
+        a_before = st.grasps("part-a")
+    out = io.StringIO()
+    summary = precompute(cat, db, OPT, out=out)
+    assert summary["failed"] == 0
+    assert "part-a: unchanged, skipped" in out.getvalue()
+    with Store(db) as st:
+        assert st.integrity_check() == "ok"
+        assert st.grasps("part-a") == a_before
+        for pid in ("part-a", "part-b"):
+            gs = st.grasps(pid)
+            assert gs and [g["rank"] for g in gs] == list(range(1, len(gs) + 1))
+        assert st.con.execute("SELECT COUNT(*) FROM part_versions").fetchone()[0] == 2
