@@ -163,9 +163,11 @@ def _least_norm(vs, R, rank_ok, b):
     return _q_apply(vs, jnp.concatenate([u, pad])[:, None])[:, 0]
 
 
-def _householder_nullspace(A_e: jnp.ndarray, b_e: jnp.ndarray):
-    """Orthonormal null space N (12, 6), least-norm solution f0 (12,) of A_e f = b_e, rank_ok."""
-    vs, R, rank_ok = _householder(A_e)
+def _householder_nullspace(A_e: jnp.ndarray, b_e: jnp.ndarray, qr=None):
+    """Orthonormal null space N (12, 6), least-norm solution f0 (12,) of A_e f = b_e, rank_ok.
+
+    qr : the factors of :func:`_householder` when the caller already has them."""
+    vs, R, rank_ok = _householder(A_e) if qr is None else qr
     m, n = A_e.shape[1], R.shape[0]
     u = _forward_sub(R, rank_ok, b_e)
     # One pass of the reflections over [u; 0 | I[:, n:]] gives f0 and N together.
@@ -743,7 +745,7 @@ def _resistance_lps(A_e, b_e, A_f, b_f, p_m, U):
     """One grasp, D directions → D LPs: max t s.t. A_e f = b_e - G(p_m) u t, A_f f <= b_f."""
     Ah, bh, mask = _normalize_rows(A_f, b_f)
     vs, R, rank_ok = _householder(A_e)
-    N, f0, _ = _householder_nullspace(A_e, b_e)
+    N, f0, _ = _householder_nullspace(A_e, b_e, (vs, R, rank_ok))
     c = jnp.where(mask, bh - jnp.sum(Ah * f0.reshape(4, 1, 3), axis=-1), 0.0)
     scale = jnp.maximum(jnp.max(jnp.abs(c)), 1e-3)
     G = grasp_map(p_m)

@@ -537,14 +537,15 @@ def _why_not(pb: _Problem, s: _Start) -> str:
 def _finish(pb: _Problem, s: _Start, orientation: int) -> Grasp:
     """Recompute everything at the final configuration (one evaluation, all branches), plus
     the ellipsoid, the exact resistance and the joint torques."""
-    ev = pb.evaluate(s.idx[None], s.R[None], np.array([s.p_y]), s.x[None])
     ch, nh, qs, pm = pb.place(s.idx[None], s.R[None], np.array([s.p_y]), s.x[None])
+    fc = _constraints(pb.hand, ch, nh, qs, pb.obj.mu, pb.opt.K, pb.opt.mode)
+    ev = _solve_rows(fc, np.zeros((1, 4), int), ch, pm, pb.mg)
+    pb.n_evals += ev.n_lps
     margin = float(ev.margin[0])
     ell = disturbance_ellipsoid(ch[0], pm[0], margin)
-    fc = _fc_batch(pb.opt.K, pb.opt.mode)(pb.hand, *[_pad_rows(a, 8) for a in (ch, nh, qs)], jnp.float64(pb.obj.mu))
     br = ev.branches[0]
-    A_f = np.asarray(fc.A)[0, np.arange(4), br]
-    b_f = np.asarray(fc.b)[0, np.arange(4), br]
+    A_f = fc.A[0, np.arange(4), br]
+    b_f = fc.b[0, np.arange(4), br]
     A_e, b_e = equilibrium(ch[0], pm[0], pb.mg)
     res = disturbance_resistance(np.asarray(A_e), np.asarray(b_e), A_f, b_f, pm[0])
     torques = np.einsum("ijk,ik->ij", ev.JT[0], ev.forces[0])  # τ = Jᵀ f, joints 2..5

@@ -16,6 +16,8 @@ contacts have theirs in Σ_h (a pose the hand is known to reach), then evaluated
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from jaxgrasp import synthesis as S
@@ -27,14 +29,19 @@ R_HW = R_WH.T
 PUSH = np.array([[0, 0, 1.0], [0, 0, -1.0], [0, 0, -1.0], [0, 0, 1.0]])  #: push direction of finger i in Σ_h
 
 
-def sweet_spot() -> np.ndarray:
-    """Centroid (3,) in Σ_h [m] of Example 3's initial contacts (a reachable working point)."""
+@functools.lru_cache(maxsize=1)
+def _sweet_spot() -> tuple:
     from jaxgrasp.kinematics import example_contacts_in_hand, example_p_m
     from pipeline.examples import example3_contacts_m
 
     c_m, n_m = example3_contacts_m()
     ch, _ = example_contacts_in_hand(c_m, n_m, example_p_m("example_3_initial"))
-    return ch.mean(axis=0)
+    return tuple(ch.mean(axis=0))
+
+
+def sweet_spot() -> np.ndarray:
+    """Centroid (3,) in Σ_h [m] of Example 3's initial contacts (a reachable working point)."""
+    return np.array(_sweet_spot())
 
 
 def sample_candidates(points_m, normals_m, R_hm, n: int = 4000, seed: int = 0, cos_max: float = 0.5):
