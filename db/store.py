@@ -23,13 +23,16 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import io
 import json
 import os
 import sqlite3
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-SCHEMA_VERSION = 1
+import numpy as np
+
+SCHEMA_VERSION = 2
 
 #: Migration k brings user_version k-1 to k.
 MIGRATIONS: list[str] = [
@@ -84,7 +87,27 @@ MIGRATIONS: list[str] = [
         finished_at TEXT
     );
     """,
+    # 2: what inspection and localization need beside the records: the part's geometry, the
+    # evaluated contact candidates per pose, and each grasp's optimization history.
+    """
+    CREATE TABLE part_geometry (
+        version_id INTEGER PRIMARY KEY REFERENCES part_versions(id) ON DELETE CASCADE,
+        kind TEXT NOT NULL CHECK (kind IN ('mesh', 'cloud')),
+        data BLOB NOT NULL                        -- npz: vertices, faces, points, normals (Σ_m, m)
+    );
+    CREATE TABLE candidates (
+        version_id INTEGER NOT NULL,
+        pose INTEGER NOT NULL,
+        data BLOB NOT NULL,                       -- npz: contacts_part_m (C,4,3), margin_N (C,)
+        FOREIGN KEY (version_id, pose) REFERENCES stable_poses(version_id, pose) ON DELETE CASCADE,
+        PRIMARY KEY (version_id, pose)
+    );
+    ALTER TABLE grasps ADD COLUMN history TEXT;  -- JSON [[stage, V_N], ...] or NULL
+    """,
 ]
+
+#: Arrays of a part's geometry blob, all in Σ_m [m]; faces is (0, 3) for a cloud.
+GEOMETRY_ARRAYS = ("vertices", "faces", "points", "normals")
 
 
 def _now() -> str:
@@ -200,17 +223,27 @@ class Store:
         return row is not None
 
     def replace_part(self, part_id: str, inputs_hash: str, hand_model: str, params: dict, poses: Sequence[dict],
-                     grasps: Iterable[dict]) -> int:  # fmt: skip
+                     grasps: Iterable[dict], geometry: dict | None = None, candidates: dict | None = None) -> int:  # fmt: skip
         """Store a part's new grasp set atomically; returns the new version id.
 
-        poses  : [{"rotation": 3x3, "probability": p}] in pose order (index = stable_pose)
-        grasps : records (DESIGN.md) with "stable_pose", "quality": {"xi_N", "margin_N", …}
-                 and everything else; ranks are assigned here per pose, by ξ descending.
+        poses      : [{"rotation": 3x3, "probability": p}] in pose order (index = stable_pose)
+        grasps     : records (DESIGN.md) with "stable_pose", "quality": {"xi_N", "margin_N", …}
+                     and everything else; ranks are assigned here per pose, by ξ descending. An
+                     optional "history" ([[stage, V_N], …]) is stored beside the record, not in it.
+        geometry   : optional {"kind": "mesh" | "cloud", "vertices" (V,3), "faces" (F,3) int,
+                     "points" (P,3), "normals" (P,3)} in Σ_m [m] (inspection, localization)
+        candidates : optional {pose: {"contacts_part_m" (C,4,3), "margin_N" (C,)}}, the
+                     evaluated contact candidates (inspection)
         In one transaction: the version (a previous one with the same hash is replaced), its
-        poses and grasps, the part's current pointer, status "ok"; the part's older versions
-        are deleted. On any error nothing changes.
+        poses, grasps, geometry and candidates, the part's current pointer, status "ok"; the
+        part's older versions are deleted. On any error nothing changes.
         """
         grasps = list(grasps)
+        geo_blob = None if geometry is None else _geometry_blob(part_id, geometry)
+        cand_blobs = {} if candidates is None else {int(k): _candidates_blob(part_id, int(k), v) for k, v in candidates.items()}
+        for k in cand_blobs:
+            if not (0 <= k < len(poses)):
+                raise StoreError(f"{part_id}: candidates: stable_pose {k} not among the {len(poses)} poses")
         by_pose: dict[int, list[dict]] = {}
         for k, g in enumerate(grasps):
             try:
@@ -243,10 +276,16 @@ class Store:
                     rec = dict(g, part_id=part_id, stable_pose=pose, rank=rank, hand_model=hand_model,
                                inputs_hash=inputs_hash, created_at=created)  # fmt: skip
                     rec.pop("grasp_id", None)
+                    hist = rec.pop("history", None)
                     self.con.execute(
-                        "INSERT INTO grasps (version_id, pose, rank, xi_N, margin_N, record) VALUES (?, ?, ?, ?, ?, ?)",
-                        (vid, pose, rank, float(g["quality"]["xi_N"]), float(g["quality"]["margin_N"]), json.dumps(rec)),
+                        "INSERT INTO grasps (version_id, pose, rank, xi_N, margin_N, record, history) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                        (vid, pose, rank, float(g["quality"]["xi_N"]), float(g["quality"]["margin_N"]), json.dumps(rec),
+                         None if hist is None else json.dumps([[str(a), float(b)] for a, b in hist])),  # fmt: skip
                     )
+            if geo_blob is not None:
+                self.con.execute("INSERT INTO part_geometry (version_id, kind, data) VALUES (?, ?, ?)", (vid, geometry["kind"], geo_blob))
+            for pose, blob in cand_blobs.items():
+                self.con.execute("INSERT INTO candidates (version_id, pose, data) VALUES (?, ?, ?)", (vid, pose, blob))
             self.con.execute("UPDATE parts SET current_version = ?, status = 'ok', message = '', updated_at = ? WHERE id = ?", (vid, created, part_id))
             self.con.execute("DELETE FROM part_versions WHERE part_id = ? AND id != ?", (part_id, vid))
         return vid
@@ -327,6 +366,36 @@ class Store:
         ).fetchall()
         return [{"stable_pose": r["pose"], "rotation": json.loads(r["rotation"]), "probability": r["probability"]} for r in rows]
 
+    def geometry(self, part_id: str) -> dict | None:
+        """The current version's geometry {"kind", "vertices", "faces", "points", "normals"}
+        (numpy arrays in Σ_m [m]), or None when none was stored."""
+        r = self.con.execute(
+            "SELECT g.kind, g.data FROM part_geometry g JOIN parts p ON g.version_id = p.current_version WHERE p.id = ?", (part_id,)
+        ).fetchone()
+        if r is None:
+            return None
+        with np.load(io.BytesIO(r["data"])) as z:
+            return {"kind": r["kind"], **{k: z[k] for k in GEOMETRY_ARRAYS}}
+
+    def candidates(self, part_id: str, stable_pose: int) -> dict | None:
+        """The evaluated contact candidates of a pose {"contacts_part_m" (C,4,3), "margin_N" (C,)}
+        in Σ_m, best first, or None."""
+        r = self.con.execute(
+            "SELECT c.data FROM candidates c JOIN parts p ON c.version_id = p.current_version WHERE p.id = ? AND c.pose = ?",
+            (part_id, int(stable_pose)),
+        ).fetchone()
+        if r is None:
+            return None
+        with np.load(io.BytesIO(r["data"])) as z:
+            return {"contacts_part_m": z["contacts_part_m"].astype(float), "margin_N": z["margin_N"].astype(float)}
+
+    def history(self, grasp_id: int) -> list | None:
+        """A current grasp's optimization history [[stage, V_N], …] (first: the start), or None."""
+        r = self.con.execute(
+            "SELECT g.history FROM grasps g JOIN parts p ON g.version_id = p.current_version WHERE g.id = ?", (int(grasp_id),)
+        ).fetchone()
+        return None if r is None or r["history"] is None else json.loads(r["history"])
+
     def run(self, run_id: int) -> dict | None:
         r = self.con.execute("SELECT * FROM runs WHERE id = ?", (int(run_id),)).fetchone()
         return None if r is None else dict(r)
@@ -349,6 +418,45 @@ def _statements(script: str) -> list[str]:
     if "\n".join(buf).strip():
         out.append("\n".join(buf).strip())
     return out
+
+
+def _npz(**arrays) -> bytes:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def _finite(part_id: str, name: str, a, shape_tail: tuple, dtype=float) -> np.ndarray:
+    try:
+        a = np.asarray(a, dtype=dtype)
+    except (TypeError, ValueError):
+        raise StoreError(f"{part_id}: {name}: expected numbers") from None
+    if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail or not np.all(np.isfinite(a)):
+        raise StoreError(f"{part_id}: {name}: expected a finite (n, {', '.join(map(str, shape_tail))}) array, got shape {a.shape}")
+    return a
+
+
+def _geometry_blob(part_id: str, geo: dict) -> bytes:
+    if geo.get("kind") not in ("mesh", "cloud"):
+        raise StoreError(f"{part_id}: geometry.kind: expected mesh | cloud, got {geo.get('kind')!r}")
+    V = _finite(part_id, "geometry.vertices", geo.get("vertices", np.zeros((0, 3))), (3,))
+    F = _finite(part_id, "geometry.faces", geo.get("faces", np.zeros((0, 3))), (3,), dtype=np.int64)
+    P = _finite(part_id, "geometry.points", geo["points"], (3,))
+    N = _finite(part_id, "geometry.normals", geo["normals"], (3,))
+    if len(P) != len(N):
+        raise StoreError(f"{part_id}: geometry: {len(P)} points but {len(N)} normals")
+    if len(F) and (F.min() < 0 or F.max() >= len(V)):
+        raise StoreError(f"{part_id}: geometry.faces: index out of range of the {len(V)} vertices")
+    return _npz(vertices=V.astype(np.float32), faces=F.astype(np.int32), points=P.astype(np.float32), normals=N.astype(np.float32))
+
+
+def _candidates_blob(part_id: str, pose: int, c: dict) -> bytes:
+    X = np.asarray(c["contacts_part_m"], dtype=float)
+    m = np.asarray(c["margin_N"], dtype=float)
+    if X.ndim != 3 or X.shape[1:] != (4, 3) or m.shape != X.shape[:1] or not np.all(np.isfinite(X)):
+        raise StoreError(f"{part_id}: candidates[{pose}]: expected contacts_part_m (C,4,3) finite and margin_N (C,)")
+    order = np.argsort(-np.where(np.isfinite(m), m, -np.inf), kind="stable")
+    return _npz(contacts_part_m=X[order].astype(np.float32), margin_N=m[order].astype(np.float32))
 
 
 def _check_part(part_id, source, mass_kg, friction, part_in_world) -> None:

@@ -171,7 +171,8 @@ class Grasp(NamedTuple):
 class SynthesisResult(NamedTuple):
     grasps: list  #: ranked :class:`Grasp` (best V first), over all orientations
     reason: str  #: "" or why nothing (or less than asked) came back
-    stats: dict  #: grasps evaluated (LPs solved), seconds per stage, best V after each stage per orientation
+    stats: dict  #: grasps evaluated (LPs solved), seconds per stage, best V after each stage per orientation ("history",
+    #: and "history_by_orientation" keyed by the orientation index)
 
 
 # ----------------------------------------------------------------------------------------
@@ -588,6 +589,7 @@ def synthesize(hand: Hand, obj: ObjectModel, orientations, contacts, p_m0, q_s0=
     grasps: list[Grasp] = []
     reasons: list[str] = []
     histories: list = []
+    by_orientation: dict = {}
     for o in range(O):
         t0 = time.perf_counter()
         starts = _initial_starts(pb, idx_all[o], R_all[o], p_all[o], q_s0)
@@ -617,7 +619,8 @@ def synthesize(hand: Hand, obj: ObjectModel, orientations, contacts, p_m0, q_s0=
             grasps.append(_finish(pb, s, o))
         pb.tick("finish", t0)
         histories.append(history)
+        by_orientation[o] = history
     grasps.sort(key=lambda g: -g.margin)
     stats = {"grasps_evaluated": pb.n_evals, "seconds": dict(pb.times), "total_s": time.perf_counter() - t_all,
-             "history": histories}  # fmt: skip
+             "history": histories, "history_by_orientation": by_orientation}  # fmt: skip
     return SynthesisResult(grasps, "; ".join(reasons), stats)

@@ -69,11 +69,12 @@ def sample_candidates(points_m, normals_m, R_hm, n: int = 4000, seed: int = 0, c
 
 
 def best_candidates(hand, obj: S.ObjectModel, R_hm, n: int = 4000, keep: int = 3, seed: int = 0, K: int = 8, mode: str = "paper"):
-    """Evaluate sampled candidates in one batch; returns (starts, n_evaluated) where starts is
-    a list of (contact idx (4,), p_m (3,), V*) for the ``keep`` best with V* > -inf."""
+    """Evaluate sampled candidates in one batch; returns (starts, n_evaluated, evaluated) where
+    starts is a list of (contact idx (4,), p_m (3,), V*) for the ``keep`` best with V* > -inf,
+    and evaluated is {"contacts_part_m" (C,4,3) in Σ_m, "margin_N" (C,)} for every candidate."""
     cand = sample_candidates(obj.points, obj.normals, R_hm, n, seed)
     if len(cand) == 0:
-        return [], 0
+        return [], 0, {"contacts_part_m": np.zeros((0, 4, 3)), "margin_N": np.zeros(0)}
     R = np.asarray(R_hm)
     target = sweet_spot()
     ch_rel = np.einsum("ij,ckj->cki", R, obj.points[cand])  # contact offsets from p_m in Σ_h
@@ -84,4 +85,4 @@ def best_candidates(hand, obj: S.ObjectModel, R_hm, n: int = 4000, keep: int = 3
     ev = S.evaluate(hand, ch, nh, np.zeros((len(cand), 2)), p_m, mg, obj.mu, K=K, mode=mode)
     order = np.argsort(-ev.margin)
     starts = [(cand[k], p_m[k], float(ev.margin[k])) for k in order[:keep] if np.isfinite(ev.margin[k])]
-    return starts, len(cand)
+    return starts, len(cand), {"contacts_part_m": obj.points[cand], "margin_N": np.asarray(ev.margin, float)}

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 CODE_VERSION = "0.1.0"
+KEEP_CANDIDATES = 1000  #: evaluated candidates stored per pose for inspection (best first)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,24 +65,31 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions):
     poses = stable_poses(part, opt.max_poses)
     records, n_eval = [], 0
     sopt = S.SynthesisOptions(K=opt.K, mode=opt.mode, **({} if opt.extended else {"grid_y": (0.0,), "grid_psi": (0.0,)}))
+    cands = {}
     for k, (R_wm, _prob) in enumerate(poses):
-        Rs, idx, p0 = [], [], []
+        Rs, idx, p0, evs = [], [], [], []
         for yaw in opt.yaws:
             R_hm = S.rot_y(yaw) @ C.R_HW @ R_wm
-            starts, ne = C.best_candidates(hand, obj, R_hm, opt.n_candidates, keep=1, K=opt.K, mode=opt.mode)
+            starts, ne, ev = C.best_candidates(hand, obj, R_hm, opt.n_candidates, keep=1, K=opt.K, mode=opt.mode)
             n_eval += ne
+            evs.append(ev)
             if starts:
                 Rs.append(R_hm)
                 idx.append(starts[0][0])
                 p0.append(starts[0][1])
+        X = np.concatenate([e["contacts_part_m"] for e in evs])
+        m = np.concatenate([e["margin_N"] for e in evs])
+        keep = np.argsort(-np.where(np.isfinite(m), m, -np.inf), kind="stable")[:KEEP_CANDIDATES]
+        cands[k] = {"contacts_part_m": X[keep], "margin_N": m[keep]}
         if not Rs:
             continue
         res = S.synthesize(hand, obj, np.stack(Rs), np.stack(idx), np.stack(p0), (0.0, 0.0), sopt)
         n_eval += res.stats["grasps_evaluated"]
+        hist = res.stats["history_by_orientation"]
         for g in res.grasps:
-            records.append(dict(g.record(), stable_pose=k))
+            records.append(dict(g.record(), stable_pose=k, history=hist.get(g.orientation)))
     store_poses = [{"rotation": R.tolist(), "probability": p} for R, p in poses]
-    return part, store_poses, records, n_eval
+    return part, store_poses, records, n_eval, cands
 
 
 def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=sys.stdout) -> dict:
@@ -114,11 +122,13 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
                     continue
                 if spec.source != "mesh":
                     raise ValueError(f"{spec.id}: {spec.path}: stereo capture sources are not implemented yet")
-                part, poses, records, n_eval = _part_grasps(hand, spec, opt)
+                part, poses, records, n_eval, cands = _part_grasps(hand, spec, opt)
                 st.upsert_part(spec.id, "mesh", part.mass_kg, spec.friction)
                 if not records:
                     raise ValueError(f"{spec.id}: no grasp found in {len(poses)} stable poses ({n_eval} candidates evaluated)")
-                st.replace_part(spec.id, h, hand_name, opt.params(), poses, records)
+                geo = {"kind": "mesh", "vertices": part.mesh.vertices, "faces": part.mesh.faces, "points": part.points,
+                       "normals": part.normals}  # fmt: skip
+                st.replace_part(spec.id, h, hand_name, opt.params(), poses, records, geometry=geo, candidates=cands)
                 dt = time.perf_counter() - t0
                 best = max(r["quality"]["xi_N"] for r in records)
                 rows.append({"part": spec.id, "status": "ok", "poses": len(poses), "grasps": len(records), "best_xi_N": best,

@@ -47,6 +47,24 @@ def test_bad_part_reported_rest_kept(batch):
         assert p["id"] == "box-part" and p["status"] == "ok" and p["grasps"] > 0 and p["stable_poses"] == 1
 
 
+def test_geometry_candidates_and_history_are_stored(batch):
+    d, _, _ = batch
+    half = np.array(BOX_MM) * 1e-3 / 2
+    with Store(d / "g.db") as st:
+        geo = st.geometry("box-part")
+        cand = st.candidates("box-part", 0)
+        gs = st.grasps("box-part")
+        hist = st.history(gs[0]["grasp_id"])
+    assert geo["kind"] == "mesh" and len(geo["faces"]) == 12
+    np.testing.assert_allclose(np.abs(geo["vertices"]), np.broadcast_to(half, (8, 3)), atol=1e-7)  # centred: Σ_m at the COM
+    assert len(geo["points"]) == OPT.n_points and np.allclose(np.linalg.norm(geo["normals"], axis=1), 1.0, atol=1e-6)
+    C, m = cand["contacts_part_m"], cand["margin_N"]
+    assert C.shape[1:] == (4, 3) and 0 < len(C) <= 1000 and np.all(np.diff(m[np.isfinite(m)]) <= 0)
+    assert np.allclose(np.max(np.abs(C) / half, axis=-1), 1.0, atol=1e-5)  # every candidate contact on the box surface
+    assert m[0] <= gs[0]["quality"]["margin_N"] + 1e-9  # the synthesis does not end below its best start
+    assert hist[0][0] == "grid" and hist[-1][1] == pytest.approx(max(g["quality"]["margin_N"] for g in gs), rel=1e-6)
+
+
 def test_stored_grasps_hold_independently(batch):
     d, _, _ = batch
     hand = jg.paper_hand()

@@ -16,7 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from db.store import SCHEMA_VERSION, Store, StoreError
+import numpy as np
+
+from db.store import MIGRATIONS, SCHEMA_VERSION, Store, StoreError
 
 ROOT = Path(__file__).resolve().parent.parent
 EYE3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
@@ -184,3 +186,54 @@ def test_bad_grasp_input_names_the_part(tmp_path):
         assert st.grasps("bracket-l") == []
         assert st.part("bracket-l")["status"] == "pending"
         json.dumps(st.parts())  # records are JSON-able
+
+
+def test_geometry_candidates_and_history_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    V = rng.normal(size=(8, 3)) * 0.05
+    F = np.array([[0, 1, 2], [2, 3, 4], [5, 6, 7]])
+    P, N = rng.normal(size=(20, 3)) * 0.05, np.tile([0.0, 0.0, 1.0], (20, 1))
+    C, m = rng.normal(size=(5, 4, 3)) * 0.05, np.array([1.0, -np.inf, 3.0, 2.0, 0.5])
+    with Store(tmp_path / "g.db") as st:
+        st.upsert_part("bracket", "mesh", 1.0, 1.0)
+        poses = [{"rotation": EYE3, "probability": 1.0}]
+        g = dict(_grasp(0, 4.0), history=[["grid", 1.0], ["gradient (44)", 2.5]])
+        st.replace_part("bracket", "h", "paper", {}, poses, [g, _grasp(0, 3.0)],
+                        geometry={"kind": "mesh", "vertices": V, "faces": F, "points": P, "normals": N},
+                        candidates={0: {"contacts_part_m": C, "margin_N": m}})  # fmt: skip
+        geo = st.geometry("bracket")
+        assert geo["kind"] == "mesh" and geo["faces"].tolist() == F.tolist()
+        np.testing.assert_allclose(geo["vertices"], V, atol=1e-8)  # float32 storage: ~1e-9 m at 0.1 m
+        np.testing.assert_allclose(geo["points"], P, atol=1e-8)
+        c = st.candidates("bracket", 0)
+        assert c["margin_N"].tolist()[:4] == [3.0, 2.0, 1.0, 0.5] and c["margin_N"][4] == -np.inf  # best first
+        np.testing.assert_allclose(c["contacts_part_m"][0], C[2], atol=1e-8)
+        best, second = st.grasps("bracket")
+        assert "history" not in best and st.history(best["grasp_id"]) == [["grid", 1.0], ["gradient (44)", 2.5]]
+        assert st.history(second["grasp_id"]) is None and st.candidates("bracket", 1) is None
+        with pytest.raises(StoreError, match=r"bracket: geometry.faces: index out of range"):
+            st.replace_part("bracket", "h2", "paper", {}, poses, [_grasp(0, 1.0)],
+                            geometry={"kind": "mesh", "vertices": V, "faces": F + 10, "points": P, "normals": N})  # fmt: skip
+        assert st.geometry("bracket")["vertices"].shape == (8, 3)  # the failed replacement changed nothing
+
+
+def test_a_version_1_file_is_migrated_with_its_grasps(tmp_path):
+    path = tmp_path / "old.db"
+    con = sqlite3.connect(path)
+    con.executescript(MIGRATIONS[0])
+    con.execute("PRAGMA user_version = 1")
+    con.execute("INSERT INTO parts (id, source, mass_kg, friction, updated_at) VALUES ('p', 'mesh', 1, 1, 'now')")
+    con.execute("INSERT INTO part_versions (part_id, inputs_hash, hand_model, params, created_at) VALUES ('p', 'h', 'hm', '{}', 'now')")
+    con.execute("INSERT INTO stable_poses VALUES (1, 0, ?, 1.0)", (json.dumps(EYE3),))
+    con.execute("INSERT INTO grasps (version_id, pose, rank, xi_N, margin_N, record) VALUES (1, 0, 1, 2.0, 1.0, ?)",
+                (json.dumps(_grasp(0, 2.0)),))  # fmt: skip
+    con.execute("UPDATE parts SET current_version = 1")
+    con.commit()
+    con.close()
+    with pytest.raises(StoreError, match="schema version 1, expected"):
+        Store(path, readonly=True)
+    with Store(path) as st:
+        assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
+        (g,) = st.grasps("p")
+        assert g["quality"]["xi_N"] == 2.0 and st.history(g["grasp_id"]) is None and st.geometry("p") is None
+        assert st.integrity_check() == "ok"
