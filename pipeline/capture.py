@@ -1,0 +1,305 @@
+"""Stereo capture sources: a capture folder (DESIGN.md) → the part's cleaned point cloud in the
+world frame, its estimated centre of mass and ``part_in_world``.
+
+Per view (OpenCV):
+
+1. the calibration and images are validated (every problem names the file and the field);
+2. rectification from the calibration (``stereoRectify``, ``initUndistortRectifyMap``);
+3. semi-global matching (``StereoSGBM``, 3-way) over the disparity range of the working
+   depths, then reprojection (``reprojectImageTo3D``) and the view's camera pose into the
+   world;
+4. normals per view (Open3D), turned towards that view's camera, so that they point *out of*
+   the part.
+
+Then the fused cloud (Open3D): voxel downsampling (normals averaged), statistical outlier
+removal, the bucket floor found by RANSAC as the largest plane and removed with everything
+below a margin above it, DBSCAN to keep the part's cluster (the largest) and drop distractors.
+
+The part's frame Σ_m has the world's axes (DESIGN.md) and its origin at the *estimated* centre
+of mass: a camera never sees the face the part rests on, so the solid is estimated as the
+convex hull of the cloud and its shadow on the floor (each point dropped onto the floor
+plane), and its centroid taken (uniform density). The part rests on the floor: its stable
+pose is the rotation that takes the floor's normal to +Z.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+
+class CaptureError(ValueError):
+    """A capture that cannot be used (the message names the part, the file and the field)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CaptureOptions:
+    depth_range_m: tuple = (0.15, 0.9)  #: working depths searched by the matcher
+    block_size: int = 5  #: SGBM block [px]
+    view_voxel_m: float = 0.001
+    voxel_m: float = 0.0015  #: fused cloud voxel
+    normal_radius_m: float = 0.005
+    outlier_neighbours: int = 20
+    outlier_std: float = 2.0
+    floor_threshold_m: float = 0.002  #: RANSAC inlier distance of the floor plane
+    floor_margin_m: float = 0.003  #: points closer than this to the floor are dropped
+    cluster_eps_m: float = 0.005
+    cluster_min_points: int = 10
+    min_part_points: int = 500
+
+
+@dataclasses.dataclass(frozen=True)
+class View:
+    left: np.ndarray  #: (h, w) uint8 grey
+    right: np.ndarray
+    K1: np.ndarray
+    D1: np.ndarray
+    K2: np.ndarray
+    D2: np.ndarray
+    R: np.ndarray  #: (3, 3) right camera from left
+    T: np.ndarray  #: (3,) [m]
+    camera_pose: np.ndarray  #: (4, 4) world from left camera [m]
+    name: str  #: the view's folder, for messages
+
+
+@dataclasses.dataclass(frozen=True)
+class CaptureCloud:
+    """A captured part (SI). Normals point out of the part."""
+
+    points_world: np.ndarray  #: (P, 3) [m]
+    normals_world: np.ndarray  #: (P, 3) outward unit normals
+    floor: np.ndarray  #: (4,) plane n·x + d = 0 in the world, n up (towards the cameras)
+    com_world: np.ndarray  #: (3,) estimated centre of mass [m]
+    part_in_world: np.ndarray  #: (4, 4) world from Σ_m (axes of the world, origin at the COM)
+    R_rest: np.ndarray  #: (3, 3) the resting pose: takes the floor normal to +Z
+    stats: dict  #: points per stage, views
+
+    @property
+    def points_part(self) -> np.ndarray:
+        """(P, 3) the cloud in Σ_m [m]."""
+        return self.points_world - self.com_world
+
+
+# ---------------------------------------------------------------------- loading
+
+
+def _matrix(where: str, field: str, v, shape) -> np.ndarray:
+    """A finite array of ``shape``; shape None: an OpenCV distortion vector (4, 5, 8, 12 or 14)."""
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise CaptureError(f"{where}: {field}: expected numbers") from None
+    if shape is None:
+        a = a.ravel()
+        if a.size not in (4, 5, 8, 12, 14):
+            raise CaptureError(f"{where}: {field}: expected 4, 5, 8, 12 or 14 distortion coefficients, got {a.size}")
+    elif a.shape != shape:
+        raise CaptureError(f"{where}: {field}: expected shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise CaptureError(f"{where}: {field}: not finite")
+    return a
+
+
+def _yaml(path: Path, label: str) -> dict:
+    if not path.is_file():
+        raise CaptureError(f"{label}: {path}: missing")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise CaptureError(f"{label}: {path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise CaptureError(f"{label}: {path}: expected a mapping")
+    return data
+
+
+def _image(path: Path, label: str) -> np.ndarray:
+    import cv2
+
+    if not path.is_file():
+        raise CaptureError(f"{label}: {path}: missing")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise CaptureError(f"{label}: {path}: not a readable image")
+    if img.dtype != np.uint8:
+        raise CaptureError(f"{label}: {path}: expected an 8-bit image, got {img.dtype}")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2GRAY)
+    return img
+
+
+CALIB_KEYS = {"image_size", "K1", "D1", "K2", "D2", "R", "T"}
+
+
+def _view(vdir: Path, label: str, scale: float, need_pose: bool) -> View:
+    cal_path = vdir / "calibration.yaml"
+    cal = _yaml(cal_path, label)
+    where = f"{label}: {cal_path}"
+    missing = sorted(CALIB_KEYS - set(cal))
+    if missing:
+        raise CaptureError(f"{where}: missing field(s) {', '.join(missing)}")
+    unknown = sorted(set(cal) - CALIB_KEYS)
+    if unknown:
+        raise CaptureError(f"{where}: unknown field(s) {', '.join(unknown)}")
+    size = cal["image_size"]
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(x, int) and x > 0 for x in size)):
+        raise CaptureError(f"{where}: image_size: expected [w, h] positive integers, got {size!r}")
+    K1, K2 = (_matrix(where, k, cal[k], (3, 3)) for k in ("K1", "K2"))
+    D1, D2 = (_matrix(where, k, cal[k], None) for k in ("D1", "D2"))
+    R = _matrix(where, "R", cal["R"], (3, 3))
+    if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+        raise CaptureError(f"{where}: R: not a rotation matrix")
+    T = _matrix(where, "T", cal["T"], (3,)) * scale
+    if np.linalg.norm(T) <= 0:
+        raise CaptureError(f"{where}: T: the baseline is zero")
+    pose_path = vdir / "camera_pose.yaml"
+    if pose_path.is_file():
+        pose = _yaml(pose_path, label)
+        if "camera_pose" not in pose:
+            raise CaptureError(f"{label}: {pose_path}: camera_pose: missing")
+        Tw = _matrix(f"{label}: {pose_path}", "camera_pose", pose["camera_pose"], (4, 4)).copy()
+        if np.abs(Tw[:3, :3] @ Tw[:3, :3].T - np.eye(3)).max() > 1e-6 or np.abs(Tw[3] - [0, 0, 0, 1]).max() > 1e-9:
+            raise CaptureError(f"{label}: {pose_path}: camera_pose: not a rigid transform")
+        Tw[:3, 3] *= scale
+    elif need_pose:
+        raise CaptureError(f"{label}: {pose_path}: missing (required when a capture has several views)")
+    else:
+        Tw = np.eye(4)
+    left, right = _image(vdir / "left.png", label), _image(vdir / "right.png", label)
+    w, h = size
+    for name, img in (("left.png", left), ("right.png", right)):
+        if img.shape != (h, w):
+            raise CaptureError(f"{label}: {vdir / name}: image is {img.shape[1]}x{img.shape[0]}, "
+                               f"calibration.yaml image_size is {w}x{h}")  # fmt: skip
+    return View(left, right, K1, D1, K2, D2, R, T, Tw, str(vdir))
+
+
+def load_views(folder, unit: str = "m", label: str | None = None) -> list[View]:
+    """The views of a capture folder: one at the top level, or several in ``view-NN/``."""
+    folder = Path(folder)
+    label = label or folder.name
+    if not folder.is_dir():
+        raise CaptureError(f"{label}: {folder}: capture folder not found")
+    scale = {"m": 1.0, "mm": 1e-3}[unit]
+    subs = sorted(p for p in folder.iterdir() if p.is_dir() and p.name.startswith("view-"))
+    if subs:
+        return [_view(p, label, scale, need_pose=len(subs) > 1) for p in subs]
+    if not any((folder / f).exists() for f in ("left.png", "right.png", "calibration.yaml")):
+        raise CaptureError(f"{label}: {folder}: no view (expected left.png, right.png, calibration.yaml or view-NN/ folders)")
+    return [_view(folder, label, scale, need_pose=False)]
+
+
+# ---------------------------------------------------------------------- stereo
+
+
+def view_points(v: View, opt: CaptureOptions = CaptureOptions()) -> np.ndarray:
+    """(N, 3) points of one view in the world [m]: rectify, match, reproject."""
+    import cv2
+
+    h, w = v.left.shape
+    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(v.K1, v.D1, v.K2, v.D2, (w, h), v.R, v.T.reshape(3, 1), alpha=0, flags=cv2.CALIB_ZERO_DISPARITY)
+    m1 = cv2.initUndistortRectifyMap(v.K1, v.D1, R1, P1, (w, h), cv2.CV_32FC1)
+    m2 = cv2.initUndistortRectifyMap(v.K2, v.D2, R2, P2, (w, h), cv2.CV_32FC1)
+    L = cv2.remap(v.left, *m1, cv2.INTER_LINEAR)
+    Rt = cv2.remap(v.right, *m2, cv2.INTER_LINEAR)
+    fB = P1[0, 0] * np.linalg.norm(v.T)
+    z0, z1 = opt.depth_range_m
+    d_min = int(np.floor(fB / z1))
+    n_disp = int(np.ceil((fB / z0 - d_min) / 16.0)) * 16
+    bs = opt.block_size
+    sgbm = cv2.StereoSGBM_create(minDisparity=d_min, numDisparities=n_disp, blockSize=bs, P1=8 * bs * bs, P2=32 * bs * bs,
+                                 disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)  # fmt: skip
+    disp = sgbm.compute(L, Rt).astype(np.float32) / 16.0
+    ok = disp > d_min
+    X = cv2.reprojectImageTo3D(disp, Q)[ok].astype(np.float64)  # rectified left camera frame
+    X = X[np.isfinite(X).all(axis=1) & (X[:, 2] > z0) & (X[:, 2] < z1)]
+    X = X @ R1  # R1 maps the left camera to the rectified one: x_cam = R1ᵀ x_rect
+    return X @ v.camera_pose[:3, :3].T + v.camera_pose[:3, 3]
+
+
+def _rotation_to_z(n: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit n to +Z."""
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(n @ z)
+    axis = np.cross(n, z)
+    s = np.linalg.norm(axis)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = axis / s
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * Kx + (1 - c) * Kx @ Kx
+
+
+def process_views(views: list[View], label: str, opt: CaptureOptions = CaptureOptions()) -> CaptureCloud:
+    """Fuse the views and isolate the part (see the module docstring)."""
+    import open3d as o3d
+
+    stats = {"views": len(views)}
+    fused = o3d.geometry.PointCloud()
+    cams = []
+    for v in views:
+        X = view_points(v, opt)
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X)).voxel_down_sample(opt.view_voxel_m)
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=opt.normal_radius_m, max_nn=30))
+        pc.orient_normals_towards_camera_location(v.camera_pose[:3, 3])
+        fused += pc
+        cams.append(v.camera_pose[:3, 3])
+    stats["points_stereo"] = len(fused.points)
+    if len(fused.points) < opt.min_part_points:
+        raise CaptureError(f"{label}: stereo matching found only {len(fused.points)} points (check the images and calibration)")
+    pc = fused.voxel_down_sample(opt.voxel_m)
+    pc, _ = pc.remove_statistical_outlier(opt.outlier_neighbours, opt.outlier_std)
+    stats["points_fused"] = len(pc.points)
+    plane, inl = pc.segment_plane(opt.floor_threshold_m, 3, 2000)
+    plane = np.asarray(plane, float)
+    n = plane[:3] / np.linalg.norm(plane[:3])
+    d = plane[3] / np.linalg.norm(plane[:3])
+    if np.mean(np.asarray(cams) @ n + d) < 0:  # the normal points up, towards the cameras
+        n, d = -n, -d
+    P = np.asarray(pc.points)
+    keep = np.flatnonzero(P @ n + d > opt.floor_margin_m)
+    stats["points_floor"] = len(inl)
+    pc = pc.select_by_index(keep)
+    if len(pc.points) < opt.min_part_points:
+        raise CaptureError(f"{label}: only {len(pc.points)} points above the bucket floor: no part found")
+    lab = np.asarray(pc.cluster_dbscan(opt.cluster_eps_m, opt.cluster_min_points))
+    if lab.max() < 0:
+        raise CaptureError(f"{label}: no cluster of points above the floor (DBSCAN eps {opt.cluster_eps_m} m)")
+    sizes = np.bincount(lab[lab >= 0])
+    part = pc.select_by_index(np.flatnonzero(lab == np.argmax(sizes)))
+    stats["clusters"] = len(sizes)
+    stats["points_part"] = len(part.points)
+    if len(part.points) < opt.min_part_points:
+        raise CaptureError(f"{label}: the part's cluster has only {len(part.points)} points")
+    P = np.asarray(part.points).copy()
+    N = np.asarray(part.normals).copy()
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    com = _hull_com(P, n, d)
+    R_rest = _rotation_to_z(n)
+    T = np.eye(4)
+    T[:3, 3] = com
+    return CaptureCloud(P, N, np.r_[n, d], com, T, R_rest, stats)
+
+
+def _hull_com(P: np.ndarray, n: np.ndarray, d: float) -> np.ndarray:
+    """Centroid of the convex hull of the points and their projections onto the floor."""
+    import trimesh
+
+    shadow = P - (P @ n + d)[:, None] * n
+    hull = trimesh.convex.convex_hull(np.vstack([P, shadow]))
+    return np.asarray(hull.center_mass, float)
+
+
+def load_capture(folder, unit: str = "m", label: str | None = None, opt: CaptureOptions = CaptureOptions()) -> CaptureCloud:
+    """A capture folder → the part's :class:`CaptureCloud`. Raises :class:`CaptureError`."""
+    label = label or Path(folder).name
+    return process_views(load_views(folder, unit, label), label, opt)
+
+
+def capture_cloud(folder, unit: str = "m", label: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The part's cloud in the world: (points (P, 3) [m], outward normals (P, 3))."""
+    c = load_capture(folder, unit, label)
+    return c.points_world, c.normals_world
