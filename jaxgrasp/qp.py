@@ -5,7 +5,9 @@
 solved by the primal active-set method (Nocedal & Wright, Alg. 16.3) from a feasible point:
 finite, and exact up to rounding, unlike a first-order method. Host-side numpy: the problems
 are tiny (n = 4, m ~ 20) and come one per optimization start. :func:`project_bruteforce`
-(every active set of size <= n) is the slow reference the tests compare against.
+(every active set of size <= n) is the slow reference the tests compare against, and the
+fallback when the active-set method stalls on a degenerate vertex (a zero step blocked by a
+constraint dependent on the working set, where the plain method can cycle).
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ def project_polytope(v, A, b, x0, tol: float = 1e-12, max_iter: int = 200) -> np
         if W:
             AW = A[W]
             lam = np.linalg.solve(AW @ AW.T, -AW @ g)
-            p = -(g + AW.T @ lam)
+            # n independent active rows pin x: the step is exactly zero (not rounding noise)
+            p = np.zeros(n) if len(W) == n else -(g + AW.T @ lam)
         else:
             lam = np.zeros(0)
             p = -g
@@ -64,9 +67,18 @@ def project_polytope(v, A, b, x0, tol: float = 1e-12, max_iter: int = 200) -> np
             if ratios[k] < 1.0:
                 alpha, block = float(ratios[k]), int(cand[k])
         x = x + alpha * p
-        if block >= 0 and len(W) < n and len(_independent(A, W + [block])) == len(W) + 1:
-            W.append(block)
-    raise RuntimeError("project_polytope: active-set method did not terminate")  # pragma: no cover
+        if block >= 0:
+            if len(W) < n and len(_independent(A, W + [block])) == len(W) + 1:
+                W.append(block)
+            elif alpha <= tol:  # degenerate: no progress possible without a pivoting rule
+                return _feasible_or_raise(project_bruteforce(v, A, b), A, b, scale)
+    return _feasible_or_raise(project_bruteforce(v, A, b), A, b, scale)
+
+
+def _feasible_or_raise(y, A, b, scale) -> np.ndarray:
+    if (A @ y - b).max(initial=-np.inf) > 1e-9 * scale:  # pragma: no cover - the reference is exact
+        raise RuntimeError("project_polytope: no feasible projection found")
+    return y
 
 
 def project_bruteforce(v, A, b) -> np.ndarray:

@@ -253,6 +253,7 @@ def process_views(views: list[View], label: str, opt: CaptureOptions = CaptureOp
     pc = fused.voxel_down_sample(opt.voxel_m)
     pc, _ = pc.remove_statistical_outlier(opt.outlier_neighbours, opt.outlier_std)
     stats["points_fused"] = len(pc.points)
+    o3d.utility.random.seed(0)  # RANSAC: the same capture gives the same cloud (and inputs hash → grasps)
     plane, inl = pc.segment_plane(opt.floor_threshold_m, 3, 2000)
     plane = np.asarray(plane, float)
     n = plane[:3] / np.linalg.norm(plane[:3])

@@ -1,11 +1,13 @@
 """The batch: catalog → parts → stable poses → contact candidates → synthesis → ranked grasps in SQLite.
 
-For each part of the catalog (mesh sources; stereo captures are not implemented yet and are
-reported as failed parts):
+For each part of the catalog:
 
-1. the inputs hash (mesh bytes, catalog entry, hand model, parameters, code version); a part
-   whose current grasp set has the same hash is skipped;
-2. the mesh (:mod:`pipeline.mesh`): Σ_m, mass, surface points, stable poses;
+1. the inputs hash (the mesh's bytes or every file of the capture folder, the catalog entry,
+   the hand model, the parameters, the code version); a part whose current grasp set has the
+   same hash is skipped;
+2. the part (:func:`load_part`): a mesh (:mod:`pipeline.mesh`: Σ_m, mass, surface points,
+   stable poses) or a stereo capture (:mod:`pipeline.capture`: the cleaned cloud, Σ_m at the
+   estimated centre of mass, the observed resting pose, ``part_in_world``);
 3. per stable pose, per yaw of the part about the vertical: sampled contact candidates
    evaluated in one engine batch (:mod:`pipeline.candidates`), the best as the start;
 4. :func:`jaxgrasp.synthesize` over the pose's yaws (ranked grasps);
@@ -47,22 +49,57 @@ class PrecomputeOptions:
 
 def inputs_hash(spec, hand_name: str, opt: PrecomputeOptions) -> str:
     h = hashlib.sha256()
-    h.update(Path(spec.path).read_bytes() if spec.source == "mesh" else b"capture:" + str(spec.path).encode())
+    if spec.source == "mesh":
+        h.update(Path(spec.path).read_bytes())
+    else:  # every file of the capture folder, by relative name
+        for f in sorted(p for p in Path(spec.path).rglob("*") if p.is_file()):
+            h.update(str(f.relative_to(spec.path)).encode() + b"\0" + f.read_bytes())
     meta = {"id": spec.id, "source": spec.source, "unit": spec.unit, "mass_kg": spec.mass_kg, "density": spec.density_kg_m3,
             "friction": spec.friction, "hand": hand_name, "params": opt.params(), "code": CODE_VERSION}  # fmt: skip
     h.update(json.dumps(meta, sort_keys=True).encode())
     return h.hexdigest()[:32]
 
 
+@dataclasses.dataclass(frozen=True)
+class LoadedPart:
+    """A part ready for the synthesis, from either source (Σ_m, SI)."""
+
+    points: np.ndarray  #: (P, 3) surface points in Σ_m [m]
+    normals: np.ndarray  #: (P, 3) inward unit normals
+    mass_kg: float
+    poses: list  #: [(R_wm (3, 3), probability)]: resting poses, world +Z up
+    geometry: dict  #: for the store (kind mesh | cloud)
+    part_in_world: np.ndarray | None  #: (4, 4) captures only
+
+
+def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
+    """A catalog entry's geometry: a mesh (stable poses from trimesh) or a stereo capture (the
+    observed resting pose, Σ_m at the estimated centre of mass with the world's axes)."""
+    if spec.source == "mesh":
+        from pipeline.mesh import load_mesh_part, stable_poses
+
+        part = load_mesh_part(spec.id, spec.path, spec.scale, spec.mass_kg, spec.density_kg_m3, opt.n_points)
+        geo = {"kind": "mesh", "vertices": part.mesh.vertices, "faces": part.mesh.faces, "points": part.points, "normals": part.normals}
+        return LoadedPart(part.points, part.normals, part.mass_kg, stable_poses(part, opt.max_poses), geo, None)
+    from pipeline.capture import load_capture
+
+    cap = load_capture(spec.path, spec.unit, spec.id)
+    P, N = cap.points_part, -cap.normals_world  # inward, as the fingers push
+    if len(P) > opt.n_points:  # the synthesis works on a bounded, deterministic subset
+        keep = np.sort(np.random.default_rng(0).choice(len(P), opt.n_points, replace=False))
+        P, N = P[keep], N[keep]
+    geo = {"kind": "cloud", "vertices": cap.points_part, "faces": np.zeros((0, 3), int), "points": P, "normals": N}
+    return LoadedPart(P, N, float(spec.mass_kg), [(cap.R_rest, 1.0)], geo, cap.part_in_world)
+
+
 def _part_grasps(hand, spec, opt: PrecomputeOptions):
-    """(poses for the store, grasp records, candidates evaluated) of one mesh part."""
+    """(the loaded part, poses for the store, grasp records, candidates evaluated, candidates)."""
     from jaxgrasp import synthesis as S
     from pipeline import candidates as C
-    from pipeline.mesh import load_mesh_part, stable_poses
 
-    part = load_mesh_part(spec.id, spec.path, spec.scale, spec.mass_kg, spec.density_kg_m3, opt.n_points)
+    part = load_part(spec, opt)
     obj = S.ObjectModel(part.points, part.normals, part.mass_kg, spec.friction, name=spec.id)
-    poses = stable_poses(part, opt.max_poses)
+    poses = part.poses
     records, n_eval = [], 0
     sopt = S.SynthesisOptions(K=opt.K, mode=opt.mode, **({} if opt.extended else {"grid_y": (0.0,), "grid_psi": (0.0,)}))
     cands = {}
@@ -120,15 +157,11 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
                     print(f"[{n}/{total}] {spec.id}: unchanged, skipped", file=out, flush=True)
                     done += 1
                     continue
-                if spec.source != "mesh":
-                    raise ValueError(f"{spec.id}: {spec.path}: stereo capture sources are not implemented yet")
                 part, poses, records, n_eval, cands = _part_grasps(hand, spec, opt)
-                st.upsert_part(spec.id, "mesh", part.mass_kg, spec.friction)
+                st.upsert_part(spec.id, spec.source, part.mass_kg, spec.friction, part.part_in_world)
                 if not records:
                     raise ValueError(f"{spec.id}: no grasp found in {len(poses)} stable poses ({n_eval} candidates evaluated)")
-                geo = {"kind": "mesh", "vertices": part.mesh.vertices, "faces": part.mesh.faces, "points": part.points,
-                       "normals": part.normals}  # fmt: skip
-                st.replace_part(spec.id, h, hand_name, opt.params(), poses, records, geometry=geo, candidates=cands)
+                st.replace_part(spec.id, h, hand_name, opt.params(), poses, records, geometry=part.geometry, candidates=cands)
                 dt = time.perf_counter() - t0
                 best = max(r["quality"]["xi_N"] for r in records)
                 rows.append({"part": spec.id, "status": "ok", "poses": len(poses), "grasps": len(records), "best_xi_N": best,
@@ -136,9 +169,11 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
                 print(f"[{n}/{total}] {spec.id}: {len(poses)} poses, {len(records)} grasps (best xi {best:.1f} N), "
                       f"{n_eval:,} grasps evaluated in {dt:.1f} s ({n_eval / dt:,.0f}/s)", file=out, flush=True)  # fmt: skip
                 done += 1
-            except (ValueError, OSError) as exc:
+            except Exception as exc:  # noqa: BLE001 - one bad part must not stop the night's batch
                 failed += 1
-                msg = str(exc).splitlines()[0]
+                msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                if not isinstance(exc, (ValueError, OSError)):  # a bug, not bad input: say so
+                    msg = f"{spec.id}: internal error ({type(exc).__name__}: {msg}); please report it"
                 print(f"[{n}/{total}] FAILED {msg}", file=out, flush=True)
                 rows.append({"part": spec.id, "status": "failed", "message": msg})
                 try:

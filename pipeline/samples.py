@@ -8,9 +8,11 @@ folder. The parts, sized for the paper's hand (its finger pairs close on ~100-17
   opposing contacts);
 * ``l-bracket``: a steel L-bracket, 120 × 110 mm legs, 80 mm wide, 8 mm thick (density);
 * ``flanged-sleeve``: a turned sleeve, Ø 60 mm body with a Ø 110 mm flange, 120 mm long;
-* ``housing-box``: a box-like housing, 150 × 70 × 110 mm, 0.9 kg.
-
-Stereo-capture parts arrive with the capture pipeline (issue 4 continues).
+* ``housing-box``: a box-like housing, 150 × 70 × 110 mm, 0.9 kg;
+* ``housing-box-scan``: the same housing as a three-view stereo capture, rendered by
+  :mod:`pipeline.stereo_render` on a bucket floor beside a bolt (the pipeline must find it,
+  estimate its centre of mass and reject the bolt), so its grasps can be compared with those
+  of the mesh.
 """
 
 from __future__ import annotations
@@ -66,7 +68,12 @@ parts:
   - {id: l-bracket, mesh: l-bracket.stl, unit: mm, density_kg_m3: 7850, friction: 0.8}
   - {id: flanged-sleeve, mesh: flanged-sleeve.stl, unit: mm, mass_kg: 0.6, friction: 1.0}
   - {id: housing-box, mesh: housing-box.stl, unit: mm, mass_kg: 0.9, friction: 1.2}
+  - {id: housing-box-scan, capture: housing-box-scan, mass_kg: 0.9, friction: 1.2}
 """
+
+#: The scanned part: the housing box resting in the bucket, turned 0.1 rad about the vertical,
+#: seen by the rig from three places around it (world from Σ_m of the true part).
+SCAN_POSE = np.array([[np.cos(0.1), -np.sin(0.1), 0, 0.01], [np.sin(0.1), np.cos(0.1), 0, -0.005], [0, 0, 1, 0.055], [0, 0, 0, 1.0]])
 
 
 def write_sample_catalog(folder) -> Path:
@@ -79,6 +86,13 @@ def write_sample_catalog(folder) -> Path:
         p = folder / f"{name}.stl"
         if not p.exists() or p.read_bytes() != data:
             p.write_bytes(data)
+    scan = folder / "housing-box-scan"
+    if not (scan / "ground_truth.yaml").is_file():  # rendering is deterministic; done once
+        from pipeline.stereo_render import render_capture
+
+        box = sample_meshes()["housing-box"]
+        box.apply_scale(1e-3)
+        render_capture(box, SCAN_POSE, scan)
     cat = folder / "catalog.yaml"
     if not cat.exists() or cat.read_text() != CATALOG:
         cat.write_text(CATALOG)
