@@ -14,6 +14,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pipeline.cli import main
@@ -87,8 +88,12 @@ def test_demo(capsys, xi_ours, tmp_path):
 
     with Store(tmp_path / "grasps.db", readonly=True) as st:
         parts = st.parts()
-    assert {p["id"] for p in parts} == {"mirror-shell", "l-bracket", "flanged-sleeve", "housing-box"}
+    assert {p["id"] for p in parts} == {"mirror-shell", "l-bracket", "flanged-sleeve", "housing-box", "housing-box-scan"}
     assert all(p["status"] == "ok" and p["grasps"] > 0 for p in parts)
+    from pipeline.samples import SCAN_POSE
+
+    (scan,) = [p for p in parts if p["source"] == "capture"]  # the rendered multi-view capture
+    assert np.linalg.norm(np.asarray(scan["part_in_world"])[:3, 3] - SCAN_POSE[:3, 3]) < 0.005
 
 
 def test_bad_K_is_one_line_exit_2(capsys):
