@@ -4,6 +4,7 @@
     graspdb precompute CATALOG --db PATH    the batch over a catalog (mesh parts)
     graspdb parts --db PATH [--json]        the part types stored
     graspdb grasps --db PATH PART_ID [--stable-pose K] [--top N] [--json]
+    graspdb inspect --db PATH PART_ID [--stable-pose K] [--top N] --out FILE.rrd [--spawn]
     graspdb example3 [--json] the paper's Example 3 beside the paper's numbers
 
 Errors in the input end the command with a one-line message (exit code 2), never a traceback.
@@ -121,7 +122,11 @@ def cmd_demo(args) -> int:
     print("and the paper's Example 3 beside the paper:")
     rep = _example3_report(8, "paper")
     _print_example3(rep)
-    print(f"done in {time.perf_counter() - t0:.1f} s ({summary['failed']} failed parts); inspect with: graspdb grasps --db {db} PART_ID")
+    from pipeline.inspection import write_run_recording
+
+    rrd = write_run_recording(db, out / "demo.rrd")
+    print(f"recording of the best grasps: {rrd['path']} ({rrd['bytes'] / 1e6:.2f} MB, {rrd['grasps']} grasps of {rrd['parts']} parts, {rrd['seconds']:.1f} s)")
+    print(f"done in {time.perf_counter() - t0:.1f} s ({summary['failed']} failed parts); inspect with: graspdb grasps --db {db} PART_ID, rerun {rrd['path']}")
     return 1 if summary["failed"] else 0
 
 
@@ -139,6 +144,11 @@ def cmd_precompute(args) -> int:
         if r.get("message"):
             print(f"    {r['message']}")
     print(f"{len(summary['parts'])} parts, {summary['failed']} failed, {summary['seconds']:.1f} s; database {args.db}")
+    if args.rrd:
+        from pipeline.inspection import write_run_recording
+
+        r = write_run_recording(args.db, args.rrd, part_ids=[p["part"] for p in summary["parts"]])
+        print(f"recording of the run: {r['path']} ({r['bytes'] / 1e6:.2f} MB, {r['parts']} parts, {r['grasps']} grasps, {r['seconds']:.1f} s)")
     return 1 if summary["failed"] else 0
 
 
@@ -172,6 +182,16 @@ def cmd_grasps(args) -> int:
     return 0
 
 
+def cmd_inspect(args) -> int:
+    from pipeline.inspection import spawn_viewer, write_part_recording
+
+    r = write_part_recording(args.db, args.part_id, args.out, stable_pose=args.stable_pose, top=args.top)
+    print(f"{args.part_id}: {r['grasps']} grasps recorded into {r['path']} ({r['bytes'] / 1e6:.2f} MB, {r['seconds']:.1f} s); open with: rerun {r['path']}")
+    if args.spawn:
+        spawn_viewer(r["path"])
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="graspdb", description="Grasp database for a four-fingered hand (Nakashima et al.).")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -189,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--db", required=True, help="SQLite file (created if missing)")
     p.add_argument("--max-poses", type=int, default=4, help="stable poses per part (default 4)")
     p.add_argument("--candidates", type=int, default=3000, help="contact candidates per pose and yaw (default 3000)")
+    p.add_argument("--rrd", default=None, help="also write a rerun recording of the run (FILE.rrd)")
     p.set_defaults(func=cmd_precompute)
     q = sub.add_parser("parts", help="list the part types in a grasp database")
     q.add_argument("--db", required=True)
@@ -201,6 +222,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--top", type=int, default=None)
     g.add_argument("--json", action="store_true")
     g.set_defaults(func=cmd_grasps)
+    r = sub.add_parser("inspect", help="write a rerun recording (.rrd) of a part's best grasps")
+    r.add_argument("--db", required=True)
+    r.add_argument("part_id")
+    r.add_argument("--stable-pose", type=int, default=None, help="only this stable pose (default: all, best xi first)")
+    r.add_argument("--top", type=int, default=5, help="grasps recorded (default 5)")
+    r.add_argument("--out", required=True, help="the .rrd file to write")
+    r.add_argument("--spawn", action="store_true", help="then open it in the rerun viewer (needs one installed and a display)")
+    r.set_defaults(func=cmd_inspect)
     return ap
 
 
