@@ -183,8 +183,10 @@ def cmd_grasps(args) -> int:
 
 
 def cmd_inspect(args) -> int:
-    from pipeline.inspection import spawn_viewer, write_part_recording
+    from pipeline.inspection import spawn_viewer, viewer_command, write_part_recording
 
+    if args.spawn:
+        viewer_command(args.out)  # fail before the work where no viewer can open
     r = write_part_recording(args.db, args.part_id, args.out, stable_pose=args.stable_pose, top=args.top)
     print(f"{args.part_id}: {r['grasps']} grasps recorded into {r['path']} ({r['bytes'] / 1e6:.2f} MB, {r['seconds']:.1f} s); open with: rerun {r['path']}")
     if args.spawn:

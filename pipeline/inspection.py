@@ -511,17 +511,23 @@ def write_run_recording(db, out, part_ids: list[str] | None = None, top: int | N
     return {"path": str(out), "bytes": os.path.getsize(out), "parts": len(with_grasps), "grasps": n, "seconds": time.perf_counter() - t0}
 
 
-def spawn_viewer(path) -> None:
-    """Open ``path`` in the rerun viewer (a separate process). ValueError where none can run:
-    no ``rerun`` executable next to this Python or on PATH, or no display."""
+def viewer_command(path) -> list[str]:
+    """The command that opens ``path`` in the rerun viewer. ValueError where none can run: no
+    ``rerun`` executable next to this Python or on PATH, or (Linux) no display."""
     import shutil
-    import subprocess
     import sys
 
     exe = Path(sys.executable).with_name("rerun")
     exe = str(exe) if exe.exists() else shutil.which("rerun")
     if not exe:
-        raise ValueError(f"--spawn: no rerun viewer installed (pip install rerun-sdk); the recording is at {path}")
+        raise ValueError(f"--spawn: no rerun viewer installed (pip install rerun-sdk); the recording is {path}")
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise ValueError(f"--spawn: no display to open the viewer on; the recording is at {path} (copy it and run: rerun {Path(path).name})")
-    subprocess.Popen([exe, str(path)], start_new_session=True)
+        raise ValueError(f"--spawn: no display to open the viewer on; copy the recording {path} and run: rerun {Path(path).name}")
+    return [exe, str(path)]
+
+
+def spawn_viewer(path) -> None:
+    """Open ``path`` in the rerun viewer, a separate process (see :func:`viewer_command`)."""
+    import subprocess
+
+    subprocess.Popen(viewer_command(path), start_new_session=True)
