@@ -113,7 +113,7 @@ def polyhedron_mesh(A, b, interior) -> tuple[np.ndarray, np.ndarray] | None:
     inside (the optimal force when the margin is positive). Returns (vertices (n, 3),
     triangles (t, 3) int, outward-oriented).
     """
-    from scipy.spatial import ConvexHull, HalfspaceIntersection
+    from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 
     A, b = np.asarray(A, float), np.asarray(b, float)
     keep = np.isfinite(b) & (np.linalg.norm(A, axis=1) > 0)
@@ -124,7 +124,7 @@ def polyhedron_mesh(A, b, interior) -> tuple[np.ndarray, np.ndarray] | None:
     try:
         V = HalfspaceIntersection(np.c_[A, -b], x).intersections
         hull = ConvexHull(V)
-    except Exception:  # degenerate (flat) polyhedron: nothing sensible to draw
+    except (QhullError, ValueError):  # degenerate (flat) polyhedron: nothing sensible to draw
         return None
     V = hull.points[hull.vertices]
     remap = -np.ones(len(hull.points), int)
@@ -150,13 +150,13 @@ def object_area_segments(hand, contacts_h, normals_h, q_s, p, half_width=0.06, s
     from jaxgrasp import reach
 
     q1 = [float(q_s[0]), float(q_s[1]), 0.0, 0.0]
-    m = int(round(half_width / step))
+    m = int(np.rint(half_width / step))
     inside = np.ones((2 * m + 1, 2 * m + 1), bool)
     for i in range(4):
         area = reach.finger_area(hand, i, contacts_h[i], normals_h[i], half_width, step, q1[i])
         X, Z, valid = area.grid
         anchor = np.asarray(contacts_h[i], float)[[0, 2]] - q1[i] * area.shift
-        ia, ja = int(round((anchor[0] - X[0]) / step)), int(round((anchor[1] - Z[0]) / step))
+        ia, ja = (int(v) for v in np.rint((anchor - [X[0], Z[0]]) / step))
         k = np.arange(-m, m + 1)
         ix, jz = ia + k[:, None], ja + k[None, :]
         ok = (ix >= 0) & (ix < len(X)) & (jz >= 0) & (jz < len(Z))
@@ -275,6 +275,8 @@ def _rr():
     import rerun as rr
     import rerun.blueprint as rrb
 
+    if not hasattr(rr, "Scalars"):  # the logging API used here (rr.Scalars, set_time) is 0.23+
+        raise ValueError(f"rerun-sdk {rr.__version__} is too old for graspdb's recordings: pip install rerun-sdk==0.41.0")
     return rr, rrb
 
 
@@ -343,7 +345,7 @@ def log_part(rec, st, part_id: str, hand=None, stable_pose: int | None = None, t
     scenes = grasp_scenes(hand, chosen, info["friction"], prm["K"], prm["mode"], object_area)
     P = f"parts/{part_id}"
     s = FORCE_SCALE_M_PER_N
-    f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+    f32 = lambda a: np.asarray(a, np.float32)
 
     rec.log(f"{P}/hand", rr.ViewCoordinates.RIGHT_HAND_Y_DOWN, static=True)
     geo = st.geometry(part_id)
@@ -445,7 +447,9 @@ def _open(out, part_ids: list[str], run: bool):
     if out.suffix != ".rrd":
         raise ValueError(f"--out: expected a .rrd file name, got {str(out)!r}")
     out.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream(APP_ID, send_properties=False)
+    import uuid
+
+    rec = rr.RecordingStream(APP_ID, recording_id=uuid.uuid4(), send_properties=False)
     rec.save(str(out), default_blueprint=blueprint(part_ids, run))  # file sink only: no viewer, no network
     return rec
 
