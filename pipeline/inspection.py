@@ -272,6 +272,10 @@ def candidate_colors(margin: np.ndarray) -> np.ndarray:
 
 
 def _rr():
+    # The SDK's own telemetry (OpenTelemetry tracing, rerun-sdk 0.41 ``rerun._tracing``) runs only
+    # with TELEMETRY_ENABLED=true; keep it off unless a user asked for it. Usage analytics live in
+    # the viewer (``rerun analytics disable``) and are not started by a file sink (tested).
+    os.environ.setdefault("TELEMETRY_ENABLED", "false")
     import rerun as rr
     import rerun.blueprint as rrb
 

@@ -248,3 +248,29 @@ def test_run_recording_and_precompute_rrd(db, tmp_path, capsys, monkeypatch):
     dist = rrd[f"/run/xi_N/{PART}"]
     assert [dist["Scalars:scalars"][j][0] for j in np.argsort(dist["grasp"])] == xi
     assert f"{P}/hand/forces" in rrd and PART in rrd["/run/parts"]["TextDocument:text"][0][0]
+
+
+def test_recording_is_headless_without_telemetry(tmp_path):
+    """Writing a recording starts no viewer and no analytics: with a fresh HOME nothing of
+    rerun's (analytics config or pending events) appears, and the file holds the data."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items() if k not in ("CI", "DISPLAY", "WAYLAND_DISPLAY", "TELEMETRY_ENABLED")}
+    env.update(HOME=str(home), XDG_CONFIG_HOME=str(home / ".config"), XDG_DATA_HOME=str(home / ".local/share"), PYTHONPATH=str(root))
+    code = (
+        "import sys, os; from pipeline import inspection as I; rr, _ = I._rr(); rec = I._open(sys.argv[1], ['x'], run=True); "
+        "rec.log('run/xi_best_N', rr.BarChart([1.0, 2.0]), static=True); rec.flush(); rec.disconnect(); "
+        "print(os.environ['TELEMETRY_ENABLED'])"
+    )
+    out = tmp_path / "h.rrd"
+    r = subprocess.run([sys.executable, "-c", code, str(out)], env=env, capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "false"
+    assert list(home.rglob("*")) == []
+    assert read_rrd(out)["/run/xi_best_N"]["BarChart:values"][0][0]["buffer"] == [1.0, 2.0]
