@@ -1,7 +1,7 @@
 """The ``graspdb`` command line.
 
     graspdb demo              the main job: the bundled sample catalog into SQLite, then Example 3
-    graspdb precompute CATALOG --db PATH    the batch over a catalog (mesh parts)
+    graspdb precompute CATALOG --db PATH [--rrd FILE.rrd]   the batch over a catalog (mesh parts)
     graspdb parts --db PATH [--json]        the part types stored
     graspdb grasps --db PATH PART_ID [--stable-pose K] [--top N] [--json]
     graspdb inspect --db PATH PART_ID [--stable-pose K] [--top N] --out FILE.rrd [--spawn]

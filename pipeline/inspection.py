@@ -528,9 +528,9 @@ def viewer_command(path) -> list[str]:
     exe = Path(sys.executable).with_name("rerun")
     exe = str(exe) if exe.exists() else shutil.which("rerun")
     if not exe:
-        raise ValueError(f"--spawn: no rerun viewer installed (pip install rerun-sdk); the recording is {path}")
+        raise ValueError(f"--spawn: no rerun viewer installed (pip install rerun-sdk); write {path} without --spawn and open it with: rerun {path}")
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise ValueError(f"--spawn: no display to open the viewer on; copy the recording {path} and run: rerun {Path(path).name}")
+        raise ValueError(f"--spawn: no display to open the viewer on; write {path} without --spawn and open it where there is one: rerun {Path(path).name}")
     return [exe, str(path)]
 
 
