@@ -274,3 +274,22 @@ def test_recording_is_headless_without_telemetry(tmp_path):
     assert r.stdout.strip() == "false"
     assert list(home.rglob("*")) == []
     assert read_rrd(out)["/run/xi_best_N"]["BarChart:values"][0][0]["buffer"] == [1.0, 2.0]
+
+
+def test_rerun_cli_verifies_the_recording(rec, tmp_path):
+    """rerun's own command line loads and interprets the file (``rerun rrd verify``); its
+    analytics kept away from the user's home (CI=1, a scratch HOME)."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = Path(sys.executable).with_name("rerun")
+    exe = str(exe) if exe.exists() else shutil.which("rerun")
+    if not exe:
+        pytest.skip("no rerun executable installed beside the SDK")
+    home = tmp_path / "home"
+    env = dict(os.environ, CI="1", HOME=str(home), XDG_CONFIG_HOME=str(home / ".config"), XDG_DATA_HOME=str(home / ".local/share"))
+    r = subprocess.run([exe, "rrd", "verify", str(rec["path"])], env=env, capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 0 and "verified without error" in r.stdout + r.stderr, r.stdout + r.stderr
