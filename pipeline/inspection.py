@@ -25,7 +25,8 @@ each part ``P = /parts/<part_id>`` (timeline ``grasp``: the k-th best grasp list
     P/hand/ellipsoid            Ellipsoids3D (1): the disturbance ellipsoid at the centre of mass,
                                 half-sizes d_min·σ_k [N] × FORCE_SCALE_M_PER_N, axes U
     P/hand/fingers              LineStrips3D (4): each finger's links from FK at the grasp's
-                                joints, base -> q1 slide -> joint 3 -> joint 4 -> pad; ends at the contact
+                                joints, base -> q1 slide -> joint 3 -> joint 4 -> link 5 -> pad
+                                (:func:`finger_links`); ends at the contact
     P/hand/object_area          LineStrips3D: outline of the object area (eq. 32) in the plane
                                 Y_h = p_m,y: the centre-of-mass positions (X_h, Z_h) at which every
                                 finger reaches its contact (same orientation, q_s, normals)
@@ -33,7 +34,9 @@ each part ``P = /parts/<part_id>`` (timeline ``grasp``: the k-th best grasp list
     P/xi_N                      Scalars on ``grasp``: ξ of the k-th grasp (the part's ξ distribution)
     P/history/V_N/grasp-<k>     Scalars on ``iteration``: the stored V per synthesis stage
 
-and for a run: ``/run/xi_best_N`` (BarChart: the best ξ per part, parts in id order, named in
+The scene entities carry both timelines (grasp = k, iteration = 0, logged worst first), so on
+the ``iteration`` timeline the 3-D view shows the best grasp beside the history curves.
+For a run, also ``/run/xi_best_N`` (BarChart: the best ξ per part, parts in id order, named in
 ``/run/parts``, a TextDocument) and ``/run/xi_N/<part_id>`` (Scalars on ``grasp``: every grasp's ξ).
 
 The optimization history stores V only (per stage: "grid", "gradient (44)", "contacts (45)");

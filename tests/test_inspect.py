@@ -222,6 +222,13 @@ def test_cli_inspect_and_its_errors(db, tmp_path, capsys, monkeypatch):
         assert main(["inspect", "--db", str(db), *args, "--out", str(tmp_path / "y.rrd")]) == 2
         assert capsys.readouterr().err.strip() == msg
     assert not (tmp_path / "y.rrd").exists()
+    import shutil
+
+    shutil.copy(db, tmp_path / "e.db")
+    with Store(tmp_path / "e.db") as st:
+        st.upsert_part("empty-part", "mesh", 1.0, 1.0)
+    assert main(["inspect", "--db", str(tmp_path / "e.db"), "empty-part", "--out", str(tmp_path / "y.rrd")]) == 2
+    assert capsys.readouterr().err.strip() == "graspdb: error: empty-part: no grasps stored"
     assert main(["inspect", "--db", str(tmp_path / "missing.db"), PART, "--out", str(tmp_path / "y.rrd")]) == 2
     assert "missing.db" in capsys.readouterr().err
     monkeypatch.delenv("DISPLAY", raising=False)
