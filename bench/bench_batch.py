@@ -3,7 +3,8 @@
 Runs the batch twice into fresh databases (the first run compiles or loads the persistent
 cache; the second is reported) and measures how much of the wall time is spent inside the
 engine's calls: the force LPs (solve_margin), the IK + polyhedra kernels, the envelope
-gradient, the reachable-area rasters, the ellipsoid and the exact resistance. The rest is
+gradient, the reachable-area rasters, the ellipsoid and the exact resistance; and, apart,
+the stereo reconstruction of the capture part (OpenCV and Open3D, not Python). The rest is
 Python glue (sampling, bookkeeping, the QP projection, SQLite). Issue 4 asks for >= 60 %
 in the engine.
 
@@ -65,6 +66,22 @@ def main(argv=None) -> int:
     timed(synthesis, "disturbance_ellipsoid", "ellipsoid")
     timed(synthesis, "disturbance_resistance", "resistance")
     _ = (ellipsoid, lp)
+    from pipeline import capture
+
+    stereo = {}
+
+    def timed_stereo(fn):
+        @functools.wraps(fn)
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                stereo["s"] = stereo.get("s", 0.0) + time.perf_counter() - t0
+
+        return wrapper
+
+    capture.process_views = timed_stereo(capture.process_views)
 
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; {platform.platform()}; "
           f"{_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')}; jax {jax.__version__} ({jax.device_count()} devices)")  # fmt: skip
@@ -73,6 +90,7 @@ def main(argv=None) -> int:
         cat = write_sample_catalog(Path(tmp) / "samples")
         for run in ("first (compile/cache load)", "second"):
             spent.clear()
+            stereo.clear()
             t0 = time.perf_counter()
             summary = P.precompute(cat, Path(tmp) / f"{run[:5]}.db", opt, out=io.StringIO())
             wall = time.perf_counter() - t0
@@ -82,9 +100,14 @@ def main(argv=None) -> int:
                   f"{n_eval:,} grasps evaluated ({n_eval / wall:,.0f}/s)")  # fmt: skip
             for k, v in sorted(spent.items(), key=lambda kv: -kv[1]):
                 print(f"  {k:16s} {v:6.1f} s  {100 * v / wall:5.1f} %")
-            print(f"  {'engine total':16s} {engine:6.1f} s  {100 * engine / wall:5.1f} %   (Python glue {100 * (1 - engine / wall):.1f} %)")
+            st_s = stereo.get("s", 0.0)
+            glue = wall - engine - st_s
+            print(f"  {'engine total':16s} {engine:6.1f} s  {100 * engine / wall:5.1f} %")
+            print(f"  {'stereo (OpenCV, Open3D)':16s} {st_s:6.1f} s  {100 * st_s / wall:5.1f} %   (rectify, SGBM, fusion, cleanup of the capture part)")
+            print(f"  {'Python glue':16s} {glue:6.1f} s  {100 * glue / wall:5.1f} %")
     print(f"\nSUMMARY bench_batch: sample catalog {wall:.1f} s, {n_eval / wall:,.0f} grasps evaluated/s, engine share "
-          f"{100 * engine / wall:.0f} % (bar 60 %) -> {'PASS' if engine / wall >= 0.6 else 'MISS'}")  # fmt: skip
+          f"{100 * engine / wall:.0f} % (bar 60 %) -> {'PASS' if engine / wall >= 0.6 else 'MISS'}; stereo {100 * st_s / wall:.0f} %, "
+          f"glue {100 * glue / wall:.0f} %")  # fmt: skip
     return 0
 
 

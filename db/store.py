@@ -111,7 +111,7 @@ GEOMETRY_ARRAYS = ("vertices", "faces", "points", "normals")
 
 
 def _now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
 class StoreError(ValueError):
@@ -365,6 +365,13 @@ class Store:
             (part_id,),
         ).fetchall()
         return [{"stable_pose": r["pose"], "rotation": json.loads(r["rotation"]), "probability": r["probability"]} for r in rows]
+
+    def params(self, part_id: str) -> dict | None:
+        """The run parameters (PrecomputeOptions) of the part's current version, or None."""
+        r = self.con.execute(
+            "SELECT v.params FROM part_versions v JOIN parts p ON v.id = p.current_version WHERE p.id = ?", (part_id,)
+        ).fetchone()
+        return None if r is None else json.loads(r["params"])
 
     def geometry(self, part_id: str) -> dict | None:
         """The current version's geometry {"kind", "vertices", "faces", "points", "normals"}

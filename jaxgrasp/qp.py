@@ -88,7 +88,7 @@ def project_bruteforce(v, A, b) -> np.ndarray:
     b = np.asarray(b, float)
     n = v.size
     best, best_d = None, np.inf
-    for k in range(0, n + 1):
+    for k in range(n + 1):
         for S in itertools.combinations(range(len(b)), k):
             S = list(S)
             if S:

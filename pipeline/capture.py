@@ -37,7 +37,7 @@ class CaptureError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class CaptureOptions:
-    depth_range_m: tuple = (0.15, 0.9)  #: working depths searched by the matcher
+    depth_range_m: tuple = (0.2, 0.7)  #: working depths searched by the matcher (the rig is ~0.35 m from the bucket)
     block_size: int = 5  #: SGBM block [px]
     view_voxel_m: float = 0.001
     voxel_m: float = 0.0015  #: fused cloud voxel

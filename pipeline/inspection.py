@@ -45,7 +45,6 @@ The optimization history stores V only (per stage: "grid", "gradient (44)", "con
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from pathlib import Path
@@ -310,8 +309,7 @@ def blueprint(part_ids: list[str], run: bool):
 
 def _part_params(st, part_id: str) -> dict:
     """K and mode of the part's current version (the store keeps its run parameters)."""
-    row = st.con.execute("SELECT v.params FROM part_versions v JOIN parts p ON v.id = p.current_version WHERE p.id = ?", (part_id,)).fetchone()
-    params = json.loads(row[0]) if row else {}
+    params = st.params(part_id) or {}
     return {"K": int(params.get("K", 8)), "mode": str(params.get("mode", "paper"))}
 
 

@@ -50,7 +50,7 @@ def box_capture(tmp_path_factory):
 
 
 def test_recovered_cloud_is_within_2mm_of_the_mesh(box_capture):
-    d, mesh, cap = box_capture
+    _, mesh, cap = box_capture
     dist = surface_distance(mesh, _pose(), cap.points_world)
     assert len(dist) > 5000
     assert np.percentile(dist, 95) <= 0.002, np.percentile(dist, [50, 95, 99])
@@ -68,7 +68,7 @@ def test_distractor_and_floor_are_removed(box_capture):
 
 
 def test_normals_point_out_of_the_part(box_capture):
-    _, mesh, cap = box_capture
+    cap = box_capture[2]
     T = _pose()
     local = (cap.points_world - T[:3, 3]) @ T[:3, :3]  # the box's own frame
     half = np.array(BOX) / 2

@@ -13,11 +13,11 @@ import io
 import numpy as np
 import pytest
 import trimesh
+from test_capture import BOX, _pose, surface_distance
 
 from db.store import Store
 from pipeline.precompute import PrecomputeOptions, precompute
 from pipeline.stereo_render import default_views, render_capture
-from test_capture import BOX, _pose, surface_distance
 
 OPT = PrecomputeOptions(max_poses=1, yaws=(0.0,), n_candidates=800)
 T_WM = _pose(yaw=0.1)  # about square to the hand: both faces the fingers need are in view

@@ -14,9 +14,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 import numpy as np
+import pytest
 
 from db.store import MIGRATIONS, SCHEMA_VERSION, Store, StoreError
 
@@ -203,6 +202,7 @@ def test_geometry_candidates_and_history_round_trip(tmp_path):
                         candidates={0: {"contacts_part_m": C, "margin_N": m}})  # fmt: skip
         geo = st.geometry("bracket")
         assert geo["kind"] == "mesh" and geo["faces"].tolist() == F.tolist()
+        assert st.params("bracket") == {} and st.params("no-such-part") is None
         np.testing.assert_allclose(geo["vertices"], V, atol=1e-8)  # float32 storage: ~1e-9 m at 0.1 m
         np.testing.assert_allclose(geo["points"], P, atol=1e-8)
         c = st.candidates("bracket", 0)
