@@ -148,8 +148,10 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
     with Store(db_path) as st:
         run = st.start_run(str(Path(catalog_path).resolve()), total + len(cat.errors))
         failed, done = len(cat.errors), 0
+        n_eval_all = 0
         for n, spec in enumerate(cat.parts, start=1):
             t0 = time.perf_counter()
+            print(f"  -> {spec.id} ({spec.source}: {Path(spec.path).name})", file=out, flush=True)
             try:
                 h = inputs_hash(spec, hand_name, opt)
                 if st.has_version(spec.id, h):
@@ -169,6 +171,7 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
                 print(f"[{n}/{total}] {spec.id}: {len(poses)} poses, {len(records)} grasps (best xi {best:.1f} N), "
                       f"{n_eval:,} grasps evaluated in {dt:.1f} s ({n_eval / dt:,.0f}/s)", file=out, flush=True)  # fmt: skip
                 done += 1
+                n_eval_all += n_eval
             except Exception as exc:  # noqa: BLE001 - one bad part must not stop the night's batch
                 failed += 1
                 msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
@@ -182,9 +185,10 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
                 except ValueError:
                     pass
             st.update_run(run, done, failed)
-            left = total - n
-            if left:
-                eta = (time.perf_counter() - t_all) / n * left
-                print(f"    progress: {n}/{total} parts, ETA {int(eta // 60)}m{int(eta % 60):02d}s", file=out, flush=True)
+            el = time.perf_counter() - t_all
+            eta = el / n * (total - n)
+            bar = "#" * round(20 * n / total) + "-" * (20 - round(20 * n / total))
+            print(f"    [{bar}] {n}/{total} parts, {n_eval_all / el:,.0f} grasps evaluated/s, "
+                  + (f"ETA {int(eta // 60)}m{int(eta % 60):02d}s" if n < total else f"done in {el:.1f} s"), file=out, flush=True)
         st.update_run(run, done, failed, status="failed" if failed else "done")
     return {"parts": rows, "failed": failed, "seconds": time.perf_counter() - t_all}

@@ -42,6 +42,8 @@ def test_bad_part_reported_rest_kept(batch):
     d, summary, log = batch
     assert summary["failed"] == 1
     assert "broken" in log and "missing.stl" in log and "Traceback" not in log
+    bar = [ln for ln in log.splitlines() if ln.strip().startswith("[#")]
+    assert len(bar) == 1 and "1/1 parts" in bar[0] and "grasps evaluated/s" in bar[0] and "done in" in bar[0]
     with Store(d / "g.db") as st:
         (p,) = st.parts()
         assert p["id"] == "box-part" and p["status"] == "ok" and p["grasps"] > 0 and p["stable_poses"] == 1
