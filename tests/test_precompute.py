@@ -19,6 +19,7 @@ import jaxgrasp as jg
 from db.store import Store
 from pipeline.cli import main
 from pipeline.precompute import PrecomputeOptions, precompute
+from reference import numpy_ellipsoid
 
 BOX_MM = (100.0, 60.0, 150.0)
 OPT = PrecomputeOptions(max_poses=1, yaws=(0.0,), n_candidates=800)
@@ -99,7 +100,10 @@ def test_stored_grasps_hold_independently(batch):
         assert np.allclose(np.abs(c_m[r, k]), half[k], atol=1e-9)
         assert np.allclose(np.abs(n_m[r, k]), 1.0, atol=1e-9) and np.all(n_m[r, k] * c_m[r, k] < 0)
         q = g["quality"]
-        assert q["xi_N"] == pytest.approx(q["margin_N"] * min(q["sigma"]), rel=1e-12)
+        # ξ = d_min·min σ with σ recomputed from the stored geometry (numpy pinv + SVD)
+        sigma, _, xi = numpy_ellipsoid(c_h, p, q["margin_N"])
+        np.testing.assert_allclose(q["sigma"], sigma, rtol=1e-9)
+        assert q["xi_N"] == pytest.approx(xi, rel=1e-9)
     xi = [g["quality"]["xi_N"] for g in gs]
     assert xi == sorted(xi, reverse=True) and [g["rank"] for g in gs] == list(range(1, len(gs) + 1))
 
