@@ -176,6 +176,17 @@ class Store:
         else:
             self.con.execute("COMMIT")
 
+    @contextlib.contextmanager
+    def snapshot(self):
+        """One read transaction (deferred BEGIN … COMMIT): every read inside sees the same state
+        of the database, however a writer in another connection commits meanwhile (WAL)."""
+        self.con.execute("BEGIN")
+        try:
+            yield self
+        finally:
+            if self.con.in_transaction:
+                self.con.execute("COMMIT")
+
     def close(self) -> None:
         self.con.close()
 
@@ -294,10 +305,13 @@ class Store:
         with self.transaction():
             return self.con.execute("INSERT INTO runs (catalog, parts_total, started_at) VALUES (?, ?, ?)", (catalog, parts_total, _now())).lastrowid
 
-    def update_run(self, run_id: int, parts_done: int, parts_failed: int, status: str | None = None) -> None:
+    def update_run(self, run_id: int, parts_done: int, parts_failed: int, status: str | None = None,
+                   parts_total: int | None = None) -> None:  # fmt: skip
         if status is not None and status not in ("running", "done", "failed"):
             raise StoreError(f"run {run_id}: status: expected running | done | failed, got {status!r}")
         with self.transaction():
+            if parts_total is not None:
+                self.con.execute("UPDATE runs SET parts_total = ? WHERE id = ?", (int(parts_total), run_id))
             self.con.execute(
                 "UPDATE runs SET parts_done = ?, parts_failed = ?, status = COALESCE(?, status), "
                 "finished_at = CASE WHEN ? IN ('done', 'failed') THEN ? ELSE finished_at END WHERE id = ?",
@@ -350,6 +364,15 @@ class Store:
         sql += " ORDER BY g.pose, g.rank LIMIT ? OFFSET ?"
         args += [-1 if limit is None else int(limit), int(offset)]
         return [dict(json.loads(rec), grasp_id=gid) for gid, rec in self.con.execute(sql, args)]
+
+    def count_grasps(self, part_id: str, stable_pose: int | None = None) -> int:
+        """How many current grasps the part has (of one stable pose, or of all)."""
+        sql = "SELECT COUNT(*) FROM grasps g JOIN parts p ON g.version_id = p.current_version WHERE p.id = ?"
+        args: list = [part_id]
+        if stable_pose is not None:
+            sql += " AND g.pose = ?"
+            args.append(int(stable_pose))
+        return int(self.con.execute(sql, args).fetchone()[0])
 
     def grasp(self, grasp_id: int) -> dict | None:
         """One grasp of a current set by id, or None."""

@@ -4,6 +4,7 @@
     graspdb precompute CATALOG --db PATH    the batch over a catalog (mesh parts)
     graspdb parts --db PATH [--json]        the part types stored
     graspdb grasps --db PATH PART_ID [--stable-pose K] [--top N] [--json]
+    graspdb serve --db PATH [--host 127.0.0.1] [--port 8000]   the REST service (service/)
     graspdb example3 [--json] the paper's Example 3 beside the paper's numbers
 
 Errors in the input end the command with a one-line message (exit code 2), never a traceback.
@@ -129,7 +130,7 @@ def cmd_precompute(args) -> int:
     from pipeline.precompute import PrecomputeOptions, precompute
 
     opt = PrecomputeOptions(max_poses=args.max_poses, n_candidates=args.candidates)
-    summary = precompute(args.catalog, args.db, opt)
+    summary = precompute(args.catalog, args.db, opt, run_id=args.run_id)
     print()
     print(f"{'part':24s} {'status':22s} {'poses':>5s} {'grasps':>6s} {'best xi [N]':>11s} {'evaluated':>10s} {'s':>6s}")
     for r in summary["parts"]:
@@ -172,6 +173,28 @@ def cmd_grasps(args) -> int:
     return 0
 
 
+def cmd_serve(args) -> int:
+    import os
+    from pathlib import Path
+
+    import uvicorn
+
+    from service.app import create_app
+
+    token = os.environ.get("GRASPDB_TOKEN") or None
+    if args.token_file:
+        token = Path(args.token_file).read_text().strip()
+        if not token:
+            raise ValueError(f"--token-file {args.token_file}: empty")
+    if args.capture_root and not Path(args.capture_root).is_dir():
+        raise ValueError(f"--capture-root {args.capture_root}: no such folder")
+    app = create_app(args.db, token=token, capture_root=args.capture_root, max_body_bytes=args.max_body_bytes)
+    print(f"graspdb serve: {args.db} on http://{args.host}:{args.port} (mutations {'need the token' if token else 'disabled: no token'})",
+          file=sys.stderr, flush=True)  # fmt: skip
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=args.access_log)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="graspdb", description="Grasp database for a four-fingered hand (Nakashima et al.).")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -189,6 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--db", required=True, help="SQLite file (created if missing)")
     p.add_argument("--max-poses", type=int, default=4, help="stable poses per part (default 4)")
     p.add_argument("--candidates", type=int, default=3000, help="contact candidates per pose and yaw (default 3000)")
+    p.add_argument("--run-id", type=int, default=None, help="report progress in this existing run (the service creates it)")
     p.set_defaults(func=cmd_precompute)
     q = sub.add_parser("parts", help="list the part types in a grasp database")
     q.add_argument("--db", required=True)
@@ -201,6 +225,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--top", type=int, default=None)
     g.add_argument("--json", action="store_true")
     g.set_defaults(func=cmd_grasps)
+    v = sub.add_parser("serve", help="serve the REST API (v1) over a grasp database")
+    v.add_argument("--db", required=True, help="SQLite file (must exist)")
+    v.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: loopback only)")
+    v.add_argument("--port", type=int, default=8000)
+    v.add_argument("--token-file", default=None, help="file holding the token for mutations (default: $GRASPDB_TOKEN)")
+    v.add_argument("--capture-root", default=None, help="folder under which plan requests may name stereo captures")
+    v.add_argument("--max-body-bytes", type=int, default=64 * 1024, help="request body limit (default 64 KiB)")
+    v.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
+    v.add_argument("--no-access-log", dest="access_log", action="store_false")
+    v.set_defaults(func=cmd_serve)
     return ap
 
 

@@ -92,8 +92,10 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions):
     return part, store_poses, records, n_eval, cands
 
 
-def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=sys.stdout) -> dict:
-    """Run the batch; returns a summary {"parts": [...], "failed": n, "skipped": n, "seconds": s}."""
+def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=sys.stdout, run_id: int | None = None) -> dict:
+    """Run the batch; returns a summary {"parts": [...], "failed": n, "skipped": n, "seconds": s}.
+
+    run_id: report progress in this existing ``runs`` row (the service creates it) instead of a new one."""
     import jaxgrasp as jg
     from db.store import Store
     from pipeline.catalog import load_catalog
@@ -109,7 +111,11 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
         rows.append({"part": label, "status": "failed", "message": msg})
     total = len(cat.parts)
     with Store(db_path) as st:
-        run = st.start_run(str(Path(catalog_path).resolve()), total + len(cat.errors))
+        if run_id is None:
+            run = st.start_run(str(Path(catalog_path).resolve()), total + len(cat.errors))
+        else:
+            run = int(run_id)
+            st.update_run(run, 0, 0, parts_total=total + len(cat.errors))
         failed, done = len(cat.errors), 0
         for n, spec in enumerate(cat.parts, start=1):
             t0 = time.perf_counter()

@@ -1,0 +1,414 @@
+"""The REST service (v1) for the cell: parts, ranked grasps, pick plans and precompute runs.
+
+Build the app with :func:`create_app` and run it with uvicorn (``graspdb serve --db PATH``).
+
+- **Reads** go through read-only SQLite connections (one per worker thread) on a WAL
+  database, so a precompute writing the same file never blocks them; every request reads in
+  **one** read transaction (:meth:`db.store.Store.snapshot`), so a response is one consistent
+  state of the database: a part's whole old grasp set or its whole new one.
+- **Mutations** (``POST /v1/runs``) need ``Authorization: Bearer <token>``; the token comes
+  from ``$GRASPDB_TOKEN`` or a token file. 401 without a token, 403 with a wrong one (or when
+  the server has none configured: mutations are then disabled).
+- Request bodies are limited (``max_body_bytes``, 413 beyond).
+- Grasp lists are paged (``limit``, ``offset``; ``X-Total-Count``, ``Link: rel="next"``) and
+  carry an ``ETag`` (a hash of the body) with ``Cache-Control: no-cache``; a matching
+  ``If-None-Match`` gets 304.
+- Errors are ``{"detail": "<field>: <what is wrong>", "field": "<field>"}`` with 401/403,
+  404 (unknown id), 409 (the part has no grasps yet), 413, 422 (invalid input) or 503 (the
+  database cannot be read); never a traceback.
+
+Frames of a plan: see :mod:`service.plan` (eq. (51); the arm base's +Z is taken as up).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import logging
+import os
+import sqlite3
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+from fastapi import Depends, FastAPI, Query, Request
+from fastapi import Path as PathParam
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from db.store import SCHEMA_VERSION, Store, StoreError
+from service import models as M
+from service.plan import TILT_TOL_DEG, PlanError, check_rotation, match_stable_pose, plan_grasp
+
+log = logging.getLogger("graspdb.service")
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+#: Default request body limit [bytes]: a plan or run request is well under 1 KiB.
+MAX_BODY_BYTES = 64 * 1024
+#: Default smallest ICP fitness accepted for a capture's localization.
+MIN_FITNESS = 0.8
+MAX_ID = 2**62
+
+_ERR = {"model": M.Error}
+
+
+class ApiError(Exception):
+    """An error response: status, message (naming the field) and the field."""
+
+    def __init__(self, status: int, detail: str, field: str | None = None, headers: dict | None = None, **extra):
+        super().__init__(detail)
+        self.status, self.detail, self.field, self.headers, self.extra = status, detail, field, headers, extra
+
+
+def _error(status: int, detail: str, field: str | None = None, headers=None, **extra) -> JSONResponse:
+    return JSONResponse({"detail": detail, "field": field, **extra}, status_code=status, headers=headers)
+
+
+def _loc(loc) -> str:
+    """A pydantic error location as a dotted path without its source: ("body", "a", 0) → "a[0]"."""
+    parts = list(loc)
+    if parts and parts[0] in ("body", "query", "path", "header", "cookie"):
+        parts = parts[1:]
+    out = ""
+    for p in parts:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out or "body"
+
+
+class BodyLimit:
+    """ASGI middleware: refuse request bodies over ``limit`` bytes with 413 (Content-Length or
+    streamed), before the app reads them."""
+
+    def __init__(self, app, limit: int):
+        self.app, self.limit = app, int(limit)
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS"):
+            return await self.app(scope, receive, send)
+        too_big = _error(413, f"body: larger than the limit of {self.limit} bytes", "body")
+        for k, v in scope.get("headers", ()):
+            if k == b"content-length":
+                try:
+                    n = int(v)
+                except ValueError:
+                    return await _error(400, "content-length: not an integer", "content-length")(scope, receive, send)
+                if n > self.limit:
+                    return await too_big(scope, receive, send)
+        body, more = bytearray(), True
+        while more:
+            msg = await receive()
+            if msg["type"] == "http.disconnect":
+                return
+            body += msg.get("body", b"")
+            more = msg.get("more_body", False)
+            if len(body) > self.limit:
+                return await too_big(scope, receive, send)
+        done = False
+
+        async def replay():
+            nonlocal done
+            if not done:
+                done = True
+                return {"type": "http.request", "body": bytes(body), "more_body": False}
+            return await receive()
+
+        return await self.app(scope, replay, send)
+
+
+def _etag_matches(header: str | None, etag: str) -> bool:
+    if not header:
+        return False
+    tags = [t.strip() for t in header.split(",")]
+    return "*" in tags or any(t.removeprefix("W/") == etag for t in tags)
+
+
+def create_app(db_path, *, token: str | None = None, capture_root=None, max_body_bytes: int = MAX_BODY_BYTES,
+               tilt_tol_deg: float = TILT_TOL_DEG, min_fitness: float = MIN_FITNESS) -> FastAPI:  # fmt: skip
+    """The FastAPI app over the grasp database ``db_path`` (which must exist: StoreError otherwise).
+
+    token : the bearer token for mutations (None: mutations are refused with 403)
+    capture_root : folder under which plan requests may name stereo capture folders (None: off)
+    max_body_bytes : request body limit; tilt_tol_deg : stable-pose match tolerance [deg];
+    min_fitness : the smallest localization fitness accepted for a capture plan.
+    """
+    db_path = Path(db_path)
+    with Store(db_path, readonly=True) as st:  # fails clearly for a missing or foreign file
+        mode = st.con.execute("PRAGMA journal_mode").fetchone()[0]
+    if mode.lower() != "wal":  # readers must never wait on a writer: WAL is a property of the file
+        con = sqlite3.connect(db_path)
+        con.execute("PRAGMA journal_mode = WAL")
+        con.close()
+    root = None if capture_root is None else Path(capture_root).resolve()
+    local = threading.local()
+
+    def store() -> Store:
+        st = getattr(local, "store", None)
+        if st is None:
+            st = local.store = Store(db_path, readonly=True)
+        return st
+
+    app = FastAPI(
+        title="graspdb",
+        version="1",
+        description="Ranked grasps of a four-fingered hand per part type and stable pose, and pick plans (Nakashima et al., "
+        "eq. (51)). SI units: m, N, N·m, rad. Poses map `from` to `to` as x_to = rotation · x_from + position_m.",
+    )
+    app.add_middleware(BodyLimit, limit=max_body_bytes)
+    app.state.db_path = db_path
+    bearer = HTTPBearer(auto_error=False, description="the server's token ($GRASPDB_TOKEN or --token-file)")
+
+    # ------------------------------------------------------------------ errors
+
+    @app.exception_handler(ApiError)
+    async def _api_error(request, exc: ApiError):
+        return _error(exc.status, exc.detail, exc.field, exc.headers, **exc.extra)
+
+    @app.exception_handler(PlanError)
+    async def _plan_error(request, exc: PlanError):
+        return _error(exc.status, str(exc), exc.field)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request, exc: RequestValidationError):
+        errs = exc.errors()
+        e = errs[0] if errs else {"loc": ("body",), "msg": "invalid"}
+        field = _loc(e.get("loc", ("body",)))
+        more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
+        return _error(422, f"{field}: {e.get('msg', 'invalid')}{more}", field)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request, exc: StarletteHTTPException):
+        return _error(exc.status_code, str(exc.detail), None, getattr(exc, "headers", None))
+
+    @app.exception_handler(sqlite3.Error)
+    async def _db_error(request, exc: sqlite3.Error):
+        log.warning("database error: %s", exc)
+        return _error(503, f"database: {exc}", None, {"Retry-After": "1"})
+
+    @app.exception_handler(StoreError)
+    async def _store_error(request, exc: StoreError):
+        return _error(503, f"database: {exc}", None, {"Retry-After": "1"})
+
+    def require_token(cred: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
+        if cred is None or not cred.credentials:
+            raise ApiError(401, "authorization: a bearer token is required", "authorization", {"WWW-Authenticate": "Bearer"})
+        if token is None:
+            raise ApiError(403, "authorization: mutations are disabled (the server has no token configured)", "authorization")
+        if not hmac.compare_digest(cred.credentials.encode(), token.encode()):
+            raise ApiError(403, "authorization: wrong token", "authorization")
+
+    def part_or_404(st: Store, part_id: str) -> dict:
+        p = st.part(part_id)
+        if p is None:
+            raise ApiError(404, f"part_id: unknown part {part_id!r}", "part_id")
+        return p
+
+    # ------------------------------------------------------------------ health
+
+    @app.get("/healthz", response_model=M.Health, tags=["health"])
+    def healthz():
+        """The process is up."""
+        return {"status": "ok"}
+
+    @app.get("/readyz", response_model=M.Ready, responses={503: _ERR}, tags=["health"])
+    def readyz():
+        """The database can be read."""
+        with store().snapshot() as st:
+            n = st.con.execute("SELECT COUNT(*) FROM parts").fetchone()[0]
+        return {"status": "ready", "parts": n, "schema_version": SCHEMA_VERSION}
+
+    # ------------------------------------------------------------------ parts and grasps
+
+    @app.get("/v1/parts", response_model=list[M.Part], responses={503: _ERR}, tags=["parts"])
+    def parts():
+        """Every part type, by id."""
+        with store().snapshot() as st:
+            return st.parts()
+
+    @app.get("/v1/parts/{part_id}", response_model=M.PartDetail, responses={404: _ERR, 503: _ERR}, tags=["parts"])
+    def part(part_id: str = PathParam(max_length=200)):
+        """One part type with its stable poses."""
+        with store().snapshot() as st:
+            p = part_or_404(st, part_id)
+            return dict(p, poses=st.stable_poses(part_id))
+
+    list_headers = {
+        "ETag": {"description": "hash of the body; send it back in If-None-Match", "schema": {"type": "string"}},
+        "Cache-Control": {"description": "no-cache: revalidate with the ETag", "schema": {"type": "string"}},
+        "X-Total-Count": {"description": "grasps matching the query (all pages)", "schema": {"type": "integer"}},
+        "Link": {"description": 'the next page, rel="next", when there is one', "schema": {"type": "string"}},
+    }
+
+    @app.get(
+        "/v1/parts/{part_id}/grasps",
+        response_model=list[M.Grasp],
+        responses={200: {"headers": list_headers}, 304: {"description": "not modified (If-None-Match matched the ETag)"},
+                   404: _ERR, 409: _ERR, 422: _ERR, 503: _ERR},  # fmt: skip
+        tags=["grasps"],
+    )
+    def grasps(
+        request: Request,
+        part_id: str = PathParam(max_length=200),
+        stable_pose: int | None = Query(None, ge=0, le=1_000_000, description="only this stable pose (default: all, by pose then rank)"),
+        limit: int = Query(20, ge=1, le=500, description="page size"),
+        offset: int = Query(0, ge=0, le=1_000_000_000, description="grasps to skip"),
+    ):
+        """A part's ranked grasps (by stable pose, then rank), one page of them."""
+        with store().snapshot() as st:
+            p = part_or_404(st, part_id)
+            if p["grasps"] == 0:
+                raise ApiError(409, f"part_id: part {part_id!r} has no grasps yet (status {p['status']})", "part_id")
+            total = st.count_grasps(part_id, stable_pose)
+            recs = st.grasps(part_id, stable_pose=stable_pose, limit=limit, offset=offset)
+        # the records are the store's JSON as written by replace_part; the response model
+        # documents them (the tests check them against it) without re-validating each request
+        body = json.dumps(recs, separators=(",", ":")).encode()
+        etag = '"' + hashlib.blake2b(body, digest_size=16).hexdigest() + '"'
+        headers = {"ETag": etag, "Cache-Control": "no-cache", "X-Total-Count": str(total)}
+        if offset + len(recs) < total:
+            q = f"limit={limit}&offset={offset + len(recs)}" + ("" if stable_pose is None else f"&stable_pose={stable_pose}")
+            headers["Link"] = f'</v1/parts/{part_id}/grasps?{q}>; rel="next"'
+        if _etag_matches(request.headers.get("if-none-match"), etag):
+            return Response(status_code=304, headers=headers)
+        return Response(body, media_type="application/json", headers=headers)
+
+    @app.get("/v1/grasps/{grasp_id}", response_model=M.Grasp, responses={404: _ERR, 422: _ERR, 503: _ERR}, tags=["grasps"])
+    def grasp(grasp_id: int = PathParam(ge=1, le=MAX_ID)):
+        """One grasp of a current grasp set."""
+        with store().snapshot() as st:
+            g = st.grasp(grasp_id)
+        if g is None:
+            raise ApiError(404, f"grasp_id: no current grasp {grasp_id}", "grasp_id")
+        return g
+
+    # ------------------------------------------------------------------ plans
+
+    def capture_points(folder: str) -> tuple[np.ndarray, np.ndarray]:
+        if root is None:
+            raise ApiError(422, "capture: this server has no capture root (graspdb serve --capture-root DIR)", "capture")
+        path = (root / folder).resolve()
+        if not path.is_relative_to(root):
+            raise ApiError(422, "capture.folder: escapes the server's capture root", "capture.folder")
+        if not path.is_dir():
+            raise ApiError(422, f"capture.folder: no such capture folder {folder!r}", "capture.folder")
+        try:
+            from pipeline.capture import capture_cloud
+        except ImportError:
+            raise ApiError(501, "capture: stereo capture input is not available in this build (pipeline.capture)", "capture") from None
+        try:
+            pts, nrm = capture_cloud(path, unit="m")
+        except (ValueError, OSError) as exc:
+            raise ApiError(422, f"capture.folder: {str(exc).splitlines()[0]}", "capture.folder") from None
+        return np.asarray(pts, dtype=float), np.asarray(nrm, dtype=float)
+
+    @app.post(
+        "/v1/plan",
+        response_model=M.Plan,
+        responses={404: _ERR, 409: _ERR, 413: _ERR, 422: _ERR, 501: _ERR, 503: _ERR},
+        tags=["plans"],
+    )
+    def plan(req: M.PlanRequest):
+        """A pick plan: the best stored grasp of the matching stable pose, placed at the observed
+        object pose (or at the pose localized in a stereo capture) by eq. (51)."""
+        if (req.object_pose is None) == (req.capture is None):
+            raise ApiError(422, "object_pose: give exactly one of object_pose or capture", "object_pose")
+        R_am = p_am = None
+        if req.object_pose is not None:
+            R_am = check_rotation(req.object_pose.rotation, "object_pose.rotation")
+            p_am = np.asarray(req.object_pose.position_m, dtype=float)
+        with store().snapshot() as st:  # every read of this request from one snapshot
+            p = part_or_404(st, req.part_id)
+            if p["grasps"] == 0:
+                raise ApiError(409, f"part_id: part {req.part_id!r} has no grasps yet (status {p['status']})", "part_id")
+            poses = st.stable_poses(req.part_id)
+            best = {}
+            for sp in poses:
+                top = st.grasps(req.part_id, stable_pose=sp["stable_pose"], limit=1)
+                if top:
+                    best[sp["stable_pose"]] = top[0]
+            geo = st.geometry(req.part_id) if req.capture is not None else None
+        loc = None
+        if req.capture is not None:
+            if geo is None:
+                raise ApiError(409, f"part_id: part {req.part_id!r} has no stored geometry to localize", "part_id")
+            scene, scene_n = capture_points(req.capture.folder)
+            if len(scene) < 30:
+                raise ApiError(422, f"capture: only {len(scene)} points of the part in the capture", "capture", fitness=0.0)
+            from service.localize import localize
+
+            T, fit, rmse = localize(geo["points"], geo["normals"], scene, scene_n)
+            if fit < min_fitness:
+                raise ApiError(422, f"capture: the part model does not match the capture (fitness {fit:.2f} < {min_fitness:.2f}, "
+                                    f"inlier rmse {rmse * 1e3:.1f} mm)", "capture", fitness=fit, inlier_rmse_m=rmse)  # fmt: skip
+            R_am, p_am = T[:3, :3], T[:3, 3]
+            loc = {"fitness": fit, "inlier_rmse_m": rmse, "points": int(len(scene))}
+        k, tilt = match_stable_pose(R_am, poses, req.stable_pose, tilt_tol_deg)
+        if k not in best:
+            raise ApiError(409, f"stable_pose: part {req.part_id!r} has no grasps for stable pose {k}", "stable_pose")
+        g = best[k]
+        out = plan_grasp(g, p_am, R_am)
+        return dict(out, grasp=g, stable_pose=k, tilt_deg=tilt, localization=loc,
+                    object_pose={"position_m": p_am.tolist(), "rotation": R_am.tolist()})  # fmt: skip
+
+    # ------------------------------------------------------------------ runs
+
+    @app.post(
+        "/v1/runs",
+        response_model=M.Run,
+        status_code=202,
+        responses={401: _ERR, 403: _ERR, 413: _ERR, 422: _ERR, 503: _ERR},
+        dependencies=[Depends(require_token)],
+        tags=["runs"],
+    )
+    def start_run(req: M.RunRequest):
+        """Start a precompute of a catalog (a file on the server) in a subprocess; follow it with
+        GET /v1/runs/{id}."""
+        cat = Path(req.catalog)
+        try:
+            ok = cat.is_file()
+        except (OSError, ValueError):
+            ok = False
+        if not ok:
+            raise ApiError(422, f"catalog: no such catalog file {req.catalog!r}", "catalog")
+        cat = cat.resolve()
+        with Store(db_path) as wst:
+            run_id = wst.start_run(str(cat), 0)
+            row = wst.run(run_id)
+        log_path = db_path.with_name(f"{db_path.name}.run-{run_id}.log")
+        cmd = [sys.executable, "-m", "pipeline.cli", "precompute", str(cat), "--db", str(db_path.resolve()),
+               "--run-id", str(run_id), "--max-poses", str(req.max_poses), "--candidates", str(req.candidates)]  # fmt: skip
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")])))
+        with open(log_path, "wb") as fh:
+            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=REPO_ROOT, env=env)
+        app.state.runs[run_id] = proc
+        threading.Thread(target=_reap, args=(db_path, run_id, proc), daemon=True).start()
+        return row
+
+    app.state.runs = {}
+
+    @app.get("/v1/runs/{run_id}", response_model=M.Run, responses={404: _ERR, 422: _ERR, 503: _ERR}, tags=["runs"])
+    def get_run(run_id: int = PathParam(ge=1, le=MAX_ID)):
+        """A precompute run's progress."""
+        with store().snapshot() as st:
+            r = st.run(run_id)
+        if r is None:
+            raise ApiError(404, f"run_id: no run {run_id}", "run_id")
+        return r
+
+    return app
+
+
+def _reap(db_path: Path, run_id: int, proc: subprocess.Popen) -> None:
+    """Wait for a run's subprocess; a run it left 'running' (it died early) is marked failed."""
+    proc.wait()
+    try:
+        with Store(db_path) as st:
+            r = st.run(run_id)
+            if r is not None and r["status"] == "running":
+                st.update_run(run_id, r["parts_done"], r["parts_failed"], status="failed")
+    except (StoreError, sqlite3.Error) as exc:
+        log.warning("run %s: could not record its end: %s", run_id, exc)

@@ -1,0 +1,179 @@
+"""Pydantic models of the REST API (v1): requests, responses and errors, as published in the
+OpenAPI schema.
+
+All quantities are SI (m, N, N·m, rad). Vectors are JSON arrays: a position is ``[x, y, z]``,
+a rotation is a 3×3 row-major matrix. Inputs are bounded (finite numbers, positions within
+±1000 m) so that no request can drive the server into overflow.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Num = Annotated[float, Field(allow_inf_nan=False)]
+#: A finite input coordinate [m], bounded so that products stay finite.
+Coord = Annotated[float, Field(allow_inf_nan=False, ge=-1e3, le=1e3)]
+Vec3 = Annotated[list[Num], Field(min_length=3, max_length=3)]
+Mat3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
+Mat4 = Annotated[list[Annotated[list[Num], Field(min_length=4, max_length=4)]], Field(min_length=4, max_length=4)]
+Vec5 = Annotated[list[Num], Field(min_length=5, max_length=5)]
+
+
+class Error(BaseModel):
+    """Every 4xx/5xx body: a one-line message that names the field (when one is at fault)."""
+
+    detail: str = Field(description="what is wrong, starting with the field's dotted path when a field is at fault")
+    field: str | None = Field(None, description="dotted path of the offending field (e.g. object_pose.rotation), or null")
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Ready(BaseModel):
+    status: Literal["ready"]
+    parts: int = Field(description="part types in the database")
+    schema_version: int
+
+
+# ---------------------------------------------------------------------- parts and grasps
+
+
+class Part(BaseModel):
+    """One part type (DESIGN.md ``graspdb parts``)."""
+
+    model_config = ConfigDict(extra="allow")
+    id: str
+    source: Literal["mesh", "capture"]
+    mass_kg: Num
+    friction: Num
+    stable_poses: int = Field(description="stable poses of the current grasp set")
+    grasps: int = Field(description="grasps of the current grasp set")
+    status: str = Field(description="pending | ok | failed")
+    message: str | None = None
+    part_in_world: Mat4 | None = Field(None, description="captures only: world from Σ_m, 4×4")
+
+
+class StablePose(BaseModel):
+    stable_pose: int
+    rotation: Mat3 = Field(description="world from Σ_m resting rotation (world +Z up)")
+    probability: Num
+
+
+class PartDetail(Part):
+    poses: list[StablePose] = Field(description="the current version's stable poses, in pose order")
+
+
+class Quality(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    margin_N: Num = Field(description="V* = d_min [N]")
+    xi_N: Num = Field(description="disturbance force the grasp resists, d_min·min σ [N]")
+    sigma: Vec3
+    resist_min_N: Num
+
+
+class Pose(BaseModel):
+    """A rigid transform x_to = rotation · x_from + position_m."""
+
+    position_m: Vec3
+    rotation: Mat3
+
+
+class Finger(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    contact_part_m: Vec3 = Field(description="contact point in Σ_m [m]")
+    normal_part: Vec3 = Field(description="inward surface normal at the contact, in Σ_m")
+    force_hand_N: Vec3 = Field(description="contact force in Σ_h [N]")
+    joints: Vec5 = Field(description="q1..q5 (q1 prismatic [m], the others [rad])")
+    torques_Nm: Annotated[list[Num], Field(min_length=4, max_length=4)]
+
+
+class Grasp(BaseModel):
+    """A grasp, as stored and as served (DESIGN.md), with its id in the database."""
+
+    model_config = ConfigDict(extra="allow")
+    grasp_id: int
+    part_id: str
+    stable_pose: int
+    rank: int
+    quality: Quality
+    object_in_hand: Pose = Field(description="maps Σ_m to Σ_h: x_h = rotation · x_m + position_m")
+    gravity_hand_N: Vec3 = Field(description="m·g in Σ_h [N]")
+    prismatic_m: Annotated[list[Num], Field(min_length=2, max_length=2)] = Field(description="q11 and q21 [m]")
+    fingers: Annotated[list[Finger], Field(min_length=4, max_length=4)]
+    hand_model: str
+    created_at: str
+    inputs_hash: str
+
+
+# ---------------------------------------------------------------------- plans
+
+
+class InputPose(BaseModel):
+    """The observed object pose: the arm base frame from Σ_m (x_arm = rotation · x_m + position_m).
+    The rotation must be orthonormal with det +1 (to 1e-6)."""
+
+    model_config = ConfigDict(extra="forbid")
+    position_m: Annotated[list[Coord], Field(min_length=3, max_length=3)]
+    rotation: Annotated[list[Annotated[list[Annotated[float, Field(allow_inf_nan=False, ge=-2, le=2)]], Field(min_length=3, max_length=3)]],
+                        Field(min_length=3, max_length=3)]  # fmt: skip
+
+
+class CaptureRef(BaseModel):
+    """A stereo capture folder (DESIGN.md), relative to the server's --capture-root."""
+
+    model_config = ConfigDict(extra="forbid")
+    folder: str = Field(min_length=1, max_length=4096)
+
+
+class PlanRequest(BaseModel):
+    """Exactly one of ``object_pose`` or ``capture``."""
+
+    model_config = ConfigDict(extra="forbid")
+    part_id: str = Field(max_length=200)
+    object_pose: InputPose | None = None
+    capture: CaptureRef | None = None
+    stable_pose: int | None = Field(None, ge=0, le=1_000_000, description="use this stable pose instead of the closest one")
+
+
+class Localization(BaseModel):
+    fitness: float = Field(description="share of the scene points matched by the model (open3d ICP fitness)")
+    inlier_rmse_m: float
+    points: int = Field(description="scene points used")
+
+
+class Plan(BaseModel):
+    """A pick plan (eq. (51)): hand_pose ∘ object_in_hand = object_pose."""
+
+    grasp: Grasp
+    hand_pose: Pose = Field(description="the arm base frame from Σ_h")
+    contacts_arm_m: Annotated[list[Vec3], Field(min_length=4, max_length=4)] = Field(description="contacts in the arm base frame [m]")
+    joint_targets: Annotated[list[Vec5], Field(min_length=4, max_length=4)] = Field(description="fingers[i].joints")
+    force_refs_N: Annotated[list[Vec3], Field(min_length=4, max_length=4)] = Field(description="fingers[i].force_hand_N, in Σ_h [N]")
+    object_pose: Pose = Field(description="the object pose used (as given, or as localized)")
+    stable_pose: int
+    tilt_deg: float = Field(description="angle between the observed up direction and the stable pose's, in Σ_m [deg]")
+    localization: Localization | None = None
+
+
+# ---------------------------------------------------------------------- runs
+
+
+class RunRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    catalog: str = Field(min_length=1, max_length=4096, description="path of a catalog YAML on the server")
+    max_poses: int = Field(4, ge=1, le=64)
+    candidates: int = Field(3000, ge=10, le=1_000_000)
+
+
+class Run(BaseModel):
+    id: int
+    catalog: str
+    status: Literal["running", "done", "failed"]
+    parts_total: int
+    parts_done: int
+    parts_failed: int
+    started_at: str
+    finished_at: str | None = None

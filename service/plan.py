@@ -1,0 +1,92 @@
+"""Pick plans: a stored grasp placed at an observed object pose (paper eq. (51)).
+
+Frames: Σ_a is the arm base (the paper's Σ_w), Σ_h the hand, Σ_m the part. The observed pose
+``T_am`` maps Σ_m to Σ_a and the grasp's ``object_in_hand`` ``T_hm`` maps Σ_m to Σ_h. Eq. (51)
+(with the paper's typo R_wm = R_mh R_hm read as R_wh R_hm):
+
+    R_ah = R_am · R_hmᵀ,    p_ah = p_am − R_ah · p_hm,    so that T_ah ∘ T_hm = T_am.
+
+The stable pose is matched by the up direction: the arm base's +Z is taken as up (the cell's
+arm stands upright), so the observed part's up in Σ_m is ``R_amᵀ e_z``; stable pose k rests
+with up ``R_wm,kᵀ e_z``. The closest one (or the requested one) is used when within
+``tilt_tol_deg``; its rank-1 grasp is planned.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Rotation inputs must satisfy |RᵀR − I| <= ORTHO_TOL (entrywise) and det R > 0.
+ORTHO_TOL = 1e-6
+#: Default largest tilt between the observed up direction and the stable pose's [deg].
+TILT_TOL_DEG = 15.0
+
+
+class PlanError(ValueError):
+    """A plan that cannot be made; ``status`` is the HTTP status, ``field`` the field at fault."""
+
+    def __init__(self, status: int, message: str, field: str | None = None):
+        super().__init__(message)
+        self.status, self.field = status, field
+
+
+def check_rotation(R, field: str) -> np.ndarray:
+    """R : (3, 3) → the array, or PlanError(422) unless orthonormal with det +1."""
+    R = np.asarray(R, dtype=float)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        raise PlanError(422, f"{field}: expected a finite 3x3 matrix", field)
+    err = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    if err > ORTHO_TOL:
+        raise PlanError(422, f"{field}: not orthonormal (max |RᵀR − I| = {err:.2e} > {ORTHO_TOL:g})", field)
+    if np.linalg.det(R) <= 0:
+        raise PlanError(422, f"{field}: det = {np.linalg.det(R):+.3f}, expected +1 (a proper rotation)", field)
+    return R
+
+
+def up_in_part(R_am: np.ndarray) -> np.ndarray:
+    """The arm's +Z (up) expressed in Σ_m: (3,)."""
+    return np.asarray(R_am, dtype=float).T @ np.array([0.0, 0.0, 1.0])
+
+
+def match_stable_pose(R_am, poses: list[dict], requested: int | None = None, tol_deg: float = TILT_TOL_DEG) -> tuple[int, float]:
+    """Choose a stable pose for an observed rotation R_am (3, 3): (pose index, tilt [deg]).
+
+    poses : Store.stable_poses() records. ``requested`` forces the pose (422 naming
+    ``stable_pose`` if it does not exist). 422 naming ``object_pose.rotation`` when the
+    chosen pose's up direction is more than tol_deg from the observed one."""
+    if not poses:
+        raise PlanError(409, "part has no stable poses stored yet (run a precompute)")
+    u = up_in_part(R_am)
+    ups = np.array([np.asarray(p["rotation"], dtype=float).T @ [0.0, 0.0, 1.0] for p in poses])
+    tilts = np.degrees(np.arccos(np.clip(ups @ u, -1.0, 1.0)))
+    idx = [int(p["stable_pose"]) for p in poses]
+    if requested is not None:
+        if requested not in idx:
+            raise PlanError(422, f"stable_pose: {requested} is not one of the part's stable poses {idx}", "stable_pose")
+        j = idx.index(requested)
+    else:
+        j = int(np.argmin(tilts))
+    if tilts[j] > tol_deg:
+        raise PlanError(422, f"object_pose.rotation: the observed up direction is {tilts[j]:.1f}° from stable pose {idx[j]} "
+                             f"(tolerance {tol_deg:g}°); the part does not rest in a stored stable pose", "object_pose.rotation")  # fmt: skip
+    return idx[j], float(tilts[j])
+
+
+def plan_grasp(grasp: dict, p_am, R_am) -> dict:
+    """Place a grasp record at the object pose (p_am (3,), R_am (3, 3)) by eq. (51).
+
+    Returns {"hand_pose": {"position_m", "rotation"} (Σ_a from Σ_h), "contacts_arm_m" (4, 3),
+    "joint_targets" (4, 5), "force_refs_N" (4, 3) in Σ_h} as lists."""
+    p_am = np.asarray(p_am, dtype=float)
+    R_am = np.asarray(R_am, dtype=float)
+    R_hm = np.asarray(grasp["object_in_hand"]["rotation"], dtype=float)
+    p_hm = np.asarray(grasp["object_in_hand"]["position_m"], dtype=float)
+    R_ah = R_am @ R_hm.T
+    p_ah = p_am - R_ah @ p_hm
+    X_m = np.array([f["contact_part_m"] for f in grasp["fingers"]], dtype=float)
+    return {
+        "hand_pose": {"position_m": p_ah.tolist(), "rotation": R_ah.tolist()},
+        "contacts_arm_m": (X_m @ R_am.T + p_am).tolist(),
+        "joint_targets": [list(map(float, f["joints"])) for f in grasp["fingers"]],
+        "force_refs_N": [list(map(float, f["force_hand_N"])) for f in grasp["fingers"]],
+    }
