@@ -176,7 +176,7 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
     async def _invalid(request, exc: RequestValidationError):
         errs = exc.errors()
         e = errs[0] if errs else {"loc": ("body",), "msg": "invalid"}
-        field = _loc(e.get("loc", ("body",)))
+        field = "body" if e.get("type") == "json_invalid" else _loc(e.get("loc", ("body",)))
         more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
         return _error(422, f"{field}: {e.get('msg', 'invalid')}{more}", field)
 

@@ -30,12 +30,15 @@ def _check(name, a, n_min=10):
 
 
 def localize(model_points, model_normals, scene_points, scene_normals=None, voxel_m: float | None = None,
-             seed: int = 0, ransac_iters: int = 200_000) -> tuple[np.ndarray, float, float]:  # fmt: skip
+             seed: int = 0, ransac_iters: int = 200_000, tries: int = 4,
+             accept_fitness: float = 0.95) -> tuple[np.ndarray, float, float]:  # fmt: skip
     """Pose of the part model in the scene.
 
     model_points, model_normals : (M, 3) float, Σ_m [m] (outward unit normals)
     scene_points : (S, 3) float, world [m]; scene_normals : (S, 3) or None (then estimated)
     voxel_m : the registration's voxel size (default: the model's bounding diagonal / 30)
+    tries : RANSAC restarts (seeds seed, seed + 1, …) until the fitness reaches accept_fitness;
+    the best fit is kept.
     Returns (T_world_from_part (4, 4), fitness in [0, 1], inlier_rmse [m]) of the final
     point-to-plane ICP, whose correspondence distance is max(2 mm, voxel / 2).
 
@@ -53,7 +56,6 @@ def localize(model_points, model_normals, scene_points, scene_normals=None, voxe
         raise ValueError(f"model_normals: {len(mn)} normals for {len(mp)} points")
     if scene_normals is not None and len(np.asarray(scene_normals)) != len(sp):
         raise ValueError(f"scene_normals: {len(scene_normals)} normals for {len(sp)} points")
-    o3d.utility.random.seed(int(seed))
     diag = float(np.linalg.norm(mp.max(0) - mp.min(0)))
     v = float(voxel_m) if voxel_m else diag / 30.0
     model = _cloud(o3d, mp, mn)
@@ -68,17 +70,24 @@ def localize(model_points, model_normals, scene_points, scene_normals=None, voxe
     mf = reg.compute_fpfh_feature(md, feat)
     sf = reg.compute_fpfh_feature(sd, feat)
     dist = 1.5 * v
-    ransac = reg.registration_ransac_based_on_feature_matching(
-        sd, md, sf, mf, False, dist, reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
-        reg.RANSACConvergenceCriteria(ransac_iters, 0.9999),
-    )  # fmt: skip
-    T = ransac.transformation
-    # coarse then fine point-to-plane ICP (model normals are the target's)
-    T = reg.registration_icp(sd, md, 1.5 * v, T, reg.TransformationEstimationPointToPlane(),
-                             reg.ICPConvergenceCriteria(max_iteration=50)).transformation  # fmt: skip
     fine = max(2e-3, v / 2)
-    res = reg.registration_icp(scene, model, fine, T, reg.TransformationEstimationPointToPlane(),
-                               reg.ICPConvergenceCriteria(relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=100))  # fmt: skip
+    best = None
+    for k in range(max(1, int(tries))):  # RANSAC can settle on a flipped pose: retry, keep the best fit
+        o3d.utility.random.seed(int(seed) + k)
+        ransac = reg.registration_ransac_based_on_feature_matching(
+            sd, md, sf, mf, False, dist, reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
+            reg.RANSACConvergenceCriteria(ransac_iters, 0.9999),
+        )  # fmt: skip
+        # coarse then fine point-to-plane ICP (the model's normals are the target's)
+        T = reg.registration_icp(sd, md, 1.5 * v, ransac.transformation, reg.TransformationEstimationPointToPlane(),
+                                 reg.ICPConvergenceCriteria(max_iteration=50)).transformation  # fmt: skip
+        res = reg.registration_icp(scene, model, fine, T, reg.TransformationEstimationPointToPlane(),
+                                   reg.ICPConvergenceCriteria(relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=100))  # fmt: skip
+        if best is None or (res.fitness, -res.inlier_rmse) > (best.fitness, -best.inlier_rmse):
+            best = res
+        if best.fitness >= accept_fitness:
+            break
+    res = best
     T_part_from_world = np.asarray(res.transformation, dtype=float)
     return np.linalg.inv(T_part_from_world), float(res.fitness), float(res.inlier_rmse)

@@ -131,10 +131,11 @@ class CaptureRef(BaseModel):
 class PlanRequest(BaseModel):
     """Exactly one of ``object_pose`` or ``capture``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"oneOf": [{"required": ["object_pose"]}, {"required": ["capture"]}]})
     part_id: str = Field(max_length=200)
-    object_pose: InputPose | None = None
-    capture: CaptureRef | None = None
+    # not nullable: absent means absent (the schema's oneOf says exactly one is given)
+    object_pose: InputPose = Field(None, description="the observed pose (or give capture)")
+    capture: CaptureRef = Field(None, description="a stereo capture to localize the part in (or give object_pose)")
     stable_pose: int | None = Field(None, ge=0, le=1_000_000, description="use this stable pose instead of the closest one")
 
 
