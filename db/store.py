@@ -365,14 +365,36 @@ class Store:
         args += [-1 if limit is None else int(limit), int(offset)]
         return [dict(json.loads(rec), grasp_id=gid) for gid, rec in self.con.execute(sql, args)]
 
-    def count_grasps(self, part_id: str, stable_pose: int | None = None) -> int:
-        """How many current grasps the part has (of one stable pose, or of all)."""
-        sql = "SELECT COUNT(*) FROM grasps g JOIN parts p ON g.version_id = p.current_version WHERE p.id = ?"
-        args: list = [part_id]
-        if stable_pose is not None:
-            sql += " AND g.pose = ?"
-            args.append(int(stable_pose))
-        return int(self.con.execute(sql, args).fetchone()[0])
+    def grasp_page(self, part_id: str, stable_pose: int | None = None, limit: int = 20, offset: int = 0,
+                   raw: bool = False) -> dict | None:  # fmt: skip
+        """One page of the part's current ranked grasps in two statements (the service's hot
+        path; call it inside :meth:`snapshot` so the counts and the page agree).
+
+        Returns None for an unknown part, else {"status", "grasps_all" (the part's count),
+        "total" (matching stable_pose), "records" (with grasp_id, by pose then rank)}; with
+        ``raw=True`` the records are their JSON texts with ``"grasp_id"`` spliced in first
+        (no decode and re-encode: the service's response bytes)."""
+        if limit < 0 or offset < 0:
+            raise StoreError(f"limit/offset: must be >= 0, got {limit}/{offset}")
+        pose = None if stable_pose is None else int(stable_pose)
+        r = self.con.execute(
+            """SELECT p.current_version AS v, p.status,
+                      (SELECT COUNT(*) FROM grasps g WHERE g.version_id = p.current_version) AS n_all,
+                      (SELECT COUNT(*) FROM grasps g WHERE g.version_id = p.current_version AND (?1 IS NULL OR g.pose = ?1)) AS n
+               FROM parts p WHERE p.id = ?2""",
+            (pose, part_id),
+        ).fetchone()
+        if r is None:
+            return None
+        rows = self.con.execute(
+            "SELECT id, record FROM grasps WHERE version_id = ?1 AND (?2 IS NULL OR pose = ?2) ORDER BY pose, rank LIMIT ?3 OFFSET ?4",
+            (r["v"], pose, int(limit), int(offset)),
+        ).fetchall()
+        if raw:  # a stored record is json.dumps of a non-empty dict without grasp_id (replace_part)
+            recs = [f'{{"grasp_id":{int(gid)},{rec[1:]}' for gid, rec in rows]
+        else:
+            recs = [dict(json.loads(rec), grasp_id=gid) for gid, rec in rows]
+        return {"status": r["status"], "grasps_all": r["n_all"], "total": r["n"], "records": recs}
 
     def grasp(self, grasp_id: int) -> dict | None:
         """One grasp of a current set by id, or None."""

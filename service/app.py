@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-import json
 import logging
 import os
 import sqlite3
@@ -53,6 +52,8 @@ MAX_BODY_BYTES = 64 * 1024
 #: Default smallest ICP fitness accepted for a capture's localization.
 MIN_FITNESS = 0.8
 MAX_ID = 2**62
+#: Busy timeout of the read connections [s].
+READ_BUSY_TIMEOUT_S = 2.0
 
 _ERR = {"model": M.Error}
 
@@ -149,7 +150,9 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
     def store() -> Store:
         st = getattr(local, "store", None)
         if st is None:
-            st = local.store = Store(db_path, readonly=True)
+            # readers never wait on a writer in WAL; the short busy timeout bounds the rare
+            # waits (WAL recovery, the last connection's checkpoint) on the event loop's thread
+            st = local.store = Store(db_path, readonly=True, timeout_s=READ_BUSY_TIMEOUT_S)
         return st
 
     app = FastAPI(
@@ -250,7 +253,7 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
                    404: _ERR, 409: _ERR, 422: _ERR, 503: _ERR},  # fmt: skip
         tags=["grasps"],
     )
-    def grasps(
+    async def grasps(
         request: Request,
         part_id: str = PathParam(max_length=200),
         stable_pose: int | None = Query(None, ge=0, le=1_000_000, description="only this stable pose (default: all, by pose then rank)"),
@@ -258,15 +261,19 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         offset: int = Query(0, ge=0, le=1_000_000_000, description="grasps to skip"),
     ):
         """A part's ranked grasps (by stable pose, then rank), one page of them."""
+        # async on purpose: two indexed reads from one WAL snapshot take microseconds and never
+        # wait on a writer, so this hot path skips the thread-pool hop
         with store().snapshot() as st:
-            p = part_or_404(st, part_id)
-            if p["grasps"] == 0:
-                raise ApiError(409, f"part_id: part {part_id!r} has no grasps yet (status {p['status']})", "part_id")
-            total = st.count_grasps(part_id, stable_pose)
-            recs = st.grasps(part_id, stable_pose=stable_pose, limit=limit, offset=offset)
-        # the records are the store's JSON as written by replace_part; the response model
-        # documents them (the tests check them against it) without re-validating each request
-        body = json.dumps(recs, separators=(",", ":")).encode()
+            page = st.grasp_page(part_id, stable_pose, limit, offset, raw=True)
+        if page is None:
+            raise ApiError(404, f"part_id: unknown part {part_id!r}", "part_id")
+        if page["grasps_all"] == 0:
+            raise ApiError(409, f"part_id: part {part_id!r} has no grasps yet (status {page['status']})", "part_id")
+        total, recs = page["total"], page["records"]
+        # the records are the store's JSON texts as written by replace_part, served as they are
+        # (no decode / re-encode: this is the hot path); the response model documents them and
+        # the tests check every record against it
+        body = ("[" + ",".join(recs) + "]").encode()
         etag = '"' + hashlib.blake2b(body, digest_size=16).hexdigest() + '"'
         headers = {"ETag": etag, "Cache-Control": "no-cache", "X-Total-Count": str(total)}
         if offset + len(recs) < total:

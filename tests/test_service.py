@@ -352,3 +352,26 @@ def test_fuzz_schema(data, tmp_path):
         ran[f"{op.method.upper()} {op.path}"] = sorted(set(seen))
     print("fuzzed (statuses seen):", ran)
     assert len(ran) == 9 and all(ran.values())
+
+
+# ---------------------------------------------------------------------- the store helpers the service uses
+
+
+def test_snapshot_and_grasp_page(data, tmp_path):
+    db = db_copy(data["db"], tmp_path / "g.db")
+    recs, poses = _store_records(db)
+    with Store(db, readonly=True) as rd, Store(db) as wr:
+        assert rd.grasp_page("nope") is None
+        for k in (None, 0, 1):
+            for limit, offset in ((2, 0), (2, 1), (500, 0), (3, 100)):
+                p = rd.grasp_page(PART, k, limit, offset, raw=True)
+                want = [g for g in recs if k is None or g["stable_pose"] == k]
+                assert p["total"] == len(want) and p["grasps_all"] == len(recs) and p["status"] == "ok"
+                assert [json.loads(r) for r in p["records"]] == want[offset:offset + limit]
+                assert rd.grasp_page(PART, k, limit, offset)["records"] == want[offset:offset + limit]
+        with rd.snapshot():
+            before = rd.grasps(PART)
+            wr.replace_part(PART, "new-set", "paper-nakashima", {}, poses, recs[:2])  # commits meanwhile
+            assert rd.grasps(PART) == before and rd.part(PART)["grasps"] == len(recs)  # still the old snapshot
+        after = rd.grasps(PART)
+        assert len(after) == 2 and {g["inputs_hash"] for g in after} == {"new-set"}
