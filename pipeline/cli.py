@@ -188,7 +188,7 @@ def cmd_serve(args) -> int:
             raise ValueError(f"--token-file {args.token_file}: empty")
     if args.capture_root and not Path(args.capture_root).is_dir():
         raise ValueError(f"--capture-root {args.capture_root}: no such folder")
-    app = create_app(args.db, token=token, capture_root=args.capture_root, max_body_bytes=args.max_body_bytes)
+    app = create_app(args.db, token=token, capture_root=args.capture_root, max_body_bytes=args.max_body_bytes, min_fitness=args.min_fitness)
     print(f"graspdb serve: {args.db} on http://{args.host}:{args.port} (mutations {'need the token' if token else 'disabled: no token'})",
           file=sys.stderr, flush=True)  # fmt: skip
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=args.access_log)
@@ -232,6 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--token-file", default=None, help="file holding the token for mutations (default: $GRASPDB_TOKEN)")
     v.add_argument("--capture-root", default=None, help="folder under which plan requests may name stereo captures")
     v.add_argument("--max-body-bytes", type=int, default=64 * 1024, help="request body limit (default 64 KiB)")
+    v.add_argument("--min-fitness", type=float, default=0.8, help="smallest localization fitness accepted for a capture plan (default 0.8)")
     v.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     v.add_argument("--no-access-log", dest="access_log", action="store_false")
     v.set_defaults(func=cmd_serve)

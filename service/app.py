@@ -141,9 +141,14 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
     with Store(db_path, readonly=True) as st:  # fails clearly for a missing or foreign file
         mode = st.con.execute("PRAGMA journal_mode").fetchone()[0]
     if mode.lower() != "wal":  # readers must never wait on a writer: WAL is a property of the file
-        con = sqlite3.connect(db_path)
-        con.execute("PRAGMA journal_mode = WAL")
-        con.close()
+        try:
+            con = sqlite3.connect(db_path)
+            try:
+                con.execute("PRAGMA journal_mode = WAL")
+            finally:
+                con.close()
+        except sqlite3.Error as exc:
+            raise StoreError(f"{db_path}: cannot switch the database to WAL mode ({exc}); readers would wait on writers") from None
     root = None if capture_root is None else Path(capture_root).resolve()
     local = threading.local()
 
@@ -274,7 +279,7 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         # (no decode / re-encode: this is the hot path); the response model documents them and
         # the tests check every record against it
         body = ("[" + ",".join(recs) + "]").encode()
-        etag = '"' + hashlib.blake2b(body, digest_size=16).hexdigest() + '"'
+        etag = '"' + hashlib.sha256(body).hexdigest()[:32] + '"'
         headers = {"ETag": etag, "Cache-Control": "no-cache", "X-Total-Count": str(total)}
         if offset + len(recs) < total:
             q = f"limit={limit}&offset={offset + len(recs)}" + ("" if stable_pose is None else f"&stable_pose={stable_pose}")

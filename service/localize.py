@@ -22,6 +22,13 @@ def _cloud(o3d, points, normals=None):
     return pc
 
 
+def _outward(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """normals (n, 3), flipped as a whole when most point towards the centroid: the store keeps
+    inward normals, a capture gives outward ones, and FPFH needs one convention."""
+    d = np.einsum("ij,ij->i", points - points.mean(axis=0), normals)
+    return -normals if np.mean(d < 0) > 0.5 else normals
+
+
 def _check(name, a, n_min=10):
     a = np.asarray(a, dtype=float)
     if a.ndim != 2 or a.shape[1] != 3 or len(a) < n_min or not np.all(np.isfinite(a)):
@@ -34,8 +41,10 @@ def localize(model_points, model_normals, scene_points, scene_normals=None, voxe
              accept_fitness: float = 0.95) -> tuple[np.ndarray, float, float]:  # fmt: skip
     """Pose of the part model in the scene.
 
-    model_points, model_normals : (M, 3) float, Σ_m [m] (outward unit normals)
-    scene_points : (S, 3) float, world [m]; scene_normals : (S, 3) or None (then estimated)
+    model_points, model_normals : (M, 3) float, Σ_m [m], unit normals oriented consistently
+        (inward or outward: the convention is detected and made outward)
+    scene_points : (S, 3) float, world [m]; scene_normals : (S, 3) consistently oriented, or
+        None (then estimated and turned away from the scene's centroid)
     voxel_m : the registration's voxel size (default: the model's bounding diagonal / 30)
     tries : RANSAC restarts (seeds seed, seed + 1, …) until the fitness reaches accept_fitness;
     the best fit is kept.
@@ -58,14 +67,17 @@ def localize(model_points, model_normals, scene_points, scene_normals=None, voxe
         raise ValueError(f"scene_normals: {len(scene_normals)} normals for {len(sp)} points")
     diag = float(np.linalg.norm(mp.max(0) - mp.min(0)))
     v = float(voxel_m) if voxel_m else diag / 30.0
-    model = _cloud(o3d, mp, mn)
-    scene = _cloud(o3d, sp, None if scene_normals is None else _check("scene_normals", scene_normals))
-    if scene_normals is None:
+    model = _cloud(o3d, mp, _outward(mp, mn))
+    if scene_normals is None:  # estimated, then each turned away from the scene's centroid
+        scene = _cloud(o3d, sp)
         scene.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * v, max_nn=30))
+        scene.orient_normals_towards_camera_location(sp.mean(axis=0))
+        scene.normals = o3d.utility.Vector3dVector(-np.asarray(scene.normals))
+    else:
+        scene = _cloud(o3d, sp, _outward(sp, _check("scene_normals", scene_normals)))
     md, sd = model.voxel_down_sample(v), scene.voxel_down_sample(v)
-    for pc in (md, sd):
-        if not pc.has_normals():
-            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * v, max_nn=30))
+    md.normalize_normals()
+    sd.normalize_normals()
     feat = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100)
     mf = reg.compute_fpfh_feature(md, feat)
     sf = reg.compute_fpfh_feature(sd, feat)

@@ -227,7 +227,7 @@ def test_localize_asymmetric_part():
     mesh = trimesh.convex.convex_hull(rng.uniform(-0.06, 0.06, (14, 3)) * [1.0, 0.7, 1.4])
     mesh.apply_translation(-mesh.center_mass)
     mp, fi = trimesh.sample.sample_surface_even(mesh, 4000, seed=1)
-    mn = mesh.face_normals[fi]
+    mn = -mesh.face_normals[fi]  # inward, as the store keeps them
     for trial in range(3):
         R = Rotation.random(random_state=100 + trial).as_matrix()
         p = rng.uniform(-0.3, 0.3, 3) + [0.6, 0.0, 0.2]
@@ -236,7 +236,8 @@ def test_localize_asymmetric_part():
         cam = p + [0.0, -0.2, 0.8]
         vis = np.einsum("ij,ij->i", nw, cam - sw) > 0  # the side the camera sees
         scene = sw[vis] + rng.normal(0.0, 0.5e-3, (int(vis.sum()), 3))
-        T, fit, rmse = localize(mp, mn, scene)
+        # trial 0 with the scene's outward normals (as capture_cloud gives them), the others estimated
+        T, fit, rmse = localize(mp, mn, scene, nw[vis] if trial == 0 else None)
         ang = np.degrees(Rotation.from_matrix(T[:3, :3] @ R.T).magnitude())
         err = np.linalg.norm(T[:3, 3] - p)
         print(f"localize trial {trial}: {err * 1e3:.3f} mm, {ang:.3f} deg, fitness {fit:.3f}, rmse {rmse * 1e3:.2f} mm")
