@@ -5,7 +5,8 @@
   known sets). Zero errors, and every response is exactly the whole old set or the whole new
   set (checked against the sets as written, ranks recomputed here).
 - Runs: POST /v1/runs with the token from --token-file starts a precompute subprocess;
-  GET /v1/runs/{id} follows it to its end (a part that fails; a catalog that does not parse).
+  GET /v1/runs/{id} follows it to its end (a part that fails; a catalog that does not parse;
+  a real recompute of the part, read all along: whole sets only, the new one at the end).
 - The CLI: binds 127.0.0.1 by default; a missing database is a one-line error.
 """
 
@@ -186,6 +187,39 @@ def test_runs_follow_a_precompute(server, tmp_path):
         assert c.get("/v1/runs/999999").status_code == 404
     assert final["one-bad"]["status"] == "failed" and final["one-bad"]["parts_total"] == 1 and final["one-bad"]["parts_failed"] == 1
     assert final["broken"]["status"] == "failed" and final["broken"]["finished_at"]  # it died before its first update: reaped
+
+
+def test_reads_during_a_real_precompute_run(server):
+    """POST /v1/runs recomputes the part (other options, so a new inputs hash) while a reader
+    keeps reading it: every page is one whole set (one inputs_hash, ranks 1..n per pose, the
+    count agrees), and the new set is served once the run is done."""
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    with httpx.Client(base_url=server["url"], timeout=10.0) as c:
+        old = {g["inputs_hash"] for g in c.get(f"/v1/parts/{PART}/grasps", params={"limit": 500}).json()}
+        r = c.post("/v1/runs", json={"catalog": str(server["catalog"]), "max_poses": 1, "candidates": 200}, headers=auth)
+        assert r.status_code == 202, r.text
+        run_id, n, errors, hashes = r.json()["id"], 0, [], set()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 240:
+            g = c.get(f"/v1/parts/{PART}/grasps", params={"limit": 500})
+            recs = g.json() if g.status_code == 200 else None
+            n += 1
+            if recs is None or len({x["inputs_hash"] for x in recs}) != 1 or int(g.headers["x-total-count"]) != len(recs):
+                errors.append((g.status_code, g.text[:200]))
+            else:
+                hashes |= {x["inputs_hash"] for x in recs}
+                for pose in {x["stable_pose"] for x in recs}:
+                    if [x["rank"] for x in recs if x["stable_pose"] == pose] != list(range(1, 1 + sum(x["stable_pose"] == pose for x in recs))):
+                        errors.append(("ranks", pose))
+            run = c.get(f"/v1/runs/{run_id}").json()
+            if run["status"] != "running":
+                break
+            time.sleep(0.05)
+        new = {x["inputs_hash"] for x in c.get(f"/v1/parts/{PART}/grasps", params={"limit": 500}).json()}
+    print(f"during a precompute run: {n} reads, {len(errors)} errors, run {run['status']} in {time.monotonic() - t0:.0f} s")
+    assert run["status"] == "done" and run["parts_done"] == 1 and run["parts_total"] == 1, run
+    assert not errors, errors[:5]
+    assert len(new) == 1 and new != old and hashes <= old | new
 
 
 def test_etag_over_http(server):
