@@ -352,7 +352,10 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
                 raise ApiError(422, f"capture: only {len(scene)} points of the part in the capture", "capture", fitness=0.0)
             from service.localize import localize
 
-            T, fit, rmse = localize(geo["points"], geo["normals"], scene, scene_n)
+            try:
+                T, fit, rmse = localize(geo["points"], geo["normals"], scene, scene_n)
+            except ValueError as exc:
+                raise ApiError(422, f"capture: {exc}", "capture") from None
             if fit < min_fitness:
                 raise ApiError(422, f"capture: the part model does not match the capture (fitness {fit:.2f} < {min_fitness:.2f}, "
                                     f"inlier rmse {rmse * 1e3:.1f} mm)", "capture", fitness=fit, inlier_rmse_m=rmse)  # fmt: skip

@@ -26,6 +26,8 @@ class Error(BaseModel):
 
     detail: str = Field(description="what is wrong, starting with the field's dotted path when a field is at fault")
     field: str | None = Field(None, description="dotted path of the offending field (e.g. object_pose.rotation), or null")
+    fitness: float | None = Field(None, description="plans from a capture refused for a poor match: the registration's fitness")
+    inlier_rmse_m: float | None = Field(None, description="plans from a capture refused for a poor match: the inlier RMSE [m]")
 
 
 class Health(BaseModel):
