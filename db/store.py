@@ -176,6 +176,17 @@ class Store:
         else:
             self.con.execute("COMMIT")
 
+    @contextlib.contextmanager
+    def snapshot(self):
+        """One read transaction (deferred BEGIN … COMMIT): every read inside sees the same state
+        of the database, however a writer in another connection commits meanwhile (WAL)."""
+        self.con.execute("BEGIN")
+        try:
+            yield self
+        finally:
+            if self.con.in_transaction:
+                self.con.execute("COMMIT")
+
     def close(self) -> None:
         self.con.close()
 
@@ -294,10 +305,13 @@ class Store:
         with self.transaction():
             return self.con.execute("INSERT INTO runs (catalog, parts_total, started_at) VALUES (?, ?, ?)", (catalog, parts_total, _now())).lastrowid
 
-    def update_run(self, run_id: int, parts_done: int, parts_failed: int, status: str | None = None) -> None:
+    def update_run(self, run_id: int, parts_done: int, parts_failed: int, status: str | None = None,
+                   parts_total: int | None = None) -> None:  # fmt: skip
         if status is not None and status not in ("running", "done", "failed"):
             raise StoreError(f"run {run_id}: status: expected running | done | failed, got {status!r}")
         with self.transaction():
+            if parts_total is not None:
+                self.con.execute("UPDATE runs SET parts_total = ? WHERE id = ?", (int(parts_total), run_id))
             self.con.execute(
                 "UPDATE runs SET parts_done = ?, parts_failed = ?, status = COALESCE(?, status), "
                 "finished_at = CASE WHEN ? IN ('done', 'failed') THEN ? ELSE finished_at END WHERE id = ?",
@@ -350,6 +364,37 @@ class Store:
         sql += " ORDER BY g.pose, g.rank LIMIT ? OFFSET ?"
         args += [-1 if limit is None else int(limit), int(offset)]
         return [dict(json.loads(rec), grasp_id=gid) for gid, rec in self.con.execute(sql, args)]
+
+    def grasp_page(self, part_id: str, stable_pose: int | None = None, limit: int = 20, offset: int = 0,
+                   raw: bool = False) -> dict | None:  # fmt: skip
+        """One page of the part's current ranked grasps in two statements (the service's hot
+        path; call it inside :meth:`snapshot` so the counts and the page agree).
+
+        Returns None for an unknown part, else {"status", "grasps_all" (the part's count),
+        "total" (matching stable_pose), "records" (with grasp_id, by pose then rank)}; with
+        ``raw=True`` the records are their JSON texts with ``"grasp_id"`` spliced in first
+        (no decode and re-encode: the service's response bytes)."""
+        if limit < 0 or offset < 0:
+            raise StoreError(f"limit/offset: must be >= 0, got {limit}/{offset}")
+        pose = None if stable_pose is None else int(stable_pose)
+        r = self.con.execute(
+            """SELECT p.current_version AS v, p.status,
+                      (SELECT COUNT(*) FROM grasps g WHERE g.version_id = p.current_version) AS n_all,
+                      (SELECT COUNT(*) FROM grasps g WHERE g.version_id = p.current_version AND (?1 IS NULL OR g.pose = ?1)) AS n
+               FROM parts p WHERE p.id = ?2""",
+            (pose, part_id),
+        ).fetchone()
+        if r is None:
+            return None
+        rows = self.con.execute(
+            "SELECT id, record FROM grasps WHERE version_id = ?1 AND (?2 IS NULL OR pose = ?2) ORDER BY pose, rank LIMIT ?3 OFFSET ?4",
+            (r["v"], pose, int(limit), int(offset)),
+        ).fetchall()
+        if raw:  # a stored record is json.dumps of a non-empty dict without grasp_id (replace_part)
+            recs = [f'{{"grasp_id":{int(gid)},{rec[1:]}' for gid, rec in rows]
+        else:
+            recs = [dict(json.loads(rec), grasp_id=gid) for gid, rec in rows]
+        return {"status": r["status"], "grasps_all": r["n_all"], "total": r["n"], "records": recs}
 
     def grasp(self, grasp_id: int) -> dict | None:
         """One grasp of a current set by id, or None."""
