@@ -11,6 +11,8 @@ Robot Hand for Pick-and-Place of Assembling Parts*), batched in JAX:
 * the max–min force problem (34)-(36): :func:`solve_margin`;
 * disturbance resistance (39)-(43): :func:`disturbance_ellipsoid`, and the exact
   per-direction LP :func:`disturbance_resistance`;
+* force control (§4, (46)-(50)): :func:`estimate_force`, :func:`estimate_error_bound`,
+  :func:`ik_fixed_q34` and the batched simulation :func:`simulate_control` (:mod:`jaxgrasp.control`);
 * grasp synthesis (Sec. 3.2-3.4): :func:`synthesize` over an :class:`ObjectModel`
   (:mod:`jaxgrasp.reach` for the reachable/object areas, :mod:`jaxgrasp.qp` for the projection).
 
@@ -27,12 +29,15 @@ from jaxgrasp.polyhedron import Cone, exact_polyhedron, friction_cone, paper_pol
 try:  # written alongside; keep the LP usable while they land
     from jaxgrasp.hand import Hand, load_hand, paper_hand
     from jaxgrasp.kinematics import finger_fk, finger_ik, finger_jacobian
+    from jaxgrasp.control import ControlGains, estimate_error_bound, estimate_force, ik_fixed_q34
+    from jaxgrasp.control import simulate as simulate_control
     from jaxgrasp.synthesis import Grasp, ObjectModel, SynthesisOptions, SynthesisResult, synthesize
 except ImportError:  # pragma: no cover
     pass
 
 __all__ = [
     "Cone",
+    "ControlGains",
     "Ellipsoid",
     "Grasp",
     "Hand",
@@ -47,15 +52,19 @@ __all__ = [
     "disturbance_resistance",
     "enable_compilation_cache",
     "equilibrium",
+    "estimate_error_bound",
+    "estimate_force",
     "exact_polyhedron",
     "finger_fk",
     "finger_ik",
     "finger_jacobian",
     "friction_cone",
     "grasp_map",
+    "ik_fixed_q34",
     "load_hand",
     "paper_hand",
     "paper_polyhedron",
+    "simulate_control",
     "skew",
     "solve_margin",
     "synthesize",

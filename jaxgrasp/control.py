@@ -30,7 +30,7 @@ Choices where the paper is silent (each is a modelling choice, not the paper's):
   all three link masses m3 + m4 + m5 lumped at the pad (m_tip = 0.562 kg for the paper's hand),
   J at the contact configuration, plus a reflected rotor inertia I_rot (default
   (2e-3, 4e-3, 2e-3) kg·m² and 0.2 kg for joint 5: INFERRED, the paper gives no inertia).
-  No link gravity and no Coriolis terms (the squeeze moves the joints by milliradians).
+  No link gravity and no Coriolis terms (the squeeze moves the joints by a few 0.01 rad).
   M q̈ = τ + τ_f - Jᵀ f_c, integrated with semi-implicit Euler at ``substeps`` per control step.
 - **Joint friction.** Coulomb friction with stiction equal to the sliding level, solved
   implicitly per time step (a decoupled time-stepping / Karnopp model): the friction is the
@@ -44,11 +44,23 @@ Choices where the paper is silent (each is a modelling choice, not the paper's):
   tangential part, with |k_t δ_t| capped at mu·(normal force) (the anchor does not slip; the cap
   only bounds the force). n is the inward contact normal. k_n log-uniform in [10, 100] kN/m and
   k_t = (0.5..1)·k_n per trial and finger (urethane pads; INFERRED).
-- **Controller.** (49) with diagonal gains scaled by M (bandwidth ``omega_p``), q̇_d = 0 (the
-  reference moves slowly; differencing the force estimate would amplify its noise), the integral
-  of (49) frozen while the torque is saturated in the same direction (anti-windup), τ clipped at
-  ±τ_max. (50) with scalar force gains K_fp, K_fi [m/N, m/(N·s)]; f̂ at step k uses τ of step k-1
-  and q of step k. g(p_d) is :func:`ik_fixed_q34` on the branch nearest to the contact joints.
+- **Controller.** (49) with diagonal gains scaled by M: K_p = M ω_p², K_v = 2 ζ M ω_p,
+  K_i = K_p ω_p / 2 (ω_p = 60 rad/s, ζ = 1); q̇_d = 0 (the reference moves slowly; differencing
+  it would feed the estimate's noise to the torque); the integral of (49) frozen while the torque
+  is saturated in the same direction (anti-windup); τ clipped at ±τ_max. (50) with matrix gains
+  K_fp = 1e-4 m/N · C_f and K_fi = 3e-4 m/(N·s) · C_f, where C_f = (S/k_ref + I)⁻¹ lowers the gains
+  in the directions where the estimate is hypersensitive (:func:`force_gain_shape`; the paper only
+  says "positive definite"). The force loop uses f̂ through a first-order low-pass (50 ms) so that
+  the inertial torques of a transient do not drive it; f̂ at step k uses τ of step k-1 and q of
+  step k. g(p_d) is :func:`ik_fixed_q34` on the branch nearest to the contact joints. Joint
+  limits are not enforced (the squeeze moves the joints by a few hundredths of a radian).
+  The gains were tuned on Example 3 (see bench/README.md): with ω_p = 100 rad/s the 1 kHz loop
+  goes unstable; without C_f (earlier gains) 16 trials with 20 % friction had a median settling
+  time of 9.7 s and some never settled.
+- **What the estimate cannot see.** At rest f̂ - f = (Jᵀ)⁺ (τ̄_f - τ_f) exactly; for a finger whose J
+  has a small singular value σ3 (Example 3: 3 to 59 mm, from the joint-2 lever), friction on
+  joint 2 of 0.56 N·m (20 % of 2.8 N·m) moves f̂ by up to 0.56/σ3 N. The controller drives f̂ to
+  f_d; the true force then differs by the estimation error, which :func:`simulate` reports.
 - **Settling.** A trial settles at the first time after which ‖f̂_i - f_d,i‖ <= 5 % ‖f_d,i‖ for
   every finger i until the end; ``settle_true_s`` is the same for the simulated true force.
 """
@@ -63,20 +75,28 @@ import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
 from jaxgrasp.hand import N_FINGERS, Hand
-from jaxgrasp.kinematics import _Finger, _fk, _jacobian, _safe_acos, _safe_atan2, _safe_norm, _wrap
+from jaxgrasp.kinematics import (
+    _Finger,
+    _fk,
+    _jacobian,
+    _safe_acos,
+    _safe_atan2,
+    _safe_norm,
+    _wrap,
+)
 
 __all__ = [
+    "SETTLE_TOL",
     "ControlGains",
     "SimResult",
     "Trials",
-    "estimate_force",
     "estimate_error_bound",
-    "ik_fixed_q34",
+    "estimate_force",
     "force_gain_shape",
+    "ik_fixed_q34",
     "joint_inertia",
     "random_trials",
     "simulate",
-    "SETTLE_TOL",
 ]
 
 #: Relative force error that counts as settled (paper: "the converge of the controlled grasping forces").
@@ -176,7 +196,8 @@ def _ik34(F: _Finger, p, q34, q1, q_ref):
     computed from the normal: q2 from the 2nd row of (15) (two branches), then
     Y34 cos q4 - X34 sin q4 = l := a c34 - (p_y - Z12) s34 - Y45 (two branches), q3 = q34 - q4,
     q̄5 = a s34 + (p_y - Z12) c34 - X34 cos q4 - Y34 sin q4. Returns (q, ok) with ok (…) False when
-    the nearest branch has no real solution (then q is finite but meaningless).
+    no branch reaches p (then q is the nearest acos-clipped boundary solution: finite, off by the
+    distance of p from the reachable surface).
     """
     px, py, pz = p[..., 0], p[..., 1], p[..., 2]
     dz = pz - q1
@@ -201,12 +222,14 @@ def _ik34(F: _Finger, p, q34, q1, q_ref):
     ok = jnp.broadcast_to(ok2[..., None, None] & ok4[..., None], q4.shape)  # (…, 2, 2)
     d = _wrap(q - q_ref[..., None, None, :])
     d = d.at[..., 3].set(q[..., 3] - q_ref[..., None, None, 3])
-    cost = jnp.where(ok, jnp.sum(d * d, axis=-1), jnp.inf)
+    # nearest branch, preferring exact ones; out of reach every branch is the acos-clipped boundary
+    cost = jnp.sum(d * d, axis=-1) + jnp.where(ok, 0.0, 10.0)
     flat = cost.reshape(cost.shape[:-2] + (4,))
     k = jnp.argmin(flat, axis=-1)
     qf = q.reshape(q.shape[:-3] + (4, 4))
     sel = jnp.take_along_axis(qf, k[..., None, None], axis=-2)[..., 0, :]
-    return sel, jnp.isfinite(jnp.min(flat, axis=-1))
+    okf = jnp.take_along_axis(ok.reshape(ok.shape[:-2] + (4,)), k[..., None], axis=-1)[..., 0]
+    return sel, okf
 
 
 def _finger_stack(hand: Hand) -> _Finger:
@@ -226,8 +249,11 @@ def ik_fixed_q34(hand: Hand, i: int, p, q34, q1, q_ref):
 
     p : (…, 3) [m] in Σ_i0; q34 : (…) the held bending angle Q34(q2⁰) (the contact's q3 + q4);
     q1 : (…) the fixed prismatic joint; q_ref : (…, 4) joints whose nearest branch is returned.
-    Returns (q (…, 4), ok (…) bool: a real solution exists). Joint limits are not checked (the
-    squeeze moves the joints by milliradians around a valid grasp).
+    Returns (q (…, 4), ok (…) bool: q reaches p exactly). Out of reach (e.g. finger 2 of Example 3
+    sits where the pad is almost on the joint-2 axis, |(p_x, p_z - q1)| ≈ |Z45|, and about half of the
+    1 mm moves are out of reach under the constraint) q is the nearest boundary solution, so the
+    controller saturates there instead of jumping. Joint limits are not checked (the squeeze
+    moves the joints by a few 0.01 rad around a valid grasp).
     """
     if not isinstance(i, int) or not 0 <= i < N_FINGERS:
         raise ValueError(f"i: finger index must be a Python int in 0..{N_FINGERS - 1}, got {i!r}")
@@ -243,16 +269,16 @@ class ControlGains(NamedTuple):
     """Gains of (49)-(50) and the simulation's time base (a pytree of scalars)."""
 
     omega_p: float = 60.0
-    """Position-loop bandwidth [rad/s]: K_p = M ω², K_v = 2 ζ M ω, K_i = M ω³ / ki_ratio."""
+    """Position-loop bandwidth [rad/s]: K_p = M ω², K_v = 2 ζ M ω, K_i = K_p ω / ki_ratio."""
     zeta: float = 1.0
     """Damping ratio of the position loop."""
     ki_ratio: float = 2.0
     """K_i = K_p ω / ki_ratio."""
     K_fp: float = 1e-4
     """Force-loop proportional gain [m/N] (scalar times identity)."""
-    K_fi: float = 2e-4
+    K_fi: float = 3e-4
     """Force-loop integral gain [m/(N·s)]."""
-    k_ref: float = 5e5
+    k_ref: float = 2e5
     """Stiffness [N/m] that shapes the force gains: K_f = K_f,scalar · (S/k_ref + I)⁻¹, S the
     stiffness the estimate sees when the joints stick (see :func:`force_gain_shape`)."""
     T_f: float = 0.05
@@ -431,37 +457,37 @@ def _step(P: _Plant, g: ControlGains, s: _State, t) -> _State:
     fdn = _safe_norm(P.f_d)
     bad_e = jnp.where(_safe_norm(ef) > SETTLE_TOL * fdn, t, s.bad_e)
     bad_t = jnp.where(_safe_norm(f_true - P.f_d) > SETTLE_TOL * fdn, t, s.bad_t)
-    return _State(q, qd, tau, e_int, ef_int, tau_f, f_true, f_hat, bad_e, bad_t, s.n_sat + jnp.any(sat))
+    return _State(q, qd, tau, e_int, ef_int, tau_f, f_true, f_hat, bad_e, bad_t, s.n_sat + jnp.any(sat).astype(jnp.float64))
 
 
 def _sim_core(P: _Plant, gains: ControlGains, steps: int, trace_trial: int):
     """P with leading axes (T, 4): vmap over trials and fingers inside one scan over time."""
     step = jax.vmap(jax.vmap(_step, in_axes=(0, None, 0, None)), in_axes=(0, None, 0, None))
 
-    def body(s, k):
-        s = step(P, gains, s, k * gains.dt)
+    def body(s, t):
+        s = step(P, gains, s, t)
         return s, (s.f[trace_trial], s.f_hat[trace_trial])
 
     s0 = jax.vmap(jax.vmap(_init_state))(P)
-    s, (tr_f, tr_fh) = jax.lax.scan(body, s0, jnp.arange(steps))
+    s, (tr_f, tr_fh) = jax.lax.scan(body, s0, jnp.arange(steps, dtype=jnp.float64) * gains.dt)
     # the state after the last step: true force, estimate (with the last torque) and the bound there
     full = jnp.concatenate([P.q1[..., None], s.q], axis=-1)
     J = jax.vmap(jax.vmap(lambda F, q: _jacobian(F, q)[:, 1:]))(P.F, full)
     f_end = jax.vmap(jax.vmap(lambda F, q, p0, n, kn, kt, mu: _contact(_fk(F, q), p0, n, kn, kt, mu)))(
         P.F, full, P.p0, P.n, P.k_n, P.k_t, P.mu
     )
-    return dict(
-        bad_e=s.bad_e, bad_t=s.bad_t, n_sat=s.n_sat, q=s.q, qd=s.qd, tau=s.tau, tau_f=s.tau_f,
-        f_end=f_end, fh_end=_estimate(J, s.tau, P.tau_fm, P.tau_fp), bound=_bound(J, P.tau_fm, P.tau_fp),
-        trace_f=tr_f, trace_fh=tr_fh,
-    )  # fmt: skip
+    return {
+        "bad_e": s.bad_e, "bad_t": s.bad_t, "n_sat": s.n_sat, "q": s.q, "qd": s.qd, "tau": s.tau, "tau_f": s.tau_f,
+        "f_end": f_end, "fh_end": _estimate(J, s.tau, P.tau_fm, P.tau_fp), "bound": _bound(J, P.tau_fm, P.tau_fp),
+        "trace_f": tr_f, "trace_fh": tr_fh,
+    }  # fmt: skip
 
 
 _sim_jit = jax.jit(_sim_core, static_argnames=("gains", "steps", "trace_trial"))
 
 
 def simulate(hand: Hand, joints, f_d_hand, normals_hand, trials: Trials, mu: float = 1.0, duration_s: float = 10.0,
-             gains: ControlGains = ControlGains(), trace_trial: int = 0, rotor=I_ROTOR) -> SimResult:  # fmt: skip
+             gains: ControlGains | None = None, trace_trial: int = 0, rotor=I_ROTOR) -> SimResult:  # fmt: skip
     """Simulate the controller (49)-(50) squeezing a fixed compliant object with all four fingers.
 
     hand : the hand; joints : (4, 5) the grasp's joints at first contact (q⁰, with the fixed q1);
@@ -469,12 +495,13 @@ def simulate(hand: Hand, joints, f_d_hand, normals_hand, trials: Trials, mu: flo
     normals_hand : (4, 3) inward contact normals n in Σ_h (any length > 0);
     trials : :class:`Trials` with T draws (friction bounds, contact stiffness);
     mu : pad friction (caps the tangential spring); duration_s : simulated time (the paper
-    waits 10 s before lifting); gains : :class:`ControlGains` (static: a new value recompiles);
+    waits 10 s before lifting); gains : :class:`ControlGains` (default ``ControlGains()``; static: a new value recompiles);
     trace_trial : the trial whose forces are recorded at every step.
 
     All T × 4 finger simulations run in one jitted ``lax.scan`` (vmap over trials and fingers).
     Returns :class:`SimResult`; forces there are in each finger's Σ_i0.
     """
+    gains = ControlGains() if gains is None else gains
     joints = np.asarray(_arr("joints", joints, (N_FINGERS, 5)))
     f_d_hand = np.asarray(_arr("f_d_hand", f_d_hand, (N_FINGERS, 3)))
     normals_hand = np.asarray(_arr("normals_hand", normals_hand, (N_FINGERS, 3)))
@@ -505,7 +532,7 @@ def simulate(hand: Hand, joints, f_d_hand, normals_hand, trials: Trials, mu: flo
         tau_fm=jnp.asarray(trials.tau_fm), tau_fp=jnp.asarray(trials.tau_fp), k_n=jnp.asarray(trials.k_n),
         k_t=jnp.asarray(trials.k_t), mu=jnp.full(TF, float(mu)),
     )  # fmt: skip
-    steps = int(round(duration_s / gains.dt))
+    steps = round(duration_s / gains.dt)
     o = {k: np.asarray(v) for k, v in _sim_jit(P, gains=gains, steps=steps, trace_trial=int(trace_trial)).items()}
     fdn = np.linalg.norm(f_d, axis=-1)[None]
     dt = gains.dt
