@@ -5,6 +5,7 @@
     graspdb parts --db PATH [--json]        the part types stored
     graspdb grasps --db PATH PART_ID [--stable-pose K] [--top N] [--json]
     graspdb example3 [--json] the paper's Example 3 beside the paper's numbers
+    graspdb control-sim [--json] [--db PATH PART_ID] [--plot FILE.png]   the Sec. 4 force controller, simulated
 
 Errors in the input end the command with a one-line message (exit code 2), never a traceback.
 """
@@ -172,6 +173,37 @@ def cmd_grasps(args) -> int:
     return 0
 
 
+def cmd_control_sim(args) -> int:
+    from pipeline import control_sim
+
+    if (args.db is None) != (args.part_id is None):
+        raise ValueError("--db and PART_ID: give both (a stored grasp) or neither (Example 3)")
+    if args.stable_pose is not None and args.db is None:
+        raise ValueError("--stable-pose: needs --db PATH PART_ID")
+    if not 0 <= args.friction_share < 1:
+        raise ValueError(f"--friction-share: must be in [0, 1), got {args.friction_share}")
+    grasp = control_sim.stored_grasp(args.db, args.part_id, args.stable_pose) if args.db else control_sim.example3_grasp()
+    rep, res = control_sim.run(grasp, trials=args.trials, duration_s=args.duration, friction_share=args.friction_share, seed=args.seed)
+    if args.plot:
+        control_sim.plot(res, grasp, args.plot)
+        rep["plot"] = args.plot
+    if args.json:
+        print(json.dumps(rep, indent=2))
+        return 0
+    e = rep["estimation"]
+    print(f"Sec. 4 force control, simulated: {rep['grasp']}")
+    print(f"  {rep['trials']} trials x 4 fingers, {rep['duration_s']:.0f} s at 1 kHz, joint friction up to {rep['friction_share']:.0%} of tau_max")
+    print(f"  controlled force f^ within 5 % of f_d after: median {rep['settle_s']:.2f} s, p90 {rep['settle_s_p90']:.2f} s, "
+          f"max {rep['settle_s_max']:.2f} s ({rep['settled_share']:.0%} of trials settled)")  # fmt: skip
+    print(f"  final |f^ - f_d|/|f_d|, max over trials and fingers: {rep['final_error_rel']:.2e}")
+    print(f"  estimation error |f - f^|/|f_d| at the end: median {e['est_error_rel_median']:.3f}, max {e['est_error_rel_max']:.3f}; "
+          f"per finger max {_fmt_vec(e['est_error_rel_max_per_finger'], nd=3)}")  # fmt: skip
+    print(f"    (a priori bound |(J^T)^+| w, per finger max {_fmt_vec(e['bound_rel_max_per_finger'], nd=2)}; all within: {e['within_bound']})")
+    print(f"  true force within 5 % of f_d in {e['true_within_5pct_share']:.0%} of trials (max error {e['true_error_rel_max']:.3f})")
+    print(f"  simulated in {rep['sim_seconds']:.1f} s ({rep['steps_per_s'] / 1e6:.2f} M finger-steps/s)" + (f"; plot: {args.plot}" if args.plot else ""))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="graspdb", description="Grasp database for a four-fingered hand (Nakashima et al.).")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -201,6 +233,17 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--top", type=int, default=None)
     g.add_argument("--json", action="store_true")
     g.set_defaults(func=cmd_grasps)
+    c = sub.add_parser("control-sim", help="simulate the Sec. 4 force controller on a stored or the Example 3 grasp")
+    c.add_argument("--db", default=None, help="grasp database (with PART_ID); default: the Example 3 grasp")
+    c.add_argument("part_id", nargs="?", default=None)
+    c.add_argument("--stable-pose", type=int, default=None)
+    c.add_argument("--trials", type=int, default=128, help="random plants (friction, stiffness) in one batch (default 128)")
+    c.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10: the paper waits 10 s)")
+    c.add_argument("--friction-share", type=float, default=0.2, help="joint friction bound as a share of tau_max (default 0.2)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--plot", default=None, metavar="FILE.png", help="write force against time of trial 0")
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(func=cmd_control_sim)
     return ap
 
 

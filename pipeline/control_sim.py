@@ -1,0 +1,156 @@
+"""``graspdb control-sim``: the Sec. 4 force controller on simulated fingers, for a stored or Example 3 grasp.
+
+:func:`example3_grasp` and :func:`stored_grasp` give the controller's inputs (joints at first
+contact, the optimal forces as references, the contact normals, the pad friction);
+:func:`run` simulates many random plants in one batch (:func:`jaxgrasp.control.simulate`) and
+summarizes them in DESIGN.md's JSON form; :func:`plot` draws force against time for one trial
+(matplotlib, imported lazily, Agg backend).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jaxgrasp import control as C
+
+
+def example3_grasp() -> dict:
+    """Example 3 at the paper's initial configuration (pipeline.examples.example3_forces): the
+    engine's optimal forces are the references. Returns the controller inputs (SI, Σ_h)."""
+    from jaxgrasp.kinematics import example_contacts_in_hand, example_p_m
+    from pipeline.examples import example3_contacts_m, example3_forces, paper_examples
+
+    ours = example3_forces()["ours"]
+    c_m, n_m = example3_contacts_m()
+    _, n_h = example_contacts_in_hand(c_m, n_m, example_p_m("example_3_initial"))
+    mu = float(paper_examples()["hand_sec_2_1"]["friction_mu_urethane_mirror"])
+    return {"source": "example 3 (initial configuration, engine's optimal forces)", "joints": np.asarray(ours["joints"]),
+            "f_d_hand": np.asarray(ours["forces_hand_N"]), "normals_hand": n_h, "mu": mu}  # fmt: skip
+
+
+def stored_grasp(db: str, part_id: str, stable_pose: int | None = None) -> dict:
+    """The best stored grasp of ``part_id`` (optionally of one stable pose) as controller inputs."""
+    from db.store import Store
+
+    if not Path(db).exists():
+        raise FileNotFoundError(f"{db}: no such database")
+    with Store(db, readonly=True) as st:
+        gs = st.grasps(part_id, stable_pose=stable_pose, limit=1)
+        parts = {p["id"]: p for p in st.parts()}
+    if not gs:
+        where = f" in stable pose {stable_pose}" if stable_pose is not None else ""
+        raise ValueError(f"{part_id}: no grasps stored{where}")
+    g = gs[0]
+    try:
+        fingers = g["fingers"]
+        R = np.asarray(g["object_in_hand"]["rotation"], float)
+        joints = np.array([f["joints"] for f in fingers], float)
+        f_d = np.array([f["force_hand_N"] for f in fingers], float)
+        n_h = np.array([f["normal_part"] for f in fingers], float) @ R.T
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{db}: grasp {g.get('grasp_id')}: malformed record ({exc})") from None
+    mu = float(parts.get(part_id, {}).get("friction", 1.0))
+    return {"source": f"{db}: {part_id} pose {g['stable_pose']} rank {g['rank']} (grasp {g['grasp_id']})", "joints": joints,
+            "f_d_hand": f_d, "normals_hand": n_h, "mu": mu, "hand_model": g.get("hand_model")}  # fmt: skip
+
+
+def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share: float = 0.2, seed: int = 0,
+        gains: C.ControlGains | None = None) -> tuple[dict, C.SimResult]:  # fmt: skip
+    """Simulate ``trials`` random plants on ``grasp`` and summarize (DESIGN.md's control-sim JSON).
+
+    Keys: ``trials``; ``settle_s`` (median over trials of the time after which every finger's
+    controlled force f̂ stays within 5 % of f_d); ``final_error_rel`` (max over trials and fingers
+    of ‖f̂ - f_d‖/‖f_d‖ at the end); ``friction_share`` (the friction bounds' upper limit as a share
+    of τ_max); and the estimation error: the simulated true force f against f̂ and f_d.
+    """
+    import jaxgrasp as jg
+
+    gains = C.ControlGains() if gains is None else gains
+    hand = jg.paper_hand()
+    if grasp.get("hand_model") not in (None, hand.name):
+        raise ValueError(f"hand_model: the grasp was computed for {grasp['hand_model']!r}, only {hand.name!r} is simulated")
+    if trials < 1 or trials > 100_000:
+        raise ValueError(f"--trials: must be in 1..100000, got {trials}")
+    if not 0 < duration_s <= 120:
+        raise ValueError(f"--duration: must be in (0, 120] s, got {duration_s}")
+    tr = C.random_trials(trials, seed=seed, friction_share=friction_share, hand=hand)
+    t0 = time.perf_counter()
+    res = C.simulate(hand, grasp["joints"], grasp["f_d_hand"], grasp["normals_hand"], tr, mu=grasp["mu"],
+                     duration_s=duration_s, gains=gains)  # fmt: skip
+    secs = time.perf_counter() - t0
+    settled = res.settle_s <= duration_s - gains.dt * 0.5
+    true_ok = np.max(res.err_true_rel, axis=1) <= C.SETTLE_TOL
+    pct = lambda x, q: float(np.percentile(x, q))
+    out = {
+        "trials": int(trials),
+        "settle_s": float(np.median(res.settle_s)),
+        "final_error_rel": float(np.max(res.err_est_rel)),
+        "friction_share": float(friction_share),
+        "settle_s_max": float(np.max(res.settle_s)),
+        "settle_s_p90": pct(res.settle_s, 90),
+        "settled_share": float(np.mean(settled)),
+        "duration_s": float(duration_s),
+        "estimation": {
+            "what": "f = simulated contact force, f̂ = (Jᵀ)⁺(τ + mean of Υ) (47)-(48); relative to ‖f_d‖, at the end",
+            "est_error_rel_median": float(np.median(res.est_err_rel)),
+            "est_error_rel_max": float(np.max(res.est_err_rel)),
+            "est_error_rel_max_per_finger": np.max(res.est_err_rel, axis=0).tolist(),
+            "est_error_rel_median_per_finger": np.median(res.est_err_rel, axis=0).tolist(),
+            "bound_rel_max_per_finger": np.max(res.est_bound_rel, axis=0).tolist(),
+            "within_bound": bool(np.all(res.est_err_rel <= res.est_bound_rel * (1 + 1e-6) + 1e-9)),
+            "true_error_rel_max": float(np.max(res.err_true_rel)),
+            "true_within_5pct_share": float(np.mean(true_ok)),
+            "true_settle_s_median": float(np.median(res.settle_true_s)),
+        },
+        "saturated_steps_share_max": float(np.max(res.saturated_share)),
+        "sim_seconds": secs,
+        "steps_per_s": float(trials * 4 * len(res.t) / secs),
+        "grasp": grasp["source"],
+        "choices": {
+            "friction": f"Coulomb with stiction, bounds uniform in [0, {friction_share}·τ_max] per finger, joint and direction; "
+            "the estimator knows each trial's Υ",
+            "contact": "fixed object, linear springs at the contact, k_n log-uniform 10..100 kN/m, k_t = 0.5..1 k_n, tangential capped at mu·f_n",
+            "dynamics": "diagonal joint inertia (link masses lumped at the pad + inferred rotor inertia), semi-implicit Euler",
+            "rate": f"control at {1 / gains.dt:.0f} Hz, {gains.substeps} physics steps per period",
+            "gains": gains._asdict(),
+        },
+    }
+    return out, res
+
+
+def plot(res: C.SimResult, grasp: dict, path: str, trial: int = 0, title: str | None = None) -> None:
+    """Force against time for the traced trial: ‖f̂_i‖, ‖f_i‖ and ‖f_d,i‖ (top), the relative
+    error of f̂ with the 5 % band (bottom). Writes a PNG."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise ValueError("--plot: matplotlib is not installed (pip install 'matplotlib>=3.8,<4')") from None
+    import jaxgrasp as jg
+
+    R = np.asarray(jg.paper_hand().R_h_i0)
+    f_d = np.einsum("iba,ib->ia", R, np.asarray(grasp["f_d_hand"]))
+    fdn = np.linalg.norm(f_d, axis=-1)
+    fig, (a0, a1) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True, constrained_layout=True)
+    colors = ["C0", "C1", "C2", "C3"]
+    for i in range(4):
+        a0.plot(res.t, np.linalg.norm(res.trace_f_hat[:, i], axis=-1), color=colors[i], lw=1.4, label=f"finger {i}: ‖f̂‖ (estimate)")
+        a0.plot(res.t, np.linalg.norm(res.trace_f[:, i], axis=-1), color=colors[i], lw=0.9, ls=":", label=f"finger {i}: ‖f‖ (true)")
+        a0.axhline(fdn[i], color=colors[i], lw=0.8, ls="--")
+        err = np.linalg.norm(res.trace_f_hat[:, i] - f_d[i], axis=-1) / fdn[i]
+        a1.semilogy(res.t, np.maximum(err, 1e-6), color=colors[i], lw=1.2, label=f"finger {i}")
+    a1.axhline(C.SETTLE_TOL, color="k", ls="--", lw=0.8, label="5 %")
+    a0.set_ylabel("force [N]")
+    a0.legend(fontsize=7, ncol=2, loc="lower right")
+    a1.set_ylabel("‖f̂ - f_d‖ / ‖f_d‖")
+    a1.set_xlabel("time [s]")
+    a1.legend(fontsize=7, ncol=5, loc="upper right")
+    a0.set_title(title or f"Sec. 4 force control, trial {trial}: dashed = f_d")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
