@@ -185,7 +185,7 @@ def cmd_control_sim(args) -> int:
     grasp = control_sim.stored_grasp(args.db, args.part_id, args.stable_pose) if args.db else control_sim.example3_grasp()
     rep, res = control_sim.run(grasp, trials=args.trials, duration_s=args.duration, friction_share=args.friction_share, seed=args.seed)
     if args.plot:
-        control_sim.plot(res, grasp, args.plot)
+        control_sim.plot(res, grasp, args.plot, title=f"Sec. 4 force control, trial 0 of {args.trials}, friction up to {args.friction_share:.0%} of tau_max; dashed = f_d")
         rep["plot"] = args.plot
     if args.json:
         print(json.dumps(rep, indent=2))

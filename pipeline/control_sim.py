@@ -121,9 +121,10 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
     return out, res
 
 
-def plot(res: C.SimResult, grasp: dict, path: str, trial: int = 0, title: str | None = None) -> None:
+def plot(res: C.SimResult, grasp: dict, path: str, title: str | None = None) -> None:
     """Force against time for the traced trial: ‖f̂_i‖, ‖f_i‖ and ‖f_d,i‖ (top), the relative
-    error of f̂ with the 5 % band (bottom). Writes a PNG."""
+    errors of the estimate f̂ (the controlled force) and of the true force f, with the 5 % line
+    (bottom). Writes a PNG."""
     try:
         import matplotlib
 
@@ -143,14 +144,16 @@ def plot(res: C.SimResult, grasp: dict, path: str, trial: int = 0, title: str | 
         a0.plot(res.t, np.linalg.norm(res.trace_f[:, i], axis=-1), color=colors[i], lw=0.9, ls=":", label=f"finger {i}: ‖f‖ (true)")
         a0.axhline(fdn[i], color=colors[i], lw=0.8, ls="--")
         err = np.linalg.norm(res.trace_f_hat[:, i] - f_d[i], axis=-1) / fdn[i]
+        err_t = np.linalg.norm(res.trace_f[:, i] - f_d[i], axis=-1) / fdn[i]
         a1.semilogy(res.t, np.maximum(err, 1e-6), color=colors[i], lw=1.2, label=f"finger {i}")
+        a1.semilogy(res.t, np.maximum(err_t, 1e-6), color=colors[i], lw=0.9, ls=":")
     a1.axhline(C.SETTLE_TOL, color="k", ls="--", lw=0.8, label="5 %")
     a0.set_ylabel("force [N]")
     a0.legend(fontsize=7, ncol=2, loc="lower right")
-    a1.set_ylabel("‖f̂ - f_d‖ / ‖f_d‖")
+    a1.set_ylabel("‖f̂ - f_d‖/‖f_d‖ (solid), ‖f - f_d‖/‖f_d‖ (dotted)", fontsize=8)
     a1.set_xlabel("time [s]")
     a1.legend(fontsize=7, ncol=5, loc="upper right")
-    a0.set_title(title or f"Sec. 4 force control, trial {trial}: dashed = f_d")
+    a0.set_title(title or f"Sec. 4 force control, {grasp['source'].split(' (')[0]}, trial 0: dashed = f_d", fontsize=10)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
