@@ -243,6 +243,33 @@ def test_cli_control_sim_json_and_plot(tmp_path, capsys, sim):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_cli_control_sim_stored_grasp_equals_example3(tmp_path, capsys, ex3, sim):
+    """The Example 3 grasp stored as a DESIGN.md record gives the same simulation as the default."""
+    from db.store import Store
+    from jaxgrasp.kinematics import EXAMPLE_R_HM
+    from pipeline.cli import main
+    from pipeline.examples import example3_contacts_m
+
+    c_m, n_m = example3_contacts_m()
+    rec = {"stable_pose": 0, "quality": {"margin_N": 1.0, "xi_N": 1.0, "sigma": [1.0, 1.0, 1.0], "resist_min_N": 1.0},
+           "object_in_hand": {"position_m": [0.0, 0.3, 0.0], "rotation": EXAMPLE_R_HM.tolist()}, "prismatic_m": [0.0, 0.0],
+           "fingers": [{"contact_part_m": c_m[i].tolist(), "normal_part": n_m[i].tolist(), "force_hand_N": ex3["f_d_hand"][i].tolist(),
+                        "joints": ex3["joints"][i].tolist(), "torques_Nm": [0.0] * 4} for i in range(4)]}  # fmt: skip
+    db = tmp_path / "g.db"
+    with Store(db) as st:
+        st.upsert_part("mirror", "mesh", 2.32, ex3["mu"])
+        st.replace_part("mirror", "h", jg.paper_hand().name, {}, [{"rotation": np.eye(3).tolist(), "probability": 1.0}], [rec])
+    args = ["control-sim", "--json", "--trials", str(T_SIM)]
+    assert main([*args, "--db", str(db), "mirror", "--stable-pose", "0"]) == 0
+    stored = json.loads(capsys.readouterr().out)
+    assert main(args) == 0
+    default = json.loads(capsys.readouterr().out)
+    assert "mirror pose 0 rank 1" in stored["grasp"]
+    for k in ("settle_s", "final_error_rel", "settle_s_max"):
+        assert stored[k] == pytest.approx(default[k], rel=1e-9, abs=1e-12), k
+    assert stored["estimation"]["est_error_rel_max"] == pytest.approx(default["estimation"]["est_error_rel_max"], rel=1e-9)
+
+
 def test_cli_control_sim_errors(tmp_path, capsys):
     from pipeline.cli import main
 
