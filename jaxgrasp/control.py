@@ -266,7 +266,8 @@ def ik_fixed_q34(hand: Hand, i: int, p, q34, q1, q_ref):
 
 
 class ControlGains(NamedTuple):
-    """Gains of (49)-(50) and the simulation's time base (a pytree of scalars)."""
+    """Gains of (49)-(50) and the simulation's time base: static configuration (hashable, kept out
+    of the traced leaves; a new value recompiles :func:`simulate`)."""
 
     omega_p: float = 60.0
     """Position-loop bandwidth [rad/s]: K_p = M ω², K_v = 2 ζ M ω, K_i = K_p ω / ki_ratio."""
@@ -275,9 +276,9 @@ class ControlGains(NamedTuple):
     ki_ratio: float = 2.0
     """K_i = K_p ω / ki_ratio."""
     K_fp: float = 1e-4
-    """Force-loop proportional gain [m/N] (scalar times identity)."""
+    """Force-loop proportional gain [m/N]; the matrix of (50) is K_fp · C_f."""
     K_fi: float = 3e-4
-    """Force-loop integral gain [m/(N·s)]."""
+    """Force-loop integral gain [m/(N·s)]; the matrix of (50) is K_fi · C_f."""
     k_ref: float = 2e5
     """Stiffness [N/m] that shapes the force gains: K_f = K_f,scalar · (S/k_ref + I)⁻¹, S the
     stiffness the estimate sees when the joints stick (see :func:`force_gain_shape`)."""
@@ -302,7 +303,7 @@ class Trials(NamedTuple):
 class SimResult(NamedTuple):
     """Outcome of :func:`simulate` (numpy arrays; T trials, 4 fingers, S control steps)."""
 
-    settle_s: np.ndarray  #: (T,) time after which ‖f̂ - f_d‖ <= 5 % ‖f_d‖ for all fingers (inf if never)
+    settle_s: np.ndarray  #: (T,) time after which ‖f̂ - f_d‖ <= 5 % ‖f_d‖ for all fingers (= duration if never)
     settle_true_s: np.ndarray  #: (T,) the same for the true contact force
     err_est_rel: np.ndarray  #: (T, 4) final ‖f̂ - f_d‖ / ‖f_d‖ (the controlled quantity)
     err_true_rel: np.ndarray  #: (T, 4) final ‖f - f_d‖ / ‖f_d‖
