@@ -39,6 +39,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import BaseRoute, Match, NoMatchFound, compile_path, get_route_path
 
 from db.store import SCHEMA_VERSION, Store, StoreError
 from service import models as M
@@ -54,6 +55,13 @@ MIN_FITNESS = 0.8
 MAX_ID = 2**62
 #: Busy timeout of the read connections [s].
 READ_BUSY_TIMEOUT_S = 2.0
+#: Bounds of GET /v1/parts/{part_id}/grasps' parameters, shared by its FastAPI declaration (the
+#: published schema, the validation) and :class:`FastGraspsRoute` (which takes only values inside).
+PART_ID_MAX_LEN = 200
+POSE_MAX = 1_000_000
+LIMIT_DEFAULT, LIMIT_MAX = 20, 500
+OFFSET_MAX = 1_000_000_000
+_GRASPS_QUERY_BOUNDS = {b"stable_pose": (0, POSE_MAX), b"limit": (1, LIMIT_MAX), b"offset": (0, OFFSET_MAX)}
 
 _ERR = {"model": M.Error}
 
@@ -119,6 +127,66 @@ class BodyLimit:
             return await receive()
 
         return await self.app(scope, replay, send)
+
+
+def fast_grasps_args(part_id: str, query: bytes) -> tuple[str, int | None, int, int] | None:
+    """(part_id, stable_pose, limit, offset) of a grasp-list request in the plain form that
+    :class:`FastGraspsRoute` serves: a part id of at most PART_ID_MAX_LEN characters and a query
+    of nothing but ``stable_pose``, ``limit`` and ``offset``, each at most once, as decimal
+    digits within their bounds. None for anything else (invalid, unknown or repeated
+    parameters, escapes, signs, blanks): that is FastAPI's route's to validate and answer."""
+    if len(part_id) > PART_ID_MAX_LEN:
+        return None
+    vals: dict[bytes, int] = {}
+    if query:
+        for pair in query.split(b"&"):
+            key, eq, v = pair.partition(b"=")
+            bounds = _GRASPS_QUERY_BOUNDS.get(key)
+            if bounds is None or not eq or key in vals or not (0 < len(v) <= 10 and v.isdigit()):
+                return None
+            n = int(v)
+            if not bounds[0] <= n <= bounds[1]:
+                return None
+            vals[key] = n
+    return part_id, vals.get(b"stable_pose"), vals.get(b"limit", LIMIT_DEFAULT), vals.get(b"offset", 0)
+
+
+class FastGraspsRoute(BaseRoute):
+    """``GET /v1/parts/{part_id}/grasps`` for plain, valid queries, ahead of FastAPI's routes.
+
+    Why it bypasses FastAPI: this is the cell's hot path, and FastAPI's per-request routing,
+    dependency and parameter handling cost about a third of a request's server time
+    (bench/README.md, "The REST service"). This route takes only the requests that
+    :func:`fast_grasps_args` accepts and answers them with ``respond`` (the same function the
+    FastAPI route calls); every other request (HEAD, a parameter out of bounds, malformed or
+    unknown) falls through to the FastAPI route declared for the same path, which validates it
+    (422), answers it, and is what the OpenAPI schema publishes. Errors raised by ``respond``
+    (404, 409, database) go through the app's exception handlers like any route's.
+    """
+
+    def __init__(self, path: str, respond):
+        self.path, self.respond = path, respond
+        self.path_regex, self.path_format, self.param_convertors = compile_path(path)
+
+    def matches(self, scope):
+        if scope["type"] != "http" or scope["method"] != "GET":
+            return Match.NONE, {}
+        m = self.path_regex.match(get_route_path(scope))
+        args = m and fast_grasps_args(m["part_id"], scope.get("query_string", b""))
+        if not args:
+            return Match.NONE, {}
+        return Match.FULL, {"path_params": {"part_id": args[0]}, "graspdb.grasps_args": args}
+
+    def url_path_for(self, name, /, **path_params):
+        raise NoMatchFound(name, path_params)
+
+    async def handle(self, scope, receive, send):
+        if_none_match = None
+        for k, v in scope["headers"]:
+            if k == b"if-none-match":
+                if_none_match = v.decode("latin-1")
+                break
+        await self.respond(*scope["graspdb.grasps_args"], if_none_match)(scope, receive, send)
 
 
 def _etag_matches(header: str | None, etag: str) -> bool:
@@ -251,23 +319,8 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         "Link": {"description": 'the next page, rel="next", when there is one', "schema": {"type": "string"}},
     }
 
-    @app.get(
-        "/v1/parts/{part_id}/grasps",
-        response_model=list[M.Grasp],
-        responses={200: {"headers": list_headers}, 304: {"description": "not modified (If-None-Match matched the ETag)"},
-                   404: _ERR, 409: _ERR, 422: _ERR, 503: _ERR},  # fmt: skip
-        tags=["grasps"],
-    )
-    async def grasps(
-        request: Request,
-        part_id: str = PathParam(max_length=200),
-        stable_pose: int | None = Query(None, ge=0, le=1_000_000, description="only this stable pose (default: all, by pose then rank)"),
-        limit: int = Query(20, ge=1, le=500, description="page size"),
-        offset: int = Query(0, ge=0, le=1_000_000_000, description="grasps to skip"),
-    ):
-        """A part's ranked grasps (by stable pose, then rank), one page of them."""
-        # async on purpose: two indexed reads from one WAL snapshot take microseconds and never
-        # wait on a writer, so this hot path skips the thread-pool hop
+    def grasps_response(part_id: str, stable_pose: int | None, limit: int, offset: int, if_none_match: str | None) -> Response:
+        """One page of a part's grasps: the response of both routes of the grasp list."""
         with store().snapshot() as st:
             page = st.grasp_page(part_id, stable_pose, limit, offset, raw=True)
         if page is None:
@@ -284,9 +337,31 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         if offset + len(recs) < total:
             q = f"limit={limit}&offset={offset + len(recs)}" + ("" if stable_pose is None else f"&stable_pose={stable_pose}")
             headers["Link"] = f'</v1/parts/{part_id}/grasps?{q}>; rel="next"'
-        if _etag_matches(request.headers.get("if-none-match"), etag):
+        if _etag_matches(if_none_match, etag):
             return Response(status_code=304, headers=headers)
         return Response(body, media_type="application/json", headers=headers)
+
+    @app.get(
+        "/v1/parts/{part_id}/grasps",
+        response_model=list[M.Grasp],
+        responses={200: {"headers": list_headers}, 304: {"description": "not modified (If-None-Match matched the ETag)"},
+                   404: _ERR, 409: _ERR, 422: _ERR, 503: _ERR},  # fmt: skip
+        tags=["grasps"],
+    )
+    async def grasps(
+        request: Request,
+        part_id: str = PathParam(max_length=PART_ID_MAX_LEN),
+        stable_pose: int | None = Query(None, ge=0, le=POSE_MAX, description="only this stable pose (default: all, by pose then rank)"),
+        limit: int = Query(LIMIT_DEFAULT, ge=1, le=LIMIT_MAX, description="page size"),
+        offset: int = Query(0, ge=0, le=OFFSET_MAX, description="grasps to skip"),
+    ):
+        """A part's ranked grasps (by stable pose, then rank), one page of them."""
+        # async on purpose (both routes): two indexed reads from one WAL snapshot take
+        # microseconds and never wait on a writer, so this hot path skips the thread-pool hop
+        return grasps_response(part_id, stable_pose, limit, offset, request.headers.get("if-none-match"))
+
+    # the plain, valid requests of this path skip FastAPI's machinery (FastGraspsRoute's docstring)
+    app.router.routes.insert(0, FastGraspsRoute("/v1/parts/{part_id}/grasps", grasps_response))
 
     @app.get("/v1/grasps/{grasp_id}", response_model=M.Grasp, responses={404: _ERR, 422: _ERR, 503: _ERR}, tags=["grasps"])
     def grasp(grasp_id: int = PathParam(ge=1, le=MAX_ID)):

@@ -27,7 +27,7 @@ import schemathesis
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 from db.store import Store
 from service import models as M
-from service.app import create_app
+from service.app import FastGraspsRoute, create_app, fast_grasps_args
 from tests.service_data import EMPTY, PART, box_mesh_m, db_copy, service_db
 
 TOKEN = "test-token-0123456789"
@@ -122,6 +122,76 @@ def test_no_grasps_yet_is_409(client):
     for r in (client.get(f"/v1/parts/{EMPTY}/grasps"),
               client.post("/v1/plan", json={"part_id": EMPTY, "object_pose": {"position_m": [0, 0, 0], "rotation": np.eye(3).tolist()}})):  # fmt: skip
         assert r.status_code == 409 and r.json()["field"] == "part_id" and EMPTY in r.json()["detail"]
+
+
+def _without_fast_route(app):
+    app.router.routes[:] = [r for r in app.router.routes if not isinstance(r, FastGraspsRoute)]
+    return app
+
+
+# query strings of the grasp list: the plain valid ones the fast route takes, the bounds on
+# both sides, and forms only FastAPI's route may take (or refuse)
+_QUERIES = ["", "limit=10", "limit=1", "limit=500", "limit=501", "limit=0", "offset=0", "offset=1000000000",
+            "offset=1000000001", "stable_pose=0", "stable_pose=1", "stable_pose=7", "stable_pose=1000000",
+            "stable_pose=1000001", "limit=2&offset=3&stable_pose=1", "offset=3&limit=2", "limit=-1", "limit=",
+            "limit", "limit=abc", "limit=007", "limit=+5", "limit=%35", "limit=5.0", "limit=1e2", "limit=%205",
+            "limit=3&limit=4", "stable_pose=", "stable_pose=null", "other=1", "limit=3&other=x", "limit=3&",
+            "&limit=3", "limit=99999999999", "limit=0&offset=-1&stable_pose=x", "limit=\u0665"]  # fmt: skip
+_PARTS = [PART, EMPTY, "no-such-part", "p" * 200, "p" * 201, "caf%C3%A9"]
+
+
+def test_fast_grasp_route_agrees_with_the_fastapi_route(data):
+    """The grasp list's fast route (service.app.FastGraspsRoute) and the FastAPI route it
+    stands in front of give the same status, body and headers, for valid and invalid queries
+    alike; the fast route serves the plain valid ones (and only those, validation being the
+    FastAPI route's); and the published schema is the FastAPI route's, unchanged."""
+    fast_app, slow_app = create_app(data["db"]), _without_fast_route(create_app(data["db"]))
+    assert isinstance(fast_app.router.routes[0], FastGraspsRoute)
+    assert fast_app.openapi() == slow_app.openapi()
+    route, served_fast, calls = fast_app.router.routes[0], 0, []
+    respond = route.respond
+    route.respond = lambda *a: (calls.append(a), respond(*a))[1]
+    with TestClient(fast_app) as fast, TestClient(slow_app) as slow:
+        etag = slow.get(f"/v1/parts/{PART}/grasps?limit=3").headers["etag"]
+        for part in _PARTS:
+            for q in _QUERIES:
+                for hdr in ({}, {"If-None-Match": etag}):
+                    url = f"/v1/parts/{part}/grasps?{q}"
+                    a, b = fast.get(url, headers=hdr), slow.get(url, headers=hdr)
+                    assert (a.status_code, a.content) == (b.status_code, b.content), url
+                    for h in ("etag", "cache-control", "x-total-count", "link", "content-type", "content-length"):
+                        assert a.headers.get(h) == b.headers.get(h), (url, h)
+                    assert a.status_code < 500 and (a.status_code != 422 or a.json()["field"] in a.json()["detail"])
+                args = fast_grasps_args(part, q.encode())
+                if args is not None:  # what the fast route takes, FastAPI's route takes with the same values
+                    served_fast += 1
+                    assert b.status_code != 422, url
+        # a plain valid request is served by the fast route, an invalid one by FastAPI's
+        assert fast_grasps_args(PART, b"limit=2&offset=3&stable_pose=1") == (PART, 1, 2, 3)
+        assert fast_grasps_args(PART, b"") == (PART, None, 20, 0)
+        assert fast_grasps_args(PART, b"limit=501") is None and fast_grasps_args(PART, b"limit=%35") is None
+        assert served_fast >= 40 and len(calls) == 2 * served_fast
+        assert fast.head(f"/v1/parts/{PART}/grasps").status_code == slow.head(f"/v1/parts/{PART}/grasps").status_code == 405
+
+
+@pytest.fixture(scope="module")
+def agree_clients(data):
+    with TestClient(create_app(data["db"])) as a, TestClient(_without_fast_route(create_app(data["db"]))) as b:
+        yield a, b
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+@given(pairs=hst.lists(hst.tuples(hst.sampled_from(["limit", "offset", "stable_pose", "x", "limit", "Limit"]),
+                                  hst.one_of(hst.integers(-3, 10**10).map(str), hst.sampled_from(["", "0", "500", "501", "1e1", " 1", "01"]),
+                                             hst.text(max_size=3))), max_size=4))  # fmt: skip
+def test_fast_grasp_route_agrees_fuzzed(agree_clients, pairs):
+    from urllib.parse import quote
+
+    q = "&".join(f"{k}={quote(v, safe='')}" for k, v in pairs)
+    a, b = agree_clients
+    ra, rb = a.get(f"/v1/parts/{PART}/grasps?{q}"), b.get(f"/v1/parts/{PART}/grasps?{q}")
+    assert (ra.status_code, ra.content, ra.headers.get("etag"), ra.headers.get("link"), ra.headers.get("x-total-count")) == \
+        (rb.status_code, rb.content, rb.headers.get("etag"), rb.headers.get("link"), rb.headers.get("x-total-count")), q
 
 
 # ---------------------------------------------------------------------- plans
