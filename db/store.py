@@ -380,7 +380,8 @@ class Store:
         r = self.con.execute(
             """SELECT p.current_version AS v, p.status,
                       (SELECT COUNT(*) FROM grasps g WHERE g.version_id = p.current_version) AS n_all,
-                      (SELECT COUNT(*) FROM grasps g WHERE g.version_id = p.current_version AND (?1 IS NULL OR g.pose = ?1)) AS n
+                      CASE WHEN ?1 IS NOT NULL THEN  -- without stable_pose, n = n_all: count once
+                          (SELECT COUNT(*) FROM grasps g WHERE g.version_id = p.current_version AND g.pose = ?1) END AS n
                FROM parts p WHERE p.id = ?2""",
             (pose, part_id),
         ).fetchone()
@@ -394,7 +395,7 @@ class Store:
             recs = [f'{{"grasp_id":{int(gid)},{rec[1:]}' for gid, rec in rows]
         else:
             recs = [dict(json.loads(rec), grasp_id=gid) for gid, rec in rows]
-        return {"status": r["status"], "grasps_all": r["n_all"], "total": r["n"], "records": recs}
+        return {"status": r["status"], "grasps_all": r["n_all"], "total": r["n_all"] if pose is None else r["n"], "records": recs}
 
     def grasp(self, grasp_id: int) -> dict | None:
         """One grasp of a current set by id, or None."""
