@@ -13,6 +13,9 @@ Build the app with :func:`create_app` and run it with uvicorn (``graspdb serve -
 - Grasp lists are paged (``limit``, ``offset``; ``X-Total-Count``, ``Link: rel="next"``) and
   carry an ``ETag`` (a hash of the body) with ``Cache-Control: no-cache``; a matching
   ``If-None-Match`` gets 304.
+- The grasp list is the cell's hot path: its plain, valid requests are served by
+  :class:`FastGraspsRoute` ahead of FastAPI's router (same responses; everything else, and the
+  published schema, is the FastAPI route's).
 - Errors are ``{"detail": "<field>: <what is wrong>", "field": "<field>"}`` with 401/403,
   404 (unknown id), 409 (the part has no grasps yet), 413, 422 (invalid input) or 503 (the
   database cannot be read); never a traceback.
