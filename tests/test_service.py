@@ -3,6 +3,10 @@
 - Grasp lists: the same records as the store, paged (pages concatenate to the whole list),
   ETag/304, Cache-Control, a new ETag when the set changes; every record parses as the
   published Grasp model.
+- The grasp list's fast route (service.app.FastGraspsRoute) against the FastAPI route behind
+  it: the same status, body and headers for valid and invalid queries (listed bounds and
+  malformed forms, and hypothesis-built ones); it serves the plain valid ones; the OpenAPI
+  schema is unchanged.
 - Plans: hand_pose ∘ object_in_hand = object_pose (1e-9) and the contacts lie on the box's
   surface placed at the observed pose (trimesh proximity, <= 1 mm), for random poses of both
   stable poses with a random yaw and a small tilt; the refusals name their field.
