@@ -87,7 +87,9 @@ from jaxgrasp.kinematics import (
 
 __all__ = [
     "SETTLE_TOL",
+    "MODES",
     "ControlGains",
+    "Dither",
     "SimResult",
     "Trials",
     "estimate_error_bound",
@@ -291,6 +293,22 @@ class ControlGains(NamedTuple):
     """Physics steps per control period."""
 
 
+class Dither(NamedTuple):
+    """The dither of ``simulate(mode="dither")`` (static configuration, like :class:`ControlGains`).
+
+    A zero-mean sinusoid d_j(t) = A_j sin(2π hz t) is added to every joint torque of (49), with
+    A_j = gain · max(τ_fm,j, τ_fp,j) (the trial's identified friction bounds, the same Υ the
+    estimator is given), capped at cap·τ_max,j. The estimate and the settling test are averaged
+    over exactly one dither period (``1/(hz·dt)`` control steps, an integer)."""
+
+    hz: float = 250.0
+    """Dither frequency [Hz]: 4 control steps (8 physics steps) per period at 1 kHz."""
+    gain: float = 3.0
+    """A_j = gain · max(τ_fm,j, τ_fp,j): above 1 so that the joint breaks away on every half period."""
+    cap: float = 0.45
+    """A_j <= cap · τ_max,j (keeps room for the holding torque below the saturation)."""
+
+
 class Trials(NamedTuple):
     """Per-trial, per-finger random plant parameters, all with leading axes (T, 4)."""
 
@@ -318,7 +336,11 @@ class SimResult(NamedTuple):
     saturated_share: np.ndarray  #: (T,) share of steps with some torque at its limit
     t: np.ndarray  #: (S,) time of each control step [s]
     trace_f: np.ndarray  #: (S, 4, 3) true force of trial ``trace_trial`` per step
-    trace_f_hat: np.ndarray  #: (S, 4, 3) its estimate per step
+    trace_f_hat: np.ndarray  #: (S, 4, 3) its estimate per step (the controlled, filtered f̂)
+    mode: str = "paper"  #: "paper" or "dither"
+    ripple_rel: np.ndarray | None = None  #: (T, 4) ‖max_t f - min_t f‖ / ‖f_d‖ over the last second (componentwise peak-to-peak)
+    tau_f_avg_final: np.ndarray | None = None  #: (T, 4, 4) friction τ_f averaged over the last averaging window (one dither period; paper: last step)
+    trace_f_avg: np.ndarray | None = None  #: (S, 4, 3) the true force of trial ``trace_trial`` averaged over the window
 
 
 def joint_inertia(hand: Hand, i: int, q, rotor=I_ROTOR):
@@ -410,19 +432,36 @@ class _State(NamedTuple):
     bad_e: jax.Array  # () last time ‖f̂ - f_d‖ > tol ‖f_d‖
     bad_t: jax.Array  # () the same for the true force
     n_sat: jax.Array  # () steps with a saturated torque
+    buf_fr: jax.Array  # (N, 3) the raw estimate of the last N steps (N: the averaging window; 1 in mode paper)
+    buf_f: jax.Array  # (N, 3) the true force of the last N steps
+    buf_tf: jax.Array  # (N, 4) the friction of the last N steps (mean over the physics sub-steps)
+    f_max: jax.Array  # (3,) componentwise max of the true force over the last second
+    f_min: jax.Array  # (3,) componentwise min
 
 
 def _full(P: _Plant, q):
     return jnp.concatenate([P.q1[None], q])
 
 
-def _init_state(P: _Plant) -> _State:
+def _init_state(P: _Plant, n_avg: int = 1) -> _State:
     z3, z4, z = jnp.zeros(3), jnp.zeros(4), jnp.asarray(0.0)
-    return _State(P.q0, z4, z4, z4, z3, z4, z3, z3, z, z, z)
+    big = jnp.full(3, jnp.inf)
+    return _State(P.q0, z4, z4, z4, z3, z4, z3, z3, z, z, z, jnp.zeros((n_avg, 3)), jnp.zeros((n_avg, 3)),
+                  jnp.zeros((n_avg, 4)), -big, big)  # fmt: skip
 
 
-def _step(P: _Plant, g: ControlGains, s: _State, t) -> _State:
-    """One control period of (49)-(50) followed by ``g.substeps`` physics steps (one finger)."""
+def _dither_amp(P: _Plant, d: Dither):
+    """A (4,): the dither amplitude per joint, gain · max(τ_fm, τ_fp) capped at cap · τ_max."""
+    return jnp.minimum(d.gain * jnp.maximum(P.tau_fm, P.tau_fp), d.cap * P.F.tau_max)
+
+
+def _step(P: _Plant, g: ControlGains, s: _State, t, dither: Dither | None = None, t_rip: float = 0.0) -> _State:
+    """One control period of (49)-(50) followed by ``g.substeps`` physics steps (one finger).
+
+    ``dither`` None is the paper's controller. With a :class:`Dither` the torque gets the dither
+    added before the saturation, and the force loop and the settling test use averages over one
+    dither period (N = 1/(hz·dt) steps): f̂ = low-pass(mean of the last N raw estimates), and
+    the true force's mean of the last N steps."""
     F = P.F
     Kp = P.M * g.omega_p**2
     Kv = 2 * g.zeta * P.M * g.omega_p
@@ -431,8 +470,16 @@ def _step(P: _Plant, g: ControlGains, s: _State, t) -> _State:
     J = _jacobian(F, _full(P, s.q))[:, 1:]
     f_raw = _estimate(J, s.tau, P.tau_fm, P.tau_fp)  # (47)-(48) with the torque applied last period
     a = g.dt / (g.T_f + g.dt)
-    f_hat = jnp.where(t > 0, s.f_hat + a * (f_raw - s.f_hat), f_raw)
     f_true = _contact(_fk(F, _full(P, s.q)), P.p0, P.n, P.k_n, P.k_t, P.mu)
+    n_avg = s.buf_fr.shape[0]
+    k = jnp.round(t / g.dt).astype(jnp.int32) % n_avg
+    buf_fr = jnp.where(t > 0, s.buf_fr.at[k].set(f_raw), jnp.broadcast_to(f_raw, s.buf_fr.shape))
+    buf_f = s.buf_f.at[k].set(f_true)
+    if dither is None:
+        f_in, f_chk = f_raw, f_true
+    else:  # the averages over one dither period: the dither and its sliding friction cancel in them
+        f_in, f_chk = jnp.mean(buf_fr, axis=0), jnp.mean(buf_f, axis=0)
+    f_hat = jnp.where(t > 0, s.f_hat + a * (f_in - s.f_hat), f_in)
     ef = f_hat - P.f_d
     ef_int = s.ef_int + ef * g.dt
     p_d = P.p0 - P.C_f @ (g.K_fp * ef + g.K_fi * ef_int)  # (50)
@@ -440,6 +487,8 @@ def _step(P: _Plant, g: ControlGains, s: _State, t) -> _State:
     e = s.q - q_d
     e = e.at[:3].set(_wrap(e[:3]))
     raw = -Kp * e - Kv * s.qd - Ki * s.e_int  # (49), q̇_d = 0
+    if dither is not None:
+        raw = raw + _dither_amp(P, dither) * jnp.sin(2 * jnp.pi * dither.hz * t)
     tau = jnp.clip(raw, -F.tau_max, F.tau_max)
     sat = raw != tau
     # anti-windup: freeze the integral where the torque is saturated and the error pushes it further
@@ -452,43 +501,69 @@ def _step(P: _Plant, g: ControlGains, s: _State, t) -> _State:
         u = tau - Jq.T @ fc
         tau_f = jnp.clip(-(u + P.M * qd / h), -P.tau_fm, P.tau_fp)  # implicit Coulomb/stiction in Υ
         qd = qd + h * (u + tau_f) / P.M
-        return (q + h * qd, qd, tau_f), None
+        return (q + h * qd, qd, tau_f), tau_f
 
-    (q, qd, tau_f), _ = jax.lax.scan(physics, (s.q, s.qd, s.tau_f), None, length=g.substeps)
+    (q, qd, tau_f), tfs = jax.lax.scan(physics, (s.q, s.qd, s.tau_f), None, length=g.substeps)
     fdn = _safe_norm(P.f_d)
     bad_e = jnp.where(_safe_norm(ef) > SETTLE_TOL * fdn, t, s.bad_e)
-    bad_t = jnp.where(_safe_norm(f_true - P.f_d) > SETTLE_TOL * fdn, t, s.bad_t)
-    return _State(q, qd, tau, e_int, ef_int, tau_f, f_true, f_hat, bad_e, bad_t, s.n_sat + jnp.any(sat).astype(jnp.float64))
+    bad_t = jnp.where(_safe_norm(f_chk - P.f_d) > SETTLE_TOL * fdn, t, s.bad_t)
+    rip = t >= t_rip
+    f_max = jnp.where(rip, jnp.maximum(s.f_max, f_true), s.f_max)
+    f_min = jnp.where(rip, jnp.minimum(s.f_min, f_true), s.f_min)
+    return _State(q, qd, tau, e_int, ef_int, tau_f, f_true, f_hat, bad_e, bad_t, s.n_sat + jnp.any(sat).astype(jnp.float64),
+                  buf_fr, buf_f, s.buf_tf.at[k].set(jnp.mean(tfs, axis=0)), f_max, f_min)  # fmt: skip
 
 
-def _sim_core(P: _Plant, gains: ControlGains, steps: int, trace_trial: int):
+def _n_avg(gains: ControlGains, dither: Dither | None) -> int:
+    """Steps per averaging window: one dither period (an integer number of control steps), 1 without dither."""
+    if dither is None:
+        return 1
+    n = 1.0 / (dither.hz * gains.dt)
+    if dither.hz <= 0 or abs(n - round(n)) > 1e-9 or round(n) < 4:
+        raise ValueError(f"dither.hz: the period must be a whole number >= 4 of control steps of {gains.dt} s, got {dither.hz} Hz")
+    return round(n)
+
+
+def _sim_core(P: _Plant, gains: ControlGains, steps: int, trace_trial: int, dither: Dither | None = None):
     """P with leading axes (T, 4): vmap over trials and fingers inside one scan over time."""
-    step = jax.vmap(jax.vmap(_step, in_axes=(0, None, 0, None)), in_axes=(0, None, 0, None))
+    n_avg = _n_avg(gains, dither)
+    t_rip = (steps - min(steps, round(1.0 / gains.dt))) * gains.dt - 0.5 * gains.dt  # the last second
+    one = lambda P_, g_, s_, t_: _step(P_, g_, s_, t_, dither, t_rip)
+    step = jax.vmap(jax.vmap(one, in_axes=(0, None, 0, None)), in_axes=(0, None, 0, None))
 
     def body(s, t):
         s = step(P, gains, s, t)
-        return s, (s.f[trace_trial], s.f_hat[trace_trial])
+        return s, (s.f[trace_trial], s.f_hat[trace_trial], jnp.mean(s.buf_f[trace_trial], axis=-2))
 
-    s0 = jax.vmap(jax.vmap(_init_state))(P)
-    s, (tr_f, tr_fh) = jax.lax.scan(body, s0, jnp.arange(steps, dtype=jnp.float64) * gains.dt)
+    s0 = jax.vmap(jax.vmap(lambda p: _init_state(p, n_avg)))(P)
+    s, (tr_f, tr_fh, tr_fa) = jax.lax.scan(body, s0, jnp.arange(steps, dtype=jnp.float64) * gains.dt)
     # the state after the last step: true force, estimate (with the last torque) and the bound there
     full = jnp.concatenate([P.q1[..., None], s.q], axis=-1)
     J = jax.vmap(jax.vmap(lambda F, q: _jacobian(F, q)[:, 1:]))(P.F, full)
     f_end = jax.vmap(jax.vmap(lambda F, q, p0, n, kn, kt, mu: _contact(_fk(F, q), p0, n, kn, kt, mu)))(
         P.F, full, P.p0, P.n, P.k_n, P.k_t, P.mu
     )
+    fh_end = _estimate(J, s.tau, P.tau_fm, P.tau_fp)
+    tf_avg = s.tau_f
+    if dither is not None:  # the period averages (the buffers hold exactly the last period)
+        f_end, tf_avg = jnp.mean(s.buf_f, axis=-2), jnp.mean(s.buf_tf, axis=-2)
+        fh_end = jnp.mean(s.buf_fr, axis=-2)
     return {
         "bad_e": s.bad_e, "bad_t": s.bad_t, "n_sat": s.n_sat, "q": s.q, "qd": s.qd, "tau": s.tau, "tau_f": s.tau_f,
-        "f_end": f_end, "fh_end": _estimate(J, s.tau, P.tau_fm, P.tau_fp), "bound": _bound(J, P.tau_fm, P.tau_fp),
-        "trace_f": tr_f, "trace_fh": tr_fh,
+        "f_end": f_end, "fh_end": fh_end, "bound": _bound(J, P.tau_fm, P.tau_fp),
+        "trace_f": tr_f, "trace_fh": tr_fh, "trace_fa": tr_fa, "f_max": s.f_max, "f_min": s.f_min, "tf_avg": tf_avg,
     }  # fmt: skip
 
 
-_sim_jit = jax.jit(_sim_core, static_argnames=("gains", "steps", "trace_trial"))
+_sim_jit = jax.jit(_sim_core, static_argnames=("gains", "steps", "trace_trial", "dither"))
+
+#: The controllers of :func:`simulate`.
+MODES = ("paper", "dither")
 
 
 def simulate(hand: Hand, joints, f_d_hand, normals_hand, trials: Trials, mu: float = 1.0, duration_s: float = 10.0,
-             gains: ControlGains | None = None, trace_trial: int = 0, rotor=I_ROTOR) -> SimResult:  # fmt: skip
+             gains: ControlGains | None = None, trace_trial: int = 0, rotor=I_ROTOR, mode: str = "paper",
+             dither: Dither | None = None) -> SimResult:  # fmt: skip
     """Simulate the controller (49)-(50) squeezing a fixed compliant object with all four fingers.
 
     hand : the hand; joints : (4, 5) the grasp's joints at first contact (q⁰, with the fixed q1);
@@ -497,12 +572,21 @@ def simulate(hand: Hand, joints, f_d_hand, normals_hand, trials: Trials, mu: flo
     trials : :class:`Trials` with T draws (friction bounds, contact stiffness);
     mu : pad friction (caps the tangential spring); duration_s : simulated time (the paper
     waits 10 s before lifting); gains : :class:`ControlGains` (default ``ControlGains()``; static: a new value recompiles);
-    trace_trial : the trial whose forces are recorded at every step.
+    trace_trial : the trial whose forces are recorded at every step;
+    mode : "paper" (the paper's controller (49)-(50), the default) or "dither" (the same with a
+    torque dither and period averages, see the module docstring); dither : :class:`Dither`
+    (default ``Dither()``; only with mode "dither"; static).
 
     All T × 4 finger simulations run in one jitted ``lax.scan`` (vmap over trials and fingers).
     Returns :class:`SimResult`; forces there are in each finger's Σ_i0.
     """
     gains = ControlGains() if gains is None else gains
+    if mode not in MODES:
+        raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+    if dither is not None and mode != "dither":
+        raise ValueError("dither: only with mode='dither'")
+    dither = (Dither() if dither is None else dither) if mode == "dither" else None
+    _n_avg(gains, dither)
     joints = np.asarray(_arr("joints", joints, (N_FINGERS, 5)))
     f_d_hand = np.asarray(_arr("f_d_hand", f_d_hand, (N_FINGERS, 3)))
     normals_hand = np.asarray(_arr("normals_hand", normals_hand, (N_FINGERS, 3)))
@@ -534,7 +618,7 @@ def simulate(hand: Hand, joints, f_d_hand, normals_hand, trials: Trials, mu: flo
         k_t=jnp.asarray(trials.k_t), mu=jnp.full(TF, float(mu)),
     )  # fmt: skip
     steps = round(duration_s / gains.dt)
-    o = {k: np.asarray(v) for k, v in _sim_jit(P, gains=gains, steps=steps, trace_trial=int(trace_trial)).items()}
+    o = {k: np.asarray(v) for k, v in _sim_jit(P, gains=gains, steps=steps, trace_trial=int(trace_trial), dither=dither).items()}
     fdn = np.linalg.norm(f_d, axis=-1)[None]
     dt = gains.dt
     return SimResult(
@@ -554,4 +638,8 @@ def simulate(hand: Hand, joints, f_d_hand, normals_hand, trials: Trials, mu: flo
         t=np.arange(steps) * dt,
         trace_f=o["trace_f"],
         trace_f_hat=o["trace_fh"],
+        mode=mode,
+        ripple_rel=np.linalg.norm(o["f_max"] - o["f_min"], axis=-1) / fdn,
+        tau_f_avg_final=o["tf_avg"],
+        trace_f_avg=o["trace_fa"],
     )
