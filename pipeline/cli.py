@@ -7,7 +7,7 @@
     graspdb inspect --db PATH PART_ID [--stable-pose K] [--top N] --out FILE.rrd [--spawn]
     graspdb serve --db PATH [--host 127.0.0.1] [--port 8000]   the REST service (service/)
     graspdb example3 [--json] the paper's Example 3 beside the paper's numbers
-    graspdb control-sim [--json] [--db PATH PART_ID] [--plot FILE.png]   the Sec. 4 force controller, simulated
+    graspdb control-sim [--json] [--db PATH PART_ID] [--mode paper|dither] [--plot FILE.png]   the Sec. 4 force controller, simulated
 
 Errors in the input end the command with a one-line message (exit code 2), never a traceback.
 """
@@ -228,23 +228,29 @@ def cmd_control_sim(args) -> int:
     if not 0 <= args.friction_share < 1:
         raise ValueError(f"--friction-share: must be in [0, 1), got {args.friction_share}")
     grasp = control_sim.stored_grasp(args.db, args.part_id, args.stable_pose) if args.db else control_sim.example3_grasp()
-    rep, res = control_sim.run(grasp, trials=args.trials, duration_s=args.duration, friction_share=args.friction_share, seed=args.seed)
+    rep, res = control_sim.run(grasp, trials=args.trials, duration_s=args.duration, friction_share=args.friction_share, seed=args.seed,
+                               mode=args.mode)  # fmt: skip
     if args.plot:
-        control_sim.plot(res, grasp, args.plot, title=f"Sec. 4 force control, trial 0 of {args.trials}, friction up to {args.friction_share:.0%} of tau_max; dashed = f_d")
+        what = "the paper's controller" if args.mode == "paper" else "with torque dither"
+        control_sim.plot(res, grasp, args.plot, title=f"Sec. 4 force control ({what}), trial 0 of {args.trials}, friction up to {args.friction_share:.0%} of tau_max; dashed = f_d")
         rep["plot"] = args.plot
     if args.json:
         print(json.dumps(rep, indent=2))
         return 0
     e = rep["estimation"]
-    print(f"Sec. 4 force control, simulated: {rep['grasp']}")
-    print(f"  {rep['trials']} trials x 4 fingers, {rep['duration_s']:.0f} s at 1 kHz, joint friction up to {rep['friction_share']:.0%} of tau_max")
+    print(f"Sec. 4 force control, simulated ({'the paper' + chr(39) + 's controller' if rep['mode'] == 'paper' else 'with torque dither'}): {rep['grasp']}")
+    print(f"  {rep['trials']} trials x 4 fingers, {rep['duration_s']:.0f} s at 1 kHz, joint friction up to {rep['friction_share']:.0%} of tau_max"
+          + (", forces averaged over one dither period" if rep["mode"] == "dither" else ""))  # fmt: skip
     print(f"  controlled force f^ within 5 % of f_d after: median {rep['settle_s']:.2f} s, p90 {rep['settle_s_p90']:.2f} s, "
           f"max {rep['settle_s_max']:.2f} s ({rep['settled_share']:.0%} of trials settled)")  # fmt: skip
     print(f"  final |f^ - f_d|/|f_d|, max over trials and fingers: {rep['final_error_rel']:.2e}")
     print(f"  estimation error |f - f^|/|f_d| at the end: median {e['est_error_rel_median']:.3f}, max {e['est_error_rel_max']:.3f}; "
           f"per finger max {_fmt_vec(e['est_error_rel_max_per_finger'], nd=3)}")  # fmt: skip
     print(f"    (a priori bound |(J^T)^+| w, per finger max {_fmt_vec(e['bound_rel_max_per_finger'], nd=2)}; all within: {e['within_bound']})")
-    print(f"  true force within 5 % of f_d in {e['true_within_5pct_share']:.0%} of trials (max error {e['true_error_rel_max']:.3f})")
+    print(f"  true force f within 5 % of f_d until the end in {rep['true_within_5pct_share']:.0%} of trials (after: median {rep['settle_s_true']:.2f} s, "
+          f"max {rep['settle_s_true_max']:.2f} s; final max error {e['true_error_rel_max']:.3f})")
+    rp = rep["ripple"]
+    print(f"  ripple of the instantaneous f (peak-to-peak over the last second)/|f_d|: median {rp['ripple_rel_median']:.3f}, max {rp['ripple_rel_max']:.3f}")
     print(f"  simulated in {rep['sim_seconds']:.1f} s ({rep['steps_per_s'] / 1e6:.2f} M finger-steps/s)" + (f"; plot: {args.plot}" if args.plot else ""))
     return 0
 
@@ -307,6 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10: the paper waits 10 s)")
     c.add_argument("--friction-share", type=float, default=0.2, help="joint friction bound as a share of tau_max (default 0.2)")
     c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--mode", choices=("paper", "dither"), default="paper",
+                   help="paper: the paper's controller (default); dither: with a torque dither so the true force converges despite stiction")
     c.add_argument("--plot", default=None, metavar="FILE.png", help="write force against time of trial 0")
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_control_sim)

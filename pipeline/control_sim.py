@@ -58,13 +58,19 @@ def stored_grasp(db: str, part_id: str, stable_pose: int | None = None) -> dict:
 
 
 def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share: float = 0.2, seed: int = 0,
-        gains: C.ControlGains | None = None) -> tuple[dict, C.SimResult]:  # fmt: skip
+        gains: C.ControlGains | None = None, mode: str = "paper", dither: C.Dither | None = None) -> tuple[dict, C.SimResult]:  # fmt: skip
     """Simulate ``trials`` random plants on ``grasp`` and summarize (DESIGN.md's control-sim JSON).
 
-    Keys: ``trials``; ``settle_s`` (median over trials of the time after which every finger's
-    controlled force f̂ stays within 5 % of f_d); ``final_error_rel`` (max over trials and fingers
-    of ‖f̂ - f_d‖/‖f_d‖ at the end); ``friction_share`` (the friction bounds' upper limit as a share
-    of τ_max); and the estimation error: the simulated true force f against f̂ and f_d.
+    Keys: ``mode`` ("paper": the paper's controller; "dither": with the torque dither);
+    ``controlled_force`` (what ``settle_s`` and ``final_error_rel`` refer to); ``trials``;
+    ``settle_s`` (median over trials of the time after which every finger's controlled force f̂
+    stays within 5 % of f_d); ``final_error_rel`` (max over trials and fingers of ‖f̂ - f_d‖/‖f_d‖
+    at the end); ``friction_share`` (the friction bounds' upper limit as a share of τ_max); the
+    same for the simulated true force f (``true_force``, ``settle_s_true``, ``settle_s_true_max``,
+    ``true_within_5pct_share``: the share of trials whose true force stays within 5 % of f_d on
+    every finger from some time <= the duration until the end); the ripple of the instantaneous
+    true force; and the estimation error: f against f̂ and f_d. In mode "dither" every force is
+    the average over one dither period.
     """
     import jaxgrasp as jg
 
@@ -79,12 +85,17 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
     tr = C.random_trials(trials, seed=seed, friction_share=friction_share, hand=hand)
     t0 = time.perf_counter()
     res = C.simulate(hand, grasp["joints"], grasp["f_d_hand"], grasp["normals_hand"], tr, mu=grasp["mu"],
-                     duration_s=duration_s, gains=gains)  # fmt: skip
+                     duration_s=duration_s, gains=gains, mode=mode, dither=dither)  # fmt: skip
     secs = time.perf_counter() - t0
     settled = res.settle_s <= duration_s - gains.dt * 0.5
+    settled_true = res.settle_true_s <= duration_s - gains.dt * 0.5
     true_ok = np.max(res.err_true_rel, axis=1) <= C.SETTLE_TOL
     pct = lambda x, q: float(np.percentile(x, q))
+    avg = " averaged over one dither period" if mode == "dither" else ""
     out = {
+        "mode": mode,
+        "controlled_force": "f̂ = (Jᵀ)⁺(τ + mean of Υ) (47)-(48)" + (avg + ", then the 50 ms low-pass" if mode == "dither" else ", through the 50 ms low-pass"),
+        "true_force": "f, the simulated contact force" + avg,
         "trials": int(trials),
         "settle_s": float(np.median(res.settle_s)),
         "final_error_rel": float(np.max(res.err_est_rel)),
@@ -93,8 +104,19 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
         "settle_s_p90": pct(res.settle_s, 90),
         "settled_share": float(np.mean(settled)),
         "duration_s": float(duration_s),
+        "settle_s_true": float(np.median(res.settle_true_s)),
+        "settle_s_true_p90": pct(res.settle_true_s, 90),
+        "settle_s_true_max": float(np.max(res.settle_true_s)),
+        "true_within_5pct_share": float(np.mean(settled_true)),
+        "ripple": {
+            "what": "peak-to-peak of the instantaneous true force over the last second, ‖max f - min f‖ (componentwise)/‖f_d‖",
+            "ripple_rel_median": float(np.median(res.ripple_rel)),
+            "ripple_rel_p90": pct(res.ripple_rel, 90),
+            "ripple_rel_max": float(np.max(res.ripple_rel)),
+            "ripple_rel_max_per_finger": np.max(res.ripple_rel, axis=0).tolist(),
+        },
         "estimation": {
-            "what": "f = simulated contact force, f̂ = (Jᵀ)⁺(τ + mean of Υ) (47)-(48); relative to ‖f_d‖, at the end",
+            "what": "f = simulated contact force, f̂ = (Jᵀ)⁺(τ + mean of Υ) (47)-(48); relative to ‖f_d‖, at the end" + avg,
             "est_error_rel_median": float(np.median(res.est_err_rel)),
             "est_error_rel_max": float(np.max(res.est_err_rel)),
             "est_error_rel_max_per_finger": np.max(res.est_err_rel, axis=0).tolist(),
@@ -118,13 +140,23 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
             "gains": gains._asdict(),
         },
     }
+    if mode == "dither":
+        d = C.Dither() if dither is None else dither
+        amp = np.minimum(d.gain * np.maximum(tr.tau_fm, tr.tau_fp), d.cap * np.asarray(hand.tau_max)[None])
+        out["choices"]["dither"] = {
+            **d._asdict(),
+            "what": "d_j = A_j sin(2π hz t) added to each joint torque of (49), A_j = min(gain·max(τ_fm,j, τ_fp,j), cap·τ_max,j); "
+            "f̂ and the settling test averaged over one period",
+            "amplitude_share_of_tau_max_max": (np.max(amp, axis=(0, 1)) / np.asarray(hand.tau_max)[0]).tolist(),
+        }
     return out, res
 
 
 def plot(res: C.SimResult, grasp: dict, path: str, title: str | None = None) -> None:
     """Force against time for the traced trial: ‖f̂_i‖, ‖f_i‖ and ‖f_d,i‖ (top), the relative
     errors of the estimate f̂ (the controlled force) and of the true force f, with the 5 % line
-    (bottom). Writes a PNG."""
+    (bottom). In mode "dither" the true force is drawn averaged over one dither period (dotted)
+    and instantaneous (thin, faint: the ripple). Writes a PNG."""
     try:
         import matplotlib
 
@@ -137,23 +169,28 @@ def plot(res: C.SimResult, grasp: dict, path: str, title: str | None = None) -> 
     R = np.asarray(jg.paper_hand().R_h_i0)
     f_d = np.einsum("iba,ib->ia", R, np.asarray(grasp["f_d_hand"]))
     fdn = np.linalg.norm(f_d, axis=-1)
+    dith = res.mode == "dither" and res.trace_f_avg is not None
+    f_tr = res.trace_f_avg if dith else res.trace_f
+    lab = "‖f‖ (true, period average)" if dith else "‖f‖ (true)"
     fig, (a0, a1) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True, constrained_layout=True)
     colors = ["C0", "C1", "C2", "C3"]
     for i in range(4):
+        if dith:
+            a0.plot(res.t, np.linalg.norm(res.trace_f[:, i], axis=-1), color=colors[i], lw=0.3, alpha=0.35)
         a0.plot(res.t, np.linalg.norm(res.trace_f_hat[:, i], axis=-1), color=colors[i], lw=1.4, label=f"finger {i}: ‖f̂‖ (estimate)")
-        a0.plot(res.t, np.linalg.norm(res.trace_f[:, i], axis=-1), color=colors[i], lw=0.9, ls=":", label=f"finger {i}: ‖f‖ (true)")
+        a0.plot(res.t, np.linalg.norm(f_tr[:, i], axis=-1), color=colors[i], lw=0.9, ls=":", label=f"finger {i}: {lab}")
         a0.axhline(fdn[i], color=colors[i], lw=0.8, ls="--")
         err = np.linalg.norm(res.trace_f_hat[:, i] - f_d[i], axis=-1) / fdn[i]
-        err_t = np.linalg.norm(res.trace_f[:, i] - f_d[i], axis=-1) / fdn[i]
+        err_t = np.linalg.norm(f_tr[:, i] - f_d[i], axis=-1) / fdn[i]
         a1.semilogy(res.t, np.maximum(err, 1e-6), color=colors[i], lw=1.2, label=f"finger {i}")
         a1.semilogy(res.t, np.maximum(err_t, 1e-6), color=colors[i], lw=0.9, ls=":")
     a1.axhline(C.SETTLE_TOL, color="k", ls="--", lw=0.8, label="5 %")
-    a0.set_ylabel("force [N]")
+    a0.set_ylabel("force [N]" + ("; faint: instantaneous ‖f‖" if dith else ""))
     a0.legend(fontsize=7, ncol=2, loc="lower right")
     a1.set_ylabel("‖f̂ - f_d‖/‖f_d‖ (solid), ‖f - f_d‖/‖f_d‖ (dotted)", fontsize=8)
     a1.set_xlabel("time [s]")
     a1.legend(fontsize=7, ncol=5, loc="upper right")
-    a0.set_title(title or f"Sec. 4 force control, {grasp['source'].split(' (')[0]}, trial 0: dashed = f_d", fontsize=10)
+    a0.set_title(title or f"Sec. 4 force control ({res.mode}), {grasp['source'].split(' (')[0]}, trial 0: dashed = f_d", fontsize=10)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
