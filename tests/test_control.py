@@ -4,7 +4,8 @@ spring model's static equilibrium and the statics (18).
 
 One simulation batch (6 trials × 4 fingers, 10 s at 1 kHz; compiled once) is shared by the
 simulation tests and the CLI test: trials 0-2 have no joint friction, trials 3-5 friction up
-to 20 % of τ_max.
+to 20 % of τ_max. The dither mode has its own batch of the same shape (one more compilation),
+with trial 5's friction symmetric at the full 20 %, shared with its CLI test.
 """
 
 from __future__ import annotations
@@ -224,6 +225,88 @@ def test_simulate_rejects_bad_input(ex3):
         C.random_trials(2, friction_share=1.5)
 
 
+# --------------------------------------------------------------------------- mode "dither"
+
+
+@pytest.fixture(scope="module")
+def sim_dither(ex3, sim):
+    hand = jg.paper_hand()
+    tr, _ = sim
+    fm, fp = tr.tau_fm.copy(), tr.tau_fp.copy()
+    fm[5] = fp[5] = 0.2 * np.asarray(hand.tau_max)  # symmetric Υ at the full 20 %: its mean is 0
+    tr = C.Trials(fm, fp, tr.k_n, tr.k_t)
+    res = C.simulate(hand, ex3["joints"], ex3["f_d_hand"], ex3["normals_hand"], tr, mu=ex3["mu"], duration_s=10.0, mode="dither")
+    return tr, res
+
+
+def test_dither_period_averaged_friction_is_the_mean_of_upsilon(ex3, sim_dither):
+    """The principle of the mode: a joint that slides back and forth all the time sees -τ_fm and
+    +τ_fp for equal times, so its friction averaged over a dither period is (τ_fp - τ_fm)/2, the
+    mean of Υ that (48) assumes; at rest (the paper's mode) it can be anywhere in Υ."""
+    tr, res = sim_dither
+    tmax = np.asarray(jg.paper_hand().tau_max)
+    mean, w = 0.5 * (tr.tau_fp - tr.tau_fm), 0.5 * (tr.tau_fp + tr.tau_fm)
+    dev = np.abs(res.tau_f_avg_final - mean)
+    # exact (to rounding) where the joint slid in every physics step of the last period ...
+    assert np.mean(dev[3:] <= 1e-9 * tmax) > 0.9, dev[3:]
+    # ... and within 15 % of Υ's half-width everywhere: joint 4 of finger 0 holds 3.5 of its 5.6 N·m,
+    # so the dither peaks saturate there and with the full 20 % of friction it sticks for a few steps
+    assert np.all(dev <= 0.15 * w + 1e-12), (dev / np.maximum(w, 1e-12)).max()
+    assert np.allclose(mean[5], 0.0) and np.median(np.abs(res.tau_f_avg_final[5])) <= 1e-9
+    # and it keeps sliding: the instantaneous friction of the last step is at a bound of Υ
+    fric = tr.tau_fm[3:] + tr.tau_fp[3:] > 0
+    at_bound = np.isclose(res.tau_f_final[3:], -tr.tau_fm[3:], atol=1e-9) | np.isclose(res.tau_f_final[3:], tr.tau_fp[3:], atol=1e-9)
+    assert np.mean(at_bound[fric]) > 0.9
+
+
+def test_dither_true_force_reaches_f_d(ex3, sim, sim_dither):
+    tr, res = sim_dither
+    _, paper = sim
+    f_d = _f_d_fingers(ex3)
+    assert res.mode == "dither" and paper.mode == "paper"
+    # the period-averaged true force settles within 5 % of f_d in 10 s in every trial (the paper's mode: estimate only)
+    assert np.all(res.settle_true_s <= 10.0) and np.all(res.err_true_rel <= C.SETTLE_TOL), (res.settle_true_s, res.err_true_rel)
+    assert np.all(res.settle_s <= 10.0) and np.all(res.err_est_rel <= C.SETTLE_TOL)
+    assert np.all(paper.settle_true_s[3:] >= 10.0)
+    # independent of the estimator: the final period average of the simulated contact force against f_d
+    assert np.all(np.linalg.norm(res.f_final - f_d[None], axis=-1) <= C.SETTLE_TOL * np.linalg.norm(f_d, axis=-1)[None])
+    # the estimate is unbiased again: its error is a small fraction of the paper mode's on the same plants
+    assert np.max(res.est_err_rel[3:5]) < 0.01 < 0.1 < np.max(paper.est_err_rel[3:5])
+    # the price is a ripple on the instantaneous force (zero without friction: the amplitude scales with Υ)
+    assert np.all(res.ripple_rel[:3] < 0.02) and np.all(res.ripple_rel[3:].max(axis=1) > 0.01)
+    assert np.all(res.ripple_rel < 0.3)
+    assert res.trace_f_avg.shape == res.trace_f.shape
+    assert np.allclose(res.trace_f_avg[-1], res.f_final[0], atol=1e-9)
+
+
+def test_dither_rejects_bad_input(ex3):
+    hand = jg.paper_hand()
+    tr = C.random_trials(2, seed=0, hand=hand)
+    args = (hand, ex3["joints"], ex3["f_d_hand"], ex3["normals_hand"], tr)
+    with pytest.raises(ValueError, match="mode"):
+        C.simulate(*args, mode="sliding")
+    with pytest.raises(ValueError, match="dither: only with mode='dither'"):
+        C.simulate(*args, dither=C.Dither())
+    with pytest.raises(ValueError, match="dither.hz"):
+        C.simulate(*args, mode="dither", dither=C.Dither(hz=300.0))
+
+
+def test_cli_control_sim_dither_json(capsys, sim_dither):
+    from pipeline.cli import main
+
+    n0 = C._sim_jit._cache_size()
+    assert main(["control-sim", "--json", "--trials", str(T_SIM), "--mode", "dither"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert C._sim_jit._cache_size() == n0  # the fixture's compilation is reused
+    for k in ("trials", "settle_s", "final_error_rel", "friction_share", "mode", "settle_s_true", "true_within_5pct_share"):
+        assert k in rep, k
+    assert rep["mode"] == "dither" and "period" in rep["controlled_force"] and "period" in rep["true_force"]
+    assert rep["true_within_5pct_share"] >= 5 / 6 and rep["settle_s_true"] <= 10.0
+    assert rep["choices"]["dither"]["hz"] == C.Dither().hz
+    assert max(rep["choices"]["dither"]["amplitude_share_of_tau_max_max"]) <= C.Dither().cap + 1e-12
+    assert 0 < rep["ripple"]["ripple_rel_max"] < 0.5
+
+
 # --------------------------------------------------------------------------- CLI
 
 
@@ -237,7 +320,7 @@ def test_cli_control_sim_json_and_plot(tmp_path, capsys, sim):
     rep = json.loads(out)
     for k in ("trials", "settle_s", "final_error_rel", "friction_share"):
         assert k in rep
-    assert rep["trials"] == T_SIM and rep["friction_share"] == 0.2
+    assert rep["trials"] == T_SIM and rep["friction_share"] == 0.2 and rep["mode"] == "paper"
     assert rep["settle_s"] <= 10.0 and rep["final_error_rel"] <= C.SETTLE_TOL
     assert rep["estimation"]["within_bound"]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
