@@ -16,6 +16,9 @@ shifts the fingertip reference of a joint-space PID position loop.
                              over time), with per-trial random joint friction and contact
                              stiffness, torque saturation at τ_max, at a 1 kHz control rate.
 - :func:`random_trials`     the random friction/stiffness draws used by the CLI and the tests.
+- :class:`Dither`           ``simulate(mode="dither")``: the paper's controller plus a torque
+                             dither, so that the true force converges despite the stiction (an
+                             extension, see the end of this docstring).
 
 Paper symbols: τ (…, 4) are the actuated joints 2..5 (τ2, τ3, τ4 [N·m] and f5 [N] of the
 prismatic joint 5, the same order as :func:`jaxgrasp.kinematics.finger_torques`); J (…, 3, 4) is
@@ -63,6 +66,47 @@ Choices where the paper is silent (each is a modelling choice, not the paper's):
   f_d; the true force then differs by the estimation error, which :func:`simulate` reports.
 - **Settling.** A trial settles at the first time after which ‖f̂_i - f_d,i‖ <= 5 % ‖f_d,i‖ for
   every finger i until the end; ``settle_true_s`` is the same for the simulated true force.
+
+**Mode "dither" (an extension; NOT in the paper).** ``simulate(mode="paper")``, the default, is
+the controller above. ``mode="dither"`` adds one thing to it so that the *true* force converges
+despite the unknown stiction: a zero-mean torque dither d_j(t) = A_j sin(2π f_dith t) on every
+joint, added to τ of (49) before the saturation (:class:`Dither`).
+
+- **Why it works.** At rest τ_f can be anywhere in Υ, so f̂ - f = (Jᵀ)⁺ (τ̄_f - τ_f) is unknown.
+  A joint that slides back and forth in every dither period has τ_f = -τ_fm while q̇ > 0 and
+  +τ_fp while q̇ < 0, for equal times, so τ_f averaged over a period is (τ_fp - τ_fm)/2 = τ̄_f,
+  exactly the mean that (48) assumes; the dither and the inertial torque M q̈ average to zero
+  over a period. The period-averaged f̂ is then unbiased, and driving it to f_d drives the
+  period-averaged true force to f_d. In the simulator's discrete time the equality is exact
+  when the joint slides in every physics step of the period (tested).
+- **Averaging.** The raw estimates of the last N = 1/(f_dith·dt) control steps (one period
+  exactly: the sampled sinusoid and its harmonics cancel) are averaged, then go through the
+  same 50 ms low-pass into (50). The settling test of the estimate uses that filtered f̂; the
+  test of the true force uses its plain average over the last period. The instantaneous true
+  force oscillates around it: ``SimResult.ripple_rel`` is its peak-to-peak over the last second.
+- **Amplitude.** A_j = min(max(3 · max(τ_fm,j, τ_fp,j), 0.2 τ_max,j), 0.45 τ_max,j), from the
+  trial's identified Υ (the estimator is already given Υ). It must exceed the friction bound for
+  the joint to break away every half period. Too small a dither leaves the joints sticking
+  near the reversals, and the dithered Coulomb friction then acts as a heavy viscous damping
+  (about 2 τ_f/(π V), V the dither velocity amplitude) that slows the force loop. Measured on
+  32 trials at 20 % friction and 250 Hz, without the floor: gain 2 gave 84 % of the true forces
+  settled in 10 s, gain 3 gave 100 %. The floor (the largest friction the hand is specified for)
+  is there for light friction: without it, 128 trials at 5 % friction gave 94 % (seed 0) and 92 %
+  (seed 1), the slow ones being finger 2 on soft contacts. With it they gave 100 % and 98 %. The
+  price is that a frictionless joint is dithered too, with a ripple of up to 17 % of ‖f_d‖. The
+  cap keeps room for the holding torque. Example 3's joint 4 holds 3.5 of its 5.6 N·m, so its
+  dither peaks still saturate, in up to 28 % of the steps in 128 trials at 20 %.
+- **Frequency, 250 Hz** (4 control steps, 8 physics steps per period: the fastest whose period
+  is a whole number >= 4 of steps). The dither moves the pad against the contact spring; per
+  joint the force ripple is about A k/|M ω² - k|, and joint 5 (M ≈ 0.76 kg) on k_n up to
+  100 kN/m resonates at up to 58 Hz, so a 20-50 Hz dither sits on that resonance. Measured on
+  32 trials at 20 % (gain 2): 100 Hz, 31 % settled, ripple up to 3.6 ‖f_d‖; 125 Hz, 56 %,
+  ripple up to 8.6 ‖f_d‖ (finger 2 unstable); 250 Hz, 84 %, ripple up to 0.15 ‖f_d‖ (no floor in
+  these pilots). A real hand needs a torque (current) loop well above 250 Hz for this: an
+  assumption, not checked.
+- **Unchanged.** The gains of (49)-(50), C_f and the low-pass are the paper mode's. Unshaped
+  force gains (k_ref = 10⁶ or 10⁹, C_f ≈ I, on the idea that a sliding joint no longer shows the
+  stuck stiffness S) made finger 2 unstable again (72 % and 47 % settled).
 """
 
 from __future__ import annotations
@@ -86,8 +130,8 @@ from jaxgrasp.kinematics import (
 )
 
 __all__ = [
-    "SETTLE_TOL",
     "MODES",
+    "SETTLE_TOL",
     "ControlGains",
     "Dither",
     "SimResult",
@@ -297,8 +341,8 @@ class Dither(NamedTuple):
     """The dither of ``simulate(mode="dither")`` (static configuration, like :class:`ControlGains`).
 
     A zero-mean sinusoid d_j(t) = A_j sin(2π hz t) is added to every joint torque of (49), with
-    A_j = gain · max(τ_fm,j, τ_fp,j) (the trial's identified friction bounds, the same Υ the
-    estimator is given), capped at cap·τ_max,j. The estimate and the settling test are averaged
+    A_j = min(max(gain · max(τ_fm,j, τ_fp,j), floor · τ_max,j), cap · τ_max,j) (from the trial's
+    identified friction bounds, the same Υ the estimator is given). The estimate and the settling test are averaged
     over exactly one dither period (``1/(hz·dt)`` control steps, an integer)."""
 
     hz: float = 250.0
@@ -307,6 +351,9 @@ class Dither(NamedTuple):
     """A_j = gain · max(τ_fm,j, τ_fp,j): above 1 so that the joint breaks away on every half period."""
     cap: float = 0.45
     """A_j <= cap · τ_max,j (keeps room for the holding torque below the saturation)."""
+    floor: float = 0.2
+    """A_j >= floor · τ_max,j: at least the largest friction the hand is specified for (20 %), so that
+    light friction is dithered hard enough too (0: a joint without friction is not dithered)."""
 
 
 class Trials(NamedTuple):
@@ -451,8 +498,8 @@ def _init_state(P: _Plant, n_avg: int = 1) -> _State:
 
 
 def _dither_amp(P: _Plant, d: Dither):
-    """A (4,): the dither amplitude per joint, gain · max(τ_fm, τ_fp) capped at cap · τ_max."""
-    return jnp.minimum(d.gain * jnp.maximum(P.tau_fm, P.tau_fp), d.cap * P.F.tau_max)
+    """A (4,): the dither amplitude per joint, gain · max(τ_fm, τ_fp), at least floor · τ_max, at most cap · τ_max."""
+    return jnp.minimum(jnp.maximum(d.gain * jnp.maximum(P.tau_fm, P.tau_fp), d.floor * P.F.tau_max), d.cap * P.F.tau_max)
 
 
 def _step(P: _Plant, g: ControlGains, s: _State, t, dither: Dither | None = None, t_rip: float = 0.0) -> _State:

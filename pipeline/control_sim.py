@@ -142,10 +142,11 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
     }
     if mode == "dither":
         d = C.Dither() if dither is None else dither
-        amp = np.minimum(d.gain * np.maximum(tr.tau_fm, tr.tau_fp), d.cap * np.asarray(hand.tau_max)[None])
+        tmax = np.asarray(hand.tau_max)[None]
+        amp = np.minimum(np.maximum(d.gain * np.maximum(tr.tau_fm, tr.tau_fp), d.floor * tmax), d.cap * tmax)
         out["choices"]["dither"] = {
             **d._asdict(),
-            "what": "d_j = A_j sin(2π hz t) added to each joint torque of (49), A_j = min(gain·max(τ_fm,j, τ_fp,j), cap·τ_max,j); "
+            "what": "d_j = A_j sin(2π hz t) added to each joint torque of (49), A_j = min(max(gain·max(τ_fm,j, τ_fp,j), floor·τ_max,j), cap·τ_max,j); "
             "f̂ and the settling test averaged over one period",
             "amplitude_share_of_tau_max_max": (np.max(amp, axis=(0, 1)) / np.asarray(hand.tau_max)[0]).tolist(),
         }

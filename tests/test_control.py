@@ -260,7 +260,7 @@ def test_dither_period_averaged_friction_is_the_mean_of_upsilon(ex3, sim_dither)
 
 
 def test_dither_true_force_reaches_f_d(ex3, sim, sim_dither):
-    tr, res = sim_dither
+    _, res = sim_dither
     _, paper = sim
     f_d = _f_d_fingers(ex3)
     assert res.mode == "dither" and paper.mode == "paper"
@@ -271,10 +271,10 @@ def test_dither_true_force_reaches_f_d(ex3, sim, sim_dither):
     # independent of the estimator: the final period average of the simulated contact force against f_d
     assert np.all(np.linalg.norm(res.f_final - f_d[None], axis=-1) <= C.SETTLE_TOL * np.linalg.norm(f_d, axis=-1)[None])
     # the estimate is unbiased again: its error is a small fraction of the paper mode's on the same plants
-    assert np.max(res.est_err_rel[3:5]) < 0.01 < 0.1 < np.max(paper.est_err_rel[3:5])
-    # the price is a ripple on the instantaneous force (zero without friction: the amplitude scales with Υ)
-    assert np.all(res.ripple_rel[:3] < 0.02) and np.all(res.ripple_rel[3:].max(axis=1) > 0.01)
-    assert np.all(res.ripple_rel < 0.3)
+    assert np.max(res.est_err_rel[3:5]) < 0.01 and np.max(paper.est_err_rel[3:5]) > 0.1
+    # the price is a ripple on the instantaneous force (the dither's floor dithers a joint without friction too)
+    assert np.all(res.ripple_rel.max(axis=1) > 0.01) and np.all(res.ripple_rel < 0.3)
+    assert np.all(paper.ripple_rel[:3] < 0.02)
     assert res.trace_f_avg.shape == res.trace_f.shape
     assert np.allclose(res.trace_f_avg[-1], res.f_final[0], atol=1e-9)
 
@@ -303,7 +303,8 @@ def test_cli_control_sim_dither_json(capsys, sim_dither):
     assert rep["mode"] == "dither" and "period" in rep["controlled_force"] and "period" in rep["true_force"]
     assert rep["true_within_5pct_share"] >= 5 / 6 and rep["settle_s_true"] <= 10.0
     assert rep["choices"]["dither"]["hz"] == C.Dither().hz
-    assert max(rep["choices"]["dither"]["amplitude_share_of_tau_max_max"]) <= C.Dither().cap + 1e-12
+    amp = rep["choices"]["dither"]["amplitude_share_of_tau_max_max"]
+    assert C.Dither().floor - 1e-12 <= min(amp) and max(amp) <= C.Dither().cap + 1e-12
     assert 0 < rep["ripple"]["ripple_rel_max"] < 0.5
 
 
