@@ -347,9 +347,9 @@ class Dither(NamedTuple):
 
     hz: float = 250.0
     """Dither frequency [Hz]: 4 control steps (8 physics steps) per period at 1 kHz."""
-    gain: float = 3.0
+    gain: float = 4.0
     """A_j = gain · max(τ_fm,j, τ_fp,j): above 1 so that the joint breaks away on every half period."""
-    cap: float = 0.45
+    cap: float = 0.6
     """A_j <= cap · τ_max,j (keeps room for the holding torque below the saturation)."""
     floor: float = 0.2
     """A_j >= floor · τ_max,j: at least the largest friction the hand is specified for (20 %), so that
