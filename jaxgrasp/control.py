@@ -84,18 +84,20 @@ joint, added to τ of (49) before the saturation (:class:`Dither`).
   same 50 ms low-pass into (50). The settling test of the estimate uses that filtered f̂; the
   test of the true force uses its plain average over the last period. The instantaneous true
   force oscillates around it: ``SimResult.ripple_rel`` is its peak-to-peak over the last second.
-- **Amplitude.** A_j = min(max(3 · max(τ_fm,j, τ_fp,j), 0.2 τ_max,j), 0.45 τ_max,j), from the
+- **Amplitude.** A_j = min(max(4 · max(τ_fm,j, τ_fp,j), 0.2 τ_max,j), 0.6 τ_max,j), from the
   trial's identified Υ (the estimator is already given Υ). It must exceed the friction bound for
-  the joint to break away every half period. Too small a dither leaves the joints sticking
-  near the reversals, and the dithered Coulomb friction then acts as a heavy viscous damping
-  (about 2 τ_f/(π V), V the dither velocity amplitude) that slows the force loop. Measured on
-  32 trials at 20 % friction and 250 Hz, without the floor: gain 2 gave 84 % of the true forces
-  settled in 10 s, gain 3 gave 100 %. The floor (the largest friction the hand is specified for)
-  is there for light friction: without it, 128 trials at 5 % friction gave 94 % (seed 0) and 92 %
-  (seed 1), the slow ones being finger 2 on soft contacts. With it they gave 100 % and 98 %. The
-  price is that a frictionless joint is dithered too, with a ripple of up to 17 % of ‖f_d‖. The
-  cap keeps room for the holding torque. Example 3's joint 4 holds 3.5 of its 5.6 N·m, so its
-  dither peaks still saturate, in up to 28 % of the steps in 128 trials at 20 %.
+  the joint to break away every half period. Too small a dither leaves the joints sticking near
+  the reversals, and the dithered Coulomb friction then acts as a heavy viscous damping (about
+  2 τ_f/(π V), V the dither velocity amplitude) that slows the force loop. Measured on 32 trials
+  at 20 % friction and 250 Hz, without the floor and with the cap at 0.45: gain 2 gave 84 % of
+  the true forces settled in 10 s, gain 3 gave 100 %. The floor (the largest friction the hand is
+  specified for) is there for light friction: without it, 128 trials at 5 % friction gave 94 %
+  (seed 0) and 92 % (seed 1), the slow ones being finger 2 on soft contacts. With it they gave
+  100 % and 98 %. The price is that a frictionless joint is dithered too, with a ripple of up to
+  17 % of ‖f_d‖. Gain 4 with a cap of 0.6 τ_max instead of gain 3 with 0.45 removed the one
+  unstable trial in 512 at 20 % (seed 2): 99.2 % settled instead of 99.0 %, ripple up to 0.41
+  instead of 44 ‖f_d‖. A cap of 0.35 gave 87 %. Example 3's joint 4 holds 3.5 of its 5.6 N·m, so
+  its dither peaks saturate, in up to 29 % of the steps in 128 trials at 20 %.
 - **Frequency, 250 Hz** (4 control steps, 8 physics steps per period: the fastest whose period
   is a whole number >= 4 of steps). The dither moves the pad against the contact spring; per
   joint the force ripple is about A k/|M ω² - k|, and joint 5 (M ≈ 0.76 kg) on k_n up to
