@@ -93,9 +93,9 @@ def _dot_pattern(rng, size: int = 520, density: float = 0.3) -> np.ndarray:
     return p / p.max()
 
 
-def _rays(K, D, size, T_wc) -> tuple[np.ndarray, np.ndarray]:
-    """Unit ray directions (h·w, 3) in the world for every pixel of a distorted camera image,
-    and the camera centre."""
+def _camera_rays(K, D, size) -> np.ndarray:
+    """Unit ray directions (h·w, 3) in the camera frame for every pixel of a distorted image
+    (the same for every view of the rig, so computed once per camera)."""
     import cv2
 
     w, h = size
@@ -105,7 +105,7 @@ def _rays(K, D, size, T_wc) -> tuple[np.ndarray, np.ndarray]:
                              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12))[:, 0, :]  # fmt: skip
     d = np.c_[xy, np.ones(len(xy))]
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return d @ T_wc[:3, :3].T, T_wc[:3, 3].copy()
+    return d
 
 
 def _scene(meshes):
@@ -165,6 +165,7 @@ def render_capture(mesh, part_in_world, out_folder, views=None, rig: Rig | None 
     parts.append((np.array([[-L, -L, 0], [L, -L, 0], [L, L, 0], [-L, L, 0]]) + [centre[0], centre[1], 0], np.array([[0, 1, 2], [0, 2, 3]])))
     sc = _scene(parts)
     pattern = _dot_pattern(rng)
+    cam_rays = {1: _camera_rays(rig.K(1), rig.D1, rig.image_size), 2: _camera_rays(rig.K(2), rig.D2, rig.image_size)}
     w, h = rig.image_size
     out = Path(out_folder)
     out.mkdir(parents=True, exist_ok=True)
@@ -179,8 +180,8 @@ def render_capture(mesh, part_in_world, out_folder, views=None, rig: Rig | None 
         T_cr = np.eye(4)  # left camera from right camera
         T_cr[:3, :3] = rig.R.T
         T_cr[:3, 3] = -rig.R.T @ rig.T
-        for cam, D, T in ((1, rig.D1, T_wc), (2, rig.D2, T_wc @ T_cr)):
-            dirs, o = _rays(rig.K(cam), D, rig.image_size, T)
+        for cam, T in ((1, T_wc), (2, T_wc @ T_cr)):
+            dirs, o = cam_rays[cam] @ T[:3, :3].T, T[:3, 3].copy()
             t, nrm, gid = _cast(sc, o, dirs)
             hit = np.isfinite(t)
             X = o + dirs * np.where(hit, t, 0.0)[:, None]
