@@ -19,7 +19,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 READINGS = [  # name, (τ2, τ3, τ4, f5), θ̄ [deg]
     ("geared, r = 10 mm (default)", (2.8, 11.2, 5.6, 120.0), 40),
@@ -44,7 +44,14 @@ def main() -> int:
     from jaxgrasp import synthesis as S
     from jaxgrasp.equilibrium import equilibrium
     from jaxgrasp.kinematics import EXAMPLE_R_HM, example_contacts_in_hand, example_p_m
-    from pipeline.examples import G_MS2, _constraints, evaluate_configuration, example3_contacts_m, mirror_point_set, paper_examples
+    from pipeline.examples import (
+        G_MS2,
+        _constraints,
+        evaluate_configuration,
+        example3_contacts_m,
+        mirror_point_set,
+        paper_examples,
+    )
 
     ex = paper_examples()
     mass, mu = ex["example_3"]["derived_not_printed"]["mass_kg"], ex["hand_sec_2_1"]["friction_mu_urethane_mirror"]
@@ -65,7 +72,7 @@ def main() -> int:
         h = hand(tau, tb)
         xi0 = evaluate_configuration(h, ch0, nh0, np.zeros(2), p0, mg, mu)["xi_N"]
         g = S.synthesize(h, obj, EXAMPLE_R_HM, idx, p0, (0.0, 0.0), opt).grasps[0]
-        print(f"{name:40s} {str(tau):24s} {tb:2d} {xi0:6.2f} -> {g.xi:6.2f} ({g.xi / xi0:4.2f}x)  p_m,xz = ({g.p_m[0] * 1e3:.1f}, {g.p_m[2] * 1e3:.1f}) mm, q_s = {np.round(g.q_s * 1e3, 1).tolist()} mm")
+        print(f"{name:40s} {tau!s:24s} {tb:2d} {xi0:6.2f} -> {g.xi:6.2f} ({g.xi / xi0:4.2f}x)  p_m,xz = ({g.p_m[0] * 1e3:.1f}, {g.p_m[2] * 1e3:.1f}) mm, q_s = {np.round(g.q_s * 1e3, 1).tolist()} mm")
 
     print("\nThe paper's printed forces (Sigma_m, D's z sign flipped) under our kinematics, geared hand, theta_bar 55:")
     h = hand((2.8, 11.2, 5.6, 120.0), 55)
