@@ -33,9 +33,13 @@ def as_float_array(
         if arr.ndim < nt or any(t is not None and s != t for s, t in zip(arr.shape[arr.ndim - nt :], trailing)):
             want = "(…, " + ", ".join("R" if t is None else str(t) for t in trailing) + ")"
             raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
-    if np.isfinite(arr).all():  # the common case: one pass
+    # The common cases in one reduction and no temporary: a finite sum means no NaN and no
+    # inf anywhere; a minimum above -inf means no NaN (it would propagate) and no -inf.
+    with np.errstate(invalid="ignore", over="ignore"):  # inf - inf, overflow: checked below
+        finite_sum = arr.size == 0 or np.isfinite(arr.sum())
+    if finite_sum:
         return arr
-    if allow_posinf and (arr > -np.inf).all():  # padding (+inf) but no NaN, no -inf: one pass
+    if allow_posinf and arr.min() > -np.inf:  # padding (+inf), but no NaN and no -inf
         return arr
     if np.isnan(arr).any():
         raise ValueError(f"{name}: contains NaN at index {np.argwhere(np.isnan(arr))[0].tolist()}")

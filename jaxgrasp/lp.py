@@ -42,6 +42,9 @@ from jaxgrasp import _validate as Val
 from jaxgrasp.equilibrium import grasp_map
 
 OPTIMAL, UNBOUNDED, NOT_CONVERGED, DEGENERATE = 0, 1, 2, 3
+#: Internal: a row with b = +inf but a != 0 (malformed padding). Never returned: solve_margin
+#: raises ValueError when any grasp has it.
+_BAD_PADDING = -1
 
 MAX_ITERS = 40
 #: IPM freezes a grasp at this relative duality gap / residual.
@@ -420,8 +423,11 @@ def _finish(lp: _LP, st: _State):
 #: the pivot counts are skewed (measured on the benchmark instances: median 11, p75 14,
 #: p90 18, p99 ~50), so a short first pass over everything, then passes that *resume* the LPs
 #: still pivoting (compacted into batches of their own, their basis carried over) waste far
-#: fewer idle lanes than one long pass. What the passes leave goes to the IPM.
-SIMPLEX_PIVOTS = (13, 7, 8, 40)
+#: fewer idle lanes than one long pass. What the passes leave goes to the IPM. Each pass
+#: also pays a fixed set-up and certificate (~5 µs an LP), so with the cheaper pivots of
+#: the row buckets three passes beat four (13, 10, 40 against 13, 7, 8, 40: 5-9 % faster,
+#: interleaved in one process).
+SIMPLEX_PIVOTS = (13, 10, 40)
 
 
 def _simplex_rows(lp: _LP):
@@ -455,16 +461,32 @@ def _simplex_passes(run, n: int):
 
     ``run(idx, start, max_pivots)`` solves the subset ``idx`` (None: all n) from ``start``
     (None: fresh) and returns (out, certified, active, resume) as numpy trees, out's leaves
-    with leading axis len(idx). Returns (out, certified) merged over the passes."""
+    with leading axis len(idx). Returns (out, certified) merged over the passes.
+
+    Only ``out`` and ``certified`` are kept for the whole batch (written in place); the
+    resume states stay in the last pass's order, with ``rows`` mapping them to the batch.
+    """
     first, *more = SIMPLEX_PIVOTS
     out, certified, active, resume = run(None, None, first)
+    out = jax.tree_util.tree_map(np.array, out)  # writable copies, merged into in place
+    certified = np.array(certified)
+    rows = np.arange(n)  # batch index of each row of resume / active / cert
+    cert = certified
     for budget in more:
-        left = np.flatnonzero(active & ~certified)
+        left = np.flatnonzero(active & ~cert)  # in the last pass's rows
         if not left.size:
             break
         idx = _bucket_idx(left, pow2=True)
-        o2, c2, a2, r2 = run(idx, jax.tree_util.tree_map(lambda x: x[idx], resume), budget)
-        out, certified, active, resume = (_merge(x, y, left) for x, y in ((out, o2), (certified, c2), (active, a2), (resume, r2)))
+        o2, cert, active, resume = run(rows[idx], jax.tree_util.tree_map(lambda x: x[idx], resume), budget)
+        rows = rows[idx]
+        k = left.size
+        dest = rows[:k]
+        for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(o2)):
+            a[dest] = b[:k]
+        certified[dest] = cert[:k]
+        # the padding repeats (rows[k:]) are duplicates of rows[0]: never resumed twice
+        active = active.copy()
+        active[k:] = False
     return out, certified
 
 
@@ -565,6 +587,10 @@ def _margin_fast_one(A_e, b_e, A_f, b_f, start, max_pivots: int):
         start = simplex.fresh(_margin_start.__wrapped__(lp))
     (y, t, z, certified, steps), active, resume = _simplex_pass_core(lp, start, max_pivots)
     res = _margin_result.__wrapped__(lp, N, f0, rank_ok, scale, y, t, z, certified, jnp.zeros_like(certified), steps)
+    # The padding contract (b = +inf only on a = 0 rows) is checked here, in the same pass
+    # over A_f as the row norms, rather than by numpy on the host (a 5 ms pass per 10k).
+    bad = jnp.any(jnp.isinf(b_f) & jnp.any(A_f != 0, axis=-1), axis=(1, 2))
+    res = res._replace(status=jnp.where(bad, _BAD_PADDING, res.status))
     return res, certified, active, resume
 
 
@@ -600,6 +626,8 @@ def _solve_margin_flat(A_e, b_e, A_f, b_f) -> MarginResult:
         return _on_devices(lambda par: _margin_fast(budget, par, True), (*sub, start), idx.size)
 
     res, certified = _simplex_passes(run, B)
+    if (res.status == _BAD_PADDING).any():
+        raise _PaddingError
     left = np.flatnonzero(~certified)
     if left.size:
         # What the simplex did not certify within its pivot budget: the IPM, in a bucket of its own.
@@ -626,18 +654,56 @@ def bucket_size(n: int, minimum: int = 256) -> int:
     return -(-n // 2048) * 2048
 
 
-def _pad_batch(arrays, n, nb):
-    """Pad the flat batch (n, …) to nb by repeating the first element (a valid problem).
+def _pad_batch(arrays, n, nb, order=None, device: bool = True):
+    """Pad the flat batch (n, …) to nb by repeating the first element (a valid problem),
+    taking the elements in ``order`` (a permutation of n, or None: as they are).
 
     Host-side (numpy), then one ``device_put``: eager jnp padding would compile a new small
-    program for every batch size."""
+    program for every batch size. ``device=False`` keeps them on the host (numpy), for a
+    caller that places them itself (the split across devices)."""
+    idx = None
+    if order is not None:
+        idx = np.concatenate([order, np.full(nb - n, order[0])]) if nb != n else order
     out = []
     for a in arrays:
         a = np.asarray(a)
-        if nb != n:
+        if idx is not None:
+            a = a[idx]
+        elif nb != n:
             a = np.concatenate([a, np.broadcast_to(a[:1], (nb - n,) + a.shape[1:])], 0)
-        out.append(jax.device_put(np.ascontiguousarray(a)))
+        a = np.ascontiguousarray(a)
+        out.append(jax.device_put(a) if device else a)
     return out
+
+
+def _row_order(b_f: np.ndarray):
+    """A permutation that groups the LPs by how many rows per finger they use, or None.
+
+    The pivot loop runs each chunk of :data:`simplex.CHUNK` LPs on the fewest rows per finger
+    that hold its LPs' real rows (:func:`simplex.row_buckets`); sorted, the chunks are
+    homogeneous, so LPs with short polyhedra in a batch padded for long ones do not pay for
+    the padding. None when every LP falls in the same size (nothing to gain).
+    b_f (n, 4, R); padding rows (b = +inf) are masked by the LP.
+    """
+    R = b_f.shape[-1]
+    sizes = simplex.row_buckets(R)
+    if len(sizes) == 1:
+        return None
+    # b = +inf marks padding; a zero row with a finite b counts as used (it is masked by the
+    # LP anyway, so keeping it costs only speed). Strided reads of A_f would cost 3x this.
+    real = b_f != np.inf
+    used = np.max(real.reshape(len(b_f), -1, R).any(axis=1) * np.arange(1, R + 1, dtype=np.int8), axis=1)
+    k = np.searchsorted(np.asarray(sizes), used)
+    if k.min() == k.max():
+        return None
+    return np.argsort(k, kind="stable")
+
+
+def _unpermute(x: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """y with y[order] = x (x in the order ``order``)."""
+    y = np.empty_like(x)
+    y[order] = x
+    return y
 
 
 def _host(tree):
@@ -672,21 +738,40 @@ def _flatten(lead, *arrays_core):
     return out
 
 
-def _check_margin_inputs(A_e, b_e, A_f, b_f):
+class _PaddingError(Exception):
+    """Raised inside the solve when a grasp breaks the padding contract (see _check_padding)."""
+
+
+def _check_padding(A_f, b_f) -> None:
+    """b = +inf only on padding rows (a = 0): numpy, with the index of the first offender."""
+    inf_b = np.broadcast_to(b_f == np.inf, np.broadcast_shapes(A_f.shape[:-1], b_f.shape))
+    if not ((A_f != 0) & inf_b[..., None]).any():  # elementwise: no length-3 reduction
+        return
+    bad = inf_b & np.any(np.broadcast_to(A_f, inf_b.shape + (3,)) != 0, axis=-1)
+    if bad.any():
+        raise ValueError(f"b_f: +inf on a row whose a is not zero at index {np.argwhere(bad)[0].tolist()} (padding rows are a = 0, b = +inf)")
+
+
+def _check_margin_inputs(A_e, b_e, A_f, b_f, padding: bool = True):
+    """The boundary checks of solve_margin / disturbance_resistance. ``padding=False`` leaves
+    the b = +inf rows to the caller (solve_margin checks them on the device)."""
     A_e = Val.as_float_array("A_e", A_e, (6, 12))
     b_e = Val.as_float_array("b_e", b_e, (6,))
     A_f = Val.as_float_array("A_f", A_f, (4, None, 3))
     b_f = Val.as_float_array("b_f", b_f, (4, None), allow_posinf=True)
     if A_f.shape[-2] != b_f.shape[-1]:
         raise ValueError(f"A_f has {A_f.shape[-2]} rows per finger but b_f has {b_f.shape[-1]}")
-    inf_b = b_f == np.inf
-    if inf_b.any() or (b_f < 0).any():
-        # Component-wise, not .all(axis=-1): numpy reduces over a length-3 axis ~20× slower.
-        zero = (A_f[..., 0] == 0) & (A_f[..., 1] == 0) & (A_f[..., 2] == 0)
-        if (zero & (b_f < 0)).any():
+    # Padding rows are (a = 0, b = +inf). Only the rows with b < 0 (few) are gathered: numpy
+    # reduces over a length-3 axis of the whole A_f ~20x slower. (No BLAS product here
+    # either: it leaves OpenBLAS threads spinning on the cores the solve is about to use,
+    # measured +30 ms.)
+    if b_f.size and b_f.min() < 0:
+        neg = np.broadcast_to(b_f < 0, np.broadcast_shapes(A_f.shape[:-1], b_f.shape))
+        zero = ~np.any(np.broadcast_to(A_f, neg.shape + (3,))[neg] != 0, axis=-1)
+        if zero.any():
             raise ValueError("A_f/b_f: a zero row with b < 0 can never be satisfied (padding rows are a = 0, b = +inf)")
-        if (~zero & inf_b).any():
-            raise ValueError("b_f: +inf on a row whose a is not zero (padding rows are a = 0, b = +inf)")
+    if padding:
+        _check_padding(A_f, b_f)
     lead = Val.batch_shape({"A_e": A_e.shape[:-2], "b_e": b_e.shape[:-1], "A_f": A_f.shape[:-3], "b_f": b_f.shape[:-2]})
     return A_e, b_e, A_f, b_f, lead
 
@@ -706,7 +791,15 @@ def solve_margin(A_e, b_e, A_f, b_f) -> MarginResult:
     (:func:`bucket_size`) so that repeated calls of similar size do not recompile.
     Raises ValueError on NaN/inf input, mismatched shapes or malformed padding rows.
     """
-    A_e, b_e, A_f, b_f, lead = _check_margin_inputs(A_e, b_e, A_f, b_f)
+    A_e, b_e, A_f, b_f, lead = _check_margin_inputs(A_e, b_e, A_f, b_f, padding=False)
+    try:
+        return _solve_margin_checked(A_e, b_e, A_f, b_f, lead)
+    except _PaddingError:
+        _check_padding(A_f, b_f)  # raises, naming the first offending row
+        raise ValueError("b_f: +inf on a row whose a is not zero (padding rows are a = 0, b = +inf)") from None
+
+
+def _solve_margin_checked(A_e, b_e, A_f, b_f, lead) -> MarginResult:
     flat = _flatten(lead, (A_e, 2), (b_e, 1), (A_f, 3), (b_f, 2))
     n = flat[0].shape[0]
     parts = []
@@ -714,8 +807,12 @@ def solve_margin(A_e, b_e, A_f, b_f) -> MarginResult:
     for lo in range(0, n, MAX_SLICE):
         sl = [a[lo : lo + MAX_SLICE] for a in flat]
         k = sl[0].shape[0]
-        res = _solve_margin_flat(*_pad_batch(sl, k, bucket_size(k)))
-        parts.append(jax.tree_util.tree_map(lambda x: x[:k], res))
+        order = _row_order(sl[3])
+        res = _solve_margin_flat(*_pad_batch(sl, k, bucket_size(k), order, device=False))
+        res = jax.tree_util.tree_map(lambda x: x[:k], res)
+        if order is not None:  # back to the caller's order
+            res = jax.tree_util.tree_map(lambda x: _unpermute(x, order), res)
+        parts.append(res)
     res = parts[0] if len(parts) == 1 else jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, 0), *parts)
     return jax.tree_util.tree_map(lambda x: x.reshape(lead + x.shape[1:]), res)
 

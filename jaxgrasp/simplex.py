@@ -22,6 +22,7 @@ so the caller can continue just the unfinished LPs in a compacted batch.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -213,8 +214,62 @@ def solve(M, c, mask, start: Resume, cnorm, max_pivots: int, key_seed: int = 0) 
     split = lambda x: x.reshape((B // ch, ch) + x.shape[1:])
     merge = lambda x: x.reshape((B,) + x.shape[2:])
     chunks = jax.tree_util.tree_map(split, (M, mask, st))
-    st = jax.tree_util.tree_map(merge, jax.lax.map(lambda a: _pivot_loop(*a, max_pivots), chunks))
+    st = jax.tree_util.tree_map(merge, jax.lax.map(lambda a: _chunk_loop(*a, max_pivots), chunks))
     return _certify(M, c, mask, cnorm, st)
+
+
+def row_buckets(R: int) -> tuple[int, ...]:
+    """Rows per finger the pivot loop may run a chunk with (ascending, the last is R).
+
+    A pivot's cost grows with the rows it scans (measured on 2,560 LPs, 13 pivots: 14.8, 23.3,
+    26.7, 32.0 ms at R = 8, 12, 16, 20), and padding rows (masked: a = 0, b = +inf) at the end
+    of every finger can be cut off without changing a pivot. So a chunk whose LPs all end
+    their fingers' real rows by R_k runs the loop on the first R_k rows. At most three
+    shorter sizes (multiples of 4), so the compiled loop has at most four variants.
+    """
+    shorter = [r for r in (4, 8, 12, 16, 24, 32, 48, 64, 96, 128) if r < R]
+    return tuple(shorter[-3:]) + (R,)
+
+
+def _chunk_loop(M, mask, st: _SState, max_pivots: int) -> _SState:
+    """:func:`_pivot_loop` for one chunk, on the fewest rows per finger that hold all of its
+    LPs' real rows (see :func:`row_buckets`; dense M: all rows)."""
+    if not isinstance(M, Blocks):
+        return _pivot_loop(M, mask, st, max_pivots)
+    C, F, R = M.a_t.shape
+    sizes = row_buckets(R)
+    if len(sizes) == 1:
+        return _pivot_loop(M, mask, st, max_pivots)
+    real = mask[:, : F * R].reshape(C, F, R)
+    used = jnp.max(jnp.where(jnp.any(real, axis=(0, 1)), jnp.arange(1, R + 1), 0))  # rows in use
+    k = jnp.sum(used > jnp.asarray(sizes[:-1]))  # the first size >= used
+    branches = [functools.partial(_pivot_loop_rows, R_k=r, max_pivots=max_pivots) for r in sizes]
+    return jax.lax.switch(k, branches, M, mask, st)
+
+
+def _pivot_loop_rows(M, mask, st: _SState, R_k: int, max_pivots: int) -> _SState:
+    """Run the chunk's pivots on the first R_k rows of every finger (rows R_k.. are masked
+    for every LP in the chunk: they never block, never enter, and keep their slacks)."""
+    C, F, R = M.a_t.shape
+    if R_k == R:
+        return _pivot_loop(M, mask, st, max_pivots)
+    cap, cap_k = F * R, F * R_k
+
+    def cut(x):  # (C, F·R + 1) -> (C, F·R_k + 1)
+        return jnp.concatenate([x[:, :cap].reshape(C, F, R)[:, :, :R_k].reshape(C, cap_k), x[:, cap:]], axis=1)
+
+    def paste(x_k, x):  # back into the full rows, the cut-off ones unchanged
+        body = jnp.concatenate([x_k[:, :cap_k].reshape(C, F, R_k), x[:, :cap].reshape(C, F, R)[:, :, R_k:]], axis=2)
+        return jnp.concatenate([body.reshape(C, cap), x_k[:, cap_k:]], axis=1)
+
+    def reindex(q, n_from, r_from, n_to, r_to):  # row numbers (-1: virtual; n: the cap row)
+        q_to = jnp.where(q == n_from, n_to, (q // r_from) * r_to + q % r_from)
+        return jnp.where(q < 0, q, q_to).astype(q.dtype)
+
+    Mk = Blocks(M.Ah[:, :, :R_k], M.N4, M.a_t[:, :, :R_k])
+    st_k = st._replace(s=cut(st.s), in_basis=cut(st.in_basis), basis=reindex(st.basis, cap, R, cap_k, R_k))
+    out = _pivot_loop(Mk, cut(mask), st_k, max_pivots)
+    return out._replace(s=paste(out.s, st.s), in_basis=paste(out.in_basis, st.in_basis), basis=reindex(out.basis, cap_k, R_k, cap, R))
 
 
 def _pivot_loop(M, mask, st: _SState, max_pivots: int) -> _SState:

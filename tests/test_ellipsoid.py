@@ -128,3 +128,29 @@ def test_bad_input(ell_set, case):
         p_m = np.concatenate([p_m, p_m[:1]])
     with pytest.raises(ValueError):
         disturbance_ellipsoid(contacts, p_m, margin)
+
+
+def test_closed_form_matches_paper_form(ell_set):
+    """The closed-form W (Sherman–Morrison) against the paper's form (G^+ A_e by a linear
+    solve), also far from the origin, with coplanar or nearly coincident contacts, and with
+    lengths in mm (as `graspdb example3` reports them too)."""
+    import jax
+
+    from jaxgrasp import ellipsoid as E
+
+    contacts, p_m, margin = (np.array(x) for x in ell_set[:3])
+    rng = np.random.default_rng(7)
+    far = p_m * 50.0  # |p_m| ~ 10 m: GᵀG badly scaled
+    flat = contacts.copy()
+    flat[:, :, 2] = 0.1  # all four contacts in one plane
+    close = contacts[:, :1] + 1e-4 * rng.normal(size=contacts.shape)  # contacts within 0.1 mm
+    cs = np.concatenate([contacts, contacts + far[:, None], flat, close, contacts * 1e3])  # and in mm
+    ps = np.concatenate([p_m, p_m + far, p_m, contacts[:, 0], p_m * 1e3])
+    ms = np.tile(margin, 5)
+    new = jax.vmap(E._ellipsoid_one)(cs, ps, ms)
+    old = jax.vmap(E._ellipsoid_one_reference)(cs, ps, ms)
+    s_new, s_old = np.asarray(new.sigma), np.asarray(old.sigma)
+    assert np.allclose(s_new, s_old, rtol=1e-9, atol=1e-12 * s_old[:, :1]), np.max(np.abs(s_new - s_old) / s_old[:, :1])
+    for j in range(len(cs)):  # and against numpy's SVD
+        s_ref, _, _ = ref.numpy_ellipsoid(cs[j], ps[j], ms[j])
+        assert np.allclose(s_new[j], s_ref, rtol=1e-8, atol=1e-12 * s_ref[0]), (j, s_new[j], s_ref)

@@ -426,3 +426,50 @@ def test_resistance_bad_input(resist_instances):
         disturbance_resistance(inst.A_e, inst.b_e, inst.A_f, inst.b_f, inst.p_m, np.zeros((6, 2)))
     with pytest.raises(ValueError):
         disturbance_resistance(inst.A_e, inst.b_e, inst.A_f, inst.b_f, inst.p_m[:1].repeat(3, 0), I.directions(6))
+
+
+# --------------------------------------------------------------------------- row buckets
+
+
+def test_row_order_groups_by_rows_used(lp_instances):
+    """Sorted by the rows they use, the LPs form runs of one bucket each; a batch that all
+    uses one bucket is left alone."""
+    from jaxgrasp import lp as L
+    from jaxgrasp import simplex
+
+    b_f = lp_instances.b_f
+    order = L._row_order(b_f)
+    assert order is not None and np.array_equal(np.sort(order), np.arange(len(b_f)))
+    used = (np.isfinite(b_f) * np.arange(1, b_f.shape[-1] + 1)).max(axis=(1, 2))
+    k = np.searchsorted(np.asarray(simplex.row_buckets(b_f.shape[-1])), used)
+    assert (np.diff(k[order]) >= 0).all()
+    assert len(np.unique(k)) >= 2, "the shared set should mix polyhedron sizes"
+    same = np.flatnonzero(k == k[0])
+    assert L._row_order(b_f[same]) is None
+
+
+def test_padding_rows_change_nothing(lp_instances, lp_engine):
+    """Twenty more padding rows per finger (other row buckets), and the rows of every finger
+    shuffled so the padding sits between real rows: the same margins, zero duals on padding.
+    (Forces and duals of degenerate LPs may be another optimal vertex: the anti-cycling
+    perturbation depends on the row count.)"""
+    from jaxgrasp import solve_margin
+
+    A_f, b_f = lp_instances.A_f, lp_instances.b_f
+    n, _, R, _ = A_f.shape
+    A_pad = np.concatenate([A_f, np.zeros((n, 4, 20, 3))], axis=2)
+    b_pad = np.concatenate([b_f, np.full((n, 4, 20), np.inf)], axis=2)
+    res = solve_margin(lp_instances.A_e, lp_instances.b_e, A_pad, b_pad)
+    conv = np.asarray(res.converged) & lp_engine["converged"]
+    assert conv.mean() > 0.97
+    assert np.allclose(np.asarray(res.margin)[conv], lp_engine["margin"][conv], rtol=1e-9, atol=1e-9)
+    assert (np.asarray(res.duals)[..., R:] == 0).all()
+
+    perm = np.random.default_rng(3).permuted(np.tile(np.arange(2 * R), (n, 4, 1)), axis=-1)  # (n, 4, 2R)
+    A_sh = np.take_along_axis(A_pad, perm[..., None], axis=2)
+    b_sh = np.take_along_axis(b_pad, perm, axis=2)
+    res2 = solve_margin(lp_instances.A_e, lp_instances.b_e, A_sh, b_sh)
+    conv2 = np.asarray(res2.converged) & lp_engine["converged"]
+    assert conv2.mean() > 0.97
+    assert np.allclose(np.asarray(res2.margin)[conv2], lp_engine["margin"][conv2], rtol=1e-9, atol=1e-9)
+    assert (np.asarray(res2.duals)[~np.isfinite(b_sh)] == 0).all()
