@@ -110,6 +110,11 @@ def _ellipsoid_one(contacts, p_m, margin):
 
 
 _ellipsoid_flat = jax.jit(jax.vmap(_ellipsoid_one))
+_ellipsoid_pmap = jax.pmap(jax.vmap(_ellipsoid_one))
+
+
+def _ellipsoid_kernel(parallel: bool):
+    return _ellipsoid_pmap if parallel else _ellipsoid_flat
 
 
 def disturbance_ellipsoid(contacts, p_m, margin) -> Ellipsoid:
@@ -128,13 +133,14 @@ def disturbance_ellipsoid(contacts, p_m, margin) -> Ellipsoid:
         np.broadcast_to(p_m, lead + (3,)).reshape(-1, 3),
         np.broadcast_to(margin, lead).reshape(-1),
     ]
-    from jaxgrasp.lp import MAX_SLICE, _host, _pad_batch, bucket_size
+    from jaxgrasp.lp import MAX_SLICE, _on_devices, _pad_batch, bucket_size
 
     n = flat[0].shape[0]
     parts = []
     for lo in range(0, n, MAX_SLICE):  # bounded working memory for large batches
         sl = [a[lo : lo + MAX_SLICE] for a in flat]
-        k = sl[0].shape[0]
-        parts.append(jax.tree_util.tree_map(lambda x: x[:k], _host(_ellipsoid_flat(*_pad_batch(sl, k, bucket_size(k))))))
+        k, nb = sl[0].shape[0], bucket_size(sl[0].shape[0])
+        out = _on_devices(_ellipsoid_kernel, _pad_batch(sl, k, nb, device=False), nb)  # split across the cores
+        parts.append(jax.tree_util.tree_map(lambda x: x[:k], out))
     res = parts[0] if len(parts) == 1 else jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, 0), *parts)
     return jax.tree_util.tree_map(lambda x: x.reshape(lead + x.shape[1:]), res)

@@ -578,29 +578,43 @@ def _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_done, iter
     return MarginResult(margin, f.reshape(B, 4, 3), converged, status.astype(jnp.int32), z, iters)
 
 
-def _margin_fast_one(A_e, b_e, A_f, b_f, start, max_pivots: int):
-    """Build, simplex pass and result for a batch; jitted, or pmapped across CPU devices.
+def _margin_setup(A_e, b_e, A_f, b_f):
+    """The batch's LPs (:func:`_margin_lp`) and the padding-contract flag (B,): a row with
+    b = +inf but a != 0. The flag is computed here, in the same pass over A_f as the row
+    norms, rather than by numpy on the host (a 5 ms pass per 10k grasps)."""
+    built = jax.vmap(_margin_lp)(A_e, b_e, A_f, b_f)
+    bad = jnp.any(jnp.isinf(b_f) & jnp.any(A_f != 0, axis=-1), axis=(1, 2))
+    return built, bad
+
+
+def _margin_pass(built, bad, start, max_pivots: int):
+    """Simplex pass and result for a batch built by :func:`_margin_setup`.
 
     start: None (a fresh start at f = f0) or a previous pass's :class:`simplex.Resume`."""
-    lp, N, f0, rank_ok, scale = jax.vmap(_margin_lp)(A_e, b_e, A_f, b_f)
+    lp, N, f0, rank_ok, scale = built
     if start is None:
         start = simplex.fresh(_margin_start.__wrapped__(lp))
     (y, t, z, certified, steps), active, resume = _simplex_pass_core(lp, start, max_pivots)
     res = _margin_result.__wrapped__(lp, N, f0, rank_ok, scale, y, t, z, certified, jnp.zeros_like(certified), steps)
-    # The padding contract (b = +inf only on a = 0 rows) is checked here, in the same pass
-    # over A_f as the row norms, rather than by numpy on the host (a 5 ms pass per 10k).
-    bad = jnp.any(jnp.isinf(b_f) & jnp.any(A_f != 0, axis=-1), axis=(1, 2))
     res = res._replace(status=jnp.where(bad, _BAD_PADDING, res.status))
     return res, certified, active, resume
 
 
 @functools.lru_cache(maxsize=None)
 def _margin_fast(max_pivots: int, parallel: bool, resume: bool):
+    """Set-up, then a simplex pass: two programs (jitted, or pmapped across CPU devices), the
+    set-up's outputs staying on the devices. One fused program was measured 5-7 ms slower
+    per 5,120 LPs than the two (XLA:CPU schedules the fused one worse)."""
+    wrap = jax.pmap if parallel else jax.jit
+    setup = _margin_setup_fns[parallel]
     if resume:
-        fn = functools.partial(_margin_fast_one, max_pivots=max_pivots)
-    else:
-        fn = lambda A_e, b_e, A_f, b_f: _margin_fast_one(A_e, b_e, A_f, b_f, None, max_pivots)
-    return jax.pmap(fn) if parallel else jax.jit(fn)
+        pas = wrap(functools.partial(_margin_pass, max_pivots=max_pivots))
+        return lambda A_e, b_e, A_f, b_f, start: pas(*setup(A_e, b_e, A_f, b_f), start)
+    pas = wrap(lambda built, bad: _margin_pass(built, bad, None, max_pivots))
+    return lambda A_e, b_e, A_f, b_f: pas(*setup(A_e, b_e, A_f, b_f))
+
+
+_margin_setup_fns = {False: jax.jit(_margin_setup), True: jax.pmap(_margin_setup)}
 
 
 def _on_devices(make, arrays, B):
