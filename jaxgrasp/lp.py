@@ -39,7 +39,7 @@ import numpy as np
 from jaxgrasp import _jax  # noqa: F401  (float64)
 from jaxgrasp import _linalg, simplex
 from jaxgrasp import _validate as Val
-from jaxgrasp.equilibrium import grasp_map
+from jaxgrasp.equilibrium import grasp_map, skew
 
 OPTIMAL, UNBOUNDED, NOT_CONVERGED, DEGENERATE = 0, 1, 2, 3
 #: Internal: a row with b = +inf but a != 0 (malformed padding). Never returned: solve_margin
@@ -177,6 +177,50 @@ def _householder_nullspace(A_e: jnp.ndarray, b_e: jnp.ndarray, qr=None):
     Y = jnp.concatenate([jnp.concatenate([u, jnp.zeros((m - n,), u.dtype)])[:, None], jnp.eye(m, dtype=u.dtype)[:, n:]], 1)
     Y = _q_apply(vs, Y)
     return Y[:, 1:], Y[:, 0], rank_ok
+
+
+#: Orthonormal basis (4, 3) of the vectors of R^4 whose entries sum to 0 (Helmert's).
+_H4 = np.array([[1, 1, 1], [-1, 1, 1], [0, -2, 1], [0, 0, -3]]) / np.sqrt([2.0, 6.0, 12.0])
+
+
+def _is_grasp_map(A_e: jnp.ndarray) -> jnp.ndarray:
+    """True when A_e (6, 12) is [G(p_0) … G(p_3)], G(p) = [I; S(p)] (eq. 26's form)."""
+    top = A_e[:3].reshape(3, 4, 3)
+    S = A_e[3:].reshape(3, 4, 3).transpose(1, 0, 2)  # (4, 3, 3) the blocks S(p_i)
+    eye = jnp.eye(3, dtype=A_e.dtype)
+    return jnp.all(top == eye[:, None, :]) & jnp.all(S == -jnp.swapaxes(S, 1, 2))
+
+
+def _grasp_nullspace(A_e: jnp.ndarray, b_e: jnp.ndarray):
+    """:func:`_householder_nullspace` for A_e = [G(p_0) … G(p_3)] (see :func:`_is_grasp_map`),
+    by a 3×9 factorization instead of the 6×12 one (3.5× fewer operations).
+
+    Write f_i = a/2 + Σ_j H4[i, j] g_j (a ∈ R³, g = (g_0, g_1, g_2) ∈ R⁹, H4 orthonormal with
+    columns summing to 0), an orthogonal change of variables. The force rows give Σ_i f_i =
+    2a = b_F; the moment rows give C g = b_M − S(P) a with q_j = Σ_i H4[i, j] p_i,
+    C = [S(q_0) S(q_1) S(q_2)] (3, 9) and P = Σ_i p_i / 2. So the null space is g ∈ null(C)
+    (a = 0), orthonormal through H4, and the least-norm solution has the least-norm g.
+    Returns N (12, 6), f0 (12,), rank_ok like :func:`_householder_nullspace`.
+    """
+    dt = A_e.dtype
+    S = A_e[3:].reshape(3, 4, 3).transpose(1, 0, 2)  # (4, 3, 3)
+    p = jnp.stack([S[:, 2, 1], S[:, 0, 2], S[:, 1, 0]], axis=-1)  # (4, 3)
+    H4 = jnp.asarray(_H4, dt)
+    q = [sum(H4[i, j] * p[i] for i in range(4)) for j in range(3)]
+    C = jnp.concatenate([skew(qj) for qj in q], axis=1)  # (3, 9)
+    vs, R, _ = _householder(C)
+    # The rank test on the scale of the general factorization (entries of A_e, >= 1).
+    scale = jnp.maximum(1.0, jnp.max(jnp.abs(p)))
+    rank_ok = jnp.min(jnp.abs(jnp.diagonal(R))) > 1e-10 * scale
+    a = 0.5 * b_e[:3]
+    P = 0.5 * (p[0] + p[1] + p[2] + p[3])
+    u = _forward_sub(R, rank_ok, b_e[3:] - jnp.cross(P, a))
+    Y = jnp.concatenate([jnp.concatenate([u, jnp.zeros((6,), dt)])[:, None], jnp.eye(9, dtype=dt)[:, 3:]], 1)
+    Y = _q_apply(vs, Y).reshape(3, 3, 7)  # (j, k, ·): g_j's component k
+    fN = [sum(H4[i, j] * Y[j] for j in range(3)) for i in range(4)]  # (3, 7) per finger
+    F = jnp.concatenate(fN, axis=0)  # (12, 7)
+    f0 = F[:, 0] + jnp.tile(0.5 * a, 4)
+    return F[:, 1:], f0, rank_ok
 
 
 # ----------------------------------------------------------------------------------------
@@ -542,10 +586,10 @@ def _normalize_rows(A_f, b_f):
     return Ah, bh, ~pad
 
 
-def _margin_lp(A_e, b_e, A_f, b_f):
+def _margin_lp(A_e, b_e, A_f, b_f, nullspace=_householder_nullspace):
     """One grasp → (_LP in scaled units, N (12, 6), f0 (12,), rank_ok, scale)."""
     Ah, bh, mask = _normalize_rows(A_f, b_f)
-    N, f0, rank_ok = _householder_nullspace(A_e, b_e)
+    N, f0, rank_ok = nullspace(A_e, b_e)
     c = bh - _sum_minor(Ah * f0.reshape(4, 1, 3))
     # Work in units where |c| <= 1 so that the tolerances are relative.
     scale = jnp.maximum(jnp.max(jnp.where(mask, jnp.abs(c), 0.0)), 1e-3)
@@ -582,7 +626,12 @@ def _margin_setup(A_e, b_e, A_f, b_f):
     """The batch's LPs (:func:`_margin_lp`) and the padding-contract flag (B,): a row with
     b = +inf but a != 0. The flag is computed here, in the same pass over A_f as the row
     norms, rather than by numpy on the host (a 5 ms pass per 10k grasps)."""
-    built = jax.vmap(_margin_lp)(A_e, b_e, A_f, b_f)
+    # Grasp-map equilibria (the pipeline's, eq. 26) take the cheaper structured null space;
+    # any other A_e in the batch sends the whole batch through the general one.
+    structured = jnp.all(jax.vmap(_is_grasp_map)(A_e))
+    general = lambda args: jax.vmap(_margin_lp)(*args)
+    grasp = lambda args: jax.vmap(functools.partial(_margin_lp, nullspace=_grasp_nullspace))(*args)
+    built = jax.lax.cond(structured, grasp, general, (A_e, b_e, A_f, b_f))
     bad = jnp.any(jnp.isinf(b_f) & jnp.any(A_f != 0, axis=-1), axis=(1, 2))
     return built, bad
 

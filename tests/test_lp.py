@@ -473,3 +473,53 @@ def test_padding_rows_change_nothing(lp_instances, lp_engine):
     assert conv2.mean() > 0.97
     assert np.allclose(np.asarray(res2.margin)[conv2], lp_engine["margin"][conv2], rtol=1e-9, atol=1e-9)
     assert (np.asarray(res2.duals)[~np.isfinite(b_sh)] == 0).all()
+
+
+# --------------------------------------------------------------------------- structured null space
+
+
+def test_grasp_nullspace_matches_householder():
+    """The 3×9 null space of a grasp-map A_e against the general 6×12 Householder one: the
+    same least-norm f0, the same projector N Nᵀ, orthonormal, A_e N = 0, the same rank test,
+    also for collinear contacts (rank-deficient) and tiny or far-away grasps."""
+    from jaxgrasp import lp as L
+    from jaxgrasp.equilibrium import equilibrium
+
+    inst = I.random_instances(200, seed=77)
+    rng = np.random.default_rng(78)
+    c = inst.contacts.copy()
+    line = c[:20, :1] + rng.uniform(-0.1, 0.1, (20, 4, 1)) * np.array([1.0, 0.3, -0.2])  # collinear
+    cs = np.concatenate([c, line, c * 1e-3, c + 20.0])
+    mg = np.concatenate([inst.mg, inst.mg[:20], inst.mg, inst.mg])
+    pm = np.concatenate([inst.p_m, line.mean(axis=1), inst.p_m * 1e-3, inst.p_m + 20.0])
+    A_e, b_e = (np.asarray(x) for x in jax.vmap(equilibrium)(cs, pm, mg))
+    assert bool(np.all(jax.vmap(L._is_grasp_map)(A_e)))
+    Ng, fg, og = (np.asarray(x) for x in jax.vmap(L._grasp_nullspace)(A_e, b_e))
+    Nh, fh, oh = (np.asarray(x) for x in jax.vmap(L._householder_nullspace)(A_e, b_e))
+    assert np.array_equal(og, oh) and not og[200:220].any() and og[:200].all()
+    ok = og
+    scale = np.abs(b_e).max(axis=1, keepdims=True) + np.abs(A_e).max(axis=(1, 2))[:, None] * np.abs(fh).max(axis=1, keepdims=True)
+    assert np.all(np.abs(fg - fh)[ok] <= 1e-12 * scale[ok])
+    assert np.allclose((Ng @ Ng.transpose(0, 2, 1))[ok], (Nh @ Nh.transpose(0, 2, 1))[ok], atol=1e-12)
+    assert np.allclose(Ng.transpose(0, 2, 1) @ Ng, np.eye(6), atol=1e-12)
+    assert np.abs(A_e @ Ng).max() <= 1e-12 * max(1.0, np.abs(A_e).max())
+    # an A_e that is not a grasp map is recognised as such (the batch then takes the general path)
+    bent = A_e[:3].copy()
+    bent[0, 0, 0] = 1.0 + 1e-12
+    bent[1, 4, 3] += 1e-9  # a moment block that is not skew
+    bent[2, 1, 3] = 0.5
+    assert not np.asarray(jax.vmap(L._is_grasp_map)(bent)).any()
+
+
+def test_solve_margin_general_A_e(lp_instances, lp_highs):
+    """A batch whose A_e is not a grasp map (rows mixed by a random orthogonal matrix, which
+    keeps the LP's feasible set) goes through the general null space: the same V* as HiGHS."""
+    from jaxgrasp import solve_margin
+
+    Q, _ = np.linalg.qr(np.random.default_rng(5).normal(size=(6, 6)))
+    A_e = np.einsum("ij,njk->nik", Q, lp_instances.A_e)
+    b_e = np.einsum("ij,nj->ni", Q, lp_instances.b_e)
+    res = solve_margin(A_e, b_e, lp_instances.A_f, lp_instances.b_f)
+    ok = np.asarray(res.converged)
+    assert ok.mean() > 0.97
+    assert _within(np.asarray(res.margin)[ok], lp_highs["V"][ok]).all()
