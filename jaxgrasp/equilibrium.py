@@ -9,6 +9,7 @@ forces ``f = (f_0, …, f_3)`` (12,) with the gravity force ``m g`` acting at th
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
 
@@ -46,4 +47,25 @@ def equilibrium(contacts: jnp.ndarray, p_m: jnp.ndarray, mg: jnp.ndarray) -> tup
     G = grasp_map(contacts)  # (…, 4, 6, 3)
     A_e = jnp.concatenate([G[..., 0, :, :], G[..., 1, :, :], G[..., 2, :, :], G[..., 3, :, :]], axis=-1)
     b_e = -jnp.einsum("...ij,...j->...i", grasp_map(p_m), jnp.asarray(mg))
+    return A_e, b_e
+
+
+def equilibrium_np(contacts, p_m, mg) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`equilibrium` in numpy, for host-side callers with varying batch sizes: the
+    same A_e (…, 6, 12) and b_e (…, 6), without ~40 eager JAX dispatches per call (measured
+    0.5-1 s of the sample batch's glue) and without a compile per batch shape."""
+    p = np.asarray(contacts, dtype=np.float64)  # (…, 4, 3)
+    pm = np.asarray(p_m, dtype=np.float64)
+    mg = np.asarray(mg, dtype=np.float64)
+    lead = np.broadcast_shapes(p.shape[:-2], pm.shape[:-1], mg.shape[:-1])
+    A_e = np.zeros(lead + (6, 12))
+    for i in range(4):
+        x = np.broadcast_to(p[..., i, :], lead + (3,))
+        A_e[..., 0, 3 * i], A_e[..., 1, 3 * i + 1], A_e[..., 2, 3 * i + 2] = 1.0, 1.0, 1.0
+        # S(x) block: rows 3..5, columns 3i..3i+2
+        A_e[..., 3, 3 * i + 1], A_e[..., 3, 3 * i + 2] = -x[..., 2], x[..., 1]
+        A_e[..., 4, 3 * i], A_e[..., 4, 3 * i + 2] = x[..., 2], -x[..., 0]
+        A_e[..., 5, 3 * i], A_e[..., 5, 3 * i + 1] = -x[..., 1], x[..., 0]
+    pm_b, mg_b = np.broadcast_to(pm, lead + (3,)), np.broadcast_to(mg, lead + (3,))
+    b_e = -np.concatenate([mg_b, np.cross(pm_b, mg_b)], axis=-1)
     return A_e, b_e

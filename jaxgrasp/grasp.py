@@ -19,7 +19,7 @@ import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
 from jaxgrasp._validate import check_K
-from jaxgrasp.equilibrium import equilibrium
+from jaxgrasp.equilibrium import equilibrium_np
 from jaxgrasp.hand import Hand
 from jaxgrasp.kinematics import _finger, _ik, _jacobian
 from jaxgrasp.polyhedron import _exact_one, _paper_one
@@ -84,6 +84,6 @@ def branch_problems(fc: FingerConstraints, combos: np.ndarray, contacts_h, p_m, 
     fingers = np.arange(4)[None, :]
     A_f = np.asarray(fc.A)[fingers, combos]  # (C, 4, R, 3)
     b_f = np.asarray(fc.b)[fingers, combos]
-    A_e, b_e = equilibrium(np.asarray(contacts_h), np.asarray(p_m), np.asarray(mg))
+    A_e, b_e = equilibrium_np(np.asarray(contacts_h), np.asarray(p_m), np.asarray(mg))
     C = len(combos)
     return (np.broadcast_to(np.asarray(A_e), (C, 6, 12)), np.broadcast_to(np.asarray(b_e), (C, 6)), A_f, b_f)

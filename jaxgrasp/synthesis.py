@@ -46,7 +46,7 @@ from jaxgrasp import _jax  # noqa: F401  (float64)
 from jaxgrasp import reach
 from jaxgrasp._validate import as_float_array, check_K
 from jaxgrasp.ellipsoid import disturbance_ellipsoid
-from jaxgrasp.equilibrium import equilibrium
+from jaxgrasp.equilibrium import equilibrium_np
 from jaxgrasp.grasp import finger_constraints
 from jaxgrasp.hand import Hand
 from jaxgrasp.lp import bucket_size, disturbance_resistance, solve_margin
@@ -245,7 +245,7 @@ def _solve_rows(fc, pick, contacts_h, p_m, mg, branches=None, max_combos: int = 
     cfg = pick[owners]  # (L, 4)
     A_f = fc.A[cfg, fing, combos]  # (L, 4, R, 3)
     b_f = fc.b[cfg, fing, combos]
-    A_e, b_e = equilibrium(np.asarray(contacts_h)[owners], np.asarray(p_m)[owners], np.broadcast_to(mg, (len(owners), 3)))
+    A_e, b_e = equilibrium_np(np.asarray(contacts_h)[owners], np.asarray(p_m)[owners], np.broadcast_to(mg, (len(owners), 3)))
     res = solve_margin(np.asarray(A_e), np.asarray(b_e), A_f, b_f)
     V = np.where(res.converged, res.margin, -np.inf)
     order = np.lexsort((-V, owners))  # per owner, best V first
@@ -547,7 +547,7 @@ def _finish(pb: _Problem, s: _Start, orientation: int) -> Grasp:
     br = ev.branches[0]
     A_f = fc.A[0, np.arange(4), br]
     b_f = fc.b[0, np.arange(4), br]
-    A_e, b_e = equilibrium(ch[0], pm[0], pb.mg)
+    A_e, b_e = equilibrium_np(ch[0], pm[0], pb.mg)
     res = disturbance_resistance(np.asarray(A_e), np.asarray(b_e), A_f, b_f, pm[0])
     torques = np.einsum("ijk,ik->ij", ev.JT[0], ev.forces[0])  # τ = Jᵀ f, joints 2..5
     return Grasp(

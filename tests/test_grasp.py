@@ -170,3 +170,26 @@ def test_bad_K_is_a_value_error(config):
     """K < 3 is rejected at the boundary (as paper_polyhedron does), not an IndexError deep inside."""
     with pytest.raises(ValueError, match="K"):
         finger_constraints(HAND, config["contacts_h"], config["normals_h"], config["q_s"], config["mu"], K=2)
+
+
+def test_equilibrium_np_matches_jax_and_reference():
+    """The host-side numpy equilibrium (used by the synthesis glue) equals the JAX one and an
+    independent construction from the cross products, for single grasps and batches."""
+    from jaxgrasp.equilibrium import equilibrium, equilibrium_np
+
+    rng = np.random.default_rng(12)
+    for lead in [(), (5,), (2, 3)]:
+        c = rng.normal(size=lead + (4, 3))
+        pm = rng.normal(size=lead + (3,))
+        mg = rng.normal(size=lead + (3,)) * 20
+        A, b = equilibrium_np(c, pm, mg)
+        Aj, bj = (np.asarray(x) for x in equilibrium(c, pm, mg))
+        assert A.shape == lead + (6, 12) and b.shape == lead + (6,)
+        assert np.array_equal(A, Aj)
+        assert np.allclose(b, bj, rtol=0, atol=1e-13)
+        # independent: A_e f = (Σ f_i, Σ p_i × f_i), b_e = -(mg, p_m × mg)
+        f = rng.normal(size=lead + (12,))
+        fi = f.reshape(lead + (4, 3))
+        want = np.concatenate([fi.sum(-2), np.cross(c, fi).sum(-2)], axis=-1)
+        assert np.allclose(np.einsum("...ij,...j->...i", A, f), want, atol=1e-12)
+        assert np.allclose(b, -np.concatenate([mg, np.cross(pm, mg)], axis=-1), atol=1e-13)
