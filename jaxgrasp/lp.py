@@ -193,7 +193,7 @@ def _is_grasp_map(A_e: jnp.ndarray) -> jnp.ndarray:
 
 def _grasp_nullspace(A_e: jnp.ndarray, b_e: jnp.ndarray):
     """:func:`_householder_nullspace` for A_e = [G(p_0) … G(p_3)] (see :func:`_is_grasp_map`),
-    by a 3×9 factorization instead of the 6×12 one (3.5× fewer operations).
+    by a 3×9 factorization instead of the 6×12 one (solve_margin measured 12 % faster).
 
     Write f_i = a/2 + Σ_j H4[i, j] g_j (a ∈ R³, g = (g_0, g_1, g_2) ∈ R⁹, H4 orthonormal with
     columns summing to 0), an orthogonal change of variables. The force rows give Σ_i f_i =
