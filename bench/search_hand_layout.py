@@ -11,7 +11,12 @@ The grasp's margin is the min over its 4 contacts; the search maximizes the min 
 examples. The layout is parameterized by the q2-axis position (X0, Z0) of finger 0 in Σ_h; the
 others follow from L1 and L2_min (see jaxgrasp/data/paper_hand.yaml).
 
-Usage:  python bench/search_hand_layout.py [--examples PATH/examples.json]
+With ``--xi0`` it instead screens ξ at Example 3's initial configuration over EVERY layout of
+the grid that reaches its four contacts (any θ̄ up to 75°, any p_m,y), with the default
+(geared) joint limits: does some base layout put the initial pose in the paper's regime
+(ξ_0 = 7.1 N)? (Issue 3; the answer is in bench/README.md.)
+
+Usage:  python bench/search_hand_layout.py [--examples PATH/examples.json] [--xi0]
 Takes about a minute on 2 CPU cores.
 """
 
@@ -186,8 +191,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--examples", type=Path, default=None)
     ap.add_argument("--final-only", action="store_true", help="only step 3 (the chosen values)")
+    ap.add_argument("--xi0", action="store_true", help="screen xi at Example 3's initial pose over all reaching layouts")
     args = ap.parse_args()
     ex = json.loads((args.examples or default_examples()).read_text())
+    if args.xi0:
+        xi0_screen(ex)
+        return
     h = paper_hand()
     L1, L2 = float(h.l1), float(h.l2_min)
     t0 = time.time()
@@ -248,6 +257,34 @@ def final(ex, ours, theta_bar, q3, X0, Z0):
         pm = np.array([-0.0028, pmy, 0.076])
         print(f"  example_3 optimized p_m = {np.round(1000 * pm, 1)} mm, contacts C, D only (A, B moved in the paper):")
         print("\n".join(report_grasp(hand, c_h, n_h, pm).splitlines()[2:]))
+
+
+def xi0_screen(ex) -> None:
+    """ξ at Example 3's initial configuration (q_s = 0, p_m,xz = (10, 63) mm, printed contacts)
+    for every grid layout (X0, Z0, p_m,y) whose IK reaches all four contacts, geared limits."""
+    from pipeline.examples import G_MS2, evaluate_configuration
+
+    h = paper_hand()
+    L1, L2 = float(h.l1), float(h.l2_min)
+    ours = Reading("ours", *R_OURS, dx23=-L2, dz1=+L1, R_hm=K.EXAMPLE_R_HM, p_m_xz_mm={"example_3": (10, 63)})
+    e3 = ex["example_3"]
+    mg = e3["derived_not_printed"]["mass_kg"] * G_MS2 * np.array([0.0, 1.0, 0.0])
+    mu = ex["hand_sec_2_1"]["friction_mu_urethane_mirror"]
+    c_h, n_h = example_arrays(ex, "example_3", ours.R_hm)
+    pm_xz = np.array([0.010, 0.063])
+    X0s, Z0s, pmys = np.arange(-0.06, 0.0601, 0.002), np.arange(-0.14, 0.0201, 0.002), np.arange(0.30, 0.4001, 0.005)
+    print("xi at Example 3's initial configuration over every layout that reaches A-D (geared limits):")
+    for tb in (40, 60, 75):
+        m3 = np.asarray(_grid(hand_for(ours, 0.0, 0.0, tb, Q3_DEG), jnp.asarray(c_h), jnp.asarray(n_h), jnp.asarray(pm_xz),
+                              jnp.asarray(X0s), jnp.asarray(Z0s), jnp.asarray(pmys)))  # fmt: skip
+        xs = []
+        for a, b, c in np.argwhere(m3 > 0):
+            p = np.array([pm_xz[0], pmys[c], pm_xz[1]])
+            r = evaluate_configuration(hand_for(ours, X0s[a], Z0s[b], tb, Q3_DEG), p + c_h, n_h, np.zeros(2), p, mg, mu)
+            xs.append(r["xi_N"])
+        xs = np.array(xs)
+        span = f"xi_0 min {xs.min():.2f}, median {np.median(xs):.2f}, max {xs.max():.2f} N" if len(xs) else "none"
+        print(f"  theta_bar {tb} deg: {len(xs)} reaching layouts of {m3.size:,}; {span} (paper: 7.1 N)", flush=True)
 
 
 if __name__ == "__main__":

@@ -109,7 +109,8 @@ class SynthesisOptions:
     pg_step_m: float = 0.004  #: first step length [m] in x
     pg_min_step_m: float = 5e-5  #: stop when the step is shorter [m]
     r_contact: float = 0.015  #: search radius r_ci of (33) [m]
-    n_candidates: int = 6  #: candidate points per finger and round of (45)
+    n_candidates: int = 6  #: candidate points per finger whose k⁴ combinations a round of (45) tries
+    n_single: int = 40  #: candidate points per finger a round of (45) also tries one finger at a time
     rounds: int = 4  #: at most this many (44)/(45) rounds
     tol_N: float = 1e-3  #: stop the rounds when V improves by less [N]
     n_results: int = 5  #: grasps returned per orientation
@@ -120,7 +121,7 @@ class SynthesisOptions:
         check_K(self.K)
         if self.mode not in ("paper", "exact"):
             raise ValueError(f"mode: expected 'paper' or 'exact', got {self.mode!r}")
-        for name in ("n_starts", "pg_iters", "n_candidates", "rounds", "n_results"):
+        for name in ("n_starts", "pg_iters", "n_candidates", "n_single", "rounds", "n_results"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)!r}")
 
@@ -342,6 +343,7 @@ class _Problem:
         self.q_s_max = np.asarray(hand.q_upper)[:2, 0]
         self.n_evals = 0
         self.times: dict[str, float] = {}
+        self.area_cache: dict = {}
 
     def place(self, idx, R, p_y, x):
         """Contacts/normals in Σ_h, q_s, p_m for batches: idx (C,4), R (C,3,3), p_y (C,), x (C,4)."""
@@ -365,9 +367,24 @@ class _Problem:
 
 
 def _areas(pb: _Problem, s: _Start) -> list:
+    """The four reachable areas (29) of a start's contacts.
+
+    A finger's area depends on its contact point, the orientation and the height only (the
+    object position just places the raster window), so areas are cached per (finger, point,
+    R, p_y) and reused while the cached raster still covers the contact: starts share their
+    first contacts, and a single-finger move of (45) changes one area of four."""
     ch, nh, _, _ = pb.place(s.idx[None], s.R[None], np.array([s.p_y]), s.x[None])
     q1 = [s.x[2], s.x[3], 0.0, 0.0]
-    return [reach.finger_area(pb.hand, i, ch[0, i], nh[0, i], pb.opt.reach_half_width, pb.opt.reach_step, q1[i]) for i in range(4)]
+    off = _offsets(pb, s)
+    out = []
+    for i in range(4):
+        key = (i, int(s.idx[i]), s.R.tobytes(), float(s.p_y))
+        area = pb.area_cache.get(key)
+        if area is None or reach.containing(area, i, s.x, off[i]).size == 0:
+            area = reach.finger_area(pb.hand, i, ch[0, i], nh[0, i], pb.opt.reach_half_width, pb.opt.reach_step, q1[i])
+            pb.area_cache[key] = area
+        out.append(area)
+    return out
 
 
 def _offsets(pb: _Problem, s: _Start) -> np.ndarray:
@@ -450,35 +467,44 @@ def _neighbours(pb: _Problem, centre: int, k: int) -> np.ndarray:
 
 
 def _contact_round(pb: _Problem, starts: list[_Start]) -> bool:
-    """Problem (45) for each start, in place, all combinations of all starts in one batch.
+    """Problem (45) for each start, in place, all candidates of all starts in one batch.
 
-    Each finger's candidates are evaluated once (IK branches, polyhedra); the k⁴ combinations
-    reuse them and only their LPs are solved. Returns True when some start improved."""
+    Per finger, up to ``n_single`` points of 𝒞 within r_contact (farthest-point order, so
+    they cover the disc at ~r/sqrt(n_single) spacing); the batch holds every combination of
+    the first ``n_candidates`` of them (coordinated moves of all four fingers, coarse) and
+    every single-finger move to any of them with the other three kept (fine moves: the
+    coarse set alone is ~r apart and misses optima a few mm away). Each finger's candidates
+    are evaluated once (IK branches, polyhedra); the combinations reuse them and only their
+    LPs are solved. Returns True when some start improved."""
     opt = pb.opt
     live = [s for s in starts if np.isfinite(s.V)]
     if not live:
         return False
     k = opt.n_candidates
-    cand = []  # per start: (4, k) point indices, padded by repeating the current contact
+    M = max(k, opt.n_single)
+    cand = []  # per start: (4, M) point indices, padded by repeating the current contact
     for s in live:
-        c = [_neighbours(pb, int(s.idx[i]), k) for i in range(4)]
-        cand.append(np.stack([np.concatenate([ci, np.full(k - len(ci), ci[0])]) for ci in c]))
-    cand = np.stack(cand)  # (S, 4, k)
+        c = [_neighbours(pb, int(s.idx[i]), M) for i in range(4)]
+        cand.append(np.stack([np.concatenate([ci, np.full(M - len(ci), ci[0])]) for ci in c]))
+    cand = np.stack(cand)  # (S, 4, M)
     S = len(live)
     # Option configurations: slot j of start s puts candidate j on every finger.
-    opt_idx = np.swapaxes(cand, 1, 2).reshape(S * k, 4)
-    R = np.repeat(np.stack([s.R for s in live]), k, axis=0)
-    p_y = np.repeat([s.p_y for s in live], k)
-    x = np.repeat(np.stack([s.x for s in live]), k, axis=0)
+    opt_idx = np.swapaxes(cand, 1, 2).reshape(S * M, 4)
+    R = np.repeat(np.stack([s.R for s in live]), M, axis=0)
+    p_y = np.repeat([s.p_y for s in live], M)
+    x = np.repeat(np.stack([s.x for s in live]), M, axis=0)
     ch, nh, qs, pm = pb.place(opt_idx, R, p_y, x)
     fc = _constraints(pb.hand, ch, nh, qs, pb.obj.mu, opt.K, opt.mode)
-    slots = np.array(list(itertools.product(range(k), repeat=4)))  # (k⁴, 4)
+    joint = np.array(list(itertools.product(range(k), repeat=4)))  # (k⁴, 4), slot 0 = current
+    single = np.zeros((4 * (M - 1), 4), int)
+    single[np.arange(4 * (M - 1)), np.repeat(np.arange(4), M - 1)] = np.tile(np.arange(1, M), 4)
+    slots = np.unique(np.concatenate([joint, single]), axis=0)  # the padding repeats slot 0
     owner = np.repeat(np.arange(S), len(slots))
     sl = np.tile(slots, (S, 1))
-    pick = owner[:, None] * k + sl  # option configuration per finger
-    rows = cand[owner[:, None], np.arange(4)[None, :], sl]  # (S·k⁴, 4) point indices
+    pick = owner[:, None] * M + sl  # option configuration per finger
+    rows = cand[owner[:, None], np.arange(4)[None, :], sl]  # (S·len(slots), 4) point indices
     contacts = ch[pick, np.arange(4)[None, :]]
-    ev = _solve_rows(fc, pick, contacts, pm[owner * k], pb.mg)
+    ev = _solve_rows(fc, pick, contacts, pm[owner * M], pb.mg)
     pb.n_evals += ev.n_lps
     improved = False
     for si, s in enumerate(live):
@@ -596,9 +622,13 @@ def synthesize(hand: Hand, obj: ObjectModel, orientations, contacts, p_m0, q_s0=
         t0 = pb.tick("grid", t0)
         # Half the optimized starts come from the caller's orientation and height (the
         # paper's scope), so the extended search never ends below the paper-scope one.
+        # When the extended grid is empty (paper scope) or short, the base starts fill up.
         n_base = -(-opt.n_starts // 2)
         best = _distinct_best([s for s in starts if s.base], n_base)
         best += _distinct_best([s for s in starts if not s.base], opt.n_starts - len(best))
+        if len(best) < opt.n_starts:
+            more = _distinct_best([s for s in starts if s.base], opt.n_starts - len(best) + n_base)[n_base:]
+            best += more[: opt.n_starts - len(best)]
         if not best:
             reasons.append(f"orientation {o}: no start reaches all four contacts with an admissible force ({_why_not(pb, starts[0])})")
             continue

@@ -15,7 +15,7 @@ import pytest
 
 import jaxgrasp as jg
 from jaxgrasp import synthesis as S
-from jaxgrasp.kinematics import EXAMPLE_R_HM, example_p_m
+from jaxgrasp.kinematics import EXAMPLE_R_HM, example_p_m, finger_ik_hand
 from pipeline.examples import example3_forces, mirror_point_set, paper_examples
 from tests.reference import highs_margin, np_equilibrium, np_paper_polyhedron
 from tests.test_kinematics import finger_params, np_fk
@@ -223,3 +223,78 @@ def test_several_orientations_are_ranked_together(mirror):
         assert np.allclose(g.R_hm, [EXAMPLE_R_HM, R2][g.orientation], atol=1e-12)
     V = [g.margin for g in res.grasps]
     assert V == sorted(V, reverse=True)
+
+
+def _start_at(pb, idx, x, p_y, R=EXAMPLE_R_HM):
+    ev = pb.evaluate(idx[None], R[None], np.array([p_y]), x[None])
+    return S._Start(idx.copy(), R, p_y, x.copy(), float(ev.margin[0]), ev.branches[0], ev.forces[0], ev.duals[0])
+
+
+def test_contact_round_beats_every_single_finger_move(mirror):
+    """(45) tries each finger alone on its n_single nearby points: its result is at least the
+    best such move, found here by evaluating every move separately (one LP batch each)."""
+    obj, idx = mirror
+    opt = S.SynthesisOptions(grid_y=(0.0,), grid_psi=(0.0,), n_single=12)
+    pb = S._Problem(HAND, obj, opt)
+    p0 = example_p_m("example_3_initial")
+    s = _start_at(pb, idx, np.array([p0[0], p0[2], 0.0, 0.0]), p0[1])
+    assert np.isfinite(s.V)
+    best = s.V
+    for i in range(4):
+        near = S._neighbours(pb, int(idx[i]), opt.n_single)
+        assert len(near) == opt.n_single and near[0] == idx[i]
+        assert np.linalg.norm(obj.points[near] - obj.points[idx[i]], axis=1).max() <= opt.r_contact
+        moved = np.repeat(idx[None], len(near), axis=0)
+        moved[:, i] = near
+        ev = pb.evaluate(moved, np.repeat(EXAMPLE_R_HM[None], len(near), 0), np.full(len(near), p0[1]), np.repeat(s.x[None], len(near), 0))
+        best = max(best, float(ev.margin.max()))
+    assert best > s.V + opt.tol_N  # some single move gains here, so the check has teeth
+    V0 = s.V
+    assert S._contact_round(pb, [s])
+    assert s.V >= best - 1e-9 and s.V > V0
+    # the reported V is the engine's at the new contacts
+    ev = pb.evaluate(s.idx[None], EXAMPLE_R_HM[None], np.array([p0[1]]), s.x[None])
+    assert ev.margin[0] == pytest.approx(s.V, rel=1e-9)
+
+
+def test_cached_reach_areas_cover_only_reachable_positions(mirror):
+    """The reach-area cache (per finger, point, R, p_y) serves an area to a start elsewhere:
+    it must hold that start's contact, and every corner of its rectangles must be reachable
+    by the exact IK at the start's height and normal."""
+    obj, idx = mirror
+    pb = S._Problem(HAND, obj, PAPER_SCOPE)
+    p0 = example_p_m("example_3_initial")
+    a = _start_at(pb, idx, np.array([p0[0], p0[2], 0.0, 0.0]), p0[1])
+    b = _start_at(pb, idx, np.array([p0[0] + 0.002, p0[2] - 0.002, 0.0, 0.004]), p0[1])
+    assert np.isfinite(a.V) and np.isfinite(b.V)
+    A = S._areas(pb, a)
+    B = S._areas(pb, b)
+    assert all(x is y for x, y in zip(A, B))  # cache hits
+    off = S._offsets(pb, b)
+    for i in range(4):
+        assert S.reach.containing(B[i], i, b.x, off[i]).size > 0
+        boxes = B[i].boxes[:: max(1, len(B[i].boxes) // 40)]
+        corners = np.concatenate([boxes[:, [0, 2]], boxes[:, [0, 3]], boxes[:, [1, 2]], boxes[:, [1, 3]]])
+        c_h = obj.points[idx[i]] @ EXAMPLE_R_HM.T + np.array([0.0, p0[1], 0.0])
+        n_h = obj.normals[idx[i]] @ EXAMPLE_R_HM.T
+        P = np.stack([corners[:, 0], np.full(len(corners), c_h[1]), corners[:, 1]], axis=1)
+        sol = finger_ik_hand(HAND, i, P, np.broadcast_to(n_h, P.shape), 0.0)  # the areas are at q_i1 = 0
+        assert np.asarray(sol.valid).any(axis=-1).all()
+
+
+def test_paper_scope_optimizes_n_starts(mirror, monkeypatch):
+    """With no extended grid (paper scope), the base starts fill all n_starts slots (they
+    used to get half). θ̄ = 60 deg, so that the grid has more than n_starts/2 distinct starts."""
+    import dataclasses
+
+    obj, idx = mirror
+    hand = dataclasses.replace(HAND, theta_bar=HAND.theta_bar * 0 + np.deg2rad(60.0))
+    opt = S.SynthesisOptions(grid_y=(0.0,), grid_psi=(0.0,), rounds=1)
+    p0 = example_p_m("example_3_initial")
+    distinct = S._distinct_best(S._initial_starts(S._Problem(hand, obj, opt), idx, EXAMPLE_R_HM, p0, (0.0, 0.0)), opt.n_starts)
+    assert len(distinct) > -(-opt.n_starts // 2)
+    seen = []
+    real = S._gradient_ascent
+    monkeypatch.setattr(S, "_gradient_ascent", lambda pb, starts: (seen.append(len(starts)), real(pb, starts))[1])
+    S.synthesize(hand, obj, EXAMPLE_R_HM, idx, p0, (0.0, 0.0), opt)
+    assert seen == [len(distinct)]
