@@ -281,9 +281,10 @@ def _example3_optimized_summary(K: int, mode: str, initial_xi: float | None) -> 
         "with the printed normals, on an ellipsoid body (90/45/60 mm)",
         "synthesis": "grid of starts -> projected gradient (44) (envelope-theorem gradient, exact projection) <-> contact search (45), "
         "see jaxgrasp/synthesis.py",
-        "why_gain": "our inferred joint limits (motor torque x gear) already give xi = 3.3x the paper's at the initial pose, and the "
-        "reachable set around it is small (theta_bar = 40 deg, q5 ranges): a random search of 20,000 placements finds no higher V*. "
-        "With the motor torques taken as joint limits (xi_0 = 2.1 N, the paper's regime) the same synthesis gains ~1.8-2x "
-        "(bench/bench_synthesis.py).",
+        "why_gain": "our inferred joint limits (motor torque x gear) already give xi = 3.3x the paper's at the initial pose, and no "
+        "base layout that reaches A-D changes that: over all 1,363 reaching layouts of a 2 mm grid (theta_bar <= 75 deg, any p_m,y) "
+        "xi_0 is 19.6-27.2 N, never the paper's 7.1 N (bench/search_hand_layout.py --xi0). The reachable set around the initial "
+        "pose is small and V* varies little over it. With the motor torques taken as joint limits (xi_0 = 2.1 N, the paper's "
+        "regime) the same synthesis gains 2.2x (bench/bench_synthesis.py).",
     }
     return out

@@ -118,7 +118,7 @@ def test_V_never_decreases(result):
 def test_example3_raises_xi_and_balances_the_ellipsoid(result):
     xi0 = example3_forces()["ours"]["xi_N"]
     g = result.grasps[0]
-    assert g.xi > xi0 * 1.1  # measured 1.15x (see bench/README.md; the issue asks 2x)
+    assert g.xi > xi0 * 1.1  # measured 1.16x (see bench/README.md; the issue asks 2x)
     ds = g.margin * g.sigma
     assert ds.max() / ds.min() <= 1.5
 
