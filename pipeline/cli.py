@@ -35,7 +35,7 @@ def _example3_report(K: int, mode: str, optimize: bool = True) -> dict:
     paper = dict(r["paper"], optimized={"xi_N": opt["xi_N"], "q_s_mm": opt["q_s_mm"], "p_m_xz_mm": opt["p_m_xz_mm"], "forces_N": opt["forces_N"]})
     out = {
         "paper": paper,
-        "ours": {"initial": ours, "optimized": None, "optimized_extended": None},
+        "ours": {"initial": ours, "optimized": None, "optimized_extended": None, "optimized_motor_limits": None},
         "choices": dict(r["choices"]),
         "sensitivity": example3_sensitivity(K=K),
     }
@@ -43,6 +43,7 @@ def _example3_report(K: int, mode: str, optimize: bool = True) -> dict:
         s = example3_optimized_summary(K=K, mode=mode, initial_xi=ours["xi_N"])
         out["ours"]["optimized"] = s["paper_scope"]
         out["ours"]["optimized_extended"] = s["extended"]
+        out["ours"]["optimized_motor_limits"] = s["paper_scope_motor_limits"]
         out["choices"].update(s["choices"])
     return out
 
@@ -72,20 +73,26 @@ def _print_example3(rep: dict) -> None:
     if not opt:
         return
     po = rep["paper"]["optimized"]
-    ext = rep["ours"]["optimized_extended"]
+    cols = [opt, rep["ours"]["optimized_extended"], rep["ours"]["optimized_motor_limits"]]
+    mm = lambda v: _fmt_vec(np.array(v) * 1e3, nd=1)  # noqa: E731
     print()
     print("Example 3 optimized (Sec. 3.4: problems (44) and (45) by turns, from the initial values above)")
     print(f"  point set: {rep['choices']['point_set']}")
-    print(f"  {'':28s} {'paper':>16s} {'ours (paper scope)':>22s} {'ours (+ p_m,y, psi)':>22s}")
-    print(f"  {'xi [N]':28s} {po['xi_N']:>16.2f} {opt['xi_N']:>22.2f} {ext['xi_N']:>22.2f}")
-    print(f"  {'xi gain over initial':28s} {po['xi_N'] / rep['paper']['xi_N']:>15.2f}x {opt['xi_gain']:>21.2f}x {ext['xi_gain']:>21.2f}x")
-    print(f"  {'d_min = V* [N]':28s} {'-':>16s} {opt['margin_N']:>22.2f} {ext['margin_N']:>22.2f}")
-    print(f"  {'q_s [mm]':28s} {str(po['q_s_mm']):>16s} {_fmt_vec(np.array(opt['q_s_m']) * 1e3, nd=1):>22s} {_fmt_vec(np.array(ext['q_s_m']) * 1e3, nd=1):>22s}")
-    print(f"  {'p_m,xz [mm]':28s} {str(po['p_m_xz_mm']):>16s} {_fmt_vec(np.array(opt['p_m_xz_m']) * 1e3, nd=1):>22s} {_fmt_vec(np.array(ext['p_m_xz_m']) * 1e3, nd=1):>22s}")
-    print(f"  {'d_min*sigma max/min':28s} {'almost same':>16s} {opt['dmin_sigma_ratio']:>22.3f} {ext['dmin_sigma_ratio']:>22.3f}")
-    print(f"  {'inside object area':28s} {'-':>16s} {str(opt['inside_object_area']):>22s} {str(ext['inside_object_area']):>22s}")
-    print(f"  {'exact resistance min [N]':28s} {'-':>16s} {opt['resist_min_N']:>22.2f} {ext['resist_min_N']:>22.2f}")
-    print(f"  {'grasps evaluated':28s} {'-':>16s} {opt['grasps_evaluated']:>22d} {ext['grasps_evaluated']:>22d}")
+    print(f"  {'':28s} {'paper':>16s} {'ours (paper scope)':>22s} {'ours (+ p_m,y, psi)':>22s} {'motor torques as limits':>24s}")
+
+    def row(label, paper, fmt):
+        print(f"  {label:28s} {paper:>16s} {fmt(cols[0]):>22s} {fmt(cols[1]):>22s} {fmt(cols[2]):>24s}")
+
+    row("xi [N]", f"{po['xi_N']:.2f}", lambda c: f"{c['xi_N']:.2f}")
+    row("xi gain over initial", f"{po['xi_N'] / rep['paper']['xi_N']:.2f}x", lambda c: f"{c['xi_gain']:.2f}x")
+    row("d_min = V* [N]", "-", lambda c: f"{c['margin_N']:.2f}")
+    row("q_s [mm]", str(po["q_s_mm"]), lambda c: mm(c["q_s_m"]))
+    row("p_m,xz [mm]", str(po["p_m_xz_mm"]), lambda c: mm(c["p_m_xz_m"]))
+    row("d_min*sigma max/min", "almost same", lambda c: f"{c['dmin_sigma_ratio']:.3f}")
+    row("inside object area", "-", lambda c: str(c["inside_object_area"]))
+    row("exact resistance min [N]", "-", lambda c: f"{c['resist_min_N']:.2f}")
+    row("grasps evaluated", "-", lambda c: f"{c['grasps_evaluated']:d}")
+    print("  (the last column: paper scope, joint limits 1.4 N·m and f5 / 4, its gain from its own initial xi)")
     print(f"  why xi gains less than the paper's 3.1x: {rep['choices']['why_gain']}")
 
 

@@ -128,6 +128,18 @@ def example3_forces(K: int = 8, mode: str = "paper", hand=None) -> dict:
     }
 
 
+def motor_limits_hand(hand=None):
+    """The paper's hand with the motor torques read literally as the joint-side limits: 1.4 N·m
+    at joints 2..4 (no gear multiplication) and f5 without the 1:4 rack-and-pinion gear."""
+    import dataclasses
+
+    hand = jg.paper_hand() if hand is None else hand
+    literal = np.asarray(hand.tau_max).copy()
+    literal[:, :3] = 1.4  # joints 2..4: motor torque, no gear
+    literal[:, 3] = np.asarray(hand.tau_max)[:, 3] / 4.0  # joint 5: no 1:4 gear
+    return dataclasses.replace(hand, tau_max=jax.numpy.asarray(literal))
+
+
 def example3_sensitivity(K: int = 8) -> dict:
     """ξ at Example 3's initial configuration under other readings of the joint limits.
 
@@ -135,13 +147,8 @@ def example3_sensitivity(K: int = 8) -> dict:
     torques (1.4 / 0.3 N·m) and gear ratios, not joint limits. This reruns the example with the
     motor torques taken literally as joint limits (no gear multiplication).
     """
-    import dataclasses
-
     hand = jg.paper_hand()
-    literal = np.asarray(hand.tau_max).copy()
-    literal[:, :3] = 1.4  # joints 2..4: motor torque, no gear
-    literal[:, 3] = np.asarray(hand.tau_max)[:, 3] / 4.0  # joint 5: no 1:4 gear
-    lit = dataclasses.replace(hand, tau_max=jax.numpy.asarray(literal))
+    lit = motor_limits_hand(hand)
     out = {}
     for name, h in (("geared (ours)", hand), ("motor torques as joint limits", lit)):
         r = example3_forces(K=K, hand=h)["ours"]
@@ -200,7 +207,7 @@ def mirror_point_set(patch_radius: float = 0.03, curvature_radius: float = 0.12,
     return np.concatenate(pts), np.concatenate(nrm), np.array(idx)
 
 
-def example3_optimized(K: int = 8, mode: str = "paper", extended: bool = False, options=None) -> dict:
+def example3_optimized(K: int = 8, mode: str = "paper", extended: bool = False, options=None, hand=None) -> dict:
     """Example 3 optimized from the paper's initial values on :func:`mirror_point_set`.
 
     ``extended=False`` is the paper's problem: x = (p_m,xz, q_s) and the contacts, with the
@@ -216,7 +223,7 @@ def example3_optimized(K: int = 8, mode: str = "paper", extended: bool = False, 
     obj = ObjectModel(pts, nrm, mass, mu, name="example-3 mirror")
     opt = options or SynthesisOptions(K=K, mode=mode, **({} if extended else {"grid_y": (0.0,), "grid_psi": (0.0,)}))
     p_m0 = example_p_m("example_3_initial")
-    res = synthesize(jg.paper_hand(), obj, EXAMPLE_R_HM, idx, p_m0, (0.0, 0.0), opt)
+    res = synthesize(jg.paper_hand() if hand is None else hand, obj, EXAMPLE_R_HM, idx, p_m0, (0.0, 0.0), opt)
     if not res.grasps:
         raise ValueError(f"example 3: synthesis found no grasp: {res.reason}")
     g = res.grasps[0]
@@ -276,6 +283,11 @@ def _example3_optimized_summary(K: int, mode: str, initial_xi: float | None) -> 
     for key, ext in (("paper_scope", False), ("extended", True)):
         r = example3_optimized(K=K, mode=mode, extended=ext)
         out[key] = _summary(r["grasp"], initial_xi, r["stats"], hand)
+    # The sensitivity case: the paper's scope with the motor torques as the joint limits,
+    # its gain measured from its own initial ξ.
+    lit = motor_limits_hand(hand)
+    r = example3_optimized(K=K, mode=mode, extended=False, hand=lit)
+    out["paper_scope_motor_limits"] = _summary(r["grasp"], example3_forces(K=K, mode=mode, hand=lit)["ours"]["xi_N"], r["stats"], lit)
     out["choices"] = {
         "point_set": "door-mirror-like (pipeline.examples.mirror_point_set): spherical caps (R = 0.12 m, 30 mm) tangent at A-D "
         "with the printed normals, on an ellipsoid body (90/45/60 mm)",

@@ -2,7 +2,7 @@
 installed console script).
 
 Contracts (DESIGN.md, CLI): ``example3 --json`` has the keys {"paper", "ours": {"initial",
-"optimized"}, "choices"}; bad input ends with exit code 2 and a one-line message, never a
+"optimized", "optimized_extended", "optimized_motor_limits"}, "choices"}; bad input ends with exit code 2 and a one-line message, never a
 traceback; an unknown subcommand is argparse's exit code 2.
 """
 
@@ -57,6 +57,10 @@ def _check_report(rep: dict, xi_ours: float) -> None:
     assert opt["dmin_sigma_ratio"] <= 1.5
     assert min(opt["dmin_sigma_N"]) == pytest.approx(opt["xi_N"], rel=1e-12)
     assert rep["paper"]["optimized"]["xi_N"] == 22
+    lit = rep["ours"]["optimized_motor_limits"]  # the sensitivity case: motor torques as joint limits
+    xi0_lit = rep["sensitivity"]["motor torques as joint limits"]["xi_N"]
+    assert lit["xi_gain"] == pytest.approx(lit["xi_N"] / xi0_lit, rel=1e-12)
+    assert lit["xi_gain"] > 1.5 and lit["inside_object_area"] is True  # measured 2.23x (bench/README.md)
     assert init["xi_N"] == pytest.approx(xi_ours, rel=1e-12)
     assert len(init["q_s_m"]) == 2 and len(init["p_m_xz_m"]) == 2 and len(init["dmin_sigma_N"]) == 3
     assert min(init["dmin_sigma_N"]) == pytest.approx(init["xi_N"], rel=1e-12)
