@@ -2,9 +2,10 @@
 
 Runs Example 3 from the paper's initial values on the mirror-like point set
 (pipeline.examples.mirror_point_set), for one object and one orientation, in the paper's scope
-(x = p_m,xz, q_s and the contacts) and extended (also p_m,y and ψ about Y_h); first with the
-default hand, then with the motor torques read literally as joint limits (the sensitivity
-case of `graspdb example3`). Each case runs once to compile (or load the persistent cache),
+(x = p_m,xz, q_s and the contacts) and extended (also p_m,y and ψ about Y_h), with eq. (28) as
+printed ("triples", Example 3's polyhedron) and with its hull cap ("paper", the catalog's);
+then with the motor torques read literally as joint limits (the sensitivity case of
+`graspdb example3`), paper scope. Each case runs once to compile (or load the persistent cache),
 then ``--repeat`` times; the best run is reported with its stage times and the number of
 grasps evaluated (LPs solved). Bar (issue 3): <= 5 s per synthesis on 2 CPU cores after
 compilation.
@@ -54,13 +55,20 @@ def main(argv=None) -> int:
     lit[:, :3] = 1.4
     lit[:, 3] /= 4.0
     hands = {"geared (default)": hand, "motor torques as limits": dataclasses.replace(hand, tau_max=jax.numpy.asarray(lit))}
-    scopes = {"paper scope": S.SynthesisOptions(grid_y=(0.0,), grid_psi=(0.0,)), "extended (+p_m,y, psi)": S.SynthesisOptions()}
+    paper_scope = {"grid_y": (0.0,), "grid_psi": (0.0,)}
+    # (hand, polyhedron, scope): eq. (28) as printed ("triples", Example 3's) and the hull cap
+    # ("paper", the catalog's default); each in the paper's scope and extended.
+    cases = [("geared (default)", mode, sname, kw) for mode in ("triples", "paper")
+             for sname, kw in (("paper scope", paper_scope), ("extended (+p_m,y, psi)", {}))]
+    cases += [("motor torques as limits", mode, "paper scope", paper_scope) for mode in ("triples", "paper")]
     p0 = example_p_m("example_3_initial")
     print(f"point set: {len(pts)} points; initial contacts A-D = indices {idx.tolist()}")
     worst = 0.0
-    for hname, h in hands.items():
-        xi0 = example3_forces(hand=h)["ours"]["xi_N"]
-        for sname, opt in scopes.items():
+    for hname, mode, sname, kw in cases:
+        h = hands[hname]
+        opt = S.SynthesisOptions(mode=mode, **kw)
+        xi0 = example3_forces(hand=h, mode=mode)["ours"]["xi_N"]
+        if True:
             t0 = time.perf_counter()
             S.synthesize(h, obj, EXAMPLE_R_HM, idx, p0, (0.0, 0.0), opt)
             t_first = time.perf_counter() - t0
@@ -76,7 +84,7 @@ def main(argv=None) -> int:
             g = r.grasps[0]
             ds = g.margin * g.sigma
             stages = ", ".join(f"{k} {v:.2f} s" for k, v in r.stats["seconds"].items())
-            print(f"\n[{hname} | {sname}] first call {t_first:.1f} s; best of {args.repeat}: {t:.2f} s ({stages})")
+            print(f"\n[{hname} | cap {mode!r} | {sname}] first call {t_first:.1f} s; best of {args.repeat}: {t:.2f} s ({stages})")
             print(f"  grasps evaluated (LPs): {r.stats['grasps_evaluated']:,}; grasps returned: {len(r.grasps)}")
             print(f"  xi {xi0:.2f} -> {g.xi:.2f} N ({g.xi / xi0:.2f}x; paper 7.1 -> 22 N, 3.1x); V* {g.margin:.2f} N; "
                   f"d_min*sigma max/min {ds.max() / ds.min():.3f}; resist_min {g.resist_min:.1f} N")  # fmt: skip

@@ -22,7 +22,7 @@ from jaxgrasp._validate import check_K
 from jaxgrasp.equilibrium import equilibrium_np
 from jaxgrasp.hand import Hand
 from jaxgrasp.kinematics import _finger, _ik, _jacobian
-from jaxgrasp.polyhedron import _exact_one, _paper_one
+from jaxgrasp.polyhedron import MODES, _exact_one, _paper_one, _triples_one
 
 N_BRANCHES = 4
 
@@ -45,7 +45,7 @@ def _one_finger(hand: Hand, i: int, p_h, n_h, q1, mu, K: int, mode: str):
     sol = _ik(F, p, n, q1)
     J = _jacobian(F, sol.q)  # (4, 3, 5) in Σ_i0
     JT = jnp.swapaxes(J[:, :, 1:], -1, -2) @ R.T  # (4, 4, 3): τ from f in Σ_h
-    build = _paper_one if mode == "paper" else _exact_one
+    build = {"paper": _paper_one, "triples": _triples_one, "exact": _exact_one}[mode]
     A, b = jax.vmap(lambda jt: build(n_h, mu, jt, F.tau_max, K))(JT)
     return sol.q, sol.valid, JT, A, b
 
@@ -55,11 +55,13 @@ def finger_constraints(hand: Hand, contacts_h, normals_h, q_s, mu, K: int = 8, m
 
     contacts_h : (4, 3) contact points in Σ_h [m];  normals_h : (4, 3) inward normals in Σ_h
     q_s : (2,) prismatic joints (q11, q21) [m];  mu : () friction;  K : cone edges (static)
-    mode : "paper" (eq. 28, cap from Theorem 3's edge maxima) or "exact" (|JT f| <= τ_max).
+    mode : "paper" (eq. 28, the cone capped by the hull faces of Theorem 3's edge maxima:
+           2K-2 rows), "triples" (eq. 28 as printed: a cap plane through every triple of
+           tips, K + C(K,3) rows) or "exact" (|JT f| <= τ_max: K + 8 rows).
     Traceable (use inside jit/vmap); finger index and K are static.
     """
-    if mode not in ("paper", "exact"):
-        raise ValueError(f"mode: expected 'paper' or 'exact', got {mode!r}")
+    if mode not in MODES:
+        raise ValueError(f"mode: expected one of {', '.join(repr(m) for m in MODES)}, got {mode!r}")
     K = check_K(K)
     parts = []
     for i in range(4):

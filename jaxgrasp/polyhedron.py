@@ -8,6 +8,13 @@ Two constructions are provided, both starting from the inscribed K-gon friction 
   faces of ``conv{0, f_max,1 v_1, …, f_max,K v_K}`` that do not contain the origin. A convex
   K-gon's cap has at most K-2 faces, so the polyhedron has ``2K - 2`` rows; unused cap slots
   are padding rows (``a = 0``, ``b = +inf``).
+* :func:`triples_polyhedron` is eq. (28) as printed: ``A_f`` has ``K + N_K`` rows with
+  ``N_K = C(K, 3)``, i.e. EVERY triple of tips spans a cap plane (oriented to keep the origin),
+  not only the hull's faces. Planes through non-adjacent tips cut into the hull, so this set is
+  smaller than :func:`paper_polyhedron`'s wherever the edge maxima differ. It reproduces the
+  paper's Example 3 regime (ξ_0 = 7.8 N against the printed 7.1 N; the hull gives 23.5 N), so
+  the paper's figures were computed with it; the hull version is the tight reading of the same
+  construction (every point of the hull is a convex combination of admissible tip forces).
 * :func:`exact_polyhedron` is the cone intersected with the joint-torque half-spaces
   ``|J^T f| <= tau_max`` (``K + 8`` rows). The paper's polyhedron is the inscribed subset of it
   spanned by the edge maxima; this one is the true admissible set under the cone model.
@@ -113,6 +120,31 @@ def _cap_one(tips: jnp.ndarray, K: int):
     return A, b
 
 
+def _cap_triples_one(tips: jnp.ndarray, K: int):
+    """Eq. (28)'s N_K = C(K, 3) cap rows as printed: the plane through every triple of tips,
+    oriented so that the origin is inside. Degenerate triples (collinear tips, or a plane
+    through the origin) become padding rows (a = 0, b = +inf)."""
+    tri = _triples(K)
+    P0, P1, P2 = tips[tri[:, 0]], tips[tri[:, 1]], tips[tri[:, 2]]
+    w = jnp.cross(P1 - P0, P2 - P0)
+    wn = jnp.linalg.norm(w, axis=-1)
+    scale = jnp.max(jnp.linalg.norm(tips, axis=-1))
+    ok = wn > 1e-12 * scale * scale
+    w = w / jnp.where(ok, wn, 1.0)[:, None]
+    d = jnp.sum(w * P0, axis=-1)
+    flip = jnp.where(d < 0, -1.0, 1.0)
+    w, d = w * flip[:, None], d * flip
+    ok = ok & (d > 1e-12 * scale)
+    return jnp.where(ok[:, None], w, 0.0), jnp.where(ok, d, jnp.inf)
+
+
+def _triples_one(n, mu, JT, tau_max, K: int):
+    a, b0, v = _cone_one(n, mu, K)
+    f_max = edge_maxima(JT, tau_max, v)
+    A_cap, b_cap = _cap_triples_one(f_max[:, None] * v, K)
+    return jnp.concatenate([a, A_cap], 0), jnp.concatenate([b0, b_cap], 0)
+
+
 def _paper_one(n, mu, JT, tau_max, K: int):
     a, b0, v = _cone_one(n, mu, K)
     f_max = edge_maxima(JT, tau_max, v)
@@ -157,6 +189,7 @@ def _batched(fn, n_core: int):
 _cone_b = _batched(_cone_one, 2)
 _paper_b = _batched(_paper_one, 4)
 _exact_b = _batched(_exact_one, 4)
+_triples_b = _batched(_triples_one, 4)
 
 
 def _check(n, mu, K, JT=None, tau_max=None):
@@ -200,6 +233,21 @@ def paper_polyhedron(n, mu, K: int, JT, tau_max) -> tuple[jnp.ndarray, jnp.ndarr
     """
     K = _check(n, mu, K, JT, tau_max)
     return _paper_b((n, mu, JT, tau_max), (1, 0, 2, 1), K)
+
+
+def triples_polyhedron(n, mu, K: int, JT, tau_max) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Eq. (28) as printed: the cone capped by the planes through every triple of Theorem 3's tips.
+
+    n (…, 3), mu (…), JT (…, 4, 3), tau_max (…, 4) → A (…, K + C(K,3), 3), b (…, K + C(K,3)).
+    Rows 0..K-1 are the cone facets (b = 0), then one row per tip triple in
+    ``itertools.combinations`` order (degenerate ones padded with a = 0, b = +inf).
+    """
+    K = _check(n, mu, K, JT, tau_max)
+    return _triples_b((n, mu, JT, tau_max), (1, 0, 2, 1), K)
+
+
+#: The polyhedron kinds by name (the ``mode`` of grasp and synthesis functions).
+MODES = ("paper", "triples", "exact")
 
 
 def exact_polyhedron(n, mu, K: int, JT, tau_max) -> tuple[jnp.ndarray, jnp.ndarray]:

@@ -50,6 +50,7 @@ from jaxgrasp.equilibrium import equilibrium_np
 from jaxgrasp.grasp import finger_constraints
 from jaxgrasp.hand import Hand
 from jaxgrasp.lp import bucket_size, disturbance_resistance, solve_margin
+from jaxgrasp.polyhedron import MODES
 from jaxgrasp.qp import project_polytope
 
 G_MS2 = 9.81
@@ -99,7 +100,7 @@ class SynthesisOptions:
     """Knobs of :func:`synthesize` (defaults are the ones measured in bench/README.md)."""
 
     K: int = 8  #: friction-cone edges
-    mode: str = "paper"  #: polyhedron: "paper" (eq. 28) or "exact"
+    mode: str = "paper"  #: polyhedron: "paper" (eq. 28, hull cap), "triples" (eq. 28 as printed) or "exact"
     grid_xz: tuple = (-0.015, -0.0075, 0.0, 0.0075, 0.015)  #: start offsets of p_m,x and p_m,z [m]
     grid_qs: tuple = (0.0, 0.02, 0.04, 0.06)  #: start values of q11 and q21 [m]
     grid_y: tuple = (-0.01, 0.0, 0.01)  #: start offsets of p_m,y [m] (past the paper)
@@ -119,8 +120,8 @@ class SynthesisOptions:
 
     def __post_init__(self):
         check_K(self.K)
-        if self.mode not in ("paper", "exact"):
-            raise ValueError(f"mode: expected 'paper' or 'exact', got {self.mode!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode: expected one of {', '.join(repr(m) for m in MODES)}, got {self.mode!r}")
         for name in ("n_starts", "pg_iters", "n_candidates", "n_single", "rounds", "n_results"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)!r}")
@@ -652,5 +653,5 @@ def synthesize(hand: Hand, obj: ObjectModel, orientations, contacts, p_m0, q_s0=
         by_orientation[o] = history
     grasps.sort(key=lambda g: -g.margin)
     stats = {"grasps_evaluated": pb.n_evals, "seconds": dict(pb.times), "total_s": time.perf_counter() - t_all,
-             "history": histories, "history_by_orientation": by_orientation}  # fmt: skip
+             "mode": opt.mode, "K": opt.K, "history": histories, "history_by_orientation": by_orientation}  # fmt: skip
     return SynthesisResult(grasps, "; ".join(reasons), stats)

@@ -35,15 +35,16 @@ def _example3_report(K: int, mode: str, optimize: bool = True) -> dict:
     paper = dict(r["paper"], optimized={"xi_N": opt["xi_N"], "q_s_mm": opt["q_s_mm"], "p_m_xz_mm": opt["p_m_xz_mm"], "forces_N": opt["forces_N"]})
     out = {
         "paper": paper,
-        "ours": {"initial": ours, "optimized": None, "optimized_extended": None, "optimized_motor_limits": None},
+        "ours": {"initial": ours, "optimized": None, "optimized_extended": None, "optimized_motor_limits": None, "optimized_other_cap": None},
         "choices": dict(r["choices"]),
-        "sensitivity": example3_sensitivity(K=K),
+        "sensitivity": example3_sensitivity(K=K, mode=mode),
     }
     if optimize:
         s = example3_optimized_summary(K=K, mode=mode, initial_xi=ours["xi_N"])
         out["ours"]["optimized"] = s["paper_scope"]
         out["ours"]["optimized_extended"] = s["extended"]
         out["ours"]["optimized_motor_limits"] = s["paper_scope_motor_limits"]
+        out["ours"]["optimized_other_cap"] = s["paper_scope_other_cap"]
         out["choices"].update(s["choices"])
     return out
 
@@ -64,24 +65,25 @@ def _print_example3(rep: dict) -> None:
     print("  joint torques tau_2..4 [N·m], f_5 [N]:")
     for i in range(4):
         print(f"   finger {i}: {_fmt_vec(o['torques'][i])}")
-    print("  why they differ: the joint-side limits are inferred (motor torque x gear ratio); xi scales with them:")
+    print("  what it depends on: the joint-side limits are inferred (motor torque x gear ratio), and the cap of eq. (28) is a choice:")
     for name, s in rep["sensitivity"].items():
-        print(f"   {name:32s} tau_max = {s['tau_max_finger0']} -> xi = {s['xi_N']:.2f} N")
+        print(f"   {name:32s} cap {s['mode']!r:9s} tau_max = {s['tau_max_finger0']} -> xi = {s['xi_N']:.2f} N")
     print(f"  choices: {rep['choices']['polyhedron']}; IK branch: {rep['choices']['ik_branch']}")
     print(f"           frames: {rep['choices']['frame_map']}; p_m,y = {rep['choices']['p_m_y_m']} m")
     opt = rep["ours"].get("optimized")
     if not opt:
         return
     po = rep["paper"]["optimized"]
-    cols = [opt, rep["ours"]["optimized_extended"], rep["ours"]["optimized_motor_limits"]]
+    cols = [opt, rep["ours"]["optimized_extended"], rep["ours"]["optimized_motor_limits"], rep["ours"]["optimized_other_cap"]]
+    other = cols[3]["mode"]
     mm = lambda v: _fmt_vec(np.array(v) * 1e3, nd=1)  # noqa: E731
     print()
     print("Example 3 optimized (Sec. 3.4: problems (44) and (45) by turns, from the initial values above)")
     print(f"  point set: {rep['choices']['point_set']}")
-    print(f"  {'':28s} {'paper':>16s} {'ours (paper scope)':>22s} {'ours (+ p_m,y, psi)':>22s} {'motor torques as limits':>24s}")
+    print(f"  {'':28s} {'paper':>12s} {'ours (paper scope)':>19s} {'ours (+ p_m,y, psi)':>20s} {'motor torques':>15s} {'cap ' + repr(other):>15s}")
 
     def row(label, paper, fmt):
-        print(f"  {label:28s} {paper:>16s} {fmt(cols[0]):>22s} {fmt(cols[1]):>22s} {fmt(cols[2]):>24s}")
+        print(f"  {label:28s} {paper:>12s} {fmt(cols[0]):>19s} {fmt(cols[1]):>20s} {fmt(cols[2]):>15s} {fmt(cols[3]):>15s}")
 
     row("xi [N]", f"{po['xi_N']:.2f}", lambda c: f"{c['xi_N']:.2f}")
     row("xi gain over initial", f"{po['xi_N'] / rep['paper']['xi_N']:.2f}x", lambda c: f"{c['xi_gain']:.2f}x")
@@ -92,8 +94,8 @@ def _print_example3(rep: dict) -> None:
     row("inside object area", "-", lambda c: str(c["inside_object_area"]))
     row("exact resistance min [N]", "-", lambda c: f"{c['resist_min_N']:.2f}")
     row("grasps evaluated", "-", lambda c: f"{c['grasps_evaluated']:d}")
-    print("  (the last column: paper scope, joint limits 1.4 N·m and f5 / 4, its gain from its own initial xi)")
-    print(f"  why xi gains less than the paper's 3.1x: {rep['choices']['why_gain']}")
+    print(f"  (last two columns, paper scope, each gain from its own initial xi: the joint limits 1.4 N·m and f5 / 4; the cap {other!r} of eq. (28))")
+    print(f"  why ours differs from the paper: {rep['choices']['why_gain']}")
 
 
 def cmd_example3(args) -> int:
@@ -271,7 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("example3", help="reproduce the paper's Example 3 beside the paper's numbers")
     e.add_argument("--json", action="store_true", help="print JSON")
     e.add_argument("--K", type=int, default=8, help="friction-cone edges (default 8)")
-    e.add_argument("--mode", choices=("paper", "exact"), default="paper", help="constraint polyhedron")
+    e.add_argument("--mode", choices=("triples", "paper", "exact"), default="triples",
+                   help="constraint polyhedron: eq. (28) as printed (triples, default), its hull cap (paper), or exact")
     e.add_argument("--no-optimize", dest="optimize", action="store_false", help="forces at the initial configuration only")
     e.set_defaults(func=cmd_example3)
     p = sub.add_parser("precompute", help="run the batch over a catalog into a grasp database")

@@ -76,7 +76,20 @@ def evaluate_configuration(hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, m
     }
 
 
-def example3_forces(K: int = 8, mode: str = "paper", hand=None) -> dict:
+#: The polyhedron Example 3 is reproduced with: eq. (28) as printed (K + C(K,3) rows, a cap
+#: plane through every triple of tips). With it the initial ξ is 7.8 N against the paper's 7.1 N
+#: and the LP is friction-bound at ~4 N on every finger, like the printed forces (3.3-3.6 N);
+#: with the hull cap ("paper", the pipeline's default) it is 23.5 N. See bench/README.md.
+EXAMPLE3_MODE = "triples"
+
+POLYHEDRON_TEXT = {
+    "paper": "paper, hull cap (eq. 28: inscribed {K}-gon cone capped by the hull faces of Theorem 3's edge maxima, 2K-2 rows)",
+    "triples": "triples (eq. 28 as printed: inscribed {K}-gon cone and a cap plane through every triple of Theorem 3's edge maxima, K + C(K,3) rows)",
+    "exact": "exact ({K}-gon cone ∩ |Jᵀf| <= τ_max)",
+}
+
+
+def example3_forces(K: int = 8, mode: str = EXAMPLE3_MODE, hand=None) -> dict:
     """Example 3, forces only, at the paper's initial configuration. Returns a JSON-able dict."""
     ex = paper_examples()["example_3"]
     init = ex["initial"]
@@ -114,7 +127,7 @@ def example3_forces(K: int = 8, mode: str = "paper", hand=None) -> dict:
             "ik_combinations_solved": ours["n_combinations"],
         },
         "choices": {
-            "polyhedron": f"{mode} (eq. 28: inscribed {K}-gon cone capped at Theorem 3's edge maxima)" if mode == "paper" else f"exact ({K}-gon cone ∩ |Jᵀf| <= τ_max)",
+            "polyhedron": POLYHEDRON_TEXT[mode].format(K=K),
             "K": K,
             "mass_kg": mass,
             "gravity": "m·g along +Y_h (ERRATA: derived from the printed force sums)",
@@ -140,19 +153,21 @@ def motor_limits_hand(hand=None):
     return dataclasses.replace(hand, tau_max=jax.numpy.asarray(literal))
 
 
-def example3_sensitivity(K: int = 8) -> dict:
-    """ξ at Example 3's initial configuration under other readings of the joint limits.
+def example3_sensitivity(K: int = 8, mode: str = EXAMPLE3_MODE) -> dict:
+    """ξ at Example 3's initial configuration under the other readings the paper leaves open.
 
     The joint-side limits are the largest inferred quantity (ERRATA): the paper gives motor
-    torques (1.4 / 0.3 N·m) and gear ratios, not joint limits. This reruns the example with the
-    motor torques taken literally as joint limits (no gear multiplication).
+    torques (1.4 / 0.3 N·m) and gear ratios, not joint limits; and how the torque cap is faceted
+    from the K tips is a choice. This reruns the example with the motor torques taken literally
+    as joint limits (no gear multiplication), and with the other cap of eq. (28).
     """
     hand = jg.paper_hand()
     lit = motor_limits_hand(hand)
+    other = "paper" if mode == "triples" else "triples"
     out = {}
-    for name, h in (("geared (ours)", hand), ("motor torques as joint limits", lit)):
-        r = example3_forces(K=K, hand=h)["ours"]
-        out[name] = {"xi_N": r["xi_N"], "margin_N": r["margin_N"], "tau_max_finger0": np.asarray(h.tau_max)[0].tolist()}
+    for name, h, m in (("geared (ours)", hand, mode), ("motor torques as joint limits", lit, mode), (f"geared, cap '{other}'", hand, other)):
+        r = example3_forces(K=K, hand=h, mode=m)["ours"]
+        out[name] = {"xi_N": r["xi_N"], "margin_N": r["margin_N"], "tau_max_finger0": np.asarray(h.tau_max)[0].tolist(), "mode": m}
     return out
 
 
@@ -207,7 +222,7 @@ def mirror_point_set(patch_radius: float = 0.03, curvature_radius: float = 0.12,
     return np.concatenate(pts), np.concatenate(nrm), np.array(idx)
 
 
-def example3_optimized(K: int = 8, mode: str = "paper", extended: bool = False, options=None, hand=None) -> dict:
+def example3_optimized(K: int = 8, mode: str = EXAMPLE3_MODE, extended: bool = False, options=None, hand=None) -> dict:
     """Example 3 optimized from the paper's initial values on :func:`mirror_point_set`.
 
     ``extended=False`` is the paper's problem: x = (p_m,xz, q_s) and the contacts, with the
@@ -266,7 +281,7 @@ def _summary(g, initial_xi: float, stats: dict, hand) -> dict:
     }
 
 
-def example3_optimized_summary(K: int = 8, mode: str = "paper", initial_xi: float | None = None) -> dict:
+def example3_optimized_summary(K: int = 8, mode: str = EXAMPLE3_MODE, initial_xi: float | None = None) -> dict:
     """Both optimizations of Example 3 (paper scope and extended) as JSON-able summaries
     (computed once per process and (K, mode): the synthesis is deterministic)."""
     import copy
@@ -283,20 +298,25 @@ def _example3_optimized_summary(K: int, mode: str, initial_xi: float | None) -> 
     for key, ext in (("paper_scope", False), ("extended", True)):
         r = example3_optimized(K=K, mode=mode, extended=ext)
         out[key] = _summary(r["grasp"], initial_xi, r["stats"], hand)
-    # The sensitivity case: the paper's scope with the motor torques as the joint limits,
-    # its gain measured from its own initial ξ.
+    # The sensitivity cases, in the paper's scope, each gain from its own initial ξ: the motor
+    # torques as the joint limits, and the other cap of eq. (28).
     lit = motor_limits_hand(hand)
     r = example3_optimized(K=K, mode=mode, extended=False, hand=lit)
     out["paper_scope_motor_limits"] = _summary(r["grasp"], example3_forces(K=K, mode=mode, hand=lit)["ours"]["xi_N"], r["stats"], lit)
+    other = "paper" if mode == "triples" else "triples"
+    r = example3_optimized(K=K, mode=other, extended=False)
+    out["paper_scope_other_cap"] = dict(_summary(r["grasp"], example3_forces(K=K, mode=other)["ours"]["xi_N"], r["stats"], hand), mode=other)
     out["choices"] = {
         "point_set": "door-mirror-like (pipeline.examples.mirror_point_set): spherical caps (R = 0.12 m, 30 mm) tangent at A-D "
         "with the printed normals, on an ellipsoid body (90/45/60 mm)",
         "synthesis": "grid of starts -> projected gradient (44) (envelope-theorem gradient, exact projection) <-> contact search (45), "
         "see jaxgrasp/synthesis.py",
-        "why_gain": "our inferred joint limits (motor torque x gear) already give xi = 3.3x the paper's at the initial pose, and no "
-        "base layout that reaches A-D changes that: over all 1,363 reaching layouts of a 2 mm grid (theta_bar <= 75 deg, any p_m,y) "
-        "xi_0 is 19.6-27.2 N, never the paper's 7.1 N (bench/search_hand_layout.py --xi0). The reachable set around the initial "
-        "pose is small and V* varies little over it. With the motor torques taken as joint limits (xi_0 = 2.1 N, the paper's "
-        "regime) the same synthesis gains 2.2x (bench/bench_synthesis.py).",
+        "why_gain": "eq. (28) as printed (a cap plane through every one of the C(K,3) tip triples) puts the initial pose in the "
+        "paper's regime: xi_0 = 7.84 N (paper 7.1 N), the LP friction-bound at 3.96 N on every finger like the printed forces "
+        "(3.3-3.6 N from their friction facets). The synthesis reaches 15.96 N in the paper's scope (2.04x) and 19.75 N with "
+        "p_m,y and psi (2.52x), short of the paper's 22 N: the paper's optimum (q_s = (36, 13) mm, p_m,xz = (-2.8, 76) mm) "
+        "lies outside our inferred reachable set (A, B, D out of reach there; Fig. 5, the layout, is missing). With the hull "
+        "cap (mode 'paper', the catalog's default) the initial pose is already strong (23.46 N) and the gain is 1.16x; no base "
+        "layout changes that (bench/search_hand_layout.py --xi0). Figures: bench/README.md.",
     }
     return out

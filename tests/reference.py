@@ -19,6 +19,8 @@ object (the finger force pushes along +n); a padding row of a polyhedron has a =
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull
@@ -143,6 +145,31 @@ def np_paper_polyhedron(
     A[K : K + len(cap)] = cap[:, :3]
     b[K : K + len(cap)] = -cap[:, 3]
     return A, b
+
+
+def np_triples_polyhedron(
+    n: np.ndarray, mu: float, K: int, JT: np.ndarray, tau_max: np.ndarray, t1: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (28) as printed: cone facets (K), then for every triple of tips (K choose 3) the
+    plane through the three, as a unit row oriented so that the origin is inside (b > 0).
+    Triples of collinear tips or with the plane through the origin are left out (no row).
+    Returns A (K + T, 3), b (K + T,) with T <= C(K, 3), in no particular order.
+    """
+    A_c, b_c, _ = np_friction_cone(n, mu, K, t1)
+    tips = paper_tips(n, mu, K, JT, tau_max, t1)
+    scale = np.max(np.linalg.norm(tips, axis=1))
+    rows, rhs = [], []
+    for i, j, k in itertools.combinations(range(K), 3):
+        w = np.cross(tips[j] - tips[i], tips[k] - tips[i])
+        if np.linalg.norm(w) <= 1e-12 * scale * scale:
+            continue
+        w /= np.linalg.norm(w)
+        d = w @ tips[i]
+        if abs(d) <= 1e-12 * scale:
+            continue
+        rows.append(np.sign(d) * w)
+        rhs.append(abs(d))
+    return np.vstack([A_c, np.array(rows).reshape(-1, 3)]), np.concatenate([b_c, rhs])
 
 
 def pad_rows(A: np.ndarray, b: np.ndarray, R: int) -> tuple[np.ndarray, np.ndarray]:

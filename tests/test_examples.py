@@ -18,7 +18,7 @@ import pytest
 
 import jaxgrasp as jg
 from jaxgrasp.kinematics import finger_fk_hand, finger_torques
-from pipeline.examples import evaluate_configuration, example3_forces, example3_sensitivity, paper_examples
+from pipeline.examples import EXAMPLE3_MODE, evaluate_configuration, example3_forces, example3_sensitivity, paper_examples
 
 ROOT = Path(__file__).resolve().parent.parent
 BUNDLED = ROOT / "pipeline" / "data" / "paper_examples.json"
@@ -163,20 +163,24 @@ def test_bundled_paper_data():
 
 def test_sensitivity_smaller_limits_smaller_xi(result):
     s = example3_sensitivity()
-    assert len(s) >= 2
+    assert len(s) >= 3
     entries = list(s.values())
     pairs = 0
     for a in entries:
         for b in entries:
             ta, tb = np.asarray(a["tau_max_finger0"]), np.asarray(b["tau_max_finger0"])
-            if np.all(ta <= tb) and np.any(ta < tb):
+            if a["mode"] == b["mode"] and np.all(ta <= tb) and np.any(ta < tb):
                 assert a["xi_N"] < b["xi_N"], (a, b)
                 assert a["margin_N"] < b["margin_N"], (a, b)
                 pairs += 1
     assert pairs >= 1
-    # One of them is the hand as used by example3_forces.
-    ours = [e for e in entries if e["tau_max_finger0"] == np.asarray(HAND.tau_max)[0].tolist()]
+    # One of them is the hand and polyhedron as used by example3_forces.
+    ours = [e for e in entries if e["tau_max_finger0"] == np.asarray(HAND.tau_max)[0].tolist() and e["mode"] == EXAMPLE3_MODE]
     assert len(ours) == 1 and ours[0]["xi_N"] == pytest.approx(result["ours"]["xi_N"], rel=1e-12)
+    # The printed cap (every tip triple) lies inside the hull cap, so its V* cannot be larger.
+    by_mode = {e["mode"]: e for e in entries if e["tau_max_finger0"] == ours[0]["tau_max_finger0"]}
+    assert set(by_mode) == {"paper", "triples"}
+    assert by_mode["triples"]["margin_N"] <= by_mode["paper"]["margin_N"] + 1e-9
 
 
 def test_unreachable_contact_names_it(geometry):

@@ -327,3 +327,48 @@ def test_example2_paper_hand(finger):
     assert (h_r <= 0).sum() > 100
     assert ((h_e <= 0) == (h_r <= 0))[clear].all()
     assert (tips @ Ax.T - bx <= 1e-9 * np.maximum(1.0, bx)).all()
+
+
+# --------------------------------------------------------------------------- eq. (28) as printed
+
+
+@pytest.mark.parametrize("K", (4, 6, 8))
+def test_triples_equals_reference_and_lies_inside_the_hull(K):
+    """triples_polyhedron: K + C(K,3) rows; its real rows are the numpy reference's planes
+    through every triple of tips (as a set), and its feasible set is inside the hull cap's
+    (every triple plane keeps the origin; a plane that is not a hull face cuts into it)."""
+    from math import comb
+
+    from jaxgrasp import paper_polyhedron, triples_polyhedron
+
+    normals, mu, JT, tau = _draw(K, seed=300 + K, n=8)
+    A, b = (np.asarray(x) for x in triples_polyhedron(normals, mu, K, JT, tau))
+    Ah, bh = (np.asarray(x) for x in paper_polyhedron(normals, mu, K, JT, tau))
+    assert A.shape == (8, K + comb(K, 3), 3) and b.shape == (8, K + comb(K, 3))
+    rng = np.random.default_rng(K)
+    cut = 0
+    for j in range(8):
+        real = ref.real_rows(A[j], b[j])
+        assert np.all(b[j][real][K:] > 0)
+        Ar, br = ref.np_triples_polyhedron(normals[j], mu[j], K, JT[j], tau[j])
+        assert real.sum() == len(br)
+        assert _same_row_sets(A[j][real], b[j][real], Ar, br)
+        # the hull's cap faces are among the triple planes
+        rh = ref.real_rows(Ah[j], bh[j])
+        Ahu, bhu = _unit_rows(Ah[j][rh], bh[j][rh])
+        Au, bu = _unit_rows(A[j][real], b[j][real])
+        X, Y = np.hstack([Ahu[K:], bhu[K:, None]]), np.hstack([Au[K:], bu[K:, None]])
+        scale = np.max(bhu[K:])
+        assert (np.linalg.norm((X[:, None] - Y[None]) / np.array([1, 1, 1, scale]), axis=-1).min(axis=1) <= 1e-9).all()
+        # points of the hull (and around it): inside the triples set => inside the hull
+        _, _, edges = ref.np_friction_cone(normals[j], mu[j], K)
+        verts = np.vstack([np.zeros(3), ref.paper_tips(normals[j], mu[j], K, JT[j], tau[j])])
+        w = rng.dirichlet(np.full(K + 1, 0.5), size=4000)
+        # shrunk toward the origin (the triples set is the hull cut down, around 0), plus noise
+        pts = (w @ verts) * rng.uniform(0.0, 1.2, size=(4000, 1)) + rng.normal(size=(4000, 3)) * 0.02 * scale
+        inside_t = (pts @ Au.T - bu).max(axis=1) <= -1e-9 * scale
+        inside_h = (pts @ Ahu.T - bhu).max(axis=1) <= 1e-9 * scale
+        assert inside_t.sum() > 200
+        assert np.all(inside_h[inside_t])  # triples ⊆ hull
+        cut += int((inside_h & ~inside_t).sum())
+    assert cut > 0  # and strictly smaller somewhere, so the two modes differ

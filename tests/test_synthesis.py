@@ -10,14 +10,16 @@ finite differences of V*, monotone V, the Example 3 figures, and bad input.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 import jaxgrasp as jg
 from jaxgrasp import synthesis as S
 from jaxgrasp.kinematics import EXAMPLE_R_HM, example_p_m, finger_ik_hand
-from pipeline.examples import example3_forces, mirror_point_set, paper_examples
-from tests.reference import highs_margin, np_equilibrium, np_paper_polyhedron
+from pipeline.examples import EXAMPLE3_MODE, example3_forces, mirror_point_set, paper_examples
+from tests.reference import highs_margin, np_equilibrium, np_paper_polyhedron, np_triples_polyhedron, pad_rows
 from tests.test_kinematics import finger_params, np_fk
 
 HAND = jg.paper_hand()
@@ -32,10 +34,17 @@ def mirror():
     return obj, idx
 
 
-@pytest.fixture(scope="module")
-def result(mirror):
+@pytest.fixture(scope="module", params=["paper", EXAMPLE3_MODE])
+def result(mirror, request):
+    """Example 3 synthesized in the paper's scope, with the hull cap ("paper", the pipeline's
+    default) and with eq. (28) as printed ("triples", Example 3's)."""
     obj, idx = mirror
-    return S.synthesize(HAND, obj, EXAMPLE_R_HM, idx, example_p_m("example_3_initial"), (0.0, 0.0), PAPER_SCOPE)
+    opt = dataclasses.replace(PAPER_SCOPE, mode=request.param)
+    return S.synthesize(HAND, obj, EXAMPLE_R_HM, idx, example_p_m("example_3_initial"), (0.0, 0.0), opt)
+
+
+def _mode(result) -> str:
+    return result.stats["mode"]
 
 
 def _np_frames(P, q):
@@ -87,7 +96,10 @@ def test_every_grasp_is_valid_independently(result, mirror):
             assert z5 @ n_i0 >= np.cos(float(HAND.theta_bar[i])) - 1e-9
             JT_h = (_np_jacobian(P, q)[:, 1:]).T @ R.T  # τ = JT_h f_h
             assert np.allclose(JT_h @ g.forces_h[i], g.torques[i], rtol=1e-6, atol=1e-6)
-            A, b = np_paper_polyhedron(normals_h[i], obj.mu, PAPER_SCOPE.K, JT_h, np.asarray(HAND.tau_max)[i])
+            build = np_triples_polyhedron if _mode(result) == "triples" else np_paper_polyhedron
+            A, b = build(normals_h[i], obj.mu, PAPER_SCOPE.K, JT_h, np.asarray(HAND.tau_max)[i])
+            if build is np_triples_polyhedron:  # pad to a common row count for the stacked LP
+                A, b = pad_rows(A, b, PAPER_SCOPE.K + 56)
             A_f.append(A)
             b_f.append(b)
         A_e, b_e = np_equilibrium(contacts_h, g.p_m, g.mg_h)
@@ -105,7 +117,7 @@ def test_reported_V_is_the_engine_V_at_the_returned_configuration(result, mirror
     for g in result.grasps:
         ch = g.p_m + g.contacts_m @ g.R_hm.T
         nh = g.normals_m @ g.R_hm.T
-        ev = S.evaluate(HAND, ch[None], nh[None], g.q_s[None], g.p_m[None], g.mg_h, obj.mu, branches=g.branches[None])
+        ev = S.evaluate(HAND, ch[None], nh[None], g.q_s[None], g.p_m[None], g.mg_h, obj.mu, mode=_mode(result), branches=g.branches[None])
         assert ev.margin[0] == pytest.approx(g.margin, rel=1e-9, abs=1e-12)
 
 
@@ -116,9 +128,13 @@ def test_V_never_decreases(result):
 
 
 def test_example3_raises_xi_and_balances_the_ellipsoid(result):
-    xi0 = example3_forces()["ours"]["xi_N"]
+    """Issue 3's Example 3 bar: from the paper's initial values, ξ at least 2x with eq. (28) as
+    printed (measured 7.84 -> 15.96 N, 2.04x; the paper 7.1 -> 22 N), d_min·σ nearly equal.
+    With the hull cap the initial pose is already strong (23.46 N) and the gain is 1.16x."""
+    mode = _mode(result)
+    xi0 = example3_forces(mode=mode)["ours"]["xi_N"]
     g = result.grasps[0]
-    assert g.xi > xi0 * 1.1  # measured 1.16x (see bench/README.md; the issue asks 2x)
+    assert g.xi >= xi0 * (2.0 if mode == "triples" else 1.1), (mode, xi0, g.xi)
     ds = g.margin * g.sigma
     assert ds.max() / ds.min() <= 1.5
 
