@@ -15,8 +15,9 @@ max–min margin V* (34)-(36):
   along the gradient), then the exact IK is re-checked and the step is accepted only when V*
   does not decrease (backtracking otherwise): every iterate is feasible and V is monotone.
   Multi-start: a grid of starts is evaluated as one batch; the best few are optimized as a batch.
-* **(45)** over the contacts at fixed x: for each finger, up to ``n_candidates`` points of 𝒞
-  within ``r_contact`` of its current contact (the current one included), every combination
+* **(45)** over the contacts at fixed x: for each finger, up to ``n_single`` points of 𝒞
+  within ``r_contact`` of its current contact (the current one included); every combination
+  of the first ``n_candidates`` of them, and every move of one finger to any of them, is
   evaluated as one batch of LPs (each with its IK-branch combinations). The current
   combination is in the batch, so V never decreases.
 * Rounds of (44) and (45) alternate until V improves by less than ``tol_N``.
