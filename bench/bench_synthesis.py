@@ -68,28 +68,27 @@ def main(argv=None) -> int:
         h = hands[hname]
         opt = S.SynthesisOptions(mode=mode, **kw)
         xi0 = example3_forces(hand=h, mode=mode)["ours"]["xi_N"]
-        if True:
+        t0 = time.perf_counter()
+        S.synthesize(h, obj, EXAMPLE_R_HM, idx, p0, (0.0, 0.0), opt)
+        t_first = time.perf_counter() - t0
+        best = None
+        for _ in range(args.repeat):
             t0 = time.perf_counter()
-            S.synthesize(h, obj, EXAMPLE_R_HM, idx, p0, (0.0, 0.0), opt)
-            t_first = time.perf_counter() - t0
-            best = None
-            for _ in range(args.repeat):
-                t0 = time.perf_counter()
-                r = S.synthesize(h, obj, EXAMPLE_R_HM, idx, p0, (0.0, 0.0), opt)
-                t = time.perf_counter() - t0
-                if best is None or t < best[0]:
-                    best = (t, r)
-            t, r = best
-            worst = max(worst, t)
-            g = r.grasps[0]
-            ds = g.margin * g.sigma
-            stages = ", ".join(f"{k} {v:.2f} s" for k, v in r.stats["seconds"].items())
-            print(f"\n[{hname} | cap {mode!r} | {sname}] first call {t_first:.1f} s; best of {args.repeat}: {t:.2f} s ({stages})")
-            print(f"  grasps evaluated (LPs): {r.stats['grasps_evaluated']:,}; grasps returned: {len(r.grasps)}")
-            print(f"  xi {xi0:.2f} -> {g.xi:.2f} N ({g.xi / xi0:.2f}x; paper 7.1 -> 22 N, 3.1x); V* {g.margin:.2f} N; "
-                  f"d_min*sigma max/min {ds.max() / ds.min():.3f}; resist_min {g.resist_min:.1f} N")  # fmt: skip
-            print(f"  p_m = {np.round(g.p_m * 1e3, 1).tolist()} mm, q_s = {np.round(g.q_s * 1e3, 1).tolist()} mm; "
-                  f"V after each stage: {[round(v, 2) for _, v in r.stats['history'][0]]}")  # fmt: skip
+            r = S.synthesize(h, obj, EXAMPLE_R_HM, idx, p0, (0.0, 0.0), opt)
+            t = time.perf_counter() - t0
+            if best is None or t < best[0]:
+                best = (t, r)
+        t, r = best
+        worst = max(worst, t)
+        g = r.grasps[0]
+        ds = g.margin * g.sigma
+        stages = ", ".join(f"{k} {v:.2f} s" for k, v in r.stats["seconds"].items())
+        print(f"\n[{hname} | cap {mode!r} | {sname}] first call {t_first:.1f} s; best of {args.repeat}: {t:.2f} s ({stages})")
+        print(f"  grasps evaluated (LPs): {r.stats['grasps_evaluated']:,}; grasps returned: {len(r.grasps)}")
+        print(f"  xi {xi0:.2f} -> {g.xi:.2f} N ({g.xi / xi0:.2f}x; paper 7.1 -> 22 N, 3.1x); V* {g.margin:.2f} N; "
+              f"d_min*sigma max/min {ds.max() / ds.min():.3f}; resist_min {g.resist_min:.1f} N")  # fmt: skip
+        print(f"  p_m = {np.round(g.p_m * 1e3, 1).tolist()} mm, q_s = {np.round(g.q_s * 1e3, 1).tolist()} mm; "
+              f"V after each stage: {[round(v, 2) for _, v in r.stats['history'][0]]}")  # fmt: skip
     print(f"\nSUMMARY bench_synthesis: slowest synthesis {worst:.2f} s after compilation (bar 5 s) -> {'PASS' if worst <= 5 else 'MISS'}")
     return 0
 

@@ -84,13 +84,10 @@ def _triples(K: int) -> np.ndarray:
     return np.array(list(itertools.combinations(range(K), 3)), dtype=np.int64)
 
 
-def _cap_one(tips: jnp.ndarray, K: int):
-    """Faces of conv{0, tips} not through the origin, as ≤ K-2 rows (a, b) plus padding.
-
-    Every triple of tips spans a candidate plane; it is a face when no tip lies beyond it.
-    Coplanar tips make several triples span one face: only the triple made of the three
-    lowest-indexed tips on that plane is kept, so each face appears once.
-    """
+def _triple_planes(tips: jnp.ndarray, K: int):
+    """The plane through every triple of tips: unit w (T, 3) and d (T,) with w·f <= d keeping
+    the origin inside, ok (T,) False for degenerate triples (collinear tips, or a plane
+    through the origin), the triples (T, 3) and the tips' scale."""
     tri = _triples(K)  # (T, 3) static
     P0, P1, P2 = tips[tri[:, 0]], tips[tri[:, 1]], tips[tri[:, 2]]
     w = jnp.cross(P1 - P0, P2 - P0)  # (T, 3)
@@ -101,7 +98,17 @@ def _cap_one(tips: jnp.ndarray, K: int):
     d = jnp.sum(w * P0, axis=-1)
     flip = jnp.where(d < 0, -1.0, 1.0)  # orient so that the origin is inside
     w, d = w * flip[:, None], d * flip
-    ok = ok & (d > 1e-12 * scale)
+    return w, d, ok & (d > 1e-12 * scale), tri, scale
+
+
+def _cap_one(tips: jnp.ndarray, K: int):
+    """Faces of conv{0, tips} not through the origin, as ≤ K-2 rows (a, b) plus padding.
+
+    Every triple of tips spans a candidate plane; it is a face when no tip lies beyond it.
+    Coplanar tips make several triples span one face: only the triple made of the three
+    lowest-indexed tips on that plane is kept, so each face appears once.
+    """
+    w, d, ok, tri, scale = _triple_planes(tips, K)
     h = tips @ w.T - d[None, :]  # (K, T): > 0 beyond the plane
     tol = 1e-9 * scale
     valid = ok & jnp.all(h <= tol, axis=0)
@@ -121,35 +128,26 @@ def _cap_one(tips: jnp.ndarray, K: int):
 
 
 def _cap_triples_one(tips: jnp.ndarray, K: int):
-    """Eq. (28)'s N_K = C(K, 3) cap rows as printed: the plane through every triple of tips,
-    oriented so that the origin is inside. Degenerate triples (collinear tips, or a plane
-    through the origin) become padding rows (a = 0, b = +inf)."""
-    tri = _triples(K)
-    P0, P1, P2 = tips[tri[:, 0]], tips[tri[:, 1]], tips[tri[:, 2]]
-    w = jnp.cross(P1 - P0, P2 - P0)
-    wn = jnp.linalg.norm(w, axis=-1)
-    scale = jnp.max(jnp.linalg.norm(tips, axis=-1))
-    ok = wn > 1e-12 * scale * scale
-    w = w / jnp.where(ok, wn, 1.0)[:, None]
-    d = jnp.sum(w * P0, axis=-1)
-    flip = jnp.where(d < 0, -1.0, 1.0)
-    w, d = w * flip[:, None], d * flip
-    ok = ok & (d > 1e-12 * scale)
+    """Eq. (28)'s N_K = C(K, 3) cap rows as printed: every triple's plane; degenerate triples
+    become padding rows (a = 0, b = +inf)."""
+    w, d, ok, _, _ = _triple_planes(tips, K)
     return jnp.where(ok[:, None], w, 0.0), jnp.where(ok, d, jnp.inf)
 
 
-def _triples_one(n, mu, JT, tau_max, K: int):
+def _capped_one(n, mu, JT, tau_max, K: int, cap):
+    """The cone (27) and the cap ``cap(tips, K)`` over Theorem 3's edge maxima."""
     a, b0, v = _cone_one(n, mu, K)
     f_max = edge_maxima(JT, tau_max, v)
-    A_cap, b_cap = _cap_triples_one(f_max[:, None] * v, K)
+    A_cap, b_cap = cap(f_max[:, None] * v, K)
     return jnp.concatenate([a, A_cap], 0), jnp.concatenate([b0, b_cap], 0)
 
 
 def _paper_one(n, mu, JT, tau_max, K: int):
-    a, b0, v = _cone_one(n, mu, K)
-    f_max = edge_maxima(JT, tau_max, v)
-    A_cap, b_cap = _cap_one(f_max[:, None] * v, K)
-    return jnp.concatenate([a, A_cap], 0), jnp.concatenate([b0, b_cap], 0)
+    return _capped_one(n, mu, JT, tau_max, K, _cap_one)
+
+
+def _triples_one(n, mu, JT, tau_max, K: int):
+    return _capped_one(n, mu, JT, tau_max, K, _cap_triples_one)
 
 
 def _exact_one(n, mu, JT, tau_max, K: int):

@@ -89,6 +89,11 @@ POLYHEDRON_TEXT = {
 }
 
 
+def _other_cap(mode: str) -> str:
+    """The cap reading of eq. (28) to show beside ``mode``."""
+    return "paper" if mode == "triples" else "triples"
+
+
 def example3_forces(K: int = 8, mode: str = EXAMPLE3_MODE, hand=None) -> dict:
     """Example 3, forces only, at the paper's initial configuration. Returns a JSON-able dict."""
     ex = paper_examples()["example_3"]
@@ -163,7 +168,7 @@ def example3_sensitivity(K: int = 8, mode: str = EXAMPLE3_MODE) -> dict:
     """
     hand = jg.paper_hand()
     lit = motor_limits_hand(hand)
-    other = "paper" if mode == "triples" else "triples"
+    other = _other_cap(mode)
     out = {}
     for name, h, m in (("geared (ours)", hand, mode), ("motor torques as joint limits", lit, mode), (f"geared, cap '{other}'", hand, other)):
         r = example3_forces(K=K, hand=h, mode=m)["ours"]
@@ -303,7 +308,7 @@ def _example3_optimized_summary(K: int, mode: str, initial_xi: float | None) -> 
     lit = motor_limits_hand(hand)
     r = example3_optimized(K=K, mode=mode, extended=False, hand=lit)
     out["paper_scope_motor_limits"] = _summary(r["grasp"], example3_forces(K=K, mode=mode, hand=lit)["ours"]["xi_N"], r["stats"], lit)
-    other = "paper" if mode == "triples" else "triples"
+    other = _other_cap(mode)
     r = example3_optimized(K=K, mode=other, extended=False)
     out["paper_scope_other_cap"] = dict(_summary(r["grasp"], example3_forces(K=K, mode=other)["ours"]["xi_N"], r["stats"], hand), mode=other)
     out["choices"] = {
