@@ -29,15 +29,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from jaxgrasp._jax import enable_compilation_cache  # noqa: E402
+from jaxgrasp._jax import enable_compilation_cache
 
 enable_compilation_cache(ROOT / ".jax_cache")
 
-import jaxgrasp  # noqa: E402
-from tests import instances as I  # noqa: E402
-from tests import reference as ref  # noqa: E402
+import jaxgrasp
+from tests import instances as I
+from tests import reference as ref
 
 V_REL, SIGN_EPS = 1e-6, 1e-6
 BAR_SHARE = 0.999
@@ -86,19 +86,29 @@ def main(argv=None) -> int:
     dmin = ref.normalized_distances(inst.A_f, inst.b_f, F).reshape(len(V), -1).min(axis=1)
     short = np.where(conv, (V - dmin) / np.maximum(1.0, np.abs(V)), -np.inf)
 
-    print(f"instances: {args.n} (seed {args.seed}, R {args.R}); V*<0: {np.mean(V_ref[opt] < 0):.1%}; "
-          f"modes {dict(Counter(inst.mode.tolist()))}; K {dict(sorted(Counter(inst.K.tolist()).items()))}")
-    print(f"HiGHS: {dict(Counter(h['status'].tolist()))}   engine status: {dict(sorted(Counter(status.tolist()).items()))}")
+    print(
+        f"instances: {args.n} (seed {args.seed}, R {args.R}); V*<0: {np.mean(V_ref[opt] < 0):.1%}; "
+        f"modes {dict(Counter(inst.mode.tolist()))}; K {dict(sorted(Counter(inst.K.tolist()).items()))}"
+    )
+    print(
+        f"HiGHS: {dict(Counter(h['status'].tolist()))}   engine status: {dict(sorted(Counter(status.tolist()).items()))}"
+    )
     print(f"time: generate {t_gen:.1f} s, HiGHS {t_highs:.1f} s, engine (incl. compile) {t_eng:.1f} s")
     print(f"within {V_REL:g}·max(1,|V|): {within[opt].sum()}/{opt.sum()} = {share:.4%}")
-    print(f"converged: {conv.mean():.4%}; converged but off: {conv_wrong}; missed and flagged: "
-          f"{int(np.sum(opt & ~within & ~conv))}")
-    print(f"worst |V - V_HiGHS|/max(1,|V_HiGHS|): {rel_err[worst]:.3g} (#{worst} {inst.kind[worst]}/{inst.mode[worst]}/"
-          f"K={inst.K[worst]}: V={V[worst]:.10g}, HiGHS={V_ref[worst]:.10g}, converged={bool(conv[worst])}); "
-          f"worst among converged: {np.max(np.where(conv & opt, rel_err, 0.0)):.3g}")
+    print(
+        f"converged: {conv.mean():.4%}; converged but off: {conv_wrong}; missed and flagged: "
+        f"{int(np.sum(opt & ~within & ~conv))}"
+    )
+    print(
+        f"worst |V - V_HiGHS|/max(1,|V_HiGHS|): {rel_err[worst]:.3g} (#{worst} {inst.kind[worst]}/{inst.mode[worst]}/"
+        f"K={inst.K[worst]}: V={V[worst]:.10g}, HiGHS={V_ref[worst]:.10g}, converged={bool(conv[worst])}); "
+        f"worst among converged: {np.max(np.where(conv & opt, rel_err, 0.0)):.3g}"
+    )
     print(f"wrong signs (|V_HiGHS| > {SIGN_EPS:g}): {wrong_sign} of {clear.sum()}")
-    print(f"equilibrium residual (relative), converged: max {np.max(eq_rel[conv]) if conv.any() else float('nan'):.3g}, "
-          f"p99 {np.percentile(eq_rel[conv], 99) if conv.any() else float('nan'):.3g}")
+    print(
+        f"equilibrium residual (relative), converged: max {np.max(eq_rel[conv]) if conv.any() else float('nan'):.3g}, "
+        f"p99 {np.percentile(eq_rel[conv], 99) if conv.any() else float('nan'):.3g}"
+    )
     print(f"forces short of V (relative), converged: max {max(0.0, float(np.max(short))):.3g}")
     ok = share >= BAR_SHARE and wrong_sign == 0 and conv_wrong == 0
     print(

@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     capture.process_views = timed_stereo(capture.process_views)
 
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; {platform.platform()}; "
-          f"{_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')}; jax {jax.__version__} ({jax.device_count()} devices)")  # fmt: skip
+          f"{_dt.datetime.now(_dt.UTC).isoformat(timespec='seconds')}; jax {jax.__version__} ({jax.device_count()} devices)")  # fmt: skip
     opt = P.PrecomputeOptions(max_poses=args.max_poses, yaws=(0.0,), n_candidates=args.candidates)
     with tempfile.TemporaryDirectory() as tmp:
         cat = write_sample_catalog(Path(tmp) / "samples")
@@ -103,7 +103,9 @@ def main(argv=None) -> int:
             st_s = stereo.get("s", 0.0)
             glue = wall - engine - st_s
             print(f"  {'engine total':16s} {engine:6.1f} s  {100 * engine / wall:5.1f} %")
-            print(f"  {'stereo (OpenCV, Open3D)':16s} {st_s:6.1f} s  {100 * st_s / wall:5.1f} %   (rectify, SGBM, fusion, cleanup of the capture part)")
+            print(
+                f"  {'stereo (OpenCV, Open3D)':16s} {st_s:6.1f} s  {100 * st_s / wall:5.1f} %   (rectify, SGBM, fusion, cleanup of the capture part)"
+            )
             print(f"  {'Python glue':16s} {glue:6.1f} s  {100 * glue / wall:5.1f} %")
     print(f"\nSUMMARY bench_batch: sample catalog {wall:.1f} s, {n_eval / wall:,.0f} grasps evaluated/s, engine share "
           f"{100 * engine / wall:.0f} % (bar 60 %) -> {'PASS' if engine / wall >= 0.6 else 'MISS'}; stereo {100 * st_s / wall:.0f} %, "

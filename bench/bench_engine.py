@@ -19,8 +19,8 @@ Usage: python bench/bench_engine.py [--n 10000] [--repeat 5] [--highs-n N] [--qu
 from __future__ import annotations
 
 import argparse
-import faulthandler
 import datetime as _dt
+import faulthandler
 import json
 import os
 import platform
@@ -33,7 +33,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 
 def _cpu_model() -> str:
@@ -117,8 +117,18 @@ def _memory_child(n_mem: int, n_base: int, seed: int) -> None:
     _engine(big)
     t_first = time.perf_counter() - t0
     rss_peak = _maxrss_mb()
-    print(json.dumps(dict(n=n_mem, rss_import_mb=rss_import, rss_inputs_mb=rss_inputs, rss_peak_mb=rss_peak,
-                          input_mb=input_mb, first_call_s=t_first)))
+    print(
+        json.dumps(
+            dict(
+                n=n_mem,
+                rss_import_mb=rss_import,
+                rss_inputs_mb=rss_inputs,
+                rss_peak_mb=rss_peak,
+                input_mb=input_mb,
+                first_call_s=t_first,
+            )
+        )
+    )
 
 
 def main(argv=None) -> int:
@@ -152,10 +162,14 @@ def main(argv=None) -> int:
     import jaxgrasp
     from tests import instances as I
 
-    print(f"machine: {_cpu_model()}, {os.cpu_count()} cores; {platform.platform()}; "
-          f"{_dt.datetime.now().astimezone().isoformat(timespec='seconds')}")
-    print(f"jax {jax.__version__} ({jax.default_backend()}, {jax.device_count()} device(s)), numpy {np.__version__}, "
-          f"scipy {scipy.__version__}, python {platform.python_version()}; compilation cache {cache}")
+    print(
+        f"machine: {_cpu_model()}, {os.cpu_count()} cores; {platform.platform()}; "
+        f"{_dt.datetime.now().astimezone().isoformat(timespec='seconds')}"
+    )
+    print(
+        f"jax {jax.__version__} ({jax.default_backend()}, {jax.device_count()} device(s)), numpy {np.__version__}, "
+        f"scipy {scipy.__version__}, python {platform.python_version()}; compilation cache {cache}"
+    )
 
     t0 = time.perf_counter()
     inst = I.random_instances(args.n, seed=args.seed)
@@ -173,8 +187,10 @@ def main(argv=None) -> int:
     rate = args.n / best
     conv = float(np.mean(np.asarray(res.converged)))
     print(f"engine first call (compile or cache load + run): {t_first:.2f} s")
-    print(f"engine steady state: best {best * 1e3:.1f} ms of {[round(t * 1e3, 1) for t in times]} ms "
-          f"-> {rate:,.0f} grasps/s (margin LP + forces + ellipsoid), converged {conv:.2%}")
+    print(
+        f"engine steady state: best {best * 1e3:.1f} ms of {[round(t * 1e3, 1) for t in times]} ms "
+        f"-> {rate:,.0f} grasps/s (margin LP + forces + ellipsoid), converged {conv:.2%}"
+    )
     # LP alone, for the like-for-like ratio
     lp_times = []
     for _ in range(args.repeat):
@@ -190,14 +206,27 @@ def main(argv=None) -> int:
     h_rate = n_h / t_h
     V_e = np.asarray(res.margin)[:n_h]
     agree = np.mean(np.abs(V_e - V_h) <= 1e-6 * np.maximum(1.0, np.abs(V_h)))
-    print(f"scipy HiGHS loop (default options): {n_h} LPs in {t_h:.2f} s -> {h_rate:,.0f} LPs/s "
-          f"({t_h / n_h * 1e3:.2f} ms/LP); engine agrees within 1e-6 on {agree:.2%}")
+    print(
+        f"scipy HiGHS loop (default options): {n_h} LPs in {t_h:.2f} s -> {h_rate:,.0f} LPs/s "
+        f"({t_h / n_h * 1e3:.2f} ms/LP); engine agrees within 1e-6 on {agree:.2%}"
+    )
     print(f"ratio: engine {rate / h_rate:.1f}x HiGHS (LP + ellipsoid vs LP); LP alone {lp_rate / h_rate:.1f}x")
 
     mem_line = "memory: skipped"
     if not args.no_mem:
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--_mem-child", "--mem-n", str(args.mem_n),
-               "--n", str(args.n), "--seed", str(args.seed), "--watchdog", str(args.watchdog)]
+        cmd = [
+            sys.executable,
+            str(Path(__file__).resolve()),
+            "--_mem-child",
+            "--mem-n",
+            str(args.mem_n),
+            "--n",
+            str(args.n),
+            "--seed",
+            str(args.seed),
+            "--watchdog",
+            str(args.watchdog),
+        ]
         t0 = time.perf_counter()
         p = subprocess.run(cmd, capture_output=True, text=True)
         if p.returncode != 0:
@@ -205,14 +234,18 @@ def main(argv=None) -> int:
         else:
             m = json.loads(p.stdout.strip().splitlines()[-1])
             per100k = (m["rss_peak_mb"] - m["rss_import_mb"]) * 100_000 / m["n"]
-            mem_line = (f"memory: {m['n']:,} grasps: peak RSS {m['rss_peak_mb']:.0f} MB, after import "
-                        f"{m['rss_import_mb']:.0f} MB, inputs {m['input_mb']:.0f} MB -> {per100k:,.0f} MB per 100,000 "
-                        f"grasps above the post-import baseline (incl. inputs and compilation; first call "
-                        f"{m['first_call_s']:.1f} s; subprocess {time.perf_counter() - t0:.0f} s)")
+            mem_line = (
+                f"memory: {m['n']:,} grasps: peak RSS {m['rss_peak_mb']:.0f} MB, after import "
+                f"{m['rss_import_mb']:.0f} MB, inputs {m['input_mb']:.0f} MB -> {per100k:,.0f} MB per 100,000 "
+                f"grasps above the post-import baseline (incl. inputs and compilation; first call "
+                f"{m['first_call_s']:.1f} s; subprocess {time.perf_counter() - t0:.0f} s)"
+            )
     print(mem_line)
-    print(f"SUMMARY bench_engine: {args.n:,} grasps on {_cpu_model()} ({os.cpu_count()} cores), jax {jax.__version__}: "
-          f"{rate:,.0f} grasps/s (LP+forces+ellipsoid; LP alone {lp_rate:,.0f}/s) vs HiGHS {h_rate:,.0f} LPs/s = "
-          f"{rate / h_rate:.1f}x; compile/first call {t_first:.1f} s; {mem_line.split('->')[-1].split('(')[0].strip()}")
+    print(
+        f"SUMMARY bench_engine: {args.n:,} grasps on {_cpu_model()} ({os.cpu_count()} cores), jax {jax.__version__}: "
+        f"{rate:,.0f} grasps/s (LP+forces+ellipsoid; LP alone {lp_rate:,.0f}/s) vs HiGHS {h_rate:,.0f} LPs/s = "
+        f"{rate / h_rate:.1f}x; compile/first call {t_first:.1f} s; {mem_line.split('->')[-1].split('(')[0].strip()}"
+    )
     return 0
 
 

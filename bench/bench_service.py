@@ -40,8 +40,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 PART = "bench-part"
-SQL = ("SELECT g.id, g.record FROM grasps g JOIN parts p ON g.version_id = p.current_version WHERE p.id = ? "
-       "ORDER BY g.pose, g.rank LIMIT ? OFFSET ?")  # fmt: skip  (Store.grasps' query)
+SQL = (
+    "SELECT g.id, g.record FROM grasps g JOIN parts p ON g.version_id = p.current_version WHERE p.id = ? "
+    "ORDER BY g.pose, g.rank LIMIT ? OFFSET ?"
+)  # fmt: skip  (Store.grasps' query)
 
 
 def make_db(path: Path, poses: int, per_pose: int, seed: int = 0) -> None:
@@ -71,7 +73,9 @@ def make_db(path: Path, poses: int, per_pose: int, seed: int = 0) -> None:
     rot = np.eye(3).tolist()
     with Store(path) as st:
         st.upsert_part(PART, "mesh", 0.5, 1.0)
-        st.replace_part(PART, "bench", "paper-nakashima", {}, [{"rotation": rot, "probability": 1.0 / poses}] * poses, recs)
+        st.replace_part(
+            PART, "bench", "paper-nakashima", {}, [{"rotation": rot, "probability": 1.0 / poses}] * poses, recs
+        )
 
 
 def bare_app(db: str):
@@ -97,7 +101,9 @@ def bare_app(db: str):
         recs = [dict(json.loads(r), grasp_id=i) for i, r in query(request)]
         return Response(json.dumps(recs, separators=(",", ":")).encode(), media_type="application/json")
 
-    return Starlette(routes=[Route("/v1/parts/{part_id}/grasps", grasps_raw), Route("/json/v1/parts/{part_id}/grasps", grasps_json)])
+    return Starlette(
+        routes=[Route("/v1/parts/{part_id}/grasps", grasps_raw), Route("/json/v1/parts/{part_id}/grasps", grasps_json)]
+    )
 
 
 def _free_port() -> int:
@@ -109,7 +115,19 @@ def _free_port() -> int:
 def start_server(kind: str, db: Path, core: int | None) -> tuple[subprocess.Popen, int]:
     port = _free_port()
     if kind == "app":
-        cmd = [sys.executable, "-m", "pipeline.cli", "serve", "--db", str(db), "--port", str(port), "--log-level", "warning", "--no-access-log"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "serve",
+            "--db",
+            str(db),
+            "--port",
+            str(port),
+            "--log-level",
+            "warning",
+            "--no-access-log",
+        ]
     else:
         cmd = [sys.executable, __file__, "--serve-bare", str(db), "--port", str(port)]
     if core is not None:
@@ -176,7 +194,7 @@ def load(port: int, path: str, clients: int, seconds: float, warmup: float = 1.0
     lat, errors, wall = asyncio.run(run(seconds))
     cpu = (cpu_s(pid) if pid else float("nan")) - c0
     lat.sort()
-    q = lambda f: lat[min(len(lat) - 1, int(f * len(lat)))] * 1e3  # noqa: E731
+    q = lambda f: lat[min(len(lat) - 1, int(f * len(lat)))] * 1e3
     return {"requests": len(lat), "rps": len(lat) / wall, "p50_ms": q(0.50), "p99_ms": q(0.99), "errors": len(errors),
             "server_cpu_ms_per_req": cpu / max(1, len(lat)) * 1e3, "server_cpu_share": cpu / wall}  # fmt: skip
 
@@ -189,7 +207,9 @@ def main(argv=None) -> int:
     ap.add_argument("--limit", type=int, default=10)
     ap.add_argument("--poses", type=int, default=4)
     ap.add_argument("--per-pose", type=int, default=50)
-    ap.add_argument("--no-pin", dest="pin", action="store_false", help="do not pin the server and the load to separate cores")
+    ap.add_argument(
+        "--no-pin", dest="pin", action="store_false", help="do not pin the server and the load to separate cores"
+    )
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--serve-bare", metavar="DB", help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
@@ -200,7 +220,12 @@ def main(argv=None) -> int:
         uvicorn.run(bare_app(args.serve_bare), host="127.0.0.1", port=args.port, log_level="warning", access_log=False)
         return 0
 
-    pin = args.pin and hasattr(os, "sched_setaffinity") and (os.cpu_count() or 1) >= 2 and subprocess.run(["which", "taskset"], capture_output=True).returncode == 0
+    pin = (
+        args.pin
+        and hasattr(os, "sched_setaffinity")
+        and (os.cpu_count() or 1) >= 2
+        and subprocess.run(["which", "taskset"], capture_output=True).returncode == 0
+    )
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "bench.db"
         make_db(db, args.poses, args.per_pose)
@@ -208,7 +233,11 @@ def main(argv=None) -> int:
             os.sched_setaffinity(0, {1})
         servers = {k: start_server(k, db, 0 if pin else None) for k in ("bare", "app")}
         path = f"/v1/parts/{PART}/grasps?limit={args.limit}"
-        targets = {"bare": (servers["bare"], path), "bare-json": (servers["bare"], "/json" + path), "app": (servers["app"], path)}
+        targets = {
+            "bare": (servers["bare"], path),
+            "bare-json": (servers["bare"], "/json" + path),
+            "app": (servers["app"], path),
+        }
         rounds = {k: [] for k in targets}
         try:
             for r in range(args.rounds):
@@ -224,12 +253,15 @@ def main(argv=None) -> int:
             for proc, _ in servers.values():
                 proc.terminate()
                 proc.wait(timeout=20)
-    med = {k: {m: statistics.median(x[m] for x in v) for m in ("rps", "p50_ms", "p99_ms", "server_cpu_ms_per_req")} for k, v in rounds.items()}
+    med = {
+        k: {m: statistics.median(x[m] for x in v) for m in ("rps", "p50_ms", "p99_ms", "server_cpu_ms_per_req")}
+        for k, v in rounds.items()
+    }
     ratios = [a["rps"] / b["rps"] for a, b in zip(rounds["app"], rounds["bare"])]
     out = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
                    f"Python {platform.python_version()}",  # fmt: skip
-        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="minutes"),
+        "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="minutes"),
         "load_avg": os.getloadavg(),
         "pinned": pin, "clients": args.clients, "limit": args.limit, "seconds": args.seconds,
         "rounds": rounds, "median": med, "ratio_rps_per_round": ratios, "ratio_rps_median": statistics.median(ratios),
@@ -241,9 +273,13 @@ def main(argv=None) -> int:
         print(json.dumps(out, indent=2))
     else:
         for k, m in med.items():
-            print(f"median {k:9s}: {m['rps']:6.0f} req/s  p50 {m['p50_ms']:6.2f} ms  p99 {m['p99_ms']:6.2f} ms  server CPU {m['server_cpu_ms_per_req']:.3f} ms/req")
-        print(f"ratio app/bare (req/s): {out['ratio_rps_median']:.2f} (per round {', '.join(f'{x:.2f}' for x in ratios)}); "
-              f"app/bare-json {out['ratio_rps_json_median']:.2f}")
+            print(
+                f"median {k:9s}: {m['rps']:6.0f} req/s  p50 {m['p50_ms']:6.2f} ms  p99 {m['p99_ms']:6.2f} ms  server CPU {m['server_cpu_ms_per_req']:.3f} ms/req"
+            )
+        print(
+            f"ratio app/bare (req/s): {out['ratio_rps_median']:.2f} (per round {', '.join(f'{x:.2f}' for x in ratios)}); "
+            f"app/bare-json {out['ratio_rps_json_median']:.2f}"
+        )
         print(f"capacity ratio from server CPU per request: app/bare {out['ratio_cpu']:.2f}, app/bare-json {out['ratio_cpu_json']:.2f}; "
               f"load average {', '.join(f'{x:.1f}' for x in out['load_avg'])}; pinned {pin}")  # fmt: skip
     errs = sum(x["errors"] for v in rounds.values() for x in v)

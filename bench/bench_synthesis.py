@@ -27,7 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 
 def main(argv=None) -> int:
@@ -45,21 +45,35 @@ def main(argv=None) -> int:
     from jaxgrasp.kinematics import EXAMPLE_R_HM, example_p_m
     from pipeline.examples import example3_forces, mirror_point_set, paper_examples
 
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; {platform.platform()}; {_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; {platform.platform()}; {_dt.datetime.now(_dt.UTC).isoformat(timespec='seconds')}"
+    )
     print(f"jax {jax.__version__} ({jax.default_backend()}, {jax.device_count()} device(s))")
     pts, nrm, idx = mirror_point_set()
     ex = paper_examples()
-    obj = S.ObjectModel(pts, nrm, ex["example_3"]["derived_not_printed"]["mass_kg"], ex["hand_sec_2_1"]["friction_mu_urethane_mirror"], name="mirror")
+    obj = S.ObjectModel(
+        pts,
+        nrm,
+        ex["example_3"]["derived_not_printed"]["mass_kg"],
+        ex["hand_sec_2_1"]["friction_mu_urethane_mirror"],
+        name="mirror",
+    )
     hand = jg.paper_hand()
     lit = np.asarray(hand.tau_max).copy()
     lit[:, :3] = 1.4
     lit[:, 3] /= 4.0
-    hands = {"geared (default)": hand, "motor torques as limits": dataclasses.replace(hand, tau_max=jax.numpy.asarray(lit))}
+    hands = {
+        "geared (default)": hand,
+        "motor torques as limits": dataclasses.replace(hand, tau_max=jax.numpy.asarray(lit)),
+    }
     paper_scope = {"grid_y": (0.0,), "grid_psi": (0.0,)}
     # (hand, polyhedron, scope): eq. (28) as printed ("triples", Example 3's) and the hull cap
     # ("paper", the catalog's default); each in the paper's scope and extended.
-    cases = [("geared (default)", mode, sname, kw) for mode in ("triples", "paper")
-             for sname, kw in (("paper scope", paper_scope), ("extended (+p_m,y, psi)", {}))]
+    cases = [
+        ("geared (default)", mode, sname, kw)
+        for mode in ("triples", "paper")
+        for sname, kw in (("paper scope", paper_scope), ("extended (+p_m,y, psi)", {}))
+    ]
     cases += [("motor torques as limits", mode, "paper scope", paper_scope) for mode in ("triples", "paper")]
     p0 = example_p_m("example_3_initial")
     print(f"point set: {len(pts)} points; initial contacts A-D = indices {idx.tolist()}")
@@ -83,13 +97,17 @@ def main(argv=None) -> int:
         g = r.grasps[0]
         ds = g.margin * g.sigma
         stages = ", ".join(f"{k} {v:.2f} s" for k, v in r.stats["seconds"].items())
-        print(f"\n[{hname} | cap {mode!r} | {sname}] first call {t_first:.1f} s; best of {args.repeat}: {t:.2f} s ({stages})")
+        print(
+            f"\n[{hname} | cap {mode!r} | {sname}] first call {t_first:.1f} s; best of {args.repeat}: {t:.2f} s ({stages})"
+        )
         print(f"  grasps evaluated (LPs): {r.stats['grasps_evaluated']:,}; grasps returned: {len(r.grasps)}")
         print(f"  xi {xi0:.2f} -> {g.xi:.2f} N ({g.xi / xi0:.2f}x; paper 7.1 -> 22 N, 3.1x); V* {g.margin:.2f} N; "
               f"d_min*sigma max/min {ds.max() / ds.min():.3f}; resist_min {g.resist_min:.1f} N")  # fmt: skip
         print(f"  p_m = {np.round(g.p_m * 1e3, 1).tolist()} mm, q_s = {np.round(g.q_s * 1e3, 1).tolist()} mm; "
               f"V after each stage: {[round(v, 2) for _, v in r.stats['history'][0]]}")  # fmt: skip
-    print(f"\nSUMMARY bench_synthesis: slowest synthesis {worst:.2f} s after compilation (bar 5 s) -> {'PASS' if worst <= 5 else 'MISS'}")
+    print(
+        f"\nSUMMARY bench_synthesis: slowest synthesis {worst:.2f} s after compilation (bar 5 s) -> {'PASS' if worst <= 5 else 'MISS'}"
+    )
     return 0
 
 

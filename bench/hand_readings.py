@@ -59,7 +59,9 @@ def main() -> int:
     base = jg.paper_hand()
 
     def hand(tau, tb):
-        return dataclasses.replace(base, tau_max=jnp.asarray(np.tile(np.asarray(tau, float), (4, 1))), theta_bar=jnp.full(4, np.radians(tb)))
+        return dataclasses.replace(
+            base, tau_max=jnp.asarray(np.tile(np.asarray(tau, float), (4, 1))), theta_bar=jnp.full(4, np.radians(tb))
+        )
 
     pts, nrm, idx = mirror_point_set()
     obj = S.ObjectModel(pts, nrm, mass, mu, name="mirror")
@@ -72,7 +74,9 @@ def main() -> int:
         h = hand(tau, tb)
         xi0 = evaluate_configuration(h, ch0, nh0, np.zeros(2), p0, mg, mu)["xi_N"]
         g = S.synthesize(h, obj, EXAMPLE_R_HM, idx, p0, (0.0, 0.0), opt).grasps[0]
-        print(f"{name:40s} {tau!s:24s} {tb:2d} {xi0:6.2f} -> {g.xi:6.2f} ({g.xi / xi0:4.2f}x)  p_m,xz = ({g.p_m[0] * 1e3:.1f}, {g.p_m[2] * 1e3:.1f}) mm, q_s = {np.round(g.q_s * 1e3, 1).tolist()} mm")
+        print(
+            f"{name:40s} {tau!s:24s} {tb:2d} {xi0:6.2f} -> {g.xi:6.2f} ({g.xi / xi0:4.2f}x)  p_m,xz = ({g.p_m[0] * 1e3:.1f}, {g.p_m[2] * 1e3:.1f}) mm, q_s = {np.round(g.q_s * 1e3, 1).tolist()} mm"
+        )
 
     print("\nThe paper's printed forces (Sigma_m, D's z sign flipped) under our kinematics, geared hand, theta_bar 55:")
     h = hand((2.8, 11.2, 5.6, 120.0), 55)
@@ -85,7 +89,9 @@ def main() -> int:
         A_e, b_e = equilibrium(ch, p, mg)
         res = np.asarray(A_e) @ Fh.reshape(-1) - np.asarray(b_e)
         fc = _constraints(h, ch, nh, np.asarray(qs), np.float64(mu), K=8, mode="paper")
-        print(f"  {key}: equilibrium residual |force| {np.abs(res[:3]).max():.2f} N, |moment| {np.abs(res[3:]).max():.3f} N·m")
+        print(
+            f"  {key}: equilibrium residual |force| {np.abs(res[:3]).max():.2f} N, |moment| {np.abs(res[3:]).max():.3f} N·m"
+        )
         for i in range(4):
             br = np.flatnonzero(np.asarray(fc.valid)[i])
             if br.size == 0:

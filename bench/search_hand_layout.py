@@ -36,8 +36,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from jaxgrasp import kinematics as K  # noqa: E402
-from jaxgrasp.hand import paper_hand  # noqa: E402
+from jaxgrasp import kinematics as K
+from jaxgrasp.hand import paper_hand
 
 DEG = np.pi / 180
 # The values chosen from this search (written into jaxgrasp/data/paper_hand.yaml).
@@ -191,7 +191,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--examples", type=Path, default=None)
     ap.add_argument("--final-only", action="store_true", help="only step 3 (the chosen values)")
-    ap.add_argument("--xi0", action="store_true", help="screen xi at Example 3's initial pose over all reaching layouts")
+    ap.add_argument(
+        "--xi0", action="store_true", help="screen xi at Example 3's initial pose over all reaching layouts"
+    )
     args = ap.parse_args()
     ex = json.loads((args.examples or default_examples()).read_text())
     if args.xi0:

@@ -147,11 +147,15 @@ class Store:
             raise StoreError(f"{self.path}: not a graspdb database ({exc})") from None
         if version > SCHEMA_VERSION:
             self.con.close()
-            raise StoreError(f"{self.path}: schema version {version} is newer than this graspdb ({SCHEMA_VERSION}); upgrade graspdb")
+            raise StoreError(
+                f"{self.path}: schema version {version} is newer than this graspdb ({SCHEMA_VERSION}); upgrade graspdb"
+            )
         if version < SCHEMA_VERSION:
             if readonly:
                 self.con.close()
-                raise StoreError(f"{self.path}: schema version {version}, expected {SCHEMA_VERSION}; run a precompute to migrate it")
+                raise StoreError(
+                    f"{self.path}: schema version {version}, expected {SCHEMA_VERSION}; run a precompute to migrate it"
+                )
             self._migrate(version)
 
     # ------------------------------------------------------------------ plumbing
@@ -221,7 +225,10 @@ class Store:
         if status not in ("pending", "ok", "failed"):
             raise StoreError(f"{part_id}: status: expected pending | ok | failed, got {status!r}")
         with self.transaction():
-            cur = self.con.execute("UPDATE parts SET status = ?, message = ?, updated_at = ? WHERE id = ?", (status, message, _now(), part_id))
+            cur = self.con.execute(
+                "UPDATE parts SET status = ?, message = ?, updated_at = ? WHERE id = ?",
+                (status, message, _now(), part_id),
+            )
             if cur.rowcount == 0:
                 raise StoreError(f"{part_id}: unknown part")
 
@@ -251,7 +258,9 @@ class Store:
         """
         grasps = list(grasps)
         geo_blob = None if geometry is None else _geometry_blob(part_id, geometry)
-        cand_blobs = {} if candidates is None else {int(k): _candidates_blob(part_id, int(k), v) for k, v in candidates.items()}
+        cand_blobs = (
+            {} if candidates is None else {int(k): _candidates_blob(part_id, int(k), v) for k, v in candidates.items()}
+        )
         for k in cand_blobs:
             if not (0 <= k < len(poses)):
                 raise StoreError(f"{part_id}: candidates: stable_pose {k} not among the {len(poses)} poses")
@@ -290,20 +299,35 @@ class Store:
                     hist = rec.pop("history", None)
                     self.con.execute(
                         "INSERT INTO grasps (version_id, pose, rank, xi_N, margin_N, record, history) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                        (vid, pose, rank, float(g["quality"]["xi_N"]), float(g["quality"]["margin_N"]), json.dumps(rec),
-                         None if hist is None else json.dumps([[str(a), float(b)] for a, b in hist])),  # fmt: skip
+                        (
+                            vid,
+                            pose,
+                            rank,
+                            float(g["quality"]["xi_N"]),
+                            float(g["quality"]["margin_N"]),
+                            json.dumps(rec),
+                            None if hist is None else json.dumps([[str(a), float(b)] for a, b in hist]),
+                        ),  # fmt: skip
                     )
             if geo_blob is not None:
-                self.con.execute("INSERT INTO part_geometry (version_id, kind, data) VALUES (?, ?, ?)", (vid, geometry["kind"], geo_blob))
+                self.con.execute(
+                    "INSERT INTO part_geometry (version_id, kind, data) VALUES (?, ?, ?)",
+                    (vid, geometry["kind"], geo_blob),
+                )
             for pose, blob in cand_blobs.items():
                 self.con.execute("INSERT INTO candidates (version_id, pose, data) VALUES (?, ?, ?)", (vid, pose, blob))
-            self.con.execute("UPDATE parts SET current_version = ?, status = 'ok', message = '', updated_at = ? WHERE id = ?", (vid, created, part_id))
+            self.con.execute(
+                "UPDATE parts SET current_version = ?, status = 'ok', message = '', updated_at = ? WHERE id = ?",
+                (vid, created, part_id),
+            )
             self.con.execute("DELETE FROM part_versions WHERE part_id = ? AND id != ?", (part_id, vid))
         return vid
 
     def start_run(self, catalog: str, parts_total: int) -> int:
         with self.transaction():
-            return self.con.execute("INSERT INTO runs (catalog, parts_total, started_at) VALUES (?, ?, ?)", (catalog, parts_total, _now())).lastrowid
+            return self.con.execute(
+                "INSERT INTO runs (catalog, parts_total, started_at) VALUES (?, ?, ?)", (catalog, parts_total, _now())
+            ).lastrowid
 
     def update_run(self, run_id: int, parts_done: int, parts_failed: int, status: str | None = None,
                    parts_total: int | None = None) -> None:  # fmt: skip
@@ -348,7 +372,9 @@ class Store:
             out["part_in_world"] = json.loads(r["part_in_world"])
         return out
 
-    def grasps(self, part_id: str, stable_pose: int | None = None, limit: int | None = None, offset: int = 0) -> list[dict]:
+    def grasps(
+        self, part_id: str, stable_pose: int | None = None, limit: int | None = None, offset: int = 0
+    ) -> list[dict]:
         """The part's current ranked grasps (records with ``grasp_id``), by pose then rank.
 
         Raises StoreError for an unknown part; [] when it has no grasps (yet)."""
@@ -395,12 +421,18 @@ class Store:
             recs = [f'{{"grasp_id":{int(gid)},{rec[1:]}' for gid, rec in rows]
         else:
             recs = [dict(json.loads(rec), grasp_id=gid) for gid, rec in rows]
-        return {"status": r["status"], "grasps_all": r["n_all"], "total": r["n_all"] if pose is None else r["n"], "records": recs}
+        return {
+            "status": r["status"],
+            "grasps_all": r["n_all"],
+            "total": r["n_all"] if pose is None else r["n"],
+            "records": recs,
+        }
 
     def grasp(self, grasp_id: int) -> dict | None:
         """One grasp of a current set by id, or None."""
         r = self.con.execute(
-            "SELECT g.id, g.record FROM grasps g JOIN parts p ON g.version_id = p.current_version WHERE g.id = ?", (int(grasp_id),)
+            "SELECT g.id, g.record FROM grasps g JOIN parts p ON g.version_id = p.current_version WHERE g.id = ?",
+            (int(grasp_id),),
         ).fetchone()
         return None if r is None else dict(json.loads(r["record"]), grasp_id=r["id"])
 
@@ -410,7 +442,10 @@ class Store:
             "WHERE p.id = ? ORDER BY s.pose",
             (part_id,),
         ).fetchall()
-        return [{"stable_pose": r["pose"], "rotation": json.loads(r["rotation"]), "probability": r["probability"]} for r in rows]
+        return [
+            {"stable_pose": r["pose"], "rotation": json.loads(r["rotation"]), "probability": r["probability"]}
+            for r in rows
+        ]
 
     def params(self, part_id: str) -> dict | None:
         """The run parameters (PrecomputeOptions) of the part's current version, or None."""
@@ -423,7 +458,8 @@ class Store:
         """The current version's geometry {"kind", "vertices", "faces", "points", "normals"}
         (numpy arrays in Σ_m [m]), or None when none was stored."""
         r = self.con.execute(
-            "SELECT g.kind, g.data FROM part_geometry g JOIN parts p ON g.version_id = p.current_version WHERE p.id = ?", (part_id,)
+            "SELECT g.kind, g.data FROM part_geometry g JOIN parts p ON g.version_id = p.current_version WHERE p.id = ?",
+            (part_id,),
         ).fetchone()
         if r is None:
             return None
@@ -445,7 +481,8 @@ class Store:
     def history(self, grasp_id: int) -> list | None:
         """A current grasp's optimization history [[stage, V_N], …] (first: the start), or None."""
         r = self.con.execute(
-            "SELECT g.history FROM grasps g JOIN parts p ON g.version_id = p.current_version WHERE g.id = ?", (int(grasp_id),)
+            "SELECT g.history FROM grasps g JOIN parts p ON g.version_id = p.current_version WHERE g.id = ?",
+            (int(grasp_id),),
         ).fetchone()
         return None if r is None or r["history"] is None else json.loads(r["history"])
 
@@ -485,7 +522,9 @@ def _finite(part_id: str, name: str, a, shape_tail: tuple, dtype=float) -> np.nd
     except (TypeError, ValueError):
         raise StoreError(f"{part_id}: {name}: expected numbers") from None
     if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail or not np.all(np.isfinite(a)):
-        raise StoreError(f"{part_id}: {name}: expected a finite (n, {', '.join(map(str, shape_tail))}) array, got shape {a.shape}")
+        raise StoreError(
+            f"{part_id}: {name}: expected a finite (n, {', '.join(map(str, shape_tail))}) array, got shape {a.shape}"
+        )
     return a
 
 
@@ -500,7 +539,12 @@ def _geometry_blob(part_id: str, geo: dict) -> bytes:
         raise StoreError(f"{part_id}: geometry: {len(P)} points but {len(N)} normals")
     if len(F) and (F.min() < 0 or F.max() >= len(V)):
         raise StoreError(f"{part_id}: geometry.faces: index out of range of the {len(V)} vertices")
-    return _npz(vertices=V.astype(np.float32), faces=F.astype(np.int32), points=P.astype(np.float32), normals=N.astype(np.float32))
+    return _npz(
+        vertices=V.astype(np.float32),
+        faces=F.astype(np.int32),
+        points=P.astype(np.float32),
+        normals=N.astype(np.float32),
+    )
 
 
 def _candidates_blob(part_id: str, pose: int, c: dict) -> bytes:
@@ -531,6 +575,10 @@ def _matrix(m, shape, name) -> list:
         rows = [[float(x) for x in row] for row in m]
     except (TypeError, ValueError):
         raise StoreError(f"{name}: expected a {shape[0]}x{shape[1]} matrix of numbers") from None
-    if len(rows) != shape[0] or any(len(r) != shape[1] for r in rows) or any(x != x or abs(x) == float("inf") for r in rows for x in r):
+    if (
+        len(rows) != shape[0]
+        or any(len(r) != shape[1] for r in rows)
+        or any(x != x or abs(x) == float("inf") for r in rows for x in r)
+    ):
         raise StoreError(f"{name}: expected a finite {shape[0]}x{shape[1]} matrix")
     return rows

@@ -27,10 +27,10 @@ from jaxgrasp.lp import MarginResult, Resistance, bucket_size, default_direction
 from jaxgrasp.polyhedron import Cone, exact_polyhedron, friction_cone, paper_polyhedron, triples_polyhedron
 
 try:  # written alongside; keep the LP usable while they land
-    from jaxgrasp.hand import Hand, load_hand, paper_hand
-    from jaxgrasp.kinematics import finger_fk, finger_ik, finger_jacobian
     from jaxgrasp.control import ControlGains, estimate_error_bound, estimate_force, ik_fixed_q34
     from jaxgrasp.control import simulate as simulate_control
+    from jaxgrasp.hand import Hand, load_hand, paper_hand
+    from jaxgrasp.kinematics import finger_fk, finger_ik, finger_jacobian
     from jaxgrasp.synthesis import Grasp, ObjectModel, SynthesisOptions, SynthesisResult, synthesize
 except ImportError:  # pragma: no cover
     pass

@@ -47,7 +47,9 @@ def as_float_array(
         return arr
     bad = np.isneginf(arr) if allow_posinf else ~np.isfinite(arr)
     if bad.any():
-        raise ValueError(f"{name}: contains {'-inf' if allow_posinf else 'inf'} at index {np.argwhere(bad)[0].tolist()}")
+        raise ValueError(
+            f"{name}: contains {'-inf' if allow_posinf else 'inf'} at index {np.argwhere(bad)[0].tolist()}"
+        )
     return arr
 
 

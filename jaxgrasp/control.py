@@ -387,8 +387,12 @@ class SimResult(NamedTuple):
     trace_f: np.ndarray  #: (S, 4, 3) true force of trial ``trace_trial`` per step
     trace_f_hat: np.ndarray  #: (S, 4, 3) its estimate per step (the controlled, filtered f̂)
     mode: str = "paper"  #: "paper" or "dither"
-    ripple_rel: np.ndarray | None = None  #: (T, 4) ‖max_t f - min_t f‖ / ‖f_d‖ over the last second (componentwise peak-to-peak)
-    tau_f_avg_final: np.ndarray | None = None  #: (T, 4, 4) friction τ_f averaged over the last averaging window (one dither period; paper: last step)
+    ripple_rel: np.ndarray | None = (
+        None  #: (T, 4) ‖max_t f - min_t f‖ / ‖f_d‖ over the last second (componentwise peak-to-peak)
+    )
+    tau_f_avg_final: np.ndarray | None = (
+        None  #: (T, 4, 4) friction τ_f averaged over the last averaging window (one dither period; paper: last step)
+    )
     trace_f_avg: np.ndarray | None = None  #: (S, 4, 3) the true force of trial ``trace_trial`` averaged over the window
 
 
@@ -501,7 +505,9 @@ def _init_state(P: _Plant, n_avg: int = 1) -> _State:
 
 def _dither_amp(P: _Plant, d: Dither):
     """A (4,): the dither amplitude per joint, gain · max(τ_fm, τ_fp), at least floor · τ_max, at most cap · τ_max."""
-    return jnp.minimum(jnp.maximum(d.gain * jnp.maximum(P.tau_fm, P.tau_fp), d.floor * P.F.tau_max), d.cap * P.F.tau_max)
+    return jnp.minimum(
+        jnp.maximum(d.gain * jnp.maximum(P.tau_fm, P.tau_fp), d.floor * P.F.tau_max), d.cap * P.F.tau_max
+    )
 
 
 def _step(P: _Plant, g: ControlGains, s: _State, t, dither: Dither | None = None, t_rip: float = 0.0) -> _State:
@@ -569,7 +575,9 @@ def _n_avg(gains: ControlGains, dither: Dither | None) -> int:
         return 1
     n = 1.0 / (dither.hz * gains.dt)
     if dither.hz <= 0 or abs(n - round(n)) > 1e-9 or round(n) < 4:
-        raise ValueError(f"dither.hz: the period must be a whole number >= 4 of control steps of {gains.dt} s, got {dither.hz} Hz")
+        raise ValueError(
+            f"dither.hz: the period must be a whole number >= 4 of control steps of {gains.dt} s, got {dither.hz} Hz"
+        )
     return round(n)
 
 
@@ -667,7 +675,10 @@ def simulate(hand: Hand, joints, f_d_hand, normals_hand, trials: Trials, mu: flo
         k_t=jnp.asarray(trials.k_t), mu=jnp.full(TF, float(mu)),
     )  # fmt: skip
     steps = round(duration_s / gains.dt)
-    o = {k: np.asarray(v) for k, v in _sim_jit(P, gains=gains, steps=steps, trace_trial=int(trace_trial), dither=dither).items()}
+    o = {
+        k: np.asarray(v)
+        for k, v in _sim_jit(P, gains=gains, steps=steps, trace_trial=int(trace_trial), dither=dither).items()
+    }
     fdn = np.linalg.norm(f_d, axis=-1)[None]
     dt = gains.dt
     return SimResult(

@@ -19,8 +19,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _jax  # noqa: F401  (float64)
-from jaxgrasp import _linalg
+from jaxgrasp import (
+    _jax,  # noqa: F401  (float64)
+    _linalg,
+)
 from jaxgrasp import _validate as Val
 from jaxgrasp.equilibrium import equilibrium, grasp_map
 

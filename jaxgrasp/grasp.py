@@ -50,7 +50,9 @@ def _one_finger(hand: Hand, i: int, p_h, n_h, q1, mu, K: int, mode: str):
     return sol.q, sol.valid, JT, A, b
 
 
-def finger_constraints(hand: Hand, contacts_h, normals_h, q_s, mu, K: int = 8, mode: str = "paper") -> FingerConstraints:
+def finger_constraints(
+    hand: Hand, contacts_h, normals_h, q_s, mu, K: int = 8, mode: str = "paper"
+) -> FingerConstraints:
     """IK branches and constraint polyhedra of the four fingers for one grasp configuration.
 
     contacts_h : (4, 3) contact points in Σ_h [m];  normals_h : (4, 3) inward normals in Σ_h

@@ -150,7 +150,9 @@ def _check_keys(source: str, where: str, data: Any, required: set[str], optional
         _fail(source, prefix + missing[0], "missing required field")
     unknown = sorted(set(data) - required - set(optional), key=str)
     if unknown:
-        _fail(source, prefix + str(unknown[0]), f"unknown field (allowed: {', '.join(sorted(required | set(optional)))})")
+        _fail(
+            source, prefix + str(unknown[0]), f"unknown field (allowed: {', '.join(sorted(required | set(optional)))})"
+        )
 
 
 def hand_from_dict(data: Any, source: str = "<dict>") -> Hand:

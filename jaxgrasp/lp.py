@@ -36,8 +36,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _jax  # noqa: F401  (float64)
-from jaxgrasp import _linalg, simplex
+from jaxgrasp import (
+    _jax,  # noqa: F401  (float64)
+    _linalg,
+    simplex,
+)
 from jaxgrasp import _validate as Val
 from jaxgrasp.equilibrium import grasp_map, skew
 
@@ -174,7 +177,9 @@ def _householder_nullspace(A_e: jnp.ndarray, b_e: jnp.ndarray, qr=None):
     m, n = A_e.shape[1], R.shape[0]
     u = _forward_sub(R, rank_ok, b_e)
     # One pass of the reflections over [u; 0 | I[:, n:]] gives f0 and N together.
-    Y = jnp.concatenate([jnp.concatenate([u, jnp.zeros((m - n,), u.dtype)])[:, None], jnp.eye(m, dtype=u.dtype)[:, n:]], 1)
+    Y = jnp.concatenate(
+        [jnp.concatenate([u, jnp.zeros((m - n,), u.dtype)])[:, None], jnp.eye(m, dtype=u.dtype)[:, n:]], 1
+    )
     Y = _q_apply(vs, Y)
     return Y[:, 1:], Y[:, 0], rank_ok
 
@@ -347,15 +352,22 @@ def _ipm_step(lp: _LP, st: _State) -> _State:
         return dy, dt, ds, dz, ds_cap, dz_cap
 
     def steps(ds, dz, ds_cap, dz_cap):
-        ap = jnp.minimum(_max_step(s, ds, mask), jnp.where(ds_cap < 0, -st.s_cap / jnp.where(ds_cap < 0, ds_cap, -1.0), jnp.inf))
-        ad = jnp.minimum(_max_step(z, dz, mask), jnp.where(dz_cap < 0, -st.z_cap / jnp.where(dz_cap < 0, dz_cap, -1.0), jnp.inf))
+        ap = jnp.minimum(
+            _max_step(s, ds, mask), jnp.where(ds_cap < 0, -st.s_cap / jnp.where(ds_cap < 0, ds_cap, -1.0), jnp.inf)
+        )
+        ad = jnp.minimum(
+            _max_step(z, dz, mask), jnp.where(dz_cap < 0, -st.z_cap / jnp.where(dz_cap < 0, dz_cap, -1.0), jnp.inf)
+        )
         return ap, ad
 
     r_sz = jnp.where(mask, s * z, 0.0)
     _, _, ds_a, dz_a, dsc_a, dzc_a = solve(r_sz, st.s_cap * st.z_cap)
     ap, ad = steps(ds_a, dz_a, dsc_a, dzc_a)
     ap, ad = jnp.minimum(ap, 1.0), jnp.minimum(ad, 1.0)
-    mu_aff = (jnp.sum(jnp.where(mask, (s + ap * ds_a) * (z + ad * dz_a), 0.0)) + (st.s_cap + ap * dsc_a) * (st.z_cap + ad * dzc_a)) / m_eff
+    mu_aff = (
+        jnp.sum(jnp.where(mask, (s + ap * ds_a) * (z + ad * dz_a), 0.0))
+        + (st.s_cap + ap * dsc_a) * (st.z_cap + ad * dzc_a)
+    ) / m_eff
     sigma = jnp.clip((mu_aff / jnp.maximum(mu, 1e-300)) ** 3, 0.0, 1.0)
     r_sz = jnp.where(mask, s * z + ds_a * dz_a - sigma * mu, 0.0)
     r_sz_cap = st.s_cap * st.z_cap + dsc_a * dzc_a - sigma * mu
@@ -374,7 +386,9 @@ def _ipm_step(lp: _LP, st: _State) -> _State:
         st.done,
         st.it + 1,
     )
-    finite = jnp.isfinite(new.t) & jnp.all(jnp.isfinite(new.y)) & jnp.all(jnp.isfinite(new.s)) & jnp.all(jnp.isfinite(new.z))
+    finite = (
+        jnp.isfinite(new.t) & jnp.all(jnp.isfinite(new.y)) & jnp.all(jnp.isfinite(new.s)) & jnp.all(jnp.isfinite(new.z))
+    )
     hold = st.done | ~finite
     out = jax.tree_util.tree_map(lambda a, b: jnp.where(hold, a, b), st, new)
     return out._replace(done=hold | _gap_ok(lp, out))
@@ -431,6 +445,7 @@ def _crossover(lp: _LP, st: _State):
 FIRST_PASS_ITERS = 24
 #: Batch sizes of the second pass are multiples of this.
 STRAGGLER_BUCKET = 128
+
 
 def _run_ipm(lp: _LP, st: _State, max_iters: int) -> _State:
     """IPM over a batch (leading axis B); stops when every grasp is done or at max_iters."""
@@ -617,7 +632,9 @@ def _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_done, iter
     f = f0 + _sum_minor(N * (y * scale[:, None])[:, None, :])
     unbounded = t >= 0.5 * V_CAP
     converged = (certified | ipm_done) & rank_ok & ~unbounded
-    status = jnp.where(~rank_ok, DEGENERATE, jnp.where(unbounded, UNBOUNDED, jnp.where(converged, OPTIMAL, NOT_CONVERGED)))
+    status = jnp.where(
+        ~rank_ok, DEGENERATE, jnp.where(unbounded, UNBOUNDED, jnp.where(converged, OPTIMAL, NOT_CONVERGED))
+    )
     margin = jnp.where(~rank_ok, -jnp.inf, jnp.where(unbounded, jnp.inf, V))
     return MarginResult(margin, f.reshape(B, 4, 3), converged, status.astype(jnp.int32), z, iters)
 
@@ -649,7 +666,7 @@ def _margin_pass(built, bad, start, max_pivots: int):
     return res, certified, active, resume
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _margin_fast(max_pivots: int, parallel: bool, resume: bool):
     """Set-up, then a simplex pass: two programs (jitted, or pmapped across CPU devices), the
     set-up's outputs staying on the devices. One fused program was measured 5-7 ms slower
@@ -777,7 +794,11 @@ def _host(tree):
 def _bucket_idx(left: np.ndarray, pow2: bool = False) -> np.ndarray:
     """Indices ``left`` padded (repeating the first) to a multiple of STRAGGLER_BUCKET, or
     (pow2) to :func:`bucket_size` — fewer distinct shapes, for subsets that can be large."""
-    nb = bucket_size(left.size, minimum=STRAGGLER_BUCKET) if pow2 else -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
+    nb = (
+        bucket_size(left.size, minimum=STRAGGLER_BUCKET)
+        if pow2
+        else -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
+    )
     return np.concatenate([left, np.full(nb - left.size, left[0])])
 
 
@@ -812,7 +833,9 @@ def _check_padding(A_f, b_f) -> None:
         return
     bad = inf_b & np.any(np.broadcast_to(A_f, inf_b.shape + (3,)) != 0, axis=-1)
     if bad.any():
-        raise ValueError(f"b_f: +inf on a row whose a is not zero at index {np.argwhere(bad)[0].tolist()} (padding rows are a = 0, b = +inf)")
+        raise ValueError(
+            f"b_f: +inf on a row whose a is not zero at index {np.argwhere(bad)[0].tolist()} (padding rows are a = 0, b = +inf)"
+        )
 
 
 def _check_margin_inputs(A_e, b_e, A_f, b_f, padding: bool = True):
@@ -897,7 +920,9 @@ def default_directions() -> np.ndarray:
     """The 26 directions of a cube's faces, edges and corners (unit, (26, 3)).
 
     Symmetric, deterministic, and it contains ±Y_h, the gravity axis of a pick."""
-    d = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)], float)
+    d = np.array(
+        [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)], float
+    )
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
@@ -943,7 +968,11 @@ def disturbance_resistance(A_e, b_e, A_f, b_f, p_m, directions=None) -> Resistan
     A_e, b_e, A_f, b_f, lead = _check_margin_inputs(A_e, b_e, A_f, b_f)
     p_m = Val.as_float_array("p_m", p_m, (3,))
     lead = Val.batch_shape({"A_e..b_f": lead, "p_m": p_m.shape[:-1]})
-    U = default_directions() if directions is None else Val.as_float_array("directions", directions, (3,)).reshape(-1, 3)
+    U = (
+        default_directions()
+        if directions is None
+        else Val.as_float_array("directions", directions, (3,)).reshape(-1, 3)
+    )
     nrm = np.linalg.norm(U, axis=1)
     if (nrm < 1e-9).any():
         raise ValueError("directions: zero-length direction")

@@ -162,7 +162,7 @@ def _batched(fn, n_core: int):
     one jitted kernel per (K, bucket); traced inputs (inside the caller's jit) take the jnp path.
     """
 
-    @functools.lru_cache(maxsize=None)
+    @functools.cache
     def kernel(K):
         return jax.jit(jax.vmap(lambda *xs: fn(*xs, K)))
 
@@ -172,12 +172,20 @@ def _batched(fn, n_core: int):
         if V.is_concrete(*arrays):
             from jaxgrasp.lp import _host, _pad_batch, bucket_size
 
-            flat = [np.broadcast_to(np.asarray(x, np.float64), lead + np.shape(x)[np.ndim(x) - c :]).reshape((-1,) + np.shape(x)[np.ndim(x) - c :]) for x, c in zip(arrays, core_ndims)]
+            flat = [
+                np.broadcast_to(np.asarray(x, np.float64), lead + np.shape(x)[np.ndim(x) - c :]).reshape(
+                    (-1,) + np.shape(x)[np.ndim(x) - c :]
+                )
+                for x, c in zip(arrays, core_ndims)
+            ]
             n = flat[0].shape[0]
             out = _host(kernel(K)(*_pad_batch(flat, n, bucket_size(n, minimum=8))))
             return tuple(o[:n].reshape(lead + o.shape[1:]) for o in out)
         arrays = [jnp.asarray(x, jnp.float64) for x in arrays]
-        flat = [jnp.broadcast_to(x, lead + x.shape[x.ndim - c :]).reshape((-1,) + x.shape[x.ndim - c :]) for x, c in zip(arrays, core_ndims)]
+        flat = [
+            jnp.broadcast_to(x, lead + x.shape[x.ndim - c :]).reshape((-1,) + x.shape[x.ndim - c :])
+            for x, c in zip(arrays, core_ndims)
+        ]
         out = jax.vmap(lambda *xs: fn(*xs, K))(*flat)
         return tuple(o.reshape(lead + o.shape[1:]) for o in out)
 

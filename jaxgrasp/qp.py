@@ -59,7 +59,9 @@ def project_polytope(v, A, b, x0, tol: float = 1e-12, max_iter: int = 200) -> np
         Ap = A @ p
         slack = b - A @ x
         # Rows parallel to the working set have a·p ~ 0: a relative threshold keeps them out.
-        cand = np.flatnonzero((Ap > 1e-10 * np.linalg.norm(A, axis=1) * np.linalg.norm(p)) & ~np.isin(np.arange(len(b)), W))
+        cand = np.flatnonzero(
+            (Ap > 1e-10 * np.linalg.norm(A, axis=1) * np.linalg.norm(p)) & ~np.isin(np.arange(len(b)), W)
+        )
         alpha, block = 1.0, -1
         if cand.size:
             ratios = np.maximum(slack[cand], 0.0) / Ap[cand]

@@ -88,7 +88,9 @@ def rectangles(valid: np.ndarray, widths=WIDTHS, min_cells: int = 1) -> np.ndarr
     return np.array(out, dtype=np.int64).reshape(-1, 4)
 
 
-def finger_area(hand: Hand, i: int, contact_h, normal_h, half_width: float = 0.06, step: float = 0.001, q1: float = 0.0) -> ReachArea:
+def finger_area(
+    hand: Hand, i: int, contact_h, normal_h, half_width: float = 0.06, step: float = 0.001, q1: float = 0.0
+) -> ReachArea:
     """Finger i's reachable area (29) around a contact, for the contact's normal and height.
 
     contact_h : (3,) [m] and normal_h : (3,) (inward, unit) in Σ_h, the finger's q_i1 = ``q1``
@@ -161,7 +163,9 @@ def containing(area: ReachArea, finger: int, x: np.ndarray, offset_xz: np.ndarra
     return np.flatnonzero(inside)
 
 
-def ray_length(area: ReachArea, finger: int, idx: np.ndarray, x: np.ndarray, g: np.ndarray, offset_xz: np.ndarray) -> np.ndarray:
+def ray_length(
+    area: ReachArea, finger: int, idx: np.ndarray, x: np.ndarray, g: np.ndarray, offset_xz: np.ndarray
+) -> np.ndarray:
     """How far (in units of g) x + t·g keeps finger ``finger``'s contact inside each box idx."""
     q1 = x[2 + finger] if finger < 2 else 0.0
     dq1 = g[2 + finger] if finger < 2 else 0.0

@@ -269,7 +269,9 @@ def _pivot_loop_rows(M, mask, st: _SState, R_k: int, max_pivots: int) -> _SState
     Mk = Blocks(M.Ah[:, :, :R_k], M.N4, M.a_t[:, :, :R_k])
     st_k = st._replace(s=cut(st.s), in_basis=cut(st.in_basis), basis=reindex(st.basis, cap, R, cap_k, R_k))
     out = _pivot_loop(Mk, cut(mask), st_k, max_pivots)
-    return out._replace(s=paste(out.s, st.s), in_basis=paste(out.in_basis, st.in_basis), basis=reindex(out.basis, cap_k, R_k, cap, R))
+    return out._replace(
+        s=paste(out.s, st.s), in_basis=paste(out.in_basis, st.in_basis), basis=reindex(out.basis, cap_k, R_k, cap, R)
+    )
 
 
 def _pivot_loop(M, mask, st: _SState, max_pivots: int) -> _SState:

@@ -43,8 +43,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _jax  # noqa: F401  (float64)
-from jaxgrasp import reach
+from jaxgrasp import (
+    _jax,  # noqa: F401  (float64)
+    reach,
+)
 from jaxgrasp._validate import as_float_array, check_K
 from jaxgrasp.ellipsoid import disturbance_ellipsoid
 from jaxgrasp.equilibrium import equilibrium_np
@@ -153,7 +155,12 @@ class Grasp(NamedTuple):
     def record(self) -> dict:
         """The grasp in DESIGN.md's record form (without part_id, stable_pose, rank)."""
         return {
-            "quality": {"margin_N": self.margin, "xi_N": self.xi, "sigma": self.sigma.tolist(), "resist_min_N": self.resist_min},
+            "quality": {
+                "margin_N": self.margin,
+                "xi_N": self.xi,
+                "sigma": self.sigma.tolist(),
+                "resist_min_N": self.resist_min,
+            },
             "object_in_hand": {"position_m": self.p_m.tolist(), "rotation": self.R_hm.tolist()},
             "gravity_hand_N": self.mg_h.tolist(),
             "prismatic_m": self.q_s.tolist(),
@@ -174,7 +181,9 @@ class Grasp(NamedTuple):
 class SynthesisResult(NamedTuple):
     grasps: list  #: ranked :class:`Grasp` (best V first), over all orientations
     reason: str  #: "" or why nothing (or less than asked) came back
-    stats: dict  #: grasps evaluated (LPs solved), seconds per stage, best V after each stage per orientation ("history",
+    stats: (
+        dict  #: grasps evaluated (LPs solved), seconds per stage, best V after each stage per orientation ("history",
+    )
     #: and "history_by_orientation" keyed by the orientation index)
 
 
@@ -182,9 +191,14 @@ class SynthesisResult(NamedTuple):
 # Batched evaluation of configurations: IK branches → polyhedra → LPs → best branch combination
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _fc_batch(K: int, mode: str):
-    return jax.jit(jax.vmap(lambda hand, c, n, qs, mu: finger_constraints(hand, c, n, qs, mu, K=K, mode=mode), in_axes=(None, 0, 0, 0, None)))
+    return jax.jit(
+        jax.vmap(
+            lambda hand, c, n, qs, mu: finger_constraints(hand, c, n, qs, mu, K=K, mode=mode),
+            in_axes=(None, 0, 0, 0, None),
+        )
+    )
 
 
 class _Eval(NamedTuple):
@@ -248,7 +262,9 @@ def _solve_rows(fc, pick, contacts_h, p_m, mg, branches=None, max_combos: int = 
     cfg = pick[owners]  # (L, 4)
     A_f = fc.A[cfg, fing, combos]  # (L, 4, R, 3)
     b_f = fc.b[cfg, fing, combos]
-    A_e, b_e = equilibrium_np(np.asarray(contacts_h)[owners], np.asarray(p_m)[owners], np.broadcast_to(mg, (len(owners), 3)))
+    A_e, b_e = equilibrium_np(
+        np.asarray(contacts_h)[owners], np.asarray(p_m)[owners], np.broadcast_to(mg, (len(owners), 3))
+    )
     res = solve_margin(np.asarray(A_e), np.asarray(b_e), A_f, b_f)
     V = np.where(res.converged, res.margin, -np.inf)
     order = np.lexsort((-V, owners))  # per owner, best V first
@@ -264,7 +280,9 @@ def _solve_rows(fc, pick, contacts_h, p_m, mg, branches=None, max_combos: int = 
     return out
 
 
-def evaluate(hand: Hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, mode="paper", branches=None, max_combos: int = 64) -> _Eval:
+def evaluate(
+    hand: Hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, mode="paper", branches=None, max_combos: int = 64
+) -> _Eval:
     """V* of C grasp configurations, each at its best IK-branch combination (one LP batch).
 
     contacts_h, normals_h (C, 4, 3), q_s (C, 2), p_m (C, 3), mg (3,) in Σ_h. ``branches``
@@ -290,11 +308,13 @@ def _weighted_distance(hand, x, p_y, c_m, n_m, R_hm, branches, f, z, mu, K: int,
     b = fc.b[jnp.arange(4), branches]
     nrm = jnp.sqrt(jnp.sum(A * A, axis=-1))
     live = (nrm > 0) & jnp.isfinite(b)
-    d = jnp.where(live, (jnp.where(live, b, 0.0) - jnp.sum(A * f[:, None, :], axis=-1)) / jnp.where(live, nrm, 1.0), 0.0)
+    d = jnp.where(
+        live, (jnp.where(live, b, 0.0) - jnp.sum(A * f[:, None, :], axis=-1)) / jnp.where(live, nrm, 1.0), 0.0
+    )
     return jnp.sum(z * d)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _grad_batch(K: int, mode: str):
     g = jax.grad(_weighted_distance, argnums=1)
     return jax.jit(jax.vmap(lambda hand, *a: g(hand, *a, K=K, mode=mode), in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, None)))
@@ -441,7 +461,12 @@ def _gradient_ascent(pb: _Problem, starts: list[_Start]) -> None:
         if not trial:
             break
         ss = [t[0] for t in trial]
-        ev = pb.evaluate(np.stack([s.idx for s in ss]), np.stack([s.R for s in ss]), np.array([s.p_y for s in ss]), np.stack([t[1] for t in trial]))
+        ev = pb.evaluate(
+            np.stack([s.idx for s in ss]),
+            np.stack([s.R for s in ss]),
+            np.array([s.p_y for s in ss]),
+            np.stack([t[1] for t in trial]),
+        )
         for k, (s, y) in enumerate(trial):
             if ev.margin[k] > s.V:  # feasible (exact IK valid) and better: accept, lengthen
                 s.x, s.V = y, float(ev.margin[k])
@@ -544,7 +569,13 @@ def _distinct_best(starts: list[_Start], n: int) -> list[_Start]:
     """The n best finite starts, skipping near-duplicates (same contacts, x within 2 mm)."""
     out: list[_Start] = []
     for s in sorted((s for s in starts if np.isfinite(s.V)), key=lambda s: -s.V):
-        if any(np.array_equal(s.idx, o.idx) and np.allclose(s.R, o.R) and abs(s.p_y - o.p_y) < 1e-9 and np.abs(s.x - o.x).max() < 0.002 for o in out):
+        if any(
+            np.array_equal(s.idx, o.idx)
+            and np.allclose(s.R, o.R)
+            and abs(s.p_y - o.p_y) < 1e-9
+            and np.abs(s.x - o.x).max() < 0.002
+            for o in out
+        ):
             continue
         out.append(s)
         if len(out) == n:
@@ -586,7 +617,9 @@ def _finish(pb: _Problem, s: _Start, orientation: int) -> Grasp:
     )  # fmt: skip
 
 
-def synthesize(hand: Hand, obj: ObjectModel, orientations, contacts, p_m0, q_s0=(0.0, 0.0), options: SynthesisOptions | None = None) -> SynthesisResult:
+def synthesize(
+    hand: Hand, obj: ObjectModel, orientations, contacts, p_m0, q_s0=(0.0, 0.0), options: SynthesisOptions | None = None
+) -> SynthesisResult:
     """Optimize grasps of ``obj`` for each approach orientation (problems (44)/(45) by turns).
 
     hand : the hand model;  obj : :class:`ObjectModel`
@@ -632,7 +665,9 @@ def synthesize(hand: Hand, obj: ObjectModel, orientations, contacts, p_m0, q_s0=
             more = _distinct_best([s for s in starts if s.base], opt.n_starts - len(best) + n_base)[n_base:]
             best += more[: opt.n_starts - len(best)]
         if not best:
-            reasons.append(f"orientation {o}: no start reaches all four contacts with an admissible force ({_why_not(pb, starts[0])})")
+            reasons.append(
+                f"orientation {o}: no start reaches all four contacts with an admissible force ({_why_not(pb, starts[0])})"
+            )
             continue
         V_prev = max(s.V for s in best)
         history = [("grid", V_prev)]

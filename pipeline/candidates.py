@@ -62,13 +62,15 @@ def sample_candidates(points_m, normals_m, R_hm, n: int = 4000, seed: int = 0, c
         ok = (np.abs(X[:, 0] - X[:, 1]) < 0.03) & (np.abs(X[:, 3] - X[:, 2]) < 0.03)
         dx = 0.5 * (X[:, 0] + X[:, 1]) - 0.5 * (X[:, 3] + X[:, 2])
         ok &= (dx > 0.03) & (dx < 0.16)
-        ok &= (np.ptp(Y, axis=1) < 0.03)
+        ok &= np.ptp(Y, axis=1) < 0.03
         out.append(idx[ok])
     cand = np.unique(np.concatenate(out), axis=0)
     return cand[:n]
 
 
-def best_candidates(hand, obj: S.ObjectModel, R_hm, n: int = 4000, keep: int = 3, seed: int = 0, K: int = 8, mode: str = "paper"):
+def best_candidates(
+    hand, obj: S.ObjectModel, R_hm, n: int = 4000, keep: int = 3, seed: int = 0, K: int = 8, mode: str = "paper"
+):
     """Evaluate sampled candidates in one batch; returns (starts, n_evaluated, evaluated) where
     starts is a list of (contact idx (4,), p_m (3,), V*) for the ``keep`` best with V* > -inf,
     and evaluated is {"contacts_part_m" (C,4,3) in Σ_m, "margin_N" (C,)} for every candidate."""

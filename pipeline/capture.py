@@ -187,7 +187,9 @@ def load_views(folder, unit: str = "m", label: str | None = None) -> list[View]:
     if subs:
         return [_view(p, label, scale, need_pose=len(subs) > 1) for p in subs]
     if not any((folder / f).exists() for f in ("left.png", "right.png", "calibration.yaml")):
-        raise CaptureError(f"{label}: {folder}: no view (expected left.png, right.png, calibration.yaml or view-NN/ folders)")
+        raise CaptureError(
+            f"{label}: {folder}: no view (expected left.png, right.png, calibration.yaml or view-NN/ folders)"
+        )
     return [_view(folder, label, scale, need_pose=False)]
 
 
@@ -199,7 +201,9 @@ def view_points(v: View, opt: CaptureOptions = CaptureOptions()) -> np.ndarray:
     import cv2
 
     h, w = v.left.shape
-    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(v.K1, v.D1, v.K2, v.D2, (w, h), v.R, v.T.reshape(3, 1), alpha=0, flags=cv2.CALIB_ZERO_DISPARITY)
+    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
+        v.K1, v.D1, v.K2, v.D2, (w, h), v.R, v.T.reshape(3, 1), alpha=0, flags=cv2.CALIB_ZERO_DISPARITY
+    )
     m1 = cv2.initUndistortRectifyMap(v.K1, v.D1, R1, P1, (w, h), cv2.CV_32FC1)
     m2 = cv2.initUndistortRectifyMap(v.K2, v.D2, R2, P2, (w, h), cv2.CV_32FC1)
     L = cv2.remap(v.left, *m1, cv2.INTER_LINEAR)
@@ -249,7 +253,9 @@ def process_views(views: list[View], label: str, opt: CaptureOptions = CaptureOp
         cams.append(v.camera_pose[:3, 3])
     stats["points_stereo"] = len(fused.points)
     if len(fused.points) < opt.min_part_points:
-        raise CaptureError(f"{label}: stereo matching found only {len(fused.points)} points (check the images and calibration)")
+        raise CaptureError(
+            f"{label}: stereo matching found only {len(fused.points)} points (check the images and calibration)"
+        )
     pc = fused.voxel_down_sample(opt.voxel_m)
     pc, _ = pc.remove_statistical_outlier(opt.outlier_neighbours, opt.outlier_std)
     stats["points_fused"] = len(pc.points)
@@ -294,7 +300,9 @@ def _hull_com(P: np.ndarray, n: np.ndarray, d: float) -> np.ndarray:
     return np.asarray(hull.center_mass, float)
 
 
-def load_capture(folder, unit: str = "m", label: str | None = None, opt: CaptureOptions = CaptureOptions()) -> CaptureCloud:
+def load_capture(
+    folder, unit: str = "m", label: str | None = None, opt: CaptureOptions = CaptureOptions()
+) -> CaptureCloud:
     """A capture folder → the part's :class:`CaptureCloud`. Raises :class:`CaptureError`."""
     label = label or Path(folder).name
     return process_views(load_views(folder, unit, label), label, opt)

@@ -127,7 +127,9 @@ def load_catalog(path) -> Catalog:
         raise CatalogError(f"{path}: parts: expected a non-empty list")
     parts, errors, seen = [], [], set()
     for k, entry in enumerate(entries):
-        label = f"parts[{k}]" + (f" ({entry['id']})" if isinstance(entry, dict) and isinstance(entry.get("id"), str) else "")
+        label = f"parts[{k}]" + (
+            f" ({entry['id']})" if isinstance(entry, dict) and isinstance(entry.get("id"), str) else ""
+        )
         try:
             spec = _part(f"{path}: {label}", entry, path.parent, seen)
         except CatalogError as exc:

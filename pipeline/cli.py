@@ -32,10 +32,24 @@ def _example3_report(K: int, mode: str, optimize: bool = True) -> dict:
     r = example3_forces(K=K, mode=mode)
     ours = r["ours"]
     opt = paper_examples()["example_3"]["optimized"]
-    paper = dict(r["paper"], optimized={"xi_N": opt["xi_N"], "q_s_mm": opt["q_s_mm"], "p_m_xz_mm": opt["p_m_xz_mm"], "forces_N": opt["forces_N"]})
+    paper = dict(
+        r["paper"],
+        optimized={
+            "xi_N": opt["xi_N"],
+            "q_s_mm": opt["q_s_mm"],
+            "p_m_xz_mm": opt["p_m_xz_mm"],
+            "forces_N": opt["forces_N"],
+        },
+    )
     out = {
         "paper": paper,
-        "ours": {"initial": ours, "optimized": None, "optimized_extended": None, "optimized_motor_limits": None, "optimized_other_cap": None},
+        "ours": {
+            "initial": ours,
+            "optimized": None,
+            "optimized_extended": None,
+            "optimized_motor_limits": None,
+            "optimized_other_cap": None,
+        },
         "choices": dict(r["choices"]),
         "sensitivity": example3_sensitivity(K=K, mode=mode),
     }
@@ -52,7 +66,9 @@ def _example3_report(K: int, mode: str, optimize: bool = True) -> dict:
 def _print_example3(rep: dict) -> None:
     p, o = rep["paper"], rep["ours"]["initial"]
     print("Example 3 (Nakashima et al.), initial configuration: forces only")
-    print(f"  q_s = {p['q_s_mm']} mm, p_m,xz = {p['p_m_xz_mm']} mm, m = {rep['choices']['mass_kg']} kg, mu = {rep['choices']['mu']}")
+    print(
+        f"  q_s = {p['q_s_mm']} mm, p_m,xz = {p['p_m_xz_mm']} mm, m = {rep['choices']['mass_kg']} kg, mu = {rep['choices']['mu']}"
+    )
     print(f"  {'':28s} {'paper':>10s} {'ours':>10s}")
     print(f"  {'xi [N]':28s} {p['xi_N']:>10.2f} {o['xi_N']:>10.2f}")
     print(f"  {'d_min = V* [N]':28s} {'-':>10s} {o['margin_N']:>10.2f}")
@@ -61,11 +77,15 @@ def _print_example3(rep: dict) -> None:
     print(f"  {'exact resistance min [N]':28s} {'-':>10s} {o['resist_min_N']:>10.2f}")
     print("  forces f_i [N], mirror axes (paper)  |  ours, mirror axes  |  ours, hand frame")
     for i, L in enumerate("ABCD"):
-        print(f"   {i} ({L}) {_fmt_vec(p['forces_N'][i], nd=1):>22s}  |  {_fmt_vec(o['forces_part_N'][i], nd=1)}  |  {_fmt_vec(o['forces_hand_N'][i], nd=1)}")
+        print(
+            f"   {i} ({L}) {_fmt_vec(p['forces_N'][i], nd=1):>22s}  |  {_fmt_vec(o['forces_part_N'][i], nd=1)}  |  {_fmt_vec(o['forces_hand_N'][i], nd=1)}"
+        )
     print("  joint torques tau_2..4 [N·m], f_5 [N]:")
     for i in range(4):
         print(f"   finger {i}: {_fmt_vec(o['torques'][i])}")
-    print("  what it depends on: the joint-side limits are inferred (motor torque x gear ratio), and the cap of eq. (28) is a choice:")
+    print(
+        "  what it depends on: the joint-side limits are inferred (motor torque x gear ratio), and the cap of eq. (28) is a choice:"
+    )
     for name, s in rep["sensitivity"].items():
         print(f"   {name:32s} cap {s['mode']!r:9s} tau_max = {s['tau_max_finger0']} -> xi = {s['xi_N']:.2f} N")
     print(f"  choices: {rep['choices']['polyhedron']}; IK branch: {rep['choices']['ik_branch']}")
@@ -74,16 +94,25 @@ def _print_example3(rep: dict) -> None:
     if not opt:
         return
     po = rep["paper"]["optimized"]
-    cols = [opt, rep["ours"]["optimized_extended"], rep["ours"]["optimized_motor_limits"], rep["ours"]["optimized_other_cap"]]
+    cols = [
+        opt,
+        rep["ours"]["optimized_extended"],
+        rep["ours"]["optimized_motor_limits"],
+        rep["ours"]["optimized_other_cap"],
+    ]
     other = cols[3]["mode"]
-    mm = lambda v: _fmt_vec(np.array(v) * 1e3, nd=1)  # noqa: E731
+    mm = lambda v: _fmt_vec(np.array(v) * 1e3, nd=1)
     print()
     print("Example 3 optimized (Sec. 3.4: problems (44) and (45) by turns, from the initial values above)")
     print(f"  point set: {rep['choices']['point_set']}")
-    print(f"  {'':28s} {'paper':>12s} {'ours (paper scope)':>19s} {'ours (+ p_m,y, psi)':>20s} {'motor torques':>15s} {'cap ' + repr(other):>15s}")
+    print(
+        f"  {'':28s} {'paper':>12s} {'ours (paper scope)':>19s} {'ours (+ p_m,y, psi)':>20s} {'motor torques':>15s} {'cap ' + repr(other):>15s}"
+    )
 
     def row(label, paper, fmt):
-        print(f"  {label:28s} {paper:>12s} {fmt(cols[0]):>19s} {fmt(cols[1]):>20s} {fmt(cols[2]):>15s} {fmt(cols[3]):>15s}")
+        print(
+            f"  {label:28s} {paper:>12s} {fmt(cols[0]):>19s} {fmt(cols[1]):>20s} {fmt(cols[2]):>15s} {fmt(cols[3]):>15s}"
+        )
 
     row("xi [N]", f"{po['xi_N']:.2f}", lambda c: f"{c['xi_N']:.2f}")
     row("xi gain over initial", f"{po['xi_N'] / rep['paper']['xi_N']:.2f}x", lambda c: f"{c['xi_gain']:.2f}x")
@@ -94,7 +123,9 @@ def _print_example3(rep: dict) -> None:
     row("inside object area", "-", lambda c: str(c["inside_object_area"]))
     row("exact resistance min [N]", "-", lambda c: f"{c['resist_min_N']:.2f}")
     row("grasps evaluated", "-", lambda c: f"{c['grasps_evaluated']:d}")
-    print(f"  (last two columns, paper scope, each gain from its own initial xi: the joint limits 1.4 N·m and f5 / 4; the cap {other!r} of eq. (28))")
+    print(
+        f"  (last two columns, paper scope, each gain from its own initial xi: the joint limits 1.4 N·m and f5 / 4; the cap {other!r} of eq. (28))"
+    )
     print(f"  why ours differs from the paper: {rep['choices']['why_gain']}")
 
 
@@ -136,8 +167,12 @@ def cmd_demo(args) -> int:
     from pipeline.inspection import write_run_recording
 
     rrd = write_run_recording(db, out / "demo.rrd")
-    print(f"recording of the best grasps: {rrd['path']} ({rrd['bytes'] / 1e6:.2f} MB, {rrd['grasps']} grasps of {rrd['parts']} parts, {rrd['seconds']:.1f} s)")
-    print(f"done in {time.perf_counter() - t0:.1f} s ({summary['failed']} failed parts); inspect with: graspdb grasps --db {db} PART_ID, rerun {rrd['path']}")
+    print(
+        f"recording of the best grasps: {rrd['path']} ({rrd['bytes'] / 1e6:.2f} MB, {rrd['grasps']} grasps of {rrd['parts']} parts, {rrd['seconds']:.1f} s)"
+    )
+    print(
+        f"done in {time.perf_counter() - t0:.1f} s ({summary['failed']} failed parts); inspect with: graspdb grasps --db {db} PART_ID, rerun {rrd['path']}"
+    )
     return 1 if summary["failed"] else 0
 
 
@@ -151,7 +186,9 @@ def cmd_precompute(args) -> int:
     for r in summary["parts"]:
         xi = f"{r['best_xi_N']:.1f}" if "best_xi_N" in r else ""
         secs = f"{r['seconds']:.1f}" if "seconds" in r else ""
-        print(f"{r['part'][:24]:24s} {r['status'][:22]:22s} {r.get('poses', ''):>5} {r.get('grasps', ''):>6} {xi:>11s} {r.get('evaluated', ''):>10} {secs:>6s}")
+        print(
+            f"{r['part'][:24]:24s} {r['status'][:22]:22s} {r.get('poses', ''):>5} {r.get('grasps', ''):>6} {xi:>11s} {r.get('evaluated', ''):>10} {secs:>6s}"
+        )
         if r.get("message"):
             print(f"    {r['message']}")
     print(f"{len(summary['parts'])} parts, {summary['failed']} failed, {summary['seconds']:.1f} s; database {args.db}")
@@ -159,7 +196,9 @@ def cmd_precompute(args) -> int:
         from pipeline.inspection import write_run_recording
 
         r = write_run_recording(args.db, args.rrd, part_ids=[p["part"] for p in summary["parts"]])
-        print(f"recording of the run: {r['path']} ({r['bytes'] / 1e6:.2f} MB, {r['parts']} parts, {r['grasps']} grasps, {r['seconds']:.1f} s)")
+        print(
+            f"recording of the run: {r['path']} ({r['bytes'] / 1e6:.2f} MB, {r['parts']} parts, {r['grasps']} grasps, {r['seconds']:.1f} s)"
+        )
     return 1 if summary["failed"] else 0
 
 
@@ -172,7 +211,9 @@ def cmd_parts(args) -> int:
         print(json.dumps(parts, indent=2))
     else:
         for p in parts:
-            print(f"{p['id']:24s} {p['source']:8s} {p['mass_kg']:8.3f} kg  mu {p['friction']:.2f}  {p['stable_poses']} poses  {p['grasps']} grasps  {p['status']}")
+            print(
+                f"{p['id']:24s} {p['source']:8s} {p['mass_kg']:8.3f} kg  mu {p['friction']:.2f}  {p['stable_poses']} poses  {p['grasps']} grasps  {p['status']}"
+            )
     return 0
 
 
@@ -199,7 +240,9 @@ def cmd_inspect(args) -> int:
     if args.spawn:
         viewer_command(args.out)  # fail before the work where no viewer can open
     r = write_part_recording(args.db, args.part_id, args.out, stable_pose=args.stable_pose, top=args.top)
-    print(f"{args.part_id}: {r['grasps']} grasps recorded into {r['path']} ({r['bytes'] / 1e6:.2f} MB, {r['seconds']:.1f} s); open with: rerun {r['path']}")
+    print(
+        f"{args.part_id}: {r['grasps']} grasps recorded into {r['path']} ({r['bytes'] / 1e6:.2f} MB, {r['seconds']:.1f} s); open with: rerun {r['path']}"
+    )
     if args.spawn:
         spawn_viewer(r["path"])
     return 0
@@ -220,7 +263,13 @@ def cmd_serve(args) -> int:
             raise ValueError(f"--token-file {args.token_file}: empty")
     if args.capture_root and not Path(args.capture_root).is_dir():
         raise ValueError(f"--capture-root {args.capture_root}: no such folder")
-    app = create_app(args.db, token=token, capture_root=args.capture_root, max_body_bytes=args.max_body_bytes, min_fitness=args.min_fitness)
+    app = create_app(
+        args.db,
+        token=token,
+        capture_root=args.capture_root,
+        max_body_bytes=args.max_body_bytes,
+        min_fitness=args.min_fitness,
+    )
     print(f"graspdb serve: {args.db} on http://{args.host}:{args.port} (mutations {'need the token' if token else 'disabled: no token'})",
           file=sys.stderr, flush=True)  # fmt: skip
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=args.access_log)
@@ -236,18 +285,27 @@ def cmd_control_sim(args) -> int:
         raise ValueError("--stable-pose: needs --db PATH PART_ID")
     if not 0 <= args.friction_share < 1:
         raise ValueError(f"--friction-share: must be in [0, 1), got {args.friction_share}")
-    grasp = control_sim.stored_grasp(args.db, args.part_id, args.stable_pose) if args.db else control_sim.example3_grasp()
+    grasp = (
+        control_sim.stored_grasp(args.db, args.part_id, args.stable_pose) if args.db else control_sim.example3_grasp()
+    )
     rep, res = control_sim.run(grasp, trials=args.trials, duration_s=args.duration, friction_share=args.friction_share, seed=args.seed,
                                mode=args.mode)  # fmt: skip
     if args.plot:
         what = "the paper's controller" if args.mode == "paper" else "with torque dither"
-        control_sim.plot(res, grasp, args.plot, title=f"Sec. 4 force control ({what}), trial 0 of {args.trials}, friction up to {args.friction_share:.0%} of tau_max; dashed = f_d")
+        control_sim.plot(
+            res,
+            grasp,
+            args.plot,
+            title=f"Sec. 4 force control ({what}), trial 0 of {args.trials}, friction up to {args.friction_share:.0%} of tau_max; dashed = f_d",
+        )
         rep["plot"] = args.plot
     if args.json:
         print(json.dumps(rep, indent=2))
         return 0
     e = rep["estimation"]
-    print(f"Sec. 4 force control, simulated ({'the paper' + chr(39) + 's controller' if rep['mode'] == 'paper' else 'with torque dither'}): {rep['grasp']}")
+    print(
+        f"Sec. 4 force control, simulated ({'the paper' + chr(39) + 's controller' if rep['mode'] == 'paper' else 'with torque dither'}): {rep['grasp']}"
+    )
     print(f"  {rep['trials']} trials x 4 fingers, {rep['duration_s']:.0f} s at 1 kHz, joint friction up to {rep['friction_share']:.0%} of tau_max"
           + (", forces averaged over one dither period" if rep["mode"] == "dither" else ""))  # fmt: skip
     print(f"  controlled force f^ within 5 % of f_d after: median {rep['settle_s']:.2f} s, p90 {rep['settle_s_p90']:.2f} s, "
@@ -255,27 +313,46 @@ def cmd_control_sim(args) -> int:
     print(f"  final |f^ - f_d|/|f_d|, max over trials and fingers: {rep['final_error_rel']:.2e}")
     print(f"  estimation error |f - f^|/|f_d| at the end: median {e['est_error_rel_median']:.3f}, max {e['est_error_rel_max']:.3f}; "
           f"per finger max {_fmt_vec(e['est_error_rel_max_per_finger'], nd=3)}")  # fmt: skip
-    print(f"    (a priori bound |(J^T)^+| w, per finger max {_fmt_vec(e['bound_rel_max_per_finger'], nd=2)}; all within: {e['within_bound']})")
-    print(f"  true force f within 5 % of f_d until the end in {rep['true_within_5pct_share']:.0%} of trials (after: median {rep['settle_s_true']:.2f} s, "
-          f"max {rep['settle_s_true_max']:.2f} s; final max error {e['true_error_rel_max']:.3f})")
+    print(
+        f"    (a priori bound |(J^T)^+| w, per finger max {_fmt_vec(e['bound_rel_max_per_finger'], nd=2)}; all within: {e['within_bound']})"
+    )
+    print(
+        f"  true force f within 5 % of f_d until the end in {rep['true_within_5pct_share']:.0%} of trials (after: median {rep['settle_s_true']:.2f} s, "
+        f"max {rep['settle_s_true_max']:.2f} s; final max error {e['true_error_rel_max']:.3f})"
+    )
     rp = rep["ripple"]
-    print(f"  ripple of the instantaneous f (peak-to-peak over the last second)/|f_d|: median {rp['ripple_rel_median']:.3f}, max {rp['ripple_rel_max']:.3f}")
-    print(f"  simulated in {rep['sim_seconds']:.1f} s ({rep['steps_per_s'] / 1e6:.2f} M finger-steps/s)" + (f"; plot: {args.plot}" if args.plot else ""))
+    print(
+        f"  ripple of the instantaneous f (peak-to-peak over the last second)/|f_d|: median {rp['ripple_rel_median']:.3f}, max {rp['ripple_rel_max']:.3f}"
+    )
+    print(
+        f"  simulated in {rep['sim_seconds']:.1f} s ({rep['steps_per_s'] / 1e6:.2f} M finger-steps/s)"
+        + (f"; plot: {args.plot}" if args.plot else "")
+    )
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="graspdb", description="Grasp database for a four-fingered hand (Nakashima et al.).")
+    ap = argparse.ArgumentParser(
+        prog="graspdb", description="Grasp database for a four-fingered hand (Nakashima et al.)."
+    )
     sub = ap.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="run the main job on the built-in default (the sample catalog, then Example 3)")
-    d.add_argument("--out", default="graspdb-demo", help="folder for the sample catalog and its database (default ./graspdb-demo)")
+    d.add_argument(
+        "--out", default="graspdb-demo", help="folder for the sample catalog and its database (default ./graspdb-demo)"
+    )
     d.set_defaults(func=cmd_demo)
     e = sub.add_parser("example3", help="reproduce the paper's Example 3 beside the paper's numbers")
     e.add_argument("--json", action="store_true", help="print JSON")
     e.add_argument("--K", type=int, default=8, help="friction-cone edges (default 8)")
-    e.add_argument("--mode", choices=("triples", "paper", "exact"), default="triples",
-                   help="constraint polyhedron: eq. (28) as printed (triples, default), its hull cap (paper), or exact")
-    e.add_argument("--no-optimize", dest="optimize", action="store_false", help="forces at the initial configuration only")
+    e.add_argument(
+        "--mode",
+        choices=("triples", "paper", "exact"),
+        default="triples",
+        help="constraint polyhedron: eq. (28) as printed (triples, default), its hull cap (paper), or exact",
+    )
+    e.add_argument(
+        "--no-optimize", dest="optimize", action="store_false", help="forces at the initial configuration only"
+    )
     e.set_defaults(func=cmd_example3)
     p = sub.add_parser("precompute", help="run the batch over a catalog into a grasp database")
     p.add_argument("catalog", help="catalog YAML (DESIGN.md)")
@@ -283,7 +360,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-poses", type=int, default=4, help="stable poses per part (default 4)")
     p.add_argument("--candidates", type=int, default=3000, help="contact candidates per pose and yaw (default 3000)")
     p.add_argument("--rrd", default=None, help="also write a rerun recording of the run (FILE.rrd)")
-    p.add_argument("--run-id", type=int, default=None, help="report progress in this existing run (the service creates it)")
+    p.add_argument(
+        "--run-id", type=int, default=None, help="report progress in this existing run (the service creates it)"
+    )
     p.set_defaults(func=cmd_precompute)
     q = sub.add_parser("parts", help="list the part types in a grasp database")
     q.add_argument("--db", required=True)
@@ -302,7 +381,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--stable-pose", type=int, default=None, help="only this stable pose (default: all, best xi first)")
     r.add_argument("--top", type=int, default=5, help="grasps recorded (default 5)")
     r.add_argument("--out", required=True, help="the .rrd file to write")
-    r.add_argument("--spawn", action="store_true", help="then open it in the rerun viewer (needs one installed and a display)")
+    r.add_argument(
+        "--spawn", action="store_true", help="then open it in the rerun viewer (needs one installed and a display)"
+    )
     r.set_defaults(func=cmd_inspect)
     v = sub.add_parser("serve", help="serve the REST API (v1) over a grasp database")
     v.add_argument("--db", required=True, help="SQLite file (must exist)")
@@ -311,7 +392,12 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--token-file", default=None, help="file holding the token for mutations (default: $GRASPDB_TOKEN)")
     v.add_argument("--capture-root", default=None, help="folder under which plan requests may name stereo captures")
     v.add_argument("--max-body-bytes", type=int, default=64 * 1024, help="request body limit (default 64 KiB)")
-    v.add_argument("--min-fitness", type=float, default=0.8, help="smallest localization fitness accepted for a capture plan (default 0.8)")
+    v.add_argument(
+        "--min-fitness",
+        type=float,
+        default=0.8,
+        help="smallest localization fitness accepted for a capture plan (default 0.8)",
+    )
     v.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     v.add_argument("--no-access-log", dest="access_log", action="store_false")
     v.set_defaults(func=cmd_serve)
@@ -319,12 +405,20 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--db", default=None, help="grasp database (with PART_ID); default: the Example 3 grasp")
     c.add_argument("part_id", nargs="?", default=None)
     c.add_argument("--stable-pose", type=int, default=None)
-    c.add_argument("--trials", type=int, default=128, help="random plants (friction, stiffness) in one batch (default 128)")
+    c.add_argument(
+        "--trials", type=int, default=128, help="random plants (friction, stiffness) in one batch (default 128)"
+    )
     c.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10: the paper waits 10 s)")
-    c.add_argument("--friction-share", type=float, default=0.2, help="joint friction bound as a share of tau_max (default 0.2)")
+    c.add_argument(
+        "--friction-share", type=float, default=0.2, help="joint friction bound as a share of tau_max (default 0.2)"
+    )
     c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--mode", choices=("paper", "dither"), default="paper",
-                   help="paper: the paper's controller (default); dither: with a torque dither so the true force converges despite stiction")
+    c.add_argument(
+        "--mode",
+        choices=("paper", "dither"),
+        default="paper",
+        help="paper: the paper's controller (default); dither: with a torque dither so the true force converges despite stiction",
+    )
     c.add_argument("--plot", default=None, metavar="FILE.png", help="write force against time of trial 0")
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_control_sim)

@@ -81,7 +81,9 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
     gains = C.ControlGains() if gains is None else gains
     hand = jg.paper_hand()
     if grasp.get("hand_model") not in (None, hand.name):
-        raise ValueError(f"hand_model: the grasp was computed for {grasp['hand_model']!r}, only {hand.name!r} is simulated")
+        raise ValueError(
+            f"hand_model: the grasp was computed for {grasp['hand_model']!r}, only {hand.name!r} is simulated"
+        )
     if trials < 1 or trials > 100_000:
         raise ValueError(f"--trials: must be in 1..100000, got {trials}")
     if not 0 < duration_s <= 120:
@@ -98,7 +100,8 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
     avg = " averaged over one dither period" if mode == "dither" else ""
     out = {
         "mode": mode,
-        "controlled_force": "f̂ = (Jᵀ)⁺(τ + mean of Υ) (47)-(48)" + (avg + ", then the 50 ms low-pass" if mode == "dither" else ", through the 50 ms low-pass"),
+        "controlled_force": "f̂ = (Jᵀ)⁺(τ + mean of Υ) (47)-(48)"
+        + (avg + ", then the 50 ms low-pass" if mode == "dither" else ", through the 50 ms low-pass"),
         "true_force": "f, the simulated contact force" + avg,
         "trials": int(trials),
         "settle_s": float(np.median(res.settle_s)),
@@ -120,7 +123,8 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
             "ripple_rel_max_per_finger": np.max(res.ripple_rel, axis=0).tolist(),
         },
         "estimation": {
-            "what": "f = simulated contact force, f̂ = (Jᵀ)⁺(τ + mean of Υ) (47)-(48); relative to ‖f_d‖, at the end" + avg,
+            "what": "f = simulated contact force, f̂ = (Jᵀ)⁺(τ + mean of Υ) (47)-(48); relative to ‖f_d‖, at the end"
+            + avg,
             "est_error_rel_median": float(np.median(res.est_err_rel)),
             "est_error_rel_max": float(np.max(res.est_err_rel)),
             "est_error_rel_max_per_finger": np.max(res.est_err_rel, axis=0).tolist(),
@@ -182,7 +186,13 @@ def plot(res: C.SimResult, grasp: dict, path: str, title: str | None = None) -> 
     for i in range(4):
         if dith:
             a0.plot(res.t, np.linalg.norm(res.trace_f[:, i], axis=-1), color=colors[i], lw=0.3, alpha=0.35)
-        a0.plot(res.t, np.linalg.norm(res.trace_f_hat[:, i], axis=-1), color=colors[i], lw=1.4, label=f"finger {i}: ‖f̂‖ (estimate)")
+        a0.plot(
+            res.t,
+            np.linalg.norm(res.trace_f_hat[:, i], axis=-1),
+            color=colors[i],
+            lw=1.4,
+            label=f"finger {i}: ‖f̂‖ (estimate)",
+        )
         a0.plot(res.t, np.linalg.norm(f_tr[:, i], axis=-1), color=colors[i], lw=0.9, ls=":", label=f"finger {i}: {lab}")
         a0.axhline(fdn[i], color=colors[i], lw=0.8, ls="--")
         err = np.linalg.norm(res.trace_f_hat[:, i] - f_d[i], axis=-1) / fdn[i]
@@ -195,7 +205,10 @@ def plot(res: C.SimResult, grasp: dict, path: str, title: str | None = None) -> 
     a1.set_ylabel("‖f̂ - f_d‖/‖f_d‖ (solid), ‖f - f_d‖/‖f_d‖ (dotted)", fontsize=8)
     a1.set_xlabel("time [s]")
     a1.legend(fontsize=7, ncol=5, loc="upper right")
-    a0.set_title(title or f"Sec. 4 force control ({res.mode}), {grasp['source'].split(' (')[0]}, trial 0: dashed = f_d", fontsize=10)
+    a0.set_title(
+        title or f"Sec. 4 force control ({res.mode}), {grasp['source'].split(' (')[0]}, trial 0: dashed = f_d",
+        fontsize=10,
+    )
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)

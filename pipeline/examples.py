@@ -45,12 +45,16 @@ _constraints = jax.jit(finger_constraints, static_argnames=("K", "mode"))
 
 def evaluate_configuration(hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, mode="paper"):
     """Best IK-branch combination of one grasp configuration: dict of arrays (SI, Σ_h)."""
-    fc = _constraints(hand, np.asarray(contacts_h), np.asarray(normals_h), np.asarray(q_s), np.float64(mu), K=K, mode=mode)
+    fc = _constraints(
+        hand, np.asarray(contacts_h), np.asarray(normals_h), np.asarray(q_s), np.float64(mu), K=K, mode=mode
+    )
     valid = np.asarray(fc.valid)
     combos = branch_combinations(valid)
     if len(combos) == 0:
         bad = [LETTERS[i] for i in range(4) if not valid[i].any()]
-        raise ValueError(f"contact(s) {', '.join(bad)} cannot be reached by their finger at q_s = {np.round(np.asarray(q_s) * 1e3, 1).tolist()} mm")
+        raise ValueError(
+            f"contact(s) {', '.join(bad)} cannot be reached by their finger at q_s = {np.round(np.asarray(q_s) * 1e3, 1).tolist()} mm"
+        )
     A_e, b_e, A_f, b_f = branch_problems(fc, combos, contacts_h, p_m, mg)
     res = jg.solve_margin(A_e, b_e, A_f, b_f)
     k = int(np.argmax(np.where(np.asarray(res.converged), np.asarray(res.margin), -np.inf)))
@@ -113,7 +117,12 @@ def example3_forces(K: int = 8, mode: str = EXAMPLE3_MODE, hand=None) -> dict:
     res = jg.disturbance_resistance(ours["A_e"], ours["b_e"], ours["A_f"], ours["b_f"], p_m)
     R_hm = EXAMPLE_R_HM
     return {
-        "paper": {"xi_N": init["xi_N"], "forces_N": init["forces_N"], "q_s_mm": init["q_s_mm"], "p_m_xz_mm": init["p_m_xz_mm"]},
+        "paper": {
+            "xi_N": init["xi_N"],
+            "forces_N": init["forces_N"],
+            "q_s_mm": init["q_s_mm"],
+            "p_m_xz_mm": init["p_m_xz_mm"],
+        },
         "ours": {
             "xi_N": ours["xi_N"],
             "margin_N": ours["margin_N"],
@@ -170,9 +179,18 @@ def example3_sensitivity(K: int = 8, mode: str = EXAMPLE3_MODE) -> dict:
     lit = motor_limits_hand(hand)
     other = _other_cap(mode)
     out = {}
-    for name, h, m in (("geared (ours)", hand, mode), ("motor torques as joint limits", lit, mode), (f"geared, cap '{other}'", hand, other)):
+    for name, h, m in (
+        ("geared (ours)", hand, mode),
+        ("motor torques as joint limits", lit, mode),
+        (f"geared, cap '{other}'", hand, other),
+    ):
         r = example3_forces(K=K, hand=h, mode=m)["ours"]
-        out[name] = {"xi_N": r["xi_N"], "margin_N": r["margin_N"], "tau_max_finger0": np.asarray(h.tau_max)[0].tolist(), "mode": m}
+        out[name] = {
+            "xi_N": r["xi_N"],
+            "margin_N": r["margin_N"],
+            "tau_max_finger0": np.asarray(h.tau_max)[0].tolist(),
+            "mode": m,
+        }
     return out
 
 
@@ -260,7 +278,10 @@ def _summary(g, initial_xi: float, stats: dict, hand) -> dict:
     contacts_h = g.p_m + g.contacts_m @ g.R_hm.T
     normals_h = g.normals_m @ g.R_hm.T
     q1 = [g.q_s[0], g.q_s[1], 0.0, 0.0]
-    inside = all(len(reach.containing(reach.finger_area(hand, i, contacts_h[i], normals_h[i], q1=q1[i]), i, x, off[i])) > 0 for i in range(4))
+    inside = all(
+        len(reach.containing(reach.finger_area(hand, i, contacts_h[i], normals_h[i], q1=q1[i]), i, x, off[i])) > 0
+        for i in range(4)
+    )
     q_hi = np.asarray(hand.q_upper)[:2, 0]
     inside = bool(inside and np.all(g.q_s >= -1e-12) and np.all(g.q_s <= q_hi + 1e-12))
     return {
@@ -307,10 +328,14 @@ def _example3_optimized_summary(K: int, mode: str, initial_xi: float | None) -> 
     # torques as the joint limits, and the other cap of eq. (28).
     lit = motor_limits_hand(hand)
     r = example3_optimized(K=K, mode=mode, extended=False, hand=lit)
-    out["paper_scope_motor_limits"] = _summary(r["grasp"], example3_forces(K=K, mode=mode, hand=lit)["ours"]["xi_N"], r["stats"], lit)
+    out["paper_scope_motor_limits"] = _summary(
+        r["grasp"], example3_forces(K=K, mode=mode, hand=lit)["ours"]["xi_N"], r["stats"], lit
+    )
     other = _other_cap(mode)
     r = example3_optimized(K=K, mode=other, extended=False)
-    out["paper_scope_other_cap"] = dict(_summary(r["grasp"], example3_forces(K=K, mode=other)["ours"]["xi_N"], r["stats"], hand), mode=other)
+    out["paper_scope_other_cap"] = dict(
+        _summary(r["grasp"], example3_forces(K=K, mode=other)["ours"]["xi_N"], r["stats"], hand), mode=other
+    )
     out["choices"] = {
         "point_set": "door-mirror-like (pipeline.examples.mirror_point_set): spherical caps (R = 0.12 m, 30 mm) tangent at A-D "
         "with the printed normals, on an ellipsoid body (90/45/60 mm)",

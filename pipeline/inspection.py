@@ -92,7 +92,9 @@ def finger_links(hand, i: int, q) -> np.ndarray:
     """
     q = np.asarray(q, float)
     q1, q2, q3, q4, q5 = q
-    z12, x34, y34, x45, y45, z45 = (float(np.asarray(getattr(hand, k))[i]) for k in ("z12", "x34", "y34", "x45", "y45", "z45"))
+    z12, x34, y34, x45, y45, z45 = (
+        float(np.asarray(getattr(hand, k))[i]) for k in ("z12", "x34", "y34", "x45", "y45", "z45")
+    )
     c2, s2 = np.cos(q2), np.sin(q2)
     c3, s3, c34, s34 = np.cos(q3), np.sin(q3), np.cos(q3 + q4), np.sin(q3 + q4)
     qb5 = x45 + q5
@@ -176,12 +178,18 @@ def object_area_segments(hand, contacts_h, normals_h, q_s, p, half_width=0.06, s
         ii, jj = np.nonzero(edge)
         cx, cz = (ii - m) * step, (jj - m) * step
         for (ax, az), (bx, bz) in [corners]:
-            segs.append(np.stack([np.c_[cx + ax, np.zeros_like(cx), cz + az], np.c_[cx + bx, np.zeros_like(cx), cz + bz]], axis=1))
+            segs.append(
+                np.stack(
+                    [np.c_[cx + ax, np.zeros_like(cx), cz + az], np.c_[cx + bx, np.zeros_like(cx), cz + bz]], axis=1
+                )
+            )
     s = np.concatenate(segs) if segs else np.zeros((0, 2, 3))
     return s + np.asarray(p, float)
 
 
-def grasp_scenes(hand, grasps: list[dict], mu: float, K: int = 8, mode: str = "paper", object_area: bool = True) -> list[GraspScene]:
+def grasp_scenes(
+    hand, grasps: list[dict], mu: float, K: int = 8, mode: str = "paper", object_area: bool = True
+) -> list[GraspScene]:
     """Recompute what is drawn for each stored grasp record (DESIGN.md form); batched per call.
 
     The polyhedra are the synthesis's own (:func:`jaxgrasp.paper_polyhedron` or
@@ -222,7 +230,11 @@ def grasp_scenes(hand, grasps: list[dict], mu: float, K: int = 8, mode: str = "p
             U[:, 2] *= -1.0
         links = np.stack([finger_links(hand, i, joints[n, i]) for i in range(4)])
         polys = [polyhedron_mesh(A[n, i], b[n, i], forces[n, i]) for i in range(4)]
-        segs = object_area_segments(hand, contacts[n], normals[n], g["prismatic_m"], p[n]) if object_area else np.zeros((0, 2, 3))
+        segs = (
+            object_area_segments(hand, contacts[n], normals[n], g["prismatic_m"], p[n])
+            if object_area
+            else np.zeros((0, 2, 3))
+        )
         out.append(GraspScene(R[n], p[n], contacts[n], normals[n], forces[n], np.asarray(g["gravity_hand_N"], float), links, polys,
                               margin[n] * sigma[n], U, segs))  # fmt: skip
     return out
@@ -282,7 +294,9 @@ def _rr():
     import rerun.blueprint as rrb
 
     if not hasattr(rr, "Scalars"):  # the logging API used here (rr.Scalars, set_time) is 0.23+
-        raise ValueError(f"rerun-sdk {rr.__version__} is too old for graspdb's recordings: pip install rerun-sdk==0.41.0")
+        raise ValueError(
+            f"rerun-sdk {rr.__version__} is too old for graspdb's recordings: pip install rerun-sdk==0.41.0"
+        )
     return rr, rrb
 
 
@@ -323,9 +337,13 @@ def select_grasps(st, part_id: str, stable_pose: int | None, top: int | None) ->
         poses = [s["stable_pose"] for s in st.stable_poses(part_id)]
         if int(stable_pose) not in poses:
             raise ValueError(f"{part_id}: --stable-pose {stable_pose}: no such stable pose (stored: {poses})")
-    gs = sorted(st.grasps(part_id, stable_pose=stable_pose), key=lambda g: (-g["quality"]["xi_N"], g["stable_pose"], g["rank"]))
+    gs = sorted(
+        st.grasps(part_id, stable_pose=stable_pose), key=lambda g: (-g["quality"]["xi_N"], g["stable_pose"], g["rank"])
+    )
     if not gs:
-        raise ValueError(f"{part_id}: no grasps stored" + (f" for stable pose {stable_pose}" if stable_pose is not None else ""))
+        raise ValueError(
+            f"{part_id}: no grasps stored" + (f" for stable pose {stable_pose}" if stable_pose is not None else "")
+        )
     return gs if top is None else gs[: int(top)]
 
 
@@ -389,7 +407,10 @@ def log_part(rec, st, part_id: str, hand=None, stable_pose: int | None = None, t
         rec.log(f"{P}/hand/part", rr.Transform3D(translation=f32(sc.p), mat3x3=f32(sc.R)))
         labels = [f"finger {i}" for i in range(4)]
         rec.log(f"{P}/hand/contacts", rr.Points3D(f32(sc.contacts), radii=0.003, colors=FINGER_COLORS, labels=labels))
-        rec.log(f"{P}/hand/normals", rr.Arrows3D(origins=f32(sc.contacts), vectors=f32(sc.normals * NORMAL_LENGTH_M), colors=[200, 200, 200]))
+        rec.log(
+            f"{P}/hand/normals",
+            rr.Arrows3D(origins=f32(sc.contacts), vectors=f32(sc.normals * NORMAL_LENGTH_M), colors=[200, 200, 200]),
+        )
         rec.log(f"{P}/hand/forces", rr.Arrows3D(origins=f32(sc.contacts), vectors=f32(sc.forces * s), colors=FINGER_COLORS,
                                                 labels=[f"{np.linalg.norm(f):.1f} N" for f in sc.forces]))  # fmt: skip
         for i, poly in enumerate(sc.polyhedra):
@@ -400,7 +421,12 @@ def log_part(rec, st, part_id: str, hand=None, stable_pose: int | None = None, t
             V, T = poly
             rec.log(ent, rr.Mesh3D(vertex_positions=f32(sc.contacts[i] + V * s), triangle_indices=np.asarray(T, np.uint32),
                                    albedo_factor=[*FINGER_COLORS[i].tolist(), 60]))  # fmt: skip
-        rec.log(f"{P}/hand/gravity", rr.Arrows3D(origins=f32(sc.p[None]), vectors=f32(sc.gravity[None] * s), colors=[120, 120, 120], labels=["m·g"]))
+        rec.log(
+            f"{P}/hand/gravity",
+            rr.Arrows3D(
+                origins=f32(sc.p[None]), vectors=f32(sc.gravity[None] * s), colors=[120, 120, 120], labels=["m·g"]
+            ),
+        )
         rec.log(f"{P}/hand/ellipsoid", rr.Ellipsoids3D(centers=f32(sc.p[None]), half_sizes=f32(sc.half_sizes_N[None] * s),
                                                        quaternions=[rr.Quaternion(xyzw=Rotation.from_matrix(sc.axes).as_quat())],
                                                        colors=[[250, 120, 200, 90]], fill_mode="Solid"))  # fmt: skip
@@ -429,7 +455,8 @@ def _set_grasp_time(rec, k: int) -> None:
 def _summary(part_id: str, k: int, g: dict, hist: list) -> str:
     q = g["quality"]
     rows = "\n".join(
-        f"| {i} | {_v(f['contact_part_m'], 1e3)} | {_v(f['force_hand_N'])} | {_v(f['joints'])} |" for i, f in enumerate(g["fingers"])
+        f"| {i} | {_v(f['contact_part_m'], 1e3)} | {_v(f['force_hand_N'])} | {_v(f['joints'])} |"
+        for i, f in enumerate(g["fingers"])
     )
     return (
         f"## {part_id}: grasp {k} (stable pose {g['stable_pose']}, rank {g['rank']}, id {g['grasp_id']})\n\n"
@@ -459,7 +486,9 @@ def _open(out, part_ids: list[str], run: bool):
     return rec
 
 
-def write_part_recording(db, part_id: str, out, stable_pose: int | None = None, top: int | None = 5, hand=None, **kw) -> dict:
+def write_part_recording(
+    db, part_id: str, out, stable_pose: int | None = None, top: int | None = 5, hand=None, **kw
+) -> dict:
     """``graspdb inspect``: one part's best grasps into ``out`` (.rrd).
 
     Returns {"path", "bytes", "grasps", "seconds"}. ValueError on an unknown part, no grasps,
@@ -494,7 +523,11 @@ def write_run_recording(db, out, part_ids: list[str] | None = None, top: int | N
     if not Path(db).exists():
         raise ValueError(f"--db: {db}: no such database")
     with Store(db, readonly=True) as st:
-        parts = st.parts() if part_ids is None else [st.part(p) or {"id": p, "grasps": 0, "status": "unknown"} for p in part_ids]
+        parts = (
+            st.parts()
+            if part_ids is None
+            else [st.part(p) or {"id": p, "grasps": 0, "status": "unknown"} for p in part_ids]
+        )
         with_grasps = [p["id"] for p in parts if p["grasps"] > 0]
         rec = _open(out, with_grasps, run=True)
         n, best, lines = 0, [], []
@@ -512,12 +545,21 @@ def write_run_recording(db, out, part_ids: list[str] | None = None, top: int | N
                     rec.log(f"run/xi_N/{p['id']}", rr.Scalars(xi))
                 rec.reset_time()
             rec.log("run/xi_best_N", rr.BarChart(np.asarray(best, np.float64)), static=True)
-            text = "## Parts of the run (bars in this order)\n\n| part | status | grasps | best ξ [N] |\n|---|---|---|---|\n" + "\n".join(lines)
+            text = (
+                "## Parts of the run (bars in this order)\n\n| part | status | grasps | best ξ [N] |\n|---|---|---|---|\n"
+                + "\n".join(lines)
+            )
             rec.log("run/parts", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
         finally:
             rec.flush()
             rec.disconnect()
-    return {"path": str(out), "bytes": os.path.getsize(out), "parts": len(with_grasps), "grasps": n, "seconds": time.perf_counter() - t0}
+    return {
+        "path": str(out),
+        "bytes": os.path.getsize(out),
+        "parts": len(with_grasps),
+        "grasps": n,
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 def viewer_command(path) -> list[str]:
@@ -529,9 +571,13 @@ def viewer_command(path) -> list[str]:
     exe = Path(sys.executable).with_name("rerun")
     exe = str(exe) if exe.exists() else shutil.which("rerun")
     if not exe:
-        raise ValueError(f"--spawn: no rerun viewer installed (pip install rerun-sdk); write {path} without --spawn and open it with: rerun {path}")
+        raise ValueError(
+            f"--spawn: no rerun viewer installed (pip install rerun-sdk); write {path} without --spawn and open it with: rerun {path}"
+        )
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise ValueError(f"--spawn: no display to open the viewer on; write {path} without --spawn and open it where there is one: rerun {Path(path).name}")
+        raise ValueError(
+            f"--spawn: no display to open the viewer on; write {path} without --spawn and open it where there is one: rerun {Path(path).name}"
+        )
     return [exe, str(path)]
 
 

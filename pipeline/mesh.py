@@ -49,7 +49,9 @@ def load_mesh_part(part_id: str, path, scale: float = 1.0, mass_kg=None, density
     try:
         m = trimesh.load(path, force="mesh", process=False)  # our own checks and repairs follow
     except Exception as exc:  # trimesh raises many types for unreadable files
-        raise MeshError(f"{where}: not a readable mesh ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else 'no detail'})") from None
+        raise MeshError(
+            f"{where}: not a readable mesh ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else 'no detail'})"
+        ) from None
     if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0 or len(m.vertices) == 0:
         raise MeshError(f"{where}: empty mesh (no faces)")
     if not np.all(np.isfinite(m.vertices)):
@@ -71,7 +73,9 @@ def load_mesh_part(part_id: str, path, scale: float = 1.0, mass_kg=None, density
         if m.is_watertight:
             repaired.append("filled holes")
     if not m.is_watertight:
-        raise MeshError(f"{where}: not watertight after repair (open surface): the centre of mass and the stable poses need a closed solid")
+        raise MeshError(
+            f"{where}: not watertight after repair (open surface): the centre of mass and the stable poses need a closed solid"
+        )
     trimesh.repair.fix_winding(m)
     trimesh.repair.fix_normals(m)
     if m.volume <= 1e-12:

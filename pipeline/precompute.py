@@ -79,7 +79,13 @@ def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
         from pipeline.mesh import load_mesh_part, stable_poses
 
         part = load_mesh_part(spec.id, spec.path, spec.scale, spec.mass_kg, spec.density_kg_m3, opt.n_points)
-        geo = {"kind": "mesh", "vertices": part.mesh.vertices, "faces": part.mesh.faces, "points": part.points, "normals": part.normals}
+        geo = {
+            "kind": "mesh",
+            "vertices": part.mesh.vertices,
+            "faces": part.mesh.faces,
+            "points": part.points,
+            "normals": part.normals,
+        }
         return LoadedPart(part.points, part.normals, part.mass_kg, stable_poses(part, opt.max_poses), geo, None)
     from pipeline.capture import load_capture
 
@@ -101,7 +107,9 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions):
     obj = S.ObjectModel(part.points, part.normals, part.mass_kg, spec.friction, name=spec.id)
     poses = part.poses
     records, n_eval = [], 0
-    sopt = S.SynthesisOptions(K=opt.K, mode=opt.mode, **({} if opt.extended else {"grid_y": (0.0,), "grid_psi": (0.0,)}))
+    sopt = S.SynthesisOptions(
+        K=opt.K, mode=opt.mode, **({} if opt.extended else {"grid_y": (0.0,), "grid_psi": (0.0,)})
+    )
     cands = {}
     for k, (R_wm, _prob) in enumerate(poses):
         Rs, idx, p0, evs = [], [], [], []
@@ -129,7 +137,9 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions):
     return part, store_poses, records, n_eval, cands
 
 
-def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=sys.stdout, run_id: int | None = None) -> dict:
+def precompute(
+    catalog_path, db_path, opt: PrecomputeOptions | None = None, out=sys.stdout, run_id: int | None = None
+) -> dict:
     """Run the batch; returns a summary {"parts": [...], "failed": n, "skipped": n, "seconds": s}.
 
     run_id: report progress in this existing ``runs`` row (the service creates it) instead of a new one."""
@@ -161,15 +171,21 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
             try:
                 h = inputs_hash(spec, hand_name, opt)
                 if st.has_version(spec.id, h):
-                    rows.append({"part": spec.id, "status": "skipped (unchanged)", "grasps": st.part(spec.id)["grasps"]})
+                    rows.append(
+                        {"part": spec.id, "status": "skipped (unchanged)", "grasps": st.part(spec.id)["grasps"]}
+                    )
                     print(f"[{n}/{total}] {spec.id}: unchanged, skipped", file=out, flush=True)
                     done += 1
                     continue
                 part, poses, records, n_eval, cands = _part_grasps(hand, spec, opt)
                 st.upsert_part(spec.id, spec.source, part.mass_kg, spec.friction, part.part_in_world)
                 if not records:
-                    raise ValueError(f"{spec.id}: no grasp found in {len(poses)} stable poses ({n_eval} candidates evaluated)")
-                st.replace_part(spec.id, h, hand_name, opt.params(), poses, records, geometry=part.geometry, candidates=cands)
+                    raise ValueError(
+                        f"{spec.id}: no grasp found in {len(poses)} stable poses ({n_eval} candidates evaluated)"
+                    )
+                st.replace_part(
+                    spec.id, h, hand_name, opt.params(), poses, records, geometry=part.geometry, candidates=cands
+                )
                 dt = time.perf_counter() - t0
                 best = max(r["quality"]["xi_N"] for r in records)
                 rows.append({"part": spec.id, "status": "ok", "poses": len(poses), "grasps": len(records), "best_xi_N": best,
@@ -178,7 +194,7 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
                       f"{n_eval:,} grasps evaluated in {dt:.1f} s ({n_eval / dt:,.0f}/s)", file=out, flush=True)  # fmt: skip
                 done += 1
                 n_eval_all += n_eval
-            except Exception as exc:  # noqa: BLE001 - one bad part must not stop the night's batch
+            except Exception as exc:
                 failed += 1
                 msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
                 if not isinstance(exc, (ValueError, OSError)):  # a bug, not bad input: say so
@@ -194,7 +210,11 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
             el = time.perf_counter() - t_all
             eta = el / n * (total - n)
             bar = "#" * round(20 * n / total) + "-" * (20 - round(20 * n / total))
-            print(f"    [{bar}] {n}/{total} parts, {n_eval_all / el:,.0f} grasps evaluated/s, "
-                  + (f"ETA {int(eta // 60)}m{int(eta % 60):02d}s" if n < total else f"done in {el:.1f} s"), file=out, flush=True)
+            print(
+                f"    [{bar}] {n}/{total} parts, {n_eval_all / el:,.0f} grasps evaluated/s, "
+                + (f"ETA {int(eta // 60)}m{int(eta % 60):02d}s" if n < total else f"done in {el:.1f} s"),
+                file=out,
+                flush=True,
+            )
         st.update_run(run, done, failed, status="failed" if failed else "done")
     return {"parts": rows, "failed": failed, "seconds": time.perf_counter() - t_all}

@@ -51,7 +51,9 @@ def sample_meshes() -> dict:
     s = trimesh.creation.icosphere(subdivisions=4).vertices
     s = s / np.sum(np.abs(s) ** 6, axis=1, keepdims=True) ** (1 / 6)  # onto |x|^6 + |y|^6 + |z|^6 = 1
     shell = trimesh.convex.convex_hull(s * np.array([80.0, 45.0, 65.0]))
-    sleeve = trimesh.creation.revolve(np.array([[0, 0], [55, 0], [55, 12], [30, 12], [30, 120], [0, 120]], float), sections=64)
+    sleeve = trimesh.creation.revolve(
+        np.array([[0, 0], [55, 0], [55, 12], [30, 12], [30, 120], [0, 120]], float), sections=64
+    )
     return {
         "mirror-shell": shell,
         "l-bracket": _l_prism(120.0, 110.0, 8.0, 80.0),
@@ -73,7 +75,9 @@ parts:
 
 #: The scanned part: the housing box resting in the bucket, turned 0.1 rad about the vertical,
 #: seen by the rig from three places around it (world from Σ_m of the true part).
-SCAN_POSE = np.array([[np.cos(0.1), -np.sin(0.1), 0, 0.01], [np.sin(0.1), np.cos(0.1), 0, -0.005], [0, 0, 1, 0.055], [0, 0, 0, 1.0]])
+SCAN_POSE = np.array(
+    [[np.cos(0.1), -np.sin(0.1), 0, 0.01], [np.sin(0.1), np.cos(0.1), 0, -0.005], [0, 0, 1, 0.055], [0, 0, 0, 1.0]]
+)
 
 
 def write_sample_catalog(folder) -> Path:

@@ -43,7 +43,9 @@ class Rig:
         w, h = self.image_size
         # the two cameras differ slightly, as two real ones do
         f = self.f_px * (1.0 if k == 1 else 1.004)
-        return np.array([[f, 0.0, w / 2 - 0.5 + (3 if k == 2 else 0)], [0.0, f, h / 2 - 0.5 - (2 if k == 2 else 0)], [0, 0, 1.0]])
+        return np.array(
+            [[f, 0.0, w / 2 - 0.5 + (3 if k == 2 else 0)], [0.0, f, h / 2 - 0.5 - (2 if k == 2 else 0)], [0, 0, 1.0]]
+        )
 
     @property
     def R(self) -> np.ndarray:
@@ -74,7 +76,9 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return T
 
 
-def default_views(target, n: int = 3, distance_m: float = 0.35, elevation_rad: float = 0.95, azimuth0_rad: float = 0.3) -> list:
+def default_views(
+    target, n: int = 3, distance_m: float = 0.35, elevation_rad: float = 0.95, azimuth0_rad: float = 0.3
+) -> list:
     """n camera poses (world from left camera) around ``target`` at ``distance_m``."""
     out = []
     for k in range(n):
@@ -125,7 +129,11 @@ def _cast(sc, origin, dirs):
 
     rays = np.c_[np.broadcast_to(origin, dirs.shape), dirs].astype(np.float32)
     r = sc.cast_rays(o3d.core.Tensor(rays))
-    return r["t_hit"].numpy().astype(np.float64), r["primitive_normals"].numpy().astype(np.float64), r["geometry_ids"].numpy()
+    return (
+        r["t_hit"].numpy().astype(np.float64),
+        r["primitive_normals"].numpy().astype(np.float64),
+        r["geometry_ids"].numpy(),
+    )
 
 
 def _albedo(X: np.ndarray, gid: np.ndarray) -> np.ndarray:
@@ -162,7 +170,12 @@ def render_capture(mesh, part_in_world, out_folder, views=None, rig: Rig | None 
         bolt.apply_translation([centre[0] + ext + 0.05, centre[1] - 0.02, 0.008])
         parts.append((bolt.vertices, bolt.faces))
     L = 1.0  # the bucket floor
-    parts.append((np.array([[-L, -L, 0], [L, -L, 0], [L, L, 0], [-L, L, 0]]) + [centre[0], centre[1], 0], np.array([[0, 1, 2], [0, 2, 3]])))
+    parts.append(
+        (
+            np.array([[-L, -L, 0], [L, -L, 0], [L, L, 0], [-L, L, 0]]) + [centre[0], centre[1], 0],
+            np.array([[0, 1, 2], [0, 2, 3]]),
+        )
+    )
     sc = _scene(parts)
     pattern = _dot_pattern(rng)
     cam_rays = {1: _camera_rays(rig.K(1), rig.D1, rig.image_size), 2: _camera_rays(rig.K(2), rig.D2, rig.image_size)}
@@ -204,6 +217,8 @@ def render_capture(mesh, part_in_world, out_folder, views=None, rig: Rig | None 
         cv2.imwrite(str(vdir / "left.png"), imgs[0])
         cv2.imwrite(str(vdir / "right.png"), imgs[1])
         (vdir / "calibration.yaml").write_text(yaml.safe_dump(rig.calibration(), sort_keys=False))
-        (vdir / "camera_pose.yaml").write_text(yaml.safe_dump({"camera_pose": np.asarray(T_wc).tolist()}, sort_keys=False))
+        (vdir / "camera_pose.yaml").write_text(
+            yaml.safe_dump({"camera_pose": np.asarray(T_wc).tolist()}, sort_keys=False)
+        )
     (out / "ground_truth.yaml").write_text(yaml.safe_dump({"part_in_world": T_wm.tolist()}, sort_keys=False))
     return out

@@ -219,7 +219,9 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
             finally:
                 con.close()
         except sqlite3.Error as exc:
-            raise StoreError(f"{db_path}: cannot switch the database to WAL mode ({exc}); readers would wait on writers") from None
+            raise StoreError(
+                f"{db_path}: cannot switch the database to WAL mode ({exc}); readers would wait on writers"
+            ) from None
     root = None if capture_root is None else Path(capture_root).resolve()
     local = threading.local()
 
@@ -274,9 +276,13 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     def require_token(cred: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
         if cred is None or not cred.credentials:
-            raise ApiError(401, "authorization: a bearer token is required", "authorization", {"WWW-Authenticate": "Bearer"})
+            raise ApiError(
+                401, "authorization: a bearer token is required", "authorization", {"WWW-Authenticate": "Bearer"}
+            )
         if token is None:
-            raise ApiError(403, "authorization: mutations are disabled (the server has no token configured)", "authorization")
+            raise ApiError(
+                403, "authorization: mutations are disabled (the server has no token configured)", "authorization"
+            )
         if not hmac.compare_digest(cred.credentials.encode(), token.encode()):
             raise ApiError(403, "authorization: wrong token", "authorization")
 
@@ -322,7 +328,9 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         "Link": {"description": 'the next page, rel="next", when there is one', "schema": {"type": "string"}},
     }
 
-    def grasps_response(part_id: str, stable_pose: int | None, limit: int, offset: int, if_none_match: str | None) -> Response:
+    def grasps_response(
+        part_id: str, stable_pose: int | None, limit: int, offset: int, if_none_match: str | None
+    ) -> Response:
         """One page of a part's grasps: the response of both routes of the grasp list."""
         with store().snapshot() as st:
             page = st.grasp_page(part_id, stable_pose, limit, offset, raw=True)
@@ -338,7 +346,9 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         etag = '"' + hashlib.sha256(body).hexdigest()[:32] + '"'
         headers = {"ETag": etag, "Cache-Control": "no-cache", "X-Total-Count": str(total)}
         if offset + len(recs) < total:
-            q = f"limit={limit}&offset={offset + len(recs)}" + ("" if stable_pose is None else f"&stable_pose={stable_pose}")
+            q = f"limit={limit}&offset={offset + len(recs)}" + (
+                "" if stable_pose is None else f"&stable_pose={stable_pose}"
+            )
             headers["Link"] = f'</v1/parts/{part_id}/grasps?{q}>; rel="next"'
         if _etag_matches(if_none_match, etag):
             return Response(status_code=304, headers=headers)
@@ -347,14 +357,22 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
     @app.get(
         "/v1/parts/{part_id}/grasps",
         response_model=list[M.Grasp],
-        responses={200: {"headers": list_headers}, 304: {"description": "not modified (If-None-Match matched the ETag)"},
-                   404: _ERR, 409: _ERR, 422: _ERR, 503: _ERR},  # fmt: skip
+        responses={
+            200: {"headers": list_headers},
+            304: {"description": "not modified (If-None-Match matched the ETag)"},
+            404: _ERR,
+            409: _ERR,
+            422: _ERR,
+            503: _ERR,
+        },  # fmt: skip
         tags=["grasps"],
     )
     async def grasps(
         request: Request,
         part_id: str = PathParam(max_length=PART_ID_MAX_LEN),
-        stable_pose: int | None = Query(None, ge=0, le=POSE_MAX, description="only this stable pose (default: all, by pose then rank)"),
+        stable_pose: int | None = Query(
+            None, ge=0, le=POSE_MAX, description="only this stable pose (default: all, by pose then rank)"
+        ),
         limit: int = Query(LIMIT_DEFAULT, ge=1, le=LIMIT_MAX, description="page size"),
         offset: int = Query(0, ge=0, le=OFFSET_MAX, description="grasps to skip"),
     ):
@@ -366,7 +384,9 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
     # the plain, valid requests of this path skip FastAPI's machinery (FastGraspsRoute's docstring)
     app.router.routes.insert(0, FastGraspsRoute("/v1/parts/{part_id}/grasps", grasps_response))
 
-    @app.get("/v1/grasps/{grasp_id}", response_model=M.Grasp, responses={404: _ERR, 422: _ERR, 503: _ERR}, tags=["grasps"])
+    @app.get(
+        "/v1/grasps/{grasp_id}", response_model=M.Grasp, responses={404: _ERR, 422: _ERR, 503: _ERR}, tags=["grasps"]
+    )
     def grasp(grasp_id: int = PathParam(ge=1, le=MAX_ID)):
         """One grasp of a current grasp set."""
         with store().snapshot() as st:
@@ -379,7 +399,9 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     def capture_points(folder: str) -> tuple[np.ndarray, np.ndarray]:
         if root is None:
-            raise ApiError(422, "capture: this server has no capture root (graspdb serve --capture-root DIR)", "capture")
+            raise ApiError(
+                422, "capture: this server has no capture root (graspdb serve --capture-root DIR)", "capture"
+            )
         path = (root / folder).resolve()
         if not path.is_relative_to(root):
             raise ApiError(422, "capture.folder: escapes the server's capture root", "capture.folder")
@@ -388,7 +410,9 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         try:
             from pipeline.capture import capture_cloud
         except ImportError:
-            raise ApiError(501, "capture: stereo capture input is not available in this build (pipeline.capture)", "capture") from None
+            raise ApiError(
+                501, "capture: stereo capture input is not available in this build (pipeline.capture)", "capture"
+            ) from None
         try:
             pts, nrm = capture_cloud(path, unit="m")
         except (ValueError, OSError) as exc:
@@ -413,7 +437,9 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         with store().snapshot() as st:  # every read of this request from one snapshot
             p = part_or_404(st, req.part_id)
             if p["grasps"] == 0:
-                raise ApiError(409, f"part_id: part {req.part_id!r} has no grasps yet (status {p['status']})", "part_id")
+                raise ApiError(
+                    409, f"part_id: part {req.part_id!r} has no grasps yet (status {p['status']})", "part_id"
+                )
             poses = st.stable_poses(req.part_id)
             best = {}
             for sp in poses:
@@ -427,7 +453,9 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
                 raise ApiError(409, f"part_id: part {req.part_id!r} has no stored geometry to localize", "part_id")
             scene, scene_n = capture_points(req.capture.folder)
             if len(scene) < 30:
-                raise ApiError(422, f"capture: only {len(scene)} points of the part in the capture", "capture", fitness=0.0)
+                raise ApiError(
+                    422, f"capture: only {len(scene)} points of the part in the capture", "capture", fitness=0.0
+                )
             from service.localize import localize
 
             try:
@@ -476,7 +504,9 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
                "--run-id", str(run_id), "--max-poses", str(req.max_poses), "--candidates", str(req.candidates)]  # fmt: skip
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")])))
         with open(log_path, "wb") as fh:
-            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=REPO_ROOT, env=env)
+            proc = subprocess.Popen(
+                cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=REPO_ROOT, env=env
+            )
         app.state.runs[run_id] = proc
         threading.Thread(target=_reap, args=(db_path, run_id, proc), daemon=True).start()
         return row

@@ -25,9 +25,15 @@ class Error(BaseModel):
     """Every 4xx/5xx body: a one-line message that names the field (when one is at fault)."""
 
     detail: str = Field(description="what is wrong, starting with the field's dotted path when a field is at fault")
-    field: str | None = Field(None, description="dotted path of the offending field (e.g. object_pose.rotation), or null")
-    fitness: float | None = Field(None, description="plans from a capture refused for a poor match: the registration's fitness")
-    inlier_rmse_m: float | None = Field(None, description="plans from a capture refused for a poor match: the inlier RMSE [m]")
+    field: str | None = Field(
+        None, description="dotted path of the offending field (e.g. object_pose.rotation), or null"
+    )
+    fitness: float | None = Field(
+        None, description="plans from a capture refused for a poor match: the registration's fitness"
+    )
+    inlier_rmse_m: float | None = Field(
+        None, description="plans from a capture refused for a poor match: the inlier RMSE [m]"
+    )
 
 
 class Health(BaseModel):
@@ -133,12 +139,16 @@ class CaptureRef(BaseModel):
 class PlanRequest(BaseModel):
     """Exactly one of ``object_pose`` or ``capture``."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"oneOf": [{"required": ["object_pose"]}, {"required": ["capture"]}]})
+    model_config = ConfigDict(
+        extra="forbid", json_schema_extra={"oneOf": [{"required": ["object_pose"]}, {"required": ["capture"]}]}
+    )
     part_id: str = Field(max_length=200)
     # not nullable: absent means absent (the schema's oneOf says exactly one is given)
     object_pose: InputPose = Field(None, description="the observed pose (or give capture)")
     capture: CaptureRef = Field(None, description="a stereo capture to localize the part in (or give object_pose)")
-    stable_pose: int | None = Field(None, ge=0, le=1_000_000, description="use this stable pose instead of the closest one")
+    stable_pose: int | None = Field(
+        None, ge=0, le=1_000_000, description="use this stable pose instead of the closest one"
+    )
 
 
 class Localization(BaseModel):
@@ -152,9 +162,13 @@ class Plan(BaseModel):
 
     grasp: Grasp
     hand_pose: Pose = Field(description="the arm base frame from Σ_h")
-    contacts_arm_m: Annotated[list[Vec3], Field(min_length=4, max_length=4)] = Field(description="contacts in the arm base frame [m]")
+    contacts_arm_m: Annotated[list[Vec3], Field(min_length=4, max_length=4)] = Field(
+        description="contacts in the arm base frame [m]"
+    )
     joint_targets: Annotated[list[Vec5], Field(min_length=4, max_length=4)] = Field(description="fingers[i].joints")
-    force_refs_N: Annotated[list[Vec3], Field(min_length=4, max_length=4)] = Field(description="fingers[i].force_hand_N, in Σ_h [N]")
+    force_refs_N: Annotated[list[Vec3], Field(min_length=4, max_length=4)] = Field(
+        description="fingers[i].force_hand_N, in Σ_h [N]"
+    )
     object_pose: Pose = Field(description="the object pose used (as given, or as localized)")
     stable_pose: int
     tilt_deg: float = Field(description="angle between the observed up direction and the stable pose's, in Σ_m [deg]")

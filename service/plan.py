@@ -48,7 +48,9 @@ def up_in_part(R_am: np.ndarray) -> np.ndarray:
     return np.asarray(R_am, dtype=float).T @ np.array([0.0, 0.0, 1.0])
 
 
-def match_stable_pose(R_am, poses: list[dict], requested: int | None = None, tol_deg: float = TILT_TOL_DEG) -> tuple[int, float]:
+def match_stable_pose(
+    R_am, poses: list[dict], requested: int | None = None, tol_deg: float = TILT_TOL_DEG
+) -> tuple[int, float]:
     """Choose a stable pose for an observed rotation R_am (3, 3): (pose index, tilt [deg]).
 
     poses : Store.stable_poses() records. ``requested`` forces the pose (422 naming

@@ -18,16 +18,17 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import jax
+import numpy as np
+import pytest
 
-from jaxgrasp._jax import enable_compilation_cache  # noqa: E402  (also turns on float64)
+from jaxgrasp._jax import enable_compilation_cache
 
 enable_compilation_cache(ROOT / ".jax_cache")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
-from tests import instances as inst_mod  # noqa: E402
+from tests import instances as inst_mod
+
 
 def examples_json_path() -> Path:
     """The paper's numbers: the seed's examples.json ($GRASPDB_SEED, or shared/seed beside the

@@ -53,11 +53,11 @@ class Instances:
     def __len__(self) -> int:
         return self.A_e.shape[0]
 
-    def take(self, idx) -> "Instances":
+    def take(self, idx) -> Instances:
         return Instances(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
 
     @staticmethod
-    def concat(parts: list["Instances"]) -> "Instances":
+    def concat(parts: list[Instances]) -> Instances:
         return Instances(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(Instances)})
 
 
@@ -126,8 +126,20 @@ def _draw_one(rng: np.random.Generator, R: int, kind: str, mode: str | None = No
             A, b = ref.np_paper_polyhedron(normals[i], mu, K, JT[i], tau[i])
         A_f[i], b_f[i] = ref.pad_rows(A, b, R)
     return dict(
-        A_e=A_e, b_e=b_e, A_f=A_f, b_f=b_f, contacts=contacts, normals=normals, p_m=p_m, mg=mg,
-        mu=np.float64(mu), K=K, JT=JT, tau_max=tau, mode=mode, kind=kind,
+        A_e=A_e,
+        b_e=b_e,
+        A_f=A_f,
+        b_f=b_f,
+        contacts=contacts,
+        normals=normals,
+        p_m=p_m,
+        mg=mg,
+        mu=np.float64(mu),
+        K=K,
+        JT=JT,
+        tau_max=tau,
+        mode=mode,
+        kind=kind,
     )
 
 

@@ -216,9 +216,7 @@ def _highs_max_t(rows, rhs, A_eq, b_eq) -> tuple[float, np.ndarray, str]:
     return float(res.x[12]), res.x[:12].reshape(4, 3), status
 
 
-def highs_margin(
-    A_e: np.ndarray, b_e: np.ndarray, A_f: np.ndarray, b_f: np.ndarray
-) -> tuple[float, np.ndarray, str]:
+def highs_margin(A_e: np.ndarray, b_e: np.ndarray, A_f: np.ndarray, b_f: np.ndarray) -> tuple[float, np.ndarray, str]:
     """V* = max_{f, V} V  s.t.  A_e f = b_e,  a_il·f/||a_il|| + V <= b_il/||a_il||.
 
     A_e (6, 12), b_e (6,), A_f (4, R, 3), b_f (4, R); padding rows (a = 0) are dropped.

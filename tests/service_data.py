@@ -32,10 +32,17 @@ def service_db(tmp_path_factory) -> dict:
 
         d = tmp_path_factory.mktemp("service-db")
         trimesh.creation.box(BOX_MM).export(d / "box.stl")
-        (d / "catalog.yaml").write_text(f"hand: paper\nparts:\n  - {{id: {PART}, mesh: box.stl, unit: mm, mass_kg: 0.5, friction: 1.0}}\n")
+        (d / "catalog.yaml").write_text(
+            f"hand: paper\nparts:\n  - {{id: {PART}, mesh: box.stl, unit: mm, mass_kg: 0.5, friction: 1.0}}\n"
+        )
         import io
 
-        precompute(d / "catalog.yaml", d / "g.db", PrecomputeOptions(max_poses=2, yaws=(0.0,), n_candidates=800), out=io.StringIO())
+        precompute(
+            d / "catalog.yaml",
+            d / "g.db",
+            PrecomputeOptions(max_poses=2, yaws=(0.0,), n_candidates=800),
+            out=io.StringIO(),
+        )
         with Store(d / "g.db") as st:
             st.upsert_part(EMPTY, "mesh", 1.0, 0.5)
         _CACHE["db"] = {"dir": d, "db": d / "g.db", "catalog": d / "catalog.yaml"}

@@ -37,7 +37,14 @@ def test_valid_catalog(files):
                                      "  - {id: cap-part, capture: cap, mass_kg: 0.5, friction: 1.2}\n"))  # fmt: skip
     assert cat.errors == ()
     a, b = cat.parts
-    assert (a.id, a.source, a.unit, a.scale, a.density_kg_m3, a.mass_kg) == ("box-part", "mesh", "mm", 1e-3, 2700.0, None)
+    assert (a.id, a.source, a.unit, a.scale, a.density_kg_m3, a.mass_kg) == (
+        "box-part",
+        "mesh",
+        "mm",
+        1e-3,
+        2700.0,
+        None,
+    )
     assert a.path == (files / "box.stl").resolve()
     assert (b.source, b.mass_kg, b.unit) == ("capture", 0.5, "m")
 
@@ -45,7 +52,10 @@ def test_valid_catalog(files):
 @pytest.mark.parametrize(
     "entry, match",
     [
-        ("{id: p1, mesh: box.stl, friction: 0.8, density_kg_m3: 1000, colour: red}", "parts\\[0\\] \\(p1\\): unknown key\\(s\\) colour"),
+        (
+            "{id: p1, mesh: box.stl, friction: 0.8, density_kg_m3: 1000, colour: red}",
+            "parts\\[0\\] \\(p1\\): unknown key\\(s\\) colour",
+        ),
         ("{id: p1, mesh: box.stl, density_kg_m3: 1000}", "parts\\[0\\] \\(p1\\): friction: missing"),
         ("{id: p1, mesh: box.stl, friction: 0.8, mass_kg: -2}", "p1\\): mass_kg: must be a number > 0"),
         ("{id: p1, mesh: nothere.stl, friction: 0.8, mass_kg: 1}", "p1\\): mesh: file not found"),
@@ -57,9 +67,11 @@ def test_valid_catalog(files):
     ],
 )
 def test_bad_part_is_reported_and_the_rest_kept(files, entry, match):
-    cat = load_catalog(_write(files, f"parts:\n  - {entry}\n  - {{id: good, mesh: box.stl, unit: mm, mass_kg: 1.0, friction: 1.0}}\n"))
+    cat = load_catalog(
+        _write(files, f"parts:\n  - {entry}\n  - {{id: good, mesh: box.stl, unit: mm, mass_kg: 1.0, friction: 1.0}}\n")
+    )
     assert [p.id for p in cat.parts] == ["good"]
-    (label, msg), = cat.errors
+    ((label, msg),) = cat.errors
     assert "catalog.yaml" in msg
     import re
 
@@ -67,7 +79,12 @@ def test_bad_part_is_reported_and_the_rest_kept(files, entry, match):
 
 
 def test_duplicate_ids(files):
-    cat = load_catalog(_write(files, "parts:\n  - {id: a, mesh: box.stl, mass_kg: 1, friction: 1}\n  - {id: a, mesh: box.stl, mass_kg: 1, friction: 1}\n"))
+    cat = load_catalog(
+        _write(
+            files,
+            "parts:\n  - {id: a, mesh: box.stl, mass_kg: 1, friction: 1}\n  - {id: a, mesh: box.stl, mass_kg: 1, friction: 1}\n",
+        )
+    )
     assert [p.id for p in cat.parts] == ["a"] and "duplicate part id" in cat.errors[0][1]
 
 
@@ -130,6 +147,8 @@ def test_bad_meshes_are_named_errors(files):
     with pytest.raises(MeshError, match="NaN"):
         load_mesh_part("nan-part", files / "nan.ply", mass_kg=1.0)
     c = trimesh.creation.cylinder(radius=0.03, height=0.1, sections=32)
-    trimesh.Trimesh(c.vertices, c.faces[np.abs(c.face_normals[:, 2]) < 0.5]).export(files / "open.stl")  # a tube, no caps
+    trimesh.Trimesh(c.vertices, c.faces[np.abs(c.face_normals[:, 2]) < 0.5]).export(
+        files / "open.stl"
+    )  # a tube, no caps
     with pytest.raises(MeshError, match="not watertight"):
         load_mesh_part("open-part", files / "open.stl", mass_kg=1.0)

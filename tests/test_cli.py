@@ -92,7 +92,13 @@ def test_demo(capsys, xi_ours, tmp_path):
 
     with Store(tmp_path / "grasps.db", readonly=True) as st:
         parts = st.parts()
-    assert {p["id"] for p in parts} == {"mirror-shell", "l-bracket", "flanged-sleeve", "housing-box", "housing-box-scan"}
+    assert {p["id"] for p in parts} == {
+        "mirror-shell",
+        "l-bracket",
+        "flanged-sleeve",
+        "housing-box",
+        "housing-box-scan",
+    }
     assert all(p["status"] == "ok" and p["grasps"] > 0 for p in parts)
     from pipeline.samples import SCAN_POSE
 
@@ -109,7 +115,9 @@ def test_bad_K_is_one_line_exit_2(capsys):
     assert "Traceback" not in out + err
 
 
-@pytest.mark.parametrize("argv", [["no-such-command"], [], ["example3", "--mode", "bogus"], ["example3", "--K", "eight"]])
+@pytest.mark.parametrize(
+    "argv", [["no-such-command"], [], ["example3", "--mode", "bogus"], ["example3", "--K", "eight"]]
+)
 def test_argparse_errors_exit_2(capsys, argv):
     with pytest.raises(SystemExit) as e:
         main(argv)
@@ -121,7 +129,9 @@ def test_argparse_errors_exit_2(capsys, argv):
 def test_console_script(xi_ours):
     script = Path(sys.executable).parent / "graspdb"
     assert script.exists(), f"{script} missing: install the package (bash install.sh)"
-    proc = subprocess.run([str(script), "example3", "--json"], capture_output=True, text=True, timeout=300, cwd=ROOT, env=dict(os.environ))
+    proc = subprocess.run(
+        [str(script), "example3", "--json"], capture_output=True, text=True, timeout=300, cwd=ROOT, env=dict(os.environ)
+    )
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
     _check_report(json.loads(proc.stdout), xi_ours)

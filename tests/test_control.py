@@ -188,7 +188,9 @@ def test_with_friction_the_estimate_settles_and_its_error_is_the_friction_image(
         assert np.all(res.err_est_rel[t] <= C.SETTLE_TOL)
         assert np.all(np.abs(res.qdot_final[t]) < 1e-4)  # (nearly) stuck: the hyperstatic case
         # friction inside Υ, and Jᵀ f = τ + τ_f at rest (46)
-        assert np.all(res.tau_f_final[t] >= -tr.tau_fm[t] - 1e-12) and np.all(res.tau_f_final[t] <= tr.tau_fp[t] + 1e-12)
+        assert np.all(res.tau_f_final[t] >= -tr.tau_fm[t] - 1e-12) and np.all(
+            res.tau_f_final[t] <= tr.tau_fp[t] + 1e-12
+        )
         for i in range(4):
             q = np.concatenate([[ex3["joints"][i, 0]], res.q_final[t, i]])
             J = np.asarray(finger_jacobian(hand, i, q))[:, 1:]
@@ -235,7 +237,9 @@ def sim_dither(ex3, sim):
     fm, fp = tr.tau_fm.copy(), tr.tau_fp.copy()
     fm[5] = fp[5] = 0.2 * np.asarray(hand.tau_max)  # symmetric Υ at the full 20 %: its mean is 0
     tr = C.Trials(fm, fp, tr.k_n, tr.k_t)
-    res = C.simulate(hand, ex3["joints"], ex3["f_d_hand"], ex3["normals_hand"], tr, mu=ex3["mu"], duration_s=10.0, mode="dither")
+    res = C.simulate(
+        hand, ex3["joints"], ex3["f_d_hand"], ex3["normals_hand"], tr, mu=ex3["mu"], duration_s=10.0, mode="dither"
+    )
     return tr, res
 
 
@@ -255,7 +259,9 @@ def test_dither_period_averaged_friction_is_the_mean_of_upsilon(ex3, sim_dither)
     assert np.allclose(mean[5], 0.0) and np.median(np.abs(res.tau_f_avg_final[5])) <= 1e-9
     # and it keeps sliding: the instantaneous friction of the last step is at a bound of Υ
     fric = tr.tau_fm[3:] + tr.tau_fp[3:] > 0
-    at_bound = np.isclose(res.tau_f_final[3:], -tr.tau_fm[3:], atol=1e-9) | np.isclose(res.tau_f_final[3:], tr.tau_fp[3:], atol=1e-9)
+    at_bound = np.isclose(res.tau_f_final[3:], -tr.tau_fm[3:], atol=1e-9) | np.isclose(
+        res.tau_f_final[3:], tr.tau_fp[3:], atol=1e-9
+    )
     assert np.mean(at_bound[fric]) > 0.9
 
 
@@ -265,7 +271,10 @@ def test_dither_true_force_reaches_f_d(ex3, sim, sim_dither):
     f_d = _f_d_fingers(ex3)
     assert res.mode == "dither" and paper.mode == "paper"
     # the period-averaged true force settles within 5 % of f_d in 10 s in every trial (the paper's mode: estimate only)
-    assert np.all(res.settle_true_s <= 10.0) and np.all(res.err_true_rel <= C.SETTLE_TOL), (res.settle_true_s, res.err_true_rel)
+    assert np.all(res.settle_true_s <= 10.0) and np.all(res.err_true_rel <= C.SETTLE_TOL), (
+        res.settle_true_s,
+        res.err_true_rel,
+    )
     assert np.all(res.settle_s <= 10.0) and np.all(res.err_est_rel <= C.SETTLE_TOL)
     assert np.all(paper.settle_true_s[3:] >= 10.0)
     # independent of the estimator: the final period average of the simulated contact force against f_d
@@ -298,7 +307,15 @@ def test_cli_control_sim_dither_json(capsys, sim_dither):
     assert main(["control-sim", "--json", "--trials", str(T_SIM), "--mode", "dither"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert C._sim_jit._cache_size() == n0  # the fixture's compilation is reused
-    for k in ("trials", "settle_s", "final_error_rel", "friction_share", "mode", "settle_s_true", "true_within_5pct_share"):
+    for k in (
+        "trials",
+        "settle_s",
+        "final_error_rel",
+        "friction_share",
+        "mode",
+        "settle_s_true",
+        "true_within_5pct_share",
+    ):
         assert k in rep, k
     assert rep["mode"] == "dither" and "period" in rep["controlled_force"] and "period" in rep["true_force"]
     assert rep["true_within_5pct_share"] >= 5 / 6 and rep["settle_s_true"] <= 10.0
@@ -342,7 +359,9 @@ def test_cli_control_sim_stored_grasp_equals_example3(tmp_path, capsys, ex3, sim
     db = tmp_path / "g.db"
     with Store(db) as st:
         st.upsert_part("mirror", "mesh", 2.32, ex3["mu"])
-        st.replace_part("mirror", "h", jg.paper_hand().name, {}, [{"rotation": np.eye(3).tolist(), "probability": 1.0}], [rec])
+        st.replace_part(
+            "mirror", "h", jg.paper_hand().name, {}, [{"rotation": np.eye(3).tolist(), "probability": 1.0}], [rec]
+        )
     args = ["control-sim", "--json", "--trials", str(T_SIM)]
     assert main([*args, "--db", str(db), "mirror", "--stable-pose", "0"]) == 0
     stored = json.loads(capsys.readouterr().out)
@@ -351,7 +370,9 @@ def test_cli_control_sim_stored_grasp_equals_example3(tmp_path, capsys, ex3, sim
     assert "mirror pose 0 rank 1" in stored["grasp"]
     for k in ("settle_s", "final_error_rel", "settle_s_max"):
         assert stored[k] == pytest.approx(default[k], rel=1e-9, abs=1e-12), k
-    assert stored["estimation"]["est_error_rel_max"] == pytest.approx(default["estimation"]["est_error_rel_max"], rel=1e-9)
+    assert stored["estimation"]["est_error_rel_max"] == pytest.approx(
+        default["estimation"]["est_error_rel_max"], rel=1e-9
+    )
 
 
 def test_cli_control_sim_errors(tmp_path, capsys):

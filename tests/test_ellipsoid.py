@@ -66,7 +66,7 @@ def test_axes_orthonormal_and_match_up_to_sign(ell_set, ell_engine):
 
 
 def test_xi(ell_set, ell_engine):
-    margin, s_ref, xi_ref = ell_set[2], ell_set[3], ell_set[5]
+    margin, xi_ref = ell_set[2], ell_set[5]
     xi = ell_engine[2]
     assert xi.shape == (N_ELL,)
     assert np.allclose(xi, xi_ref, rtol=REL, atol=1e-12)
@@ -81,7 +81,9 @@ def test_batch_shapes(ell_set, shape, data):
     contacts, p_m, margin, s_ref, U_ref, xi_ref = ell_set
     n = int(np.prod(shape))
     idx = np.array(data.draw(st.lists(st.integers(0, N_ELL - 1), min_size=n, max_size=n)), dtype=int)
-    e = disturbance_ellipsoid(contacts[idx].reshape(shape + (4, 3)), p_m[idx].reshape(shape + (3,)), margin[idx].reshape(shape))
+    e = disturbance_ellipsoid(
+        contacts[idx].reshape(shape + (4, 3)), p_m[idx].reshape(shape + (3,)), margin[idx].reshape(shape)
+    )
     assert e.sigma.shape == shape + (3,)
     assert e.axes.shape == shape + (3, 3)
     assert e.xi.shape == shape
@@ -109,7 +111,9 @@ def test_accepts_every_solve_margin_margin(ell_set):
     assert np.allclose(np.asarray(e.sigma), s_ref[:2], rtol=REL)
 
 
-@pytest.mark.parametrize("case", ["nan_contacts", "inf_p_m", "nan_margin", "contacts_shape", "p_m_shape", "batch_mismatch"])
+@pytest.mark.parametrize(
+    "case", ["nan_contacts", "inf_p_m", "nan_margin", "contacts_shape", "p_m_shape", "batch_mismatch"]
+)
 def test_bad_input(ell_set, case):
     from jaxgrasp import disturbance_ellipsoid
 

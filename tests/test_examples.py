@@ -18,7 +18,13 @@ import pytest
 
 import jaxgrasp as jg
 from jaxgrasp.kinematics import finger_fk_hand, finger_torques
-from pipeline.examples import EXAMPLE3_MODE, evaluate_configuration, example3_forces, example3_sensitivity, paper_examples
+from pipeline.examples import (
+    EXAMPLE3_MODE,
+    evaluate_configuration,
+    example3_forces,
+    example3_sensitivity,
+    paper_examples,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 BUNDLED = ROOT / "pipeline" / "data" / "paper_examples.json"
@@ -92,7 +98,9 @@ def test_equilibrium(result, geometry):
     assert np.linalg.norm(resid) <= 1e-9 * scale, (resid, scale)
     # The same two balances, written out: forces and moments about the origin of Σ_h.
     np.testing.assert_allclose(f.sum(0), -mg, rtol=0, atol=1e-9 * scale)
-    np.testing.assert_allclose(np.cross(geometry["contacts"], f).sum(0), -np.cross(geometry["p_m"], mg), rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(
+        np.cross(geometry["contacts"], f).sum(0), -np.cross(geometry["p_m"], mg), rtol=0, atol=1e-9 * scale
+    )
     # forces_part_N is the same forces in the mirror frame.
     np.testing.assert_allclose(np.asarray(result["ours"]["forces_part_N"]), f @ R_HM, rtol=0, atol=1e-12)
 
@@ -118,8 +126,12 @@ def test_torques_within_limits(result, geometry):
     f = np.asarray(o["forces_hand_N"])
     R_h_i0 = np.asarray(HAND.R_h_i0)
     for i in range(4):
-        np.testing.assert_allclose(np.asarray(finger_torques(HAND, i, q[i], f[i] @ R_h_i0[i])), tau[i], rtol=1e-9, atol=1e-9)
-        np.testing.assert_allclose(np.asarray(finger_fk_hand(HAND, i, q[i])), geometry["contacts"][i], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(
+            np.asarray(finger_torques(HAND, i, q[i], f[i] @ R_h_i0[i])), tau[i], rtol=1e-9, atol=1e-9
+        )
+        np.testing.assert_allclose(
+            np.asarray(finger_fk_hand(HAND, i, q[i])), geometry["contacts"][i], rtol=0, atol=1e-9
+        )
 
 
 def _np_dmin_sigma(contacts, p_m, margin):
@@ -175,7 +187,11 @@ def test_sensitivity_smaller_limits_smaller_xi(result):
                 pairs += 1
     assert pairs >= 1
     # One of them is the hand and polyhedron as used by example3_forces.
-    ours = [e for e in entries if e["tau_max_finger0"] == np.asarray(HAND.tau_max)[0].tolist() and e["mode"] == EXAMPLE3_MODE]
+    ours = [
+        e
+        for e in entries
+        if e["tau_max_finger0"] == np.asarray(HAND.tau_max)[0].tolist() and e["mode"] == EXAMPLE3_MODE
+    ]
     assert len(ours) == 1 and ours[0]["xi_N"] == pytest.approx(result["ours"]["xi_N"], rel=1e-12)
     # The printed cap (every tip triple) lies inside the hull cap, so its V* cannot be larger.
     by_mode = {e["mode"]: e for e in entries if e["tau_max_finger0"] == ours[0]["tau_max_finger0"]}

@@ -91,7 +91,9 @@ def test_polyhedron_rows_are_paper_polyhedron(config, fc):
     idx = [(i, k) for i in range(4) for k in np.flatnonzero(fc.valid[i])]
     fi = np.array([i for i, _ in idx])
     fk = np.array([k for _, k in idx])
-    A, b = jg.paper_polyhedron(config["normals_h"][fi], np.full(len(idx), config["mu"]), K, fc.JT[fi, fk], np.asarray(HAND.tau_max)[fi])
+    A, b = jg.paper_polyhedron(
+        config["normals_h"][fi], np.full(len(idx), config["mu"]), K, fc.JT[fi, fk], np.asarray(HAND.tau_max)[fi]
+    )
     A, b = np.asarray(A), np.asarray(b)
     np.testing.assert_allclose(fc.A[fi, fk], A, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(fc.b[fi, fk], b, rtol=1e-9, atol=1e-9)  # +inf padding must match too
@@ -136,7 +138,9 @@ def test_branch_combinations_of_example3(fc):
 
 def test_branch_problems(config, fc):
     combos = branch_combinations(fc.valid)
-    A_e, b_e, A_f, b_f = (np.asarray(x) for x in branch_problems(fc, combos, config["contacts_h"], config["p_m"], config["mg"]))
+    A_e, b_e, A_f, b_f = (
+        np.asarray(x) for x in branch_problems(fc, combos, config["contacts_h"], config["p_m"], config["mg"])
+    )
     C, R = len(combos), 2 * K - 2
     assert A_e.shape == (C, 6, 12) and b_e.shape == (C, 6) and A_f.shape == (C, 4, R, 3) and b_f.shape == (C, 4, R)
     for c, combo in enumerate(combos):

@@ -12,16 +12,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-from tests.conftest import examples_json_path
 import yaml
 
 from jaxgrasp.hand import Hand, hand_from_dict, load_hand, paper_hand
+from tests.conftest import examples_json_path
 
 MM, DEG = 1e-3, math.pi / 180
 T02, T13 = (0, 2), (1, 3)  # finger groups of the paper's "(i = 0, 2)" / "(i = 1, 3)"
-
-
 
 
 @pytest.fixture(scope="module")
@@ -156,7 +153,11 @@ _DELETE = object()
         (("fingers", 3, "tau_max"), [2.8, 11.2, float("inf"), 120.0], r"fingers\[3\]\.tau_max: values must be finite"),
         (("fingers", 0, "q_lower"), [0.0, 0.0, 0.0, 0.0], r"fingers\[0\]\.q_lower: expected shape \(5,\), got \(4,\)"),
         (("fingers", 0, "base_origin"), "here", r"fingers\[0\]\.base_origin: expected numbers"),
-        (("fingers", 0, "base_rotation"), [[1, 0, 0], [0, 1, 0], [0, 0, -1]], r"fingers\[0\]\.base_rotation: must be a proper"),
+        (
+            ("fingers", 0, "base_rotation"),
+            [[1, 0, 0], [0, 1, 0], [0, 0, -1]],
+            r"fingers\[0\]\.base_rotation: must be a proper",
+        ),
         (("fingers", 2, "pad_sign"), 0.5, r"fingers\[2\]\.pad_sign: must be -1 or \+1"),
         (("fingers", 1, "theta_bar"), 2.0, r"fingers\[1\]\.theta_bar: must be in \(0, pi/2\)"),
         (("fingers", 0, "q_upper"), [0.11, -1.0, 2.0, 2.4, 0.0], r"fingers\[0\]\.q_lower: q_lower\[1\] > q_upper\[1\]"),

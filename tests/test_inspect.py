@@ -55,7 +55,9 @@ def by_grasp(rrd: dict, entity: str, column: str) -> dict:
 def db(tmp_path_factory):
     d = tmp_path_factory.mktemp("cat")
     trimesh.creation.box(BOX_MM).export(d / "box.stl")
-    (d / "catalog.yaml").write_text(f"hand: paper\nparts:\n  - {{id: {PART}, mesh: box.stl, unit: mm, mass_kg: 0.5, friction: {MU}}}\n")
+    (d / "catalog.yaml").write_text(
+        f"hand: paper\nparts:\n  - {{id: {PART}, mesh: box.stl, unit: mm, mass_kg: 0.5, friction: {MU}}}\n"
+    )
     precompute(d / "catalog.yaml", d / "g.db", OPT, out=io.StringIO())
     return d / "g.db"
 
@@ -97,8 +99,15 @@ def test_entities_blueprint_and_size(rec):
     for c in reader.stream(store=bp).to_chunks():
         rb = c.to_record_batch()
         if "ViewBlueprint:class_identifier" in rb.schema.names:
-            views[rb.column("ViewBlueprint:space_origin").to_pylist()[0][0]] = rb.column("ViewBlueprint:class_identifier").to_pylist()[0][0]
-    assert views == {f"{P}/hand": "3D", f"{P}/history": "TimeSeries", f"{P}/xi_N": "TimeSeries", f"{P}/grasp": "TextDocument"}
+            views[rb.column("ViewBlueprint:space_origin").to_pylist()[0][0]] = rb.column(
+                "ViewBlueprint:class_identifier"
+            ).to_pylist()[0][0]
+    assert views == {
+        f"{P}/hand": "3D",
+        f"{P}/history": "TimeSeries",
+        f"{P}/xi_N": "TimeSeries",
+        f"{P}/grasp": "TextDocument",
+    }
 
 
 def test_arrows_are_the_stored_forces_at_the_contacts(rec):
@@ -118,7 +127,9 @@ def test_arrows_are_the_stored_forces_at_the_contacts(rec):
         np.testing.assert_allclose(contacts[k], c_h, atol=1e-7)
         np.testing.assert_allclose(normals[k], n_h * I.NORMAL_LENGTH_M, atol=1e-8)
         np.testing.assert_allclose(tf_t[k][0], p, atol=1e-7)
-        np.testing.assert_allclose(np.reshape(tf_m[k][0], (3, 3), order="F"), R, atol=1e-7)  # rerun's Mat3x3 is column-major
+        np.testing.assert_allclose(
+            np.reshape(tf_m[k][0], (3, 3), order="F"), R, atol=1e-7
+        )  # rerun's Mat3x3 is column-major
 
 
 def test_ellipsoid_half_sizes_are_dmin_sigma(rec):
@@ -186,7 +197,9 @@ def test_candidates_history_xi_and_object_area(rec):
     pos = np.array(by_grasp(rrd, f"{P}/hand/part/candidates", "Points3D:positions")[1])
     col = np.array(by_grasp(rrd, f"{P}/hand/part/candidates", "Points3D:colors")[1], dtype=np.uint64)
     n = min(50, len(cand["margin_N"]))
-    np.testing.assert_allclose(pos, cand["contacts_part_m"][:n].reshape(-1, 3), atol=1e-7)  # in Σ_m, under the part's transform
+    np.testing.assert_allclose(
+        pos, cand["contacts_part_m"][:n].reshape(-1, 3), atol=1e-7
+    )  # in Σ_m, under the part's transform
     assert col[0] == (253 << 24 | 231 << 16 | 37 << 8 | 255)  # best first: the top of the colour map (RGBA packed)
     xi = by_grasp(rrd, f"{P}/xi_N", "Scalars:scalars")
     assert [xi[k][0] for k in (1, 2, 3)] == [g["quality"]["xi_N"] for g in gs]
@@ -204,7 +217,9 @@ def test_candidates_history_xi_and_object_area(rec):
         np.testing.assert_allclose(segs[..., 1], p[1], atol=1e-7)
         a, b = segs[:, 0, [0, 2]], segs[:, 1, [0, 2]]
         x, z = p[0] + 1e-5, p[2] + 1.3e-5  # off the raster lines
-        cross = ((a[:, 1] > z) != (b[:, 1] > z)) & (x < a[:, 0] + (z - a[:, 1]) * (b[:, 0] - a[:, 0]) / np.where(b[:, 1] != a[:, 1], b[:, 1] - a[:, 1], 1))
+        cross = ((a[:, 1] > z) != (b[:, 1] > z)) & (
+            x < a[:, 0] + (z - a[:, 1]) * (b[:, 0] - a[:, 0]) / np.where(b[:, 1] != a[:, 1], b[:, 1] - a[:, 1], 1)
+        )
         assert cross.sum() % 2 == 1
 
 
@@ -245,7 +260,9 @@ def test_run_recording_and_precompute_rrd(db, tmp_path, capsys, monkeypatch):
     # precompute --rrd: the run itself is the fixture's (stubbed here), its recording is real.
     import pipeline.precompute as pre
 
-    monkeypatch.setattr(pre, "precompute", lambda *a, **k: {"parts": [{"part": PART, "status": "ok"}], "failed": 0, "seconds": 0.0})
+    monkeypatch.setattr(
+        pre, "precompute", lambda *a, **k: {"parts": [{"part": PART, "status": "ok"}], "failed": 0, "seconds": 0.0}
+    )
     out = tmp_path / "run.rrd"
     assert main(["precompute", "catalog.yaml", "--db", str(db), "--rrd", str(out)]) == 0
     assert f"recording of the run: {out}" in capsys.readouterr().out
@@ -269,14 +286,21 @@ def test_recording_is_headless_without_telemetry(tmp_path):
     home = tmp_path / "home"
     home.mkdir()
     env = {k: v for k, v in os.environ.items() if k not in ("CI", "DISPLAY", "WAYLAND_DISPLAY", "TELEMETRY_ENABLED")}
-    env.update(HOME=str(home), XDG_CONFIG_HOME=str(home / ".config"), XDG_DATA_HOME=str(home / ".local/share"), PYTHONPATH=str(root))
+    env.update(
+        HOME=str(home),
+        XDG_CONFIG_HOME=str(home / ".config"),
+        XDG_DATA_HOME=str(home / ".local/share"),
+        PYTHONPATH=str(root),
+    )
     code = (
         "import sys, os; from pipeline import inspection as I; rr, _ = I._rr(); rec = I._open(sys.argv[1], ['x'], run=True); "
         "rec.log('run/xi_best_N', rr.BarChart([1.0, 2.0]), static=True); rec.flush(); rec.disconnect(); "
         "print(os.environ['TELEMETRY_ENABLED'])"
     )
     out = tmp_path / "h.rrd"
-    r = subprocess.run([sys.executable, "-c", code, str(out)], env=env, capture_output=True, text=True, timeout=60, check=False)
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(out)], env=env, capture_output=True, text=True, timeout=60, check=False
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "false"
     assert list(home.rglob("*")) == []
@@ -297,6 +321,14 @@ def test_rerun_cli_verifies_the_recording(rec, tmp_path):
     if not exe:
         pytest.skip("no rerun executable installed beside the SDK")
     home = tmp_path / "home"
-    env = dict(os.environ, CI="1", HOME=str(home), XDG_CONFIG_HOME=str(home / ".config"), XDG_DATA_HOME=str(home / ".local/share"))
-    r = subprocess.run([exe, "rrd", "verify", str(rec["path"])], env=env, capture_output=True, text=True, timeout=60, check=False)
+    env = dict(
+        os.environ,
+        CI="1",
+        HOME=str(home),
+        XDG_CONFIG_HOME=str(home / ".config"),
+        XDG_DATA_HOME=str(home / ".local/share"),
+    )
+    r = subprocess.run(
+        [exe, "rrd", "verify", str(rec["path"])], env=env, capture_output=True, text=True, timeout=60, check=False
+    )
     assert r.returncode == 0 and "verified without error" in r.stdout + r.stderr, r.stdout + r.stderr

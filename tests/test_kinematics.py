@@ -15,13 +15,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-from tests.conftest import examples_json_path
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxgrasp import kinematics as K
 from jaxgrasp.hand import paper_hand
+from tests.conftest import examples_json_path
 
 HAND = paper_hand()
 N_POSES = 2048
@@ -231,9 +230,7 @@ def test_jacobian_matches_central_differences():
         q = sample_q(i, 32, rng)
         J = np.asarray(jac(HAND, i, q))
         for b in range(len(q)):
-            fd = np.stack(
-                [(np_fk(P, q[b] + h * e) - np_fk(P, q[b] - h * e)) / (2 * h) for e in np.eye(5)], axis=-1
-            )
+            fd = np.stack([(np_fk(P, q[b] + h * e) - np_fk(P, q[b] - h * e)) / (2 * h) for e in np.eye(5)], axis=-1)
             np.testing.assert_allclose(J[b], fd, atol=1e-6)
 
 
@@ -284,7 +281,7 @@ def test_batched_equals_per_element(shape, seed):
     i = 1
     rng = np.random.default_rng(seed)
     size = int(np.prod(shape))
-    q = sample_q(i, max(size, 1), rng)[:max(size, 1)].reshape(shape + (5,))
+    q = sample_q(i, max(size, 1), rng)[: max(size, 1)].reshape(shape + (5,))
     n_f = rng.normal(size=shape + (3,))
     p = np.asarray(fk(HAND, i, q))
     n = touching_normals(i, q, rng)
@@ -375,8 +372,6 @@ def test_errata_q34_form_equals_atan2_form():
 
 
 # --------------------------------------------------------------------------- paper examples
-
-
 
 
 @pytest.fixture(scope="module")

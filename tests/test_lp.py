@@ -6,12 +6,11 @@ V* < 0) is solved in one batch; HiGHS solves it one instance at a time.
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-import jax
 
 from tests import instances as I
 from tests import reference as ref
@@ -55,7 +54,9 @@ def test_margin_matches_highs(lp_instances, lp_highs, lp_engine):
     ok = _within(V, V_ref)
     bad_conv = np.flatnonzero(conv & ~ok)
     assert bad_conv.size == 0, "converged but off HiGHS: " + _describe(bad_conv, lp_instances, V, V_ref, conv)
-    assert ok.mean() >= 0.99, f"only {ok.mean():.2%} within bound: " + _describe(np.flatnonzero(~ok), lp_instances, V, V_ref, conv)
+    assert ok.mean() >= 0.99, f"only {ok.mean():.2%} within bound: " + _describe(
+        np.flatnonzero(~ok), lp_instances, V, V_ref, conv
+    )
 
 
 def test_converged_false_wherever_bound_missed(lp_highs, lp_engine):
@@ -147,7 +148,9 @@ def test_margin_hard_set(hard_set):
     assert not np.any(clear & (np.sign(V) != np.sign(h["V"])))
     dmin = ref.normalized_distances(inst.A_f, inst.b_f, F).reshape(len(V), -1).min(axis=1)
     short = np.flatnonzero(conv & (dmin < V - INSIDE * np.maximum(1.0, np.abs(V))))
-    assert short.size == 0, "forces fall short of V: " + "; ".join(f"#{j}: V={V[j]:.10g} attained {dmin[j]:.10g}" for j in short[:6])
+    assert short.size == 0, "forces fall short of V: " + "; ".join(
+        f"#{j}: V={V[j]:.10g} attained {dmin[j]:.10g}" for j in short[:6]
+    )
 
 
 # --------------------------------------------------------------------------- special cases
@@ -239,7 +242,9 @@ def test_no_recompilation_new_data(lp_engine):
     the data (e.g. however many grasps need a second solver pass)."""
     from jaxgrasp import solve_margin
 
-    sets = [I.random_instances(LP_BATCH, seed=500 + k, kinds=("same_side", "random_normals", "opposing")) for k in range(6)]
+    sets = [
+        I.random_instances(LP_BATCH, seed=500 + k, kinds=("same_side", "random_normals", "opposing")) for k in range(6)
+    ]
     for x in sets[:3]:
         jax.block_until_ready(solve_margin(x.A_e, x.b_e, x.A_f, x.b_f))
     with _CompileCounter() as cc:
@@ -261,8 +266,10 @@ def test_batch_shapes(lp_instances, lp_engine, shape, data):
     idx = np.array(data.draw(st.lists(st.integers(0, LP_BATCH - 1), min_size=n, max_size=n)), dtype=int)
     sub = lp_instances.take(idx)
     res = solve_margin(
-        sub.A_e.reshape(shape + (6, 12)), sub.b_e.reshape(shape + (6,)),
-        sub.A_f.reshape(shape + sub.A_f.shape[1:]), sub.b_f.reshape(shape + sub.b_f.shape[1:]),
+        sub.A_e.reshape(shape + (6, 12)),
+        sub.b_e.reshape(shape + (6,)),
+        sub.A_f.reshape(shape + sub.A_f.shape[1:]),
+        sub.b_f.reshape(shape + sub.b_f.shape[1:]),
     )
     assert res.margin.shape == shape
     assert res.forces.shape == shape + (4, 3)
@@ -297,8 +304,17 @@ def _one(lp_instances):
 
 @pytest.mark.parametrize(
     "case",
-    ["nan_A_e", "inf_b_e", "nan_A_f", "neginf_b_f", "posinf_b_on_real_row", "A_e_shape", "A_f_fingers",
-     "rows_mismatch", "batch_mismatch"],
+    [
+        "nan_A_e",
+        "inf_b_e",
+        "nan_A_f",
+        "neginf_b_f",
+        "posinf_b_on_real_row",
+        "A_e_shape",
+        "A_f_fingers",
+        "rows_mismatch",
+        "batch_mismatch",
+    ],
 )
 def test_solve_margin_bad_input(lp_instances, case):
     from jaxgrasp import solve_margin
@@ -498,7 +514,9 @@ def test_grasp_nullspace_matches_householder():
     Nh, fh, oh = (np.asarray(x) for x in jax.vmap(L._householder_nullspace)(A_e, b_e))
     assert np.array_equal(og, oh) and not og[200:220].any() and og[:200].all()
     ok = og
-    scale = np.abs(b_e).max(axis=1, keepdims=True) + np.abs(A_e).max(axis=(1, 2))[:, None] * np.abs(fh).max(axis=1, keepdims=True)
+    scale = np.abs(b_e).max(axis=1, keepdims=True) + np.abs(A_e).max(axis=(1, 2))[:, None] * np.abs(fh).max(
+        axis=1, keepdims=True
+    )
     assert np.all(np.abs(fg - fh)[ok] <= 1e-12 * scale[ok])
     assert np.allclose((Ng @ Ng.transpose(0, 2, 1))[ok], (Nh @ Nh.transpose(0, 2, 1))[ok], atol=1e-12)
     assert np.allclose(Ng.transpose(0, 2, 1) @ Ng, np.eye(6), atol=1e-12)

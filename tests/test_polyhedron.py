@@ -56,7 +56,7 @@ def built(request):
     cone = friction_cone(normals, mu, K)
     exact = exact_polyhedron(normals, mu, K, JT, tau)
     paper = paper_polyhedron(normals, mu, K, JT, tau)
-    to_np = lambda t: tuple(np.asarray(x) for x in t)  # noqa: E731
+    to_np = lambda t: tuple(np.asarray(x) for x in t)
     return K, (normals, mu, JT, tau), to_np(cone), to_np(exact), to_np(paper)
 
 
@@ -221,7 +221,12 @@ def test_builders_batch_shapes():
     flat = [np.asarray(x) for x in paper_polyhedron(normals, mu, 6, JT, tau)]
     for shape in [(), (2, 5)]:
         n = int(np.prod(shape))
-        args = (normals[:n].reshape(shape + (3,)), mu[:n].reshape(shape), JT[:n].reshape(shape + (4, 3)), tau[:n].reshape(shape + (4,)))
+        args = (
+            normals[:n].reshape(shape + (3,)),
+            mu[:n].reshape(shape),
+            JT[:n].reshape(shape + (4, 3)),
+            tau[:n].reshape(shape + (4,)),
+        )
         A, b = paper_polyhedron(args[0], args[1], 6, args[2], args[3])
         assert A.shape == shape + (10, 3) and b.shape == shape + (10,)
         assert np.array_equal(np.asarray(A).reshape(n, 10, 3), flat[0][:n])
@@ -235,7 +240,20 @@ def test_builders_batch_shapes():
 
 
 @pytest.mark.parametrize(
-    "case", ["zero_normal", "nan_normal", "mu_zero", "mu_negative", "K_2", "K_float", "JT_shape", "tau_shape", "tau_nonpos", "batch_mismatch", "inf_JT"]
+    "case",
+    [
+        "zero_normal",
+        "nan_normal",
+        "mu_zero",
+        "mu_negative",
+        "K_2",
+        "K_float",
+        "JT_shape",
+        "tau_shape",
+        "tau_nonpos",
+        "batch_mismatch",
+        "inf_JT",
+    ],
 )
 def test_builders_bad_input(case):
     from jaxgrasp import exact_polyhedron, friction_cone, paper_polyhedron

@@ -14,12 +14,12 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from reference import numpy_ellipsoid
 
 import jaxgrasp as jg
 from db.store import Store
 from pipeline.cli import main
 from pipeline.precompute import PrecomputeOptions, precompute
-from reference import numpy_ellipsoid
 
 BOX_MM = (100.0, 60.0, 150.0)
 OPT = PrecomputeOptions(max_poses=1, yaws=(0.0,), n_candidates=800)
@@ -59,7 +59,9 @@ def test_geometry_candidates_and_history_are_stored(batch):
         gs = st.grasps("box-part")
         hist = st.history(gs[0]["grasp_id"])
     assert geo["kind"] == "mesh" and len(geo["faces"]) == 12
-    np.testing.assert_allclose(np.abs(geo["vertices"]), np.broadcast_to(half, (8, 3)), atol=1e-7)  # centred: Σ_m at the COM
+    np.testing.assert_allclose(
+        np.abs(geo["vertices"]), np.broadcast_to(half, (8, 3)), atol=1e-7
+    )  # centred: Σ_m at the COM
     assert len(geo["points"]) == OPT.n_points and np.allclose(np.linalg.norm(geo["normals"], axis=1), 1.0, atol=1e-6)
     C, m = cand["contacts_part_m"], cand["margin_N"]
     assert C.shape[1:] == (4, 3) and 0 < len(C) <= 1000 and np.all(np.diff(m[np.isfinite(m)]) <= 0)

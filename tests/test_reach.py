@@ -90,7 +90,7 @@ def test_object_area_polytope_is_the_product_of_boxes(example3):
         A, b = reach.object_area(areas, off, choice, q_hi)
         assert (A @ y - b).max() <= 1e-12  # y itself
         hits += 1
-        for y2 in (y + rng.normal(scale=0.003, size=(20, 4))):
+        for y2 in y + rng.normal(scale=0.003, size=(20, 4)):
             in_poly = (A @ y2 - b).max() <= 0
             in_boxes = all(choice[i] in reach.containing(areas[i], i, y2, off[i], tol=0.0) for i in range(4))
             in_boxes = in_boxes and bool(np.all(y2[2:] >= 0) and np.all(y2[2:] <= q_hi))

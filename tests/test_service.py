@@ -21,14 +21,14 @@ import json
 
 import numpy as np
 import pytest
+import schemathesis
 import trimesh
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as hst
+from schemathesis.specs.openapi.checks import positive_data_acceptance
 from scipy.spatial.transform import Rotation
 
-import schemathesis
-from schemathesis.specs.openapi.checks import positive_data_acceptance
 from db.store import Store
 from service import models as M
 from service.app import FastGraspsRoute, create_app, fast_grasps_args
@@ -107,8 +107,15 @@ def test_etag_and_304(client, data, tmp_path):
     assert r.headers["cache-control"] == "no-cache" and etag.startswith('"')
     r2 = client.get(f"/v1/parts/{PART}/grasps", params={"limit": 3}, headers={"If-None-Match": etag})
     assert r2.status_code == 304 and r2.content == b"" and r2.headers["etag"] == etag
-    assert client.get(f"/v1/parts/{PART}/grasps", params={"limit": 3}, headers={"If-None-Match": f'"x", W/{etag}'}).status_code == 304
-    assert client.get(f"/v1/parts/{PART}/grasps", params={"limit": 4}, headers={"If-None-Match": etag}).status_code == 200
+    assert (
+        client.get(
+            f"/v1/parts/{PART}/grasps", params={"limit": 3}, headers={"If-None-Match": f'"x", W/{etag}'}
+        ).status_code
+        == 304
+    )
+    assert (
+        client.get(f"/v1/parts/{PART}/grasps", params={"limit": 4}, headers={"If-None-Match": etag}).status_code == 200
+    )
     # a new grasp set gets a new ETag
     db = db_copy(data["db"], tmp_path / "g.db")
     with TestClient(create_app(db)) as c:
@@ -119,7 +126,11 @@ def test_etag_and_304(client, data, tmp_path):
             st.replace_part(PART, "other-hash", "paper-nakashima", {}, poses, [dict(g, quality=dict(g["quality"], xi_N=1.0 + k))
                                                                              for k, g in enumerate(recs)])  # fmt: skip
         after = c.get(f"/v1/parts/{PART}/grasps", params={"limit": 3}, headers={"If-None-Match": etag})
-        assert after.status_code == 200 and after.headers["etag"] != etag and after.json()[0]["inputs_hash"] == "other-hash"
+        assert (
+            after.status_code == 200
+            and after.headers["etag"] != etag
+            and after.json()[0]["inputs_hash"] == "other-hash"
+        )
 
 
 def test_no_grasps_yet_is_409(client):
@@ -175,7 +186,11 @@ def test_fast_grasp_route_agrees_with_the_fastapi_route(data):
         assert fast_grasps_args(PART, b"") == (PART, None, 20, 0)
         assert fast_grasps_args(PART, b"limit=501") is None and fast_grasps_args(PART, b"limit=%35") is None
         assert served_fast >= 40 and len(calls) == 2 * served_fast
-        assert fast.head(f"/v1/parts/{PART}/grasps").status_code == slow.head(f"/v1/parts/{PART}/grasps").status_code == 405
+        assert (
+            fast.head(f"/v1/parts/{PART}/grasps").status_code
+            == slow.head(f"/v1/parts/{PART}/grasps").status_code
+            == 405
+        )
 
 
 @pytest.fixture(scope="module")
@@ -194,8 +209,19 @@ def test_fast_grasp_route_agrees_fuzzed(agree_clients, pairs):
     q = "&".join(f"{k}={quote(v, safe='')}" for k, v in pairs)
     a, b = agree_clients
     ra, rb = a.get(f"/v1/parts/{PART}/grasps?{q}"), b.get(f"/v1/parts/{PART}/grasps?{q}")
-    assert (ra.status_code, ra.content, ra.headers.get("etag"), ra.headers.get("link"), ra.headers.get("x-total-count")) == \
-        (rb.status_code, rb.content, rb.headers.get("etag"), rb.headers.get("link"), rb.headers.get("x-total-count")), q
+    assert (
+        ra.status_code,
+        ra.content,
+        ra.headers.get("etag"),
+        ra.headers.get("link"),
+        ra.headers.get("x-total-count"),
+    ) == (
+        rb.status_code,
+        rb.content,
+        rb.headers.get("etag"),
+        rb.headers.get("link"),
+        rb.headers.get("x-total-count"),
+    ), q
 
 
 # ---------------------------------------------------------------------- plans
@@ -224,7 +250,10 @@ def test_plans_eq51_and_contacts_on_the_surface(client, data):
             R_tilt = Rotation.from_rotvec(tilt * tilt_axis / np.linalg.norm(tilt_axis)).as_matrix()
             R_am = R_tilt @ _yaw(rng.uniform(-np.pi, np.pi)) @ R_wm
             p_am = rng.uniform([0.3, -0.4, 0.0], [0.8, 0.4, 0.3])
-            r = client.post("/v1/plan", json={"part_id": PART, "object_pose": {"position_m": p_am.tolist(), "rotation": R_am.tolist()}})
+            r = client.post(
+                "/v1/plan",
+                json={"part_id": PART, "object_pose": {"position_m": p_am.tolist(), "rotation": R_am.tolist()}},
+            )
             assert r.status_code == 200, r.text
             plan = r.json()
             M.Plan.model_validate(plan)
@@ -266,7 +295,13 @@ def test_plan_requested_pose_and_refusals(client, data):
     cases = [
         (plan(object_pose=pose, stable_pose=5), 422, "stable_pose"),
         # 30° tilt: no stable pose is within the 15° tolerance
-        (plan(object_pose=dict(pose, rotation=(Rotation.from_euler("x", 30, degrees=True).as_matrix() @ R0).tolist())), 422, "object_pose.rotation"),
+        (
+            plan(
+                object_pose=dict(pose, rotation=(Rotation.from_euler("x", 30, degrees=True).as_matrix() @ R0).tolist())
+            ),
+            422,
+            "object_pose.rotation",
+        ),
         (plan(object_pose=dict(pose, rotation=(R0 * 1.01).tolist())), 422, "object_pose.rotation"),  # not orthonormal
         (plan(object_pose=dict(pose, rotation=(-R0).tolist())), 422, "object_pose.rotation"),  # det -1
         (plan(object_pose=dict(pose, rotation=[[1, 0, 0], [0, 1, 0]])), 422, "object_pose.rotation"),
@@ -280,7 +315,9 @@ def test_plan_requested_pose_and_refusals(client, data):
     for r, status, field in cases:
         assert r.status_code == status, r.text
         body = r.json()
-        assert body["field"] is not None and body["field"].startswith(field) and body["detail"].startswith(body["field"]), body
+        assert (
+            body["field"] is not None and body["field"].startswith(field) and body["detail"].startswith(body["field"])
+        ), body
         assert "Traceback" not in r.text
 
 
@@ -322,7 +359,9 @@ def test_localize_asymmetric_part():
     assert fit < 0.8
 
 
-@pytest.mark.skipif(not __import__("importlib").util.find_spec("pipeline.capture"), reason="pipeline.capture (stereo) not merged yet")
+@pytest.mark.skipif(
+    not __import__("importlib").util.find_spec("pipeline.capture"), reason="pipeline.capture (stereo) not merged yet"
+)
 def test_plan_from_rendered_capture(data, tmp_path):
     from pipeline.stereo_render import render_capture
 
@@ -340,7 +379,9 @@ def test_plan_from_rendered_capture(data, tmp_path):
     syms = [np.diag(d) for d in ([1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1])]
     ang = min(Rotation.from_matrix(T[:3, :3] @ S @ R.T).magnitude() for S in syms)
     err = np.linalg.norm(T[:3, 3] - p)
-    print(f"rendered capture: localization error {err * 1e3:.2f} mm, {np.degrees(ang):.2f} deg, fitness {plan['localization']['fitness']:.3f}")
+    print(
+        f"rendered capture: localization error {err * 1e3:.2f} mm, {np.degrees(ang):.2f} deg, fitness {plan['localization']['fitness']:.3f}"
+    )
     assert err <= 3e-3 and np.degrees(ang) <= 2.0
 
 
@@ -354,14 +395,18 @@ def test_runs_need_the_token(data, tmp_path):
         r = c.post("/v1/runs", json=body)
         assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
         assert c.post("/v1/runs", json=body, headers={"Authorization": "Bearer wrong"}).status_code == 403
-        r = c.post("/v1/runs", json={"catalog": str(tmp_path / "missing.yaml")}, headers={"Authorization": f"Bearer {TOKEN}"})
+        r = c.post(
+            "/v1/runs", json={"catalog": str(tmp_path / "missing.yaml")}, headers={"Authorization": f"Bearer {TOKEN}"}
+        )
         assert r.status_code == 422 and r.json()["field"] == "catalog"
     with TestClient(create_app(db)) as c:  # no token configured: mutations disabled
         assert c.post("/v1/runs", json=body, headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 403
 
 
 def test_body_limit(client):
-    big = json.dumps({"part_id": PART, "object_pose": {"position_m": [0, 0, 0], "rotation": np.eye(3).tolist()}, "pad": "x" * 70_000})
+    big = json.dumps(
+        {"part_id": PART, "object_pose": {"position_m": [0, 0, 0], "rotation": np.eye(3).tolist()}, "pad": "x" * 70_000}
+    )
     r = client.post("/v1/plan", content=big, headers={"content-type": "application/json"})
     assert r.status_code == 413 and r.json()["field"] == "body"
 
@@ -406,8 +451,12 @@ def test_fuzz_schema(data, tmp_path):
         # schema-valid body may get 422 there, so the "positive data accepted" check is off
         excluded = [positive_data_acceptance] if op.method.upper() == "POST" else []
 
-        @given(case=op.as_strategy(), known=hst.sampled_from([None, PART, PART, EMPTY]),
-               gid=hst.sampled_from([None, *grasp_ids]), valid_pose=hst.booleans())
+        @given(
+            case=op.as_strategy(),
+            known=hst.sampled_from([None, PART, PART, EMPTY]),
+            gid=hst.sampled_from([None, *grasp_ids]),
+            valid_pose=hst.booleans(),
+        )
         @settings(max_examples=FUZZ_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), database=None)
         def check(case, known, gid, valid_pose):
             # steer part of the cases to ids that exist, so that 200s, 304s and 409s are fuzzed too
@@ -442,8 +491,8 @@ def test_snapshot_and_grasp_page(data, tmp_path):
                 p = rd.grasp_page(PART, k, limit, offset, raw=True)
                 want = [g for g in recs if k is None or g["stable_pose"] == k]
                 assert p["total"] == len(want) and p["grasps_all"] == len(recs) and p["status"] == "ok"
-                assert [json.loads(r) for r in p["records"]] == want[offset:offset + limit]
-                assert rd.grasp_page(PART, k, limit, offset)["records"] == want[offset:offset + limit]
+                assert [json.loads(r) for r in p["records"]] == want[offset : offset + limit]
+                assert rd.grasp_page(PART, k, limit, offset)["records"] == want[offset : offset + limit]
         with rd.snapshot():
             before = rd.grasps(PART)
             wr.replace_part(PART, "new-set", "paper-nakashima", {}, poses, recs[:2])  # commits meanwhile

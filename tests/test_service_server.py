@@ -108,7 +108,10 @@ def test_reads_under_concurrent_rewrites(server, tmp_path):
         recs = st.grasps(PART)
     assert len(recs) >= 3
     # set A: every grasp; set B: a different number of grasps with different ξ
-    sets = {"set-a": recs, "set-b": [dict(g, quality=dict(g["quality"], xi_N=g["quality"]["xi_N"] * 0.5 + 100.0)) for g in recs[1:]]}
+    sets = {
+        "set-a": recs,
+        "set-b": [dict(g, quality=dict(g["quality"], xi_N=g["quality"]["xi_N"] * 0.5 + 100.0)) for g in recs[1:]],
+    }
     want = {k: _expected(k, v) for k, v in sets.items()}
     assert len(want["set-a"]) != len(want["set-b"])
     (tmp_path / "sets.json").write_text(json.dumps(sets))
@@ -141,7 +144,7 @@ def test_reads_under_concurrent_rewrites(server, tmp_path):
                             errors.append((r.status_code, r.text[:300]))
                         elif name:
                             seen[name] += 1
-                except Exception as exc:  # noqa: BLE001  (any failure is counted)
+                except Exception as exc:
                     with lock:
                         errors.append(repr(exc))
 
@@ -166,7 +169,12 @@ def test_runs_follow_a_precompute(server, tmp_path):
     auth = {"Authorization": f"Bearer {TOKEN}"}
     with httpx.Client(base_url=server["url"], timeout=10.0) as c:
         assert c.post("/v1/runs", json={"catalog": str(d / "one-bad.yaml")}).status_code == 401
-        assert c.post("/v1/runs", json={"catalog": str(d / "one-bad.yaml")}, headers={"Authorization": "Bearer nope"}).status_code == 403
+        assert (
+            c.post(
+                "/v1/runs", json={"catalog": str(d / "one-bad.yaml")}, headers={"Authorization": "Bearer nope"}
+            ).status_code
+            == 403
+        )
         r = c.post("/v1/runs", json={"catalog": str(d / "nope.yaml")}, headers=auth)
         assert r.status_code == 422 and r.json()["field"] == "catalog"
         ids = {}
@@ -185,8 +193,14 @@ def test_runs_follow_a_precompute(server, tmp_path):
                     final[name] = r.json()
             time.sleep(0.3)
         assert c.get("/v1/runs/999999").status_code == 404
-    assert final["one-bad"]["status"] == "failed" and final["one-bad"]["parts_total"] == 1 and final["one-bad"]["parts_failed"] == 1
-    assert final["broken"]["status"] == "failed" and final["broken"]["finished_at"]  # it died before its first update: reaped
+    assert (
+        final["one-bad"]["status"] == "failed"
+        and final["one-bad"]["parts_total"] == 1
+        and final["one-bad"]["parts_failed"] == 1
+    )
+    assert (
+        final["broken"]["status"] == "failed" and final["broken"]["finished_at"]
+    )  # it died before its first update: reaped
 
 
 def test_reads_during_a_real_precompute_run(server):
@@ -196,7 +210,9 @@ def test_reads_during_a_real_precompute_run(server):
     auth = {"Authorization": f"Bearer {TOKEN}"}
     with httpx.Client(base_url=server["url"], timeout=10.0) as c:
         old = {g["inputs_hash"] for g in c.get(f"/v1/parts/{PART}/grasps", params={"limit": 500}).json()}
-        r = c.post("/v1/runs", json={"catalog": str(server["catalog"]), "max_poses": 1, "candidates": 200}, headers=auth)
+        r = c.post(
+            "/v1/runs", json={"catalog": str(server["catalog"]), "max_poses": 1, "candidates": 200}, headers=auth
+        )
         assert r.status_code == 202, r.text
         run_id, n, errors, hashes = r.json()["id"], 0, [], set()
         t0 = time.monotonic()
@@ -204,19 +220,27 @@ def test_reads_during_a_real_precompute_run(server):
             g = c.get(f"/v1/parts/{PART}/grasps", params={"limit": 500})
             recs = g.json() if g.status_code == 200 else None
             n += 1
-            if recs is None or len({x["inputs_hash"] for x in recs}) != 1 or int(g.headers["x-total-count"]) != len(recs):
+            if (
+                recs is None
+                or len({x["inputs_hash"] for x in recs}) != 1
+                or int(g.headers["x-total-count"]) != len(recs)
+            ):
                 errors.append((g.status_code, g.text[:200]))
             else:
                 hashes |= {x["inputs_hash"] for x in recs}
                 for pose in {x["stable_pose"] for x in recs}:
-                    if [x["rank"] for x in recs if x["stable_pose"] == pose] != list(range(1, 1 + sum(x["stable_pose"] == pose for x in recs))):
+                    if [x["rank"] for x in recs if x["stable_pose"] == pose] != list(
+                        range(1, 1 + sum(x["stable_pose"] == pose for x in recs))
+                    ):
                         errors.append(("ranks", pose))
             run = c.get(f"/v1/runs/{run_id}").json()
             if run["status"] != "running":
                 break
             time.sleep(0.05)
         new = {x["inputs_hash"] for x in c.get(f"/v1/parts/{PART}/grasps", params={"limit": 500}).json()}
-    print(f"during a precompute run: {n} reads, {len(errors)} errors, run {run['status']} in {time.monotonic() - t0:.0f} s")
+    print(
+        f"during a precompute run: {n} reads, {len(errors)} errors, run {run['status']} in {time.monotonic() - t0:.0f} s"
+    )
     assert run["status"] == "done" and run["parts_done"] == 1 and run["parts_total"] == 1, run
     assert not errors, errors[:5]
     assert len(new) == 1 and new != old and hashes <= old | new
@@ -237,7 +261,12 @@ def test_cli_defaults_and_errors(tmp_path):
     assert a.host == "127.0.0.1" and a.port == 8000
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "serve", "--db", str(tmp_path / "missing.db")], cwd=ROOT, env=_env(),
                        capture_output=True, text=True, timeout=60)  # fmt: skip
-    assert r.returncode == 2 and "missing.db" in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert (
+        r.returncode == 2
+        and "missing.db" in r.stderr
+        and "Traceback" not in r.stderr
+        and len(r.stderr.strip().splitlines()) == 1
+    )
     (tmp_path / "empty-token").write_text("\n")
     (tmp_path / "x.db").write_bytes(b"")
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "serve", "--db", str(tmp_path / "x.db"), "--token-file", str(tmp_path / "empty-token")],

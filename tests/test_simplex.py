@@ -22,7 +22,9 @@ def _lp(inst):
 
 def test_simplex_equals_ipm(lp_instances):
     lp, scale, rank_ok = _lp(lp_instances)
-    (y_s, t_s, z_s, cert_s, piv), _, _ = L._host(L._simplex_pass(lp, L.simplex.fresh(L._margin_start(lp)), sum(L.SIMPLEX_PIVOTS)))
+    (y_s, t_s, z_s, cert_s, piv), _, _ = L._host(
+        L._simplex_pass(lp, L.simplex.fresh(L._margin_start(lp)), sum(L.SIMPLEX_PIVOTS))
+    )
     y_i, t_i, z_i, cert_i, done_i, it = L._solve_lp_ipm(lp)
     both = cert_s & (cert_i | done_i) & rank_ok
     assert both.mean() > 0.95, f"only {both.mean():.3f} certified by both paths"
@@ -57,7 +59,12 @@ def test_degenerate_symmetric_grasp():
     JT = np.tile(np.array([[0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1], [0.1, 0.1, 0]]), (4, 1, 1))
     A_f, b_f = exact_polyhedron(normals, 1.0, 8, JT, np.full((4, 4), 2.0))
     A_e, b_e = equilibrium(contacts, np.zeros(3), np.array([0.0, 9.81, 0.0]))
-    res = solve_margin(np.broadcast_to(A_e, (n, 6, 12)), np.broadcast_to(b_e, (n, 6)), np.broadcast_to(A_f, (n,) + A_f.shape), np.broadcast_to(b_f, (n,) + b_f.shape))
+    res = solve_margin(
+        np.broadcast_to(A_e, (n, 6, 12)),
+        np.broadcast_to(b_e, (n, 6)),
+        np.broadcast_to(A_f, (n,) + A_f.shape),
+        np.broadcast_to(b_f, (n,) + b_f.shape),
+    )
     assert res.converged.all()
     assert np.allclose(res.margin, res.margin[0], rtol=0, atol=1e-12)
     # Independent check: the distances of the returned forces, min over rows, equal the margin.

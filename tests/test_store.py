@@ -49,10 +49,26 @@ def test_ranked_reads(tmp_path):
     with Store(tmp_path / "g.db") as st:
         _fill(st)
         (p,) = st.parts()
-        assert p == {"id": "door-mirror-l", "source": "mesh", "mass_kg": 2.32, "friction": 2.86, "stable_poses": 2, "grasps": 4, "status": "ok"}
+        assert p == {
+            "id": "door-mirror-l",
+            "source": "mesh",
+            "mass_kg": 2.32,
+            "friction": 2.86,
+            "stable_poses": 2,
+            "grasps": 4,
+            "status": "ok",
+        }
         gs = st.grasps("door-mirror-l")
-        assert [(g["stable_pose"], g["rank"], g["quality"]["xi_N"]) for g in gs] == [(0, 1, 9.0), (0, 2, 5.0), (0, 3, 1.0), (1, 1, 7.0)]
-        assert all(g["part_id"] == "door-mirror-l" and g["inputs_hash"] == "h1" and g["hand_model"] == "paper-nakashima" for g in gs)
+        assert [(g["stable_pose"], g["rank"], g["quality"]["xi_N"]) for g in gs] == [
+            (0, 1, 9.0),
+            (0, 2, 5.0),
+            (0, 3, 1.0),
+            (1, 1, 7.0),
+        ]
+        assert all(
+            g["part_id"] == "door-mirror-l" and g["inputs_hash"] == "h1" and g["hand_model"] == "paper-nakashima"
+            for g in gs
+        )
         assert [g["rank"] for g in st.grasps("door-mirror-l", stable_pose=0, limit=2, offset=1)] == [2, 3]
         assert st.grasp(gs[0]["grasp_id"])["quality"]["xi_N"] == 9.0
         assert st.grasp(10**9) is None
@@ -115,7 +131,9 @@ def test_kill_9_during_a_replacement_leaves_the_old_set(tmp_path):
     with Store(path) as st:
         _fill(st)
         before = st.grasps("door-mirror-l")
-    proc = subprocess.Popen([sys.executable, "-c", _CHILD.format(root=str(ROOT), path=str(path))], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _CHILD.format(root=str(ROOT), path=str(path))], stdout=subprocess.PIPE, text=True
+    )
     try:
         line = proc.stdout.readline()
         assert line.strip() == "IN_TX", line
@@ -223,7 +241,9 @@ def test_a_version_1_file_is_migrated_with_its_grasps(tmp_path):
     con.executescript(MIGRATIONS[0])
     con.execute("PRAGMA user_version = 1")
     con.execute("INSERT INTO parts (id, source, mass_kg, friction, updated_at) VALUES ('p', 'mesh', 1, 1, 'now')")
-    con.execute("INSERT INTO part_versions (part_id, inputs_hash, hand_model, params, created_at) VALUES ('p', 'h', 'hm', '{}', 'now')")
+    con.execute(
+        "INSERT INTO part_versions (part_id, inputs_hash, hand_model, params, created_at) VALUES ('p', 'h', 'hm', '{}', 'now')"
+    )
     con.execute("INSERT INTO stable_poses VALUES (1, 0, ?, 1.0)", (json.dumps(EYE3),))
     con.execute("INSERT INTO grasps (version_id, pose, rank, xi_N, margin_N, record) VALUES (1, 0, 1, 2.0, 1.0, ?)",
                 (json.dumps(_grasp(0, 2.0)),))  # fmt: skip

@@ -30,7 +30,13 @@ PAPER_SCOPE = S.SynthesisOptions(grid_y=(0.0,), grid_psi=(0.0,))
 def mirror():
     pts, nrm, idx = mirror_point_set()
     ex = paper_examples()
-    obj = S.ObjectModel(pts, nrm, ex["example_3"]["derived_not_printed"]["mass_kg"], ex["hand_sec_2_1"]["friction_mu_urethane_mirror"], name="mirror")
+    obj = S.ObjectModel(
+        pts,
+        nrm,
+        ex["example_3"]["derived_not_printed"]["mass_kg"],
+        ex["hand_sec_2_1"]["friction_mu_urethane_mirror"],
+        name="mirror",
+    )
     return obj, idx
 
 
@@ -117,7 +123,17 @@ def test_reported_V_is_the_engine_V_at_the_returned_configuration(result, mirror
     for g in result.grasps:
         ch = g.p_m + g.contacts_m @ g.R_hm.T
         nh = g.normals_m @ g.R_hm.T
-        ev = S.evaluate(HAND, ch[None], nh[None], g.q_s[None], g.p_m[None], g.mg_h, obj.mu, mode=_mode(result), branches=g.branches[None])
+        ev = S.evaluate(
+            HAND,
+            ch[None],
+            nh[None],
+            g.q_s[None],
+            g.p_m[None],
+            g.mg_h,
+            obj.mu,
+            mode=_mode(result),
+            branches=g.branches[None],
+        )
         assert ev.margin[0] == pytest.approx(g.margin, rel=1e-9, abs=1e-12)
 
 
@@ -153,6 +169,7 @@ def test_gradient_matches_finite_differences(mirror):
             continue
         g = S.margin_gradient(HAND, x[None], np.array([p0[1]]), obj.points[idx][None], obj.normals[idx][None], R[None],
                               ev.branches, ev.forces, ev.duals, obj.mu)[0]  # fmt: skip
+
         def fd(h):
             out = np.zeros(4)
             for k in range(4):
@@ -231,7 +248,9 @@ def test_several_orientations_are_ranked_together(mirror):
     ranking runs across both."""
     obj, idx = mirror
     R2 = S.rot_y(np.deg2rad(3.0)) @ EXAMPLE_R_HM
-    res = S.synthesize(HAND, obj, np.stack([EXAMPLE_R_HM, R2]), idx, example_p_m("example_3_initial"), (0.0, 0.0), PAPER_SCOPE)
+    res = S.synthesize(
+        HAND, obj, np.stack([EXAMPLE_R_HM, R2]), idx, example_p_m("example_3_initial"), (0.0, 0.0), PAPER_SCOPE
+    )
     assert res.grasps, res.reason
     seen = {g.orientation for g in res.grasps}
     assert seen <= {0, 1} and 0 in seen
@@ -262,7 +281,12 @@ def test_contact_round_beats_every_single_finger_move(mirror):
         assert np.linalg.norm(obj.points[near] - obj.points[idx[i]], axis=1).max() <= opt.r_contact
         moved = np.repeat(idx[None], len(near), axis=0)
         moved[:, i] = near
-        ev = pb.evaluate(moved, np.repeat(EXAMPLE_R_HM[None], len(near), 0), np.full(len(near), p0[1]), np.repeat(s.x[None], len(near), 0))
+        ev = pb.evaluate(
+            moved,
+            np.repeat(EXAMPLE_R_HM[None], len(near), 0),
+            np.full(len(near), p0[1]),
+            np.repeat(s.x[None], len(near), 0),
+        )
         best = max(best, float(ev.margin.max()))
     assert best > s.V + opt.tol_N  # some single move gains here, so the check has teeth
     V0 = s.V
@@ -307,7 +331,9 @@ def test_paper_scope_optimizes_n_starts(mirror, monkeypatch):
     hand = dataclasses.replace(HAND, theta_bar=HAND.theta_bar * 0 + np.deg2rad(60.0))
     opt = S.SynthesisOptions(grid_y=(0.0,), grid_psi=(0.0,), rounds=1)
     p0 = example_p_m("example_3_initial")
-    distinct = S._distinct_best(S._initial_starts(S._Problem(hand, obj, opt), idx, EXAMPLE_R_HM, p0, (0.0, 0.0)), opt.n_starts)
+    distinct = S._distinct_best(
+        S._initial_starts(S._Problem(hand, obj, opt), idx, EXAMPLE_R_HM, p0, (0.0, 0.0)), opt.n_starts
+    )
     assert len(distinct) > -(-opt.n_starts // 2)
     seen = []
     real = S._gradient_ascent
