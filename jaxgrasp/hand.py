@@ -80,6 +80,16 @@ class Hand:
     """() L2min [m]: minimum distance between fingers 0 and 3 (along X_h)."""
     l2_max: jax.Array
     """() L2max [m]: maximum distance between fingers 0 and 3."""
+    link_radius: jax.Array
+    """(4, 4) capsule radii [m] of link 2, link 3, links 4-5 and the pad holder (collision)."""
+    pad_radius: jax.Array
+    """(4,) radius of the pad disc at the contact [m] (collision, drawing)."""
+    pad_patch: jax.Array
+    """(4,) distance from the contact within which the hand may touch the part [m]."""
+    base_box: jax.Array
+    """(4, 2, 3) the finger base as a box in Σ_i0 at q1 = 0: centre, half sizes [m] (moves with q1)."""
+    palm: jax.Array
+    """(2, 3) the palm as a box in Σ_h: centre, half sizes [m]."""
     name: str = "hand"
     """Static: a label for the hand model (stored with grasps as ``hand_model``)."""
 
@@ -108,9 +118,13 @@ _FINGER_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
     "base_origin": ("p_h_i0", (3,)),
     "link_mass": ("link_mass", (3,)),
     "link_com": ("link_com", (3, 3)),
+    "link_radius": ("link_radius", (4,)),
+    "pad_radius": ("pad_radius", ()),
+    "pad_patch": ("pad_patch", ()),
+    "base_box": ("base_box", (2, 3)),
 }
 _LAYOUT_FIELDS = {"L1": "l1", "L2_min": "l2_min", "L2_max": "l2_max"}
-_TOP_REQUIRED = {"name", "layout", "fingers"}
+_TOP_REQUIRED = {"name", "layout", "fingers", "palm"}
 _TOP_OPTIONAL = {"units", "drives", "description"}
 _DRIVE_FIELDS = {
     "motor_torque_joints_1_to_4": (),
@@ -190,12 +204,17 @@ def hand_from_dict(data: Any, source: str = "<dict>") -> Hand:
             per[hf].append(vals[k])
     arrays = {hf: np.stack(v) for hf, v in per.items()}
 
+    palm = _number_array(source, "palm", data["palm"], (2, 3))
+    if np.any(palm[1] <= 0):
+        _fail(source, "palm", f"half sizes must be > 0, got {palm[1].tolist()}")
+
     if "drives" in data:
         _check_drives(source, data["drives"], arrays["tau_max"])
 
     return Hand(
         **{hf: jnp.asarray(v, dtype=jnp.float64) for hf, v in arrays.items()},
         **{hf: jnp.asarray(layout[k], dtype=jnp.float64) for k, hf in _LAYOUT_FIELDS.items()},
+        palm=jnp.asarray(palm, dtype=jnp.float64),
         name=name,
     )
 
@@ -219,6 +238,29 @@ def _check_finger(source: str, where: str, v: dict[str, np.ndarray]) -> None:
         _fail(source, f"{where}.base_rotation", "must be a proper rotation matrix (orthonormal, det +1)")
     if v["X45"] <= 0:
         _fail(source, f"{where}.X45", "must be > 0")
+    _check_geometry(source, where, v)
+
+
+def _check_geometry(source: str, where: str, v: dict[str, np.ndarray]) -> None:
+    """The collision geometry: capsules need a positive radius and a segment of non-zero length."""
+    names = ("link 2", "link 3", "links 4-5", "the pad holder")
+    for k, r in enumerate(v["link_radius"]):
+        if r <= 0:
+            _fail(source, f"{where}.link_radius", f"the radius of {names[k]} (entry {k}) must be > 0 m, got {float(r)}")
+    lengths = {  # segment lengths of jaxgrasp.finger_links; links 4-5 at its shortest (q5 = q5_min)
+        "Z12": (abs(float(v["Z12"])), "link 2"),
+        "X34": (float(np.hypot(v["X34"], v["Y34"])), "link 3 (X34, Y34)"),
+        "q_lower": (float(v["X45"] + v["q_lower"][4]), "links 4-5 (X45 + q5 at q_lower[4])"),
+        "Y45": (float(np.hypot(v["Y45"], v["Z45"])), "the pad holder (Y45, Z45)"),
+    }
+    for field, (length, what) in lengths.items():
+        if length < 1e-6:
+            _fail(source, f"{where}.{field}", f"{what} has zero length ({length:g} m): its capsule needs a segment")
+    for k in ("pad_radius", "pad_patch"):
+        if v[k] <= 0:
+            _fail(source, f"{where}.{k}", f"must be > 0 m, got {float(v[k])}")
+    if np.any(v["base_box"][1] <= 0):
+        _fail(source, f"{where}.base_box", f"half sizes (second row) must be > 0, got {v['base_box'][1].tolist()}")
 
 
 def _check_drives(source: str, drives: Any, tau_max: np.ndarray) -> None:

@@ -61,6 +61,18 @@ def _valid_raster(hand: Hand, i: int, X, Z, y_h, n_h):
 _valid_raster_jit = jax.jit(_valid_raster, static_argnums=1)
 
 
+def _ik_raster(hand: Hand, i: int, X, Z, y_h, n_h):
+    """The raster's IK per branch: joints (nx, nz, 4, 5) and validity (nx, nz, 4)."""
+    F = _finger(hand, i)
+    R, o = hand.R_h_i0[i], hand.p_h_i0[i]
+    P = jnp.stack(jnp.broadcast_arrays(X[:, None], y_h, Z[None, :]), axis=-1)
+    sol = _ik(F, (P - o) @ R, n_h @ R, jnp.zeros((), P.dtype))
+    return sol.q, sol.valid
+
+
+_ik_raster_jit = jax.jit(_ik_raster, static_argnums=1)
+
+
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Maximal runs [a, b] (inclusive) of True in a 1-D mask."""
     d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
@@ -89,7 +101,14 @@ def rectangles(valid: np.ndarray, widths=WIDTHS, min_cells: int = 1) -> np.ndarr
 
 
 def finger_area(
-    hand: Hand, i: int, contact_h, normal_h, half_width: float = 0.06, step: float = 0.001, q1: float = 0.0
+    hand: Hand,
+    i: int,
+    contact_h,
+    normal_h,
+    half_width: float = 0.06,
+    step: float = 0.001,
+    q1: float = 0.0,
+    cell_clear=None,
 ) -> ReachArea:
     """Finger i's reachable area (29) around a contact, for the contact's normal and height.
 
@@ -98,6 +117,12 @@ def finger_area(
     0 and 1 by the q_i1 range toward -shift (the area at q_i1 > 0 is the q1 = 0 area shifted
     by q_i1 * shift). The raster passes through the contact itself, so a reachable contact
     always lies in some rectangle.
+
+    cell_clear : optional ``f(cells_h (N, 3), q (N, 5)) -> (N,) bool``, called with the IK-valid
+    (cell, branch) pairs (contact at the cell, q1 = 0): a branch it rejects (the finger would
+    collide with the part placed at that cell) is invalid, so no rectangle covers a cell
+    reachable only through a collision. (At q_i1 > 0 the links past the slide and the part
+    move together by q_i1 along z_b, so the q1 = 0 check holds for the shifted area.)
     """
     c = np.asarray(contact_h, float)
     n = np.asarray(normal_h, float)
@@ -114,7 +139,20 @@ def finger_area(
     nx, nz = -(-nx // 32) * 32, -(-nz // 32) * 32
     X = lo[0] + step * np.arange(nx)
     Z = lo[1] + step * np.arange(nz)
-    valid = np.asarray(_valid_raster_jit(hand, i, jnp.asarray(X), jnp.asarray(Z), jnp.asarray(c[1]), jnp.asarray(n)))
+    if cell_clear is None:
+        valid = np.asarray(
+            _valid_raster_jit(hand, i, jnp.asarray(X), jnp.asarray(Z), jnp.asarray(c[1]), jnp.asarray(n))
+        )
+    else:
+        q, ok = (
+            np.asarray(a)
+            for a in _ik_raster_jit(hand, i, jnp.asarray(X), jnp.asarray(Z), jnp.asarray(c[1]), jnp.asarray(n))
+        )
+        ix, iz, br = np.nonzero(ok)
+        if len(ix):
+            cells = np.stack([X[ix], np.full(len(ix), c[1]), Z[iz]], axis=1)
+            ok[ix, iz, br] = cell_clear(cells, q[ix, iz, br])
+        valid = ok.any(axis=-1)
     idx = rectangles(valid)
     boxes = np.stack([X[idx[:, 0]], X[idx[:, 1]], Z[idx[:, 2]], Z[idx[:, 3]]], axis=1) if len(idx) else np.zeros((0, 4))
     return ReachArea(boxes, shift, (X, Z, valid))

@@ -47,6 +47,7 @@ from jaxgrasp import (
     _jax,  # noqa: F401  (float64)
     reach,
 )
+from jaxgrasp import collision as CL
 from jaxgrasp._validate import as_float_array, check_K
 from jaxgrasp.ellipsoid import disturbance_ellipsoid
 from jaxgrasp.equilibrium import equilibrium_np
@@ -225,6 +226,11 @@ def _constraints(hand: Hand, contacts_h, normals_h, q_s, mu, K: int, mode: str):
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:C], _fc_batch(K, mode)(hand, *args, jnp.float64(mu)))
 
 
+def _collision_free(hand: Hand, fc, R_hm, p_m, collision):
+    """The IK mask of ``fc`` narrowed to collision-free branches (a separate call: it is timed)."""
+    return CL.narrow_valid(hand, fc, R_hm, p_m, collision)
+
+
 def _solve_rows(fc, pick, contacts_h, p_m, mg, branches=None, max_combos: int = 64) -> _Eval:
     """V* of N grasps whose finger i takes its IK branches and polyhedra from configuration
     ``pick[n, i]`` of ``fc`` (so per-finger results are shared between grasps), each at its
@@ -281,15 +287,31 @@ def _solve_rows(fc, pick, contacts_h, p_m, mg, branches=None, max_combos: int = 
 
 
 def evaluate(
-    hand: Hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, mode="paper", branches=None, max_combos: int = 64
+    hand: Hand,
+    contacts_h,
+    normals_h,
+    q_s,
+    p_m,
+    mg,
+    mu,
+    K=8,
+    mode="paper",
+    branches=None,
+    max_combos: int = 64,
+    collision: CL.Collision | None = None,
+    R_hm=None,
 ) -> _Eval:
     """V* of C grasp configurations, each at its best IK-branch combination (one LP batch).
 
     contacts_h, normals_h (C, 4, 3), q_s (C, 2), p_m (C, 3), mg (3,) in Σ_h. ``branches``
     (C, 4) fixes the branches (-1 entries: free). Configurations with more than
     ``max_combos`` valid combinations keep the first ones (in order of branch index).
+    collision : with the part's orientations R_hm (C, 3, 3) or (3, 3), a branch that does not
+    clear the part and its floor (:mod:`jaxgrasp.collision`) is invalid, like an IK failure.
     """
     fc = _constraints(hand, contacts_h, normals_h, q_s, mu, K, mode)
+    if collision is not None:
+        fc = _collision_free(hand, fc, R_hm, p_m, collision)
     C = len(contacts_h)
     return _solve_rows(fc, np.repeat(np.arange(C)[:, None], 4, axis=1), contacts_h, p_m, mg, branches, max_combos)
 
@@ -359,8 +381,9 @@ class _Start:
 class _Problem:
     """Shared data of one synthesis call (object, hand, options, counters)."""
 
-    def __init__(self, hand: Hand, obj: ObjectModel, opt: SynthesisOptions):
+    def __init__(self, hand: Hand, obj: ObjectModel, opt: SynthesisOptions, collision=None):
         self.hand, self.obj, self.opt = hand, obj, opt
+        self.collision = collision
         self.mg = obj.mass_kg * G_MS2 * GRAVITY_H
         self.q_s_max = np.asarray(hand.q_upper)[:2, 0]
         self.n_evals = 0
@@ -378,9 +401,23 @@ class _Problem:
 
     def evaluate(self, idx, R, p_y, x, branches=None) -> _Eval:
         ch, nh, qs, pm = self.place(idx, R, p_y, x)
-        ev = evaluate(self.hand, ch, nh, qs, pm, self.mg, self.obj.mu, self.opt.K, self.opt.mode, branches)
+        ev = evaluate(self.hand, ch, nh, qs, pm, self.mg, self.obj.mu, self.opt.K, self.opt.mode, branches,
+                      collision=self.collision, R_hm=R)  # fmt: skip
         self.n_evals += ev.n_lps
         return ev
+
+    def constraints(self, ch, nh, qs, R, pm):
+        """finger_constraints of a batch, its IK mask narrowed to collision-free branches."""
+        fc = _constraints(self.hand, ch, nh, qs, self.obj.mu, self.opt.K, self.opt.mode)
+        return fc if self.collision is None else _collision_free(self.hand, fc, R, pm, self.collision)
+
+    def cell_clear(self, i: int, R, c_m, cells_h, q) -> np.ndarray:
+        """Reachable-area raster cells (N, 3) in Σ_h with finger i's joints there (N, 5): does the
+        finger clear the part (contact point c_m of Σ_m at the cell, orientation R) and its floor?"""
+        p = cells_h - np.asarray(R) @ np.asarray(c_m)
+        part, floor = CL.finger_clearance(self.hand, i, q, R, p, self.collision.scene)
+        m = self.collision.margin
+        return (part >= m) & (floor >= m)
 
     def tick(self, stage: str, t0: float) -> float:
         t = time.perf_counter()
@@ -403,7 +440,9 @@ def _areas(pb: _Problem, s: _Start) -> list:
         key = (i, int(s.idx[i]), s.R.tobytes(), float(s.p_y))
         area = pb.area_cache.get(key)
         if area is None or reach.containing(area, i, s.x, off[i]).size == 0:
-            area = reach.finger_area(pb.hand, i, ch[0, i], nh[0, i], pb.opt.reach_half_width, pb.opt.reach_step, q1[i])
+            clear = None if pb.collision is None else functools.partial(pb.cell_clear, i, s.R, pb.obj.points[s.idx[i]])
+            area = reach.finger_area(pb.hand, i, ch[0, i], nh[0, i], pb.opt.reach_half_width, pb.opt.reach_step, q1[i],
+                                     cell_clear=clear)  # fmt: skip
             pb.area_cache[key] = area
         out.append(area)
     return out
@@ -521,7 +560,7 @@ def _contact_round(pb: _Problem, starts: list[_Start]) -> bool:
     p_y = np.repeat([s.p_y for s in live], M)
     x = np.repeat(np.stack([s.x for s in live]), M, axis=0)
     ch, nh, qs, pm = pb.place(opt_idx, R, p_y, x)
-    fc = _constraints(pb.hand, ch, nh, qs, pb.obj.mu, opt.K, opt.mode)
+    fc = pb.constraints(ch, nh, qs, R, pm)
     joint = np.array(list(itertools.product(range(k), repeat=4)))  # (k⁴, 4), slot 0 = current
     single = np.zeros((4 * (M - 1), 4), int)
     single[np.arange(4 * (M - 1)), np.repeat(np.arange(4), M - 1)] = np.tile(np.arange(1, M), 4)
@@ -585,12 +624,13 @@ def _distinct_best(starts: list[_Start], n: int) -> list[_Start]:
 
 def _why_not(pb: _Problem, s: _Start) -> str:
     """Why the caller's own start fails: the fingers that cannot reach their contact, or V* < 0."""
-    ch, nh, qs, _ = pb.place(s.idx[None], s.R[None], np.array([s.p_y]), s.x[None])
-    fc = _constraints(pb.hand, ch, nh, qs, pb.obj.mu, pb.opt.K, pb.opt.mode)
+    ch, nh, qs, pm = pb.place(s.idx[None], s.R[None], np.array([s.p_y]), s.x[None])
+    fc = pb.constraints(ch, nh, qs, s.R[None], pm)
     bad = [i for i in range(4) if not fc.valid[0, i].any()]
     if bad:
         which = ", ".join(f"finger {i} (point {int(s.idx[i])})" for i in bad)
-        return f"at the given start {which} cannot reach its contact; nor at any grid start"
+        how = "" if pb.collision is None else " without a collision"
+        return f"at the given start {which} cannot reach its contact{how}; nor at any grid start"
     return "at the given start every finger reaches its contact, but no admissible force holds the object (V* < 0), nor at any grid start"
 
 
@@ -598,7 +638,7 @@ def _finish(pb: _Problem, s: _Start, orientation: int) -> Grasp:
     """Recompute everything at the final configuration (one evaluation, all branches), plus
     the ellipsoid, the exact resistance and the joint torques."""
     ch, nh, qs, pm = pb.place(s.idx[None], s.R[None], np.array([s.p_y]), s.x[None])
-    fc = _constraints(pb.hand, ch, nh, qs, pb.obj.mu, pb.opt.K, pb.opt.mode)
+    fc = pb.constraints(ch, nh, qs, s.R[None], pm)
     ev = _solve_rows(fc, np.zeros((1, 4), int), ch, pm, pb.mg)
     pb.n_evals += ev.n_lps
     margin = float(ev.margin[0])
@@ -618,7 +658,14 @@ def _finish(pb: _Problem, s: _Start, orientation: int) -> Grasp:
 
 
 def synthesize(
-    hand: Hand, obj: ObjectModel, orientations, contacts, p_m0, q_s0=(0.0, 0.0), options: SynthesisOptions | None = None
+    hand: Hand,
+    obj: ObjectModel,
+    orientations,
+    contacts,
+    p_m0,
+    q_s0=(0.0, 0.0),
+    options: SynthesisOptions | None = None,
+    collision: CL.Collision | None = None,
 ) -> SynthesisResult:
     """Optimize grasps of ``obj`` for each approach orientation (problems (44)/(45) by turns).
 
@@ -627,6 +674,9 @@ def synthesize(
     contacts : (4,) or (O, 4) int, initial contact indices into obj.points (finger i touches
                contacts[i]); p_m0 : (3,) or (O, 3) initial object position in Σ_h [m]
     q_s0 : (2,) initial prismatic joints [m]
+    collision : the part's distance field and floor with a margin (:mod:`jaxgrasp.collision`):
+               a configuration whose hand comes closer is invalid everywhere (starts, the
+               reachable-area rasters of (44), the contact combinations of (45), the finish).
     Returns :class:`SynthesisResult` with the grasps ranked by V* (best first) and, when
     nothing is graspable, the reason. Raises ValueError for malformed input.
     """
@@ -645,7 +695,7 @@ def synthesize(
     if (idx_all < 0).any() or (idx_all >= len(obj.points)).any():
         raise ValueError(f"contacts: index out of range for {obj.name}'s {len(obj.points)} points")
     p_all = np.broadcast_to(as_float_array("p_m0", p_m0, (3,)), (O, 3))
-    pb = _Problem(hand, obj, opt)
+    pb = _Problem(hand, obj, opt, collision)
     t_all = time.perf_counter()
     grasps: list[Grasp] = []
     reasons: list[str] = []

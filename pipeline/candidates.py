@@ -69,11 +69,24 @@ def sample_candidates(points_m, normals_m, R_hm, n: int = 4000, seed: int = 0, c
 
 
 def best_candidates(
-    hand, obj: S.ObjectModel, R_hm, n: int = 4000, keep: int = 3, seed: int = 0, K: int = 8, mode: str = "paper"
+    hand,
+    obj: S.ObjectModel,
+    R_hm,
+    n: int = 4000,
+    keep: int = 3,
+    seed: int = 0,
+    K: int = 8,
+    mode: str = "paper",
+    collision=None,
+    stats: dict | None = None,
 ):
     """Evaluate sampled candidates in one batch; returns (starts, n_evaluated, evaluated) where
     starts is a list of (contact idx (4,), p_m (3,), V*) for the ``keep`` best with V* > -inf,
-    and evaluated is {"contacts_part_m" (C,4,3) in Σ_m, "margin_N" (C,)} for every candidate."""
+    and evaluated is {"contacts_part_m" (C,4,3) in Σ_m, "margin_N" (C,)} for every candidate.
+
+    collision : a :class:`jaxgrasp.collision.Collision`: a candidate whose hand would collide
+    with the part or its floor is dropped before the LP batch (its margin is -inf).
+    stats : if given, the counts "sampled" and "feasible" (V* > -inf) are added to it."""
     cand = sample_candidates(obj.points, obj.normals, R_hm, n, seed)
     if len(cand) == 0:
         return [], 0, {"contacts_part_m": np.zeros((0, 4, 3)), "margin_N": np.zeros(0)}
@@ -84,7 +97,12 @@ def best_candidates(
     ch = p_m[:, None, :] + ch_rel
     nh = np.einsum("ij,ckj->cki", R, obj.normals[cand])
     mg = obj.mass_kg * S.G_MS2 * S.GRAVITY_H
-    ev = S.evaluate(hand, ch, nh, np.zeros((len(cand), 2)), p_m, mg, obj.mu, K=K, mode=mode)
+    ev = S.evaluate(
+        hand, ch, nh, np.zeros((len(cand), 2)), p_m, mg, obj.mu, K=K, mode=mode, collision=collision, R_hm=R
+    )
+    if stats is not None:
+        stats["sampled"] = stats.get("sampled", 0) + len(cand)
+        stats["feasible"] = stats.get("feasible", 0) + int(np.isfinite(ev.margin).sum())
     order = np.argsort(-ev.margin)
     starts = [(cand[k], p_m[k], float(ev.margin[k])) for k in order[:keep] if np.isfinite(ev.margin[k])]
     return starts, len(cand), {"contacts_part_m": obj.points[cand], "margin_N": np.asarray(ev.margin, float)}

@@ -76,6 +76,7 @@ class CaptureCloud:
     part_in_world: np.ndarray  #: (4, 4) world from Σ_m (axes of the world, origin at the COM)
     R_rest: np.ndarray  #: (3, 3) the resting pose: takes the floor normal to +Z
     stats: dict  #: points per stage, views
+    scene_world: np.ndarray | None = None  #: (S, 3) the whole cleaned cloud: floor, part, distractors [m]
 
     @property
     def points_part(self) -> np.ndarray:
@@ -267,6 +268,7 @@ def process_views(views: list[View], label: str, opt: CaptureOptions = CaptureOp
     if np.mean(np.asarray(cams) @ n + d) < 0:  # the normal points up, towards the cameras
         n, d = -n, -d
     P = np.asarray(pc.points)
+    scene = P.copy()  # what a hand reaching for the part can hit (the pick-time check)
     keep = np.flatnonzero(P @ n + d > opt.floor_margin_m)
     stats["points_floor"] = len(inl)
     pc = pc.select_by_index(keep)
@@ -288,7 +290,7 @@ def process_views(views: list[View], label: str, opt: CaptureOptions = CaptureOp
     R_rest = _rotation_to_z(n)
     T = np.eye(4)
     T[:3, 3] = com
-    return CaptureCloud(P, N, np.r_[n, d], com, T, R_rest, stats)
+    return CaptureCloud(P, N, np.r_[n, d], com, T, R_rest, stats, scene)
 
 
 def _hull_com(P: np.ndarray, n: np.ndarray, d: float) -> np.ndarray:
@@ -306,6 +308,13 @@ def load_capture(
     """A capture folder → the part's :class:`CaptureCloud`. Raises :class:`CaptureError`."""
     label = label or Path(folder).name
     return process_views(load_views(folder, unit, label), label, opt)
+
+
+def capture_scene(folder, unit: str = "m", label: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The part's cloud and the whole scene in the world: (points (P, 3) [m], outward normals
+    (P, 3), scene (S, 3) [m]: the cleaned cloud before the floor and distractors are removed)."""
+    c = load_capture(folder, unit, label)
+    return c.points_world, c.normals_world, c.scene_world
 
 
 def capture_cloud(folder, unit: str = "m", label: str | None = None) -> tuple[np.ndarray, np.ndarray]:

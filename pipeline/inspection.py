@@ -27,6 +27,10 @@ each part ``P = /parts/<part_id>`` (timeline ``grasp``: the k-th best grasp list
     P/hand/fingers              LineStrips3D (4): each finger's links from FK at the grasp's
                                 joints, base -> q1 slide -> joint 3 -> joint 4 -> link 5 -> pad
                                 (:func:`finger_links`); ends at the contact
+    P/hand/capsules             Capsules3D (16): each finger's four link capsules (link 2, link 3,
+                                links 4-5, pad holder; radii of the hand file), in the finger's
+                                colour, RED where the capsule comes within the margin of the part
+                                or the floor (the label gives its clearance in mm)
     P/hand/object_area          LineStrips3D: outline of the object area (eq. 32) in the plane
                                 Y_h = p_m,y: the centre-of-mass positions (X_h, Z_h) at which every
                                 finger reaches its contact (same orientation, q_s, normals)
@@ -77,37 +81,18 @@ class GraspScene(NamedTuple):
     half_sizes_N: np.ndarray  #: (3,) d_min·σ_k [N] (the stored σ)
     axes: np.ndarray  #: (3, 3) ellipsoid axes U (columns, right-handed), recomputed
     area_segments: np.ndarray  #: (s, 2, 3) object-area outline segments [m] (s may be 0)
+    capsule_clearance: np.ndarray | None = None  #: (4, 4) per finger and capsule [m], or None
 
 
 # ----------------------------------------------------------------------------- geometry
 
 
 def finger_links(hand, i: int, q) -> np.ndarray:
-    """Link points of finger i at joints q (5,) in Σ_h: (6, 3) [m].
+    """Link points of finger i at joints q (5,) in Σ_h: (6, 3) [m], pad last
+    (:func:`jaxgrasp.finger_links`, as numpy)."""
+    from jaxgrasp.collision import finger_links as links
 
-    Eq. (1) split at its joints (the chain of :func:`jaxgrasp.finger_fk`): the base origin of
-    Σ_i0, the prismatic slide q1 along z_b, the joint-3 axis (Z12 along y_b), joint 4 (after
-    link 3), the end of the extending link 5 (q̄5 = X45 + q5), and the pad origin after the
-    pad offsets Y45 (in the bending plane) and Z45 (across it). The last point is FK(q).
-    """
-    q = np.asarray(q, float)
-    q1, q2, q3, q4, q5 = q
-    z12, x34, y34, x45, y45, z45 = (
-        float(np.asarray(getattr(hand, k))[i]) for k in ("z12", "x34", "y34", "x45", "y45", "z45")
-    )
-    c2, s2 = np.cos(q2), np.sin(q2)
-    c3, s3, c34, s34 = np.cos(q3), np.sin(q3), np.cos(q3 + q4), np.sin(q3 + q4)
-    qb5 = x45 + q5
-
-    def M(u, y, w):  # bending-plane coordinates (u, y) and offset w across it -> Σ_i0
-        return np.array([c2 * u + s2 * w, y, q1 + s2 * u - c2 * w])
-
-    u3, y3 = x34 * s3 + y34 * c3, z12 + x34 * c3 - y34 * s3
-    u4, y4 = u3 + qb5 * s34, y3 + qb5 * c34
-    pts = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, q1], M(0.0, z12, 0.0), M(u3, y3, 0.0), M(u4, y4, 0.0),
-                    M(u4 + y45 * c34, y4 - y45 * s34, z45)])  # fmt: skip
-    R, o = np.asarray(hand.R_h_i0[i]), np.asarray(hand.p_h_i0[i])
-    return o + pts @ R.T
+    return np.asarray(links(hand, i, np.asarray(q, float)))
 
 
 def polyhedron_mesh(A, b, interior) -> tuple[np.ndarray, np.ndarray] | None:
@@ -188,14 +173,22 @@ def object_area_segments(hand, contacts_h, normals_h, q_s, p, half_width=0.06, s
 
 
 def grasp_scenes(
-    hand, grasps: list[dict], mu: float, K: int = 8, mode: str = "paper", object_area: bool = True
+    hand,
+    grasps: list[dict],
+    mu: float,
+    K: int = 8,
+    mode: str = "paper",
+    object_area: bool = True,
+    geometry: dict | None = None,
+    floors: dict | None = None,
 ) -> list[GraspScene]:
     """Recompute what is drawn for each stored grasp record (DESIGN.md form); batched per call.
 
     The polyhedra are the synthesis's own (:func:`jaxgrasp.paper_polyhedron` or
     :func:`jaxgrasp.exact_polyhedron` with the Jacobian at the stored joints, mapped to Σ_h);
     the ellipsoid's axes come from :func:`jaxgrasp.disturbance_ellipsoid`, its half-sizes from
-    the stored d_min and σ.
+    the stored d_min and σ. With the part's ``geometry`` (and ``floors`` {pose: (n, h)} in Σ_m),
+    each capsule's clearance is computed (:func:`pipeline.clearance.capsule_clearances`).
     """
     import jaxgrasp as jg
 
@@ -235,8 +228,13 @@ def grasp_scenes(
             if object_area
             else np.zeros((0, 2, 3))
         )
+        cc = None
+        if geometry is not None:
+            from pipeline.clearance import capsule_clearances
+
+            cc = capsule_clearances(hand, g, geometry, (floors or {}).get(int(g.get("stable_pose", 0))))
         out.append(GraspScene(R[n], p[n], contacts[n], normals[n], forces[n], np.asarray(g["gravity_hand_N"], float), links, polys,
-                              margin[n] * sigma[n], U, segs))  # fmt: skip
+                              margin[n] * sigma[n], U, segs, cc))  # fmt: skip
     return out
 
 
@@ -365,13 +363,21 @@ def log_part(rec, st, part_id: str, hand=None, stable_pose: int | None = None, t
         raise ValueError(f"{part_id}: grasps were made for hand model {chosen[0]['hand_model']!r}, not {hand.name!r}")
     info = st.part(part_id)
     prm = _part_params(st, part_id)
-    scenes = grasp_scenes(hand, chosen, info["friction"], prm["K"], prm["mode"], object_area)
+    geo = st.geometry(part_id)
+    floors = None
+    if geo is not None:
+        from pipeline.clearance import mesh_floor
+
+        floors = {
+            int(sp["stable_pose"]): mesh_floor(sp["rotation"], geo["vertices"]) for sp in st.stable_poses(part_id)
+        }
+    scenes = grasp_scenes(hand, chosen, info["friction"], prm["K"], prm["mode"], object_area, geo, floors)
+    margin = (st.params(part_id) or {}).get("clearance_margin_m") or 0.003
     P = f"parts/{part_id}"
     s = FORCE_SCALE_M_PER_N
     f32 = lambda a: np.asarray(a, np.float32)
 
     rec.log(f"{P}/hand", rr.ViewCoordinates.RIGHT_HAND_Y_DOWN, static=True)
-    geo = st.geometry(part_id)
     if geo is not None and geo["kind"] == "mesh" and len(geo["faces"]):
         V, F = decimate_mesh(geo["vertices"], geo["faces"], max_faces)
         rec.log(f"{P}/hand/part/mesh", rr.Mesh3D(vertex_positions=f32(V), triangle_indices=np.asarray(F, np.uint32),
@@ -431,6 +437,7 @@ def log_part(rec, st, part_id: str, hand=None, stable_pose: int | None = None, t
                                                        quaternions=[rr.Quaternion(xyzw=Rotation.from_matrix(sc.axes).as_quat())],
                                                        colors=[[250, 120, 200, 90]], fill_mode="Solid"))  # fmt: skip
         rec.log(f"{P}/hand/fingers", rr.LineStrips3D(f32(sc.links), colors=FINGER_COLORS, radii=0.002, labels=labels))
+        rec.log(f"{P}/hand/capsules", capsules(rr, hand, sc, margin))
         if len(sc.area_segments):
             rec.log(f"{P}/hand/object_area", rr.LineStrips3D(f32(sc.area_segments), colors=[255, 200, 0], radii=0.0005))
         else:
@@ -445,6 +452,34 @@ def log_part(rec, st, part_id: str, hand=None, stable_pose: int | None = None, t
             rec.log(ent, rr.Scalars(float(v)))
     rec.reset_time()
     return {"grasps": len(chosen), "xi_N": all_xi}
+
+
+def capsules(rr, hand, sc: GraspScene, margin: float):
+    """The 16 link capsules of a scene as one Capsules3D: finger colours, red within the margin."""
+    from scipy.spatial.transform import Rotation
+
+    a, b = sc.links[:, 1:5].reshape(-1, 3), sc.links[:, 2:6].reshape(-1, 3)
+    d = b - a
+    length = np.linalg.norm(d, axis=1)
+    z = np.array([0.0, 0.0, 1.0])
+    quats = []
+    for v, L in zip(d, length):  # the capsule's axis is +Z from its translation
+        u = v / L if L > 0 else z
+        axis = np.cross(z, u)
+        s = np.linalg.norm(axis)
+        ang = np.arctan2(s, float(z @ u))
+        rv = axis / s * ang if s > 1e-12 else (np.array([np.pi, 0.0, 0.0]) if u[2] < 0 else np.zeros(3))
+        quats.append(rr.Quaternion(xyzw=Rotation.from_rotvec(rv).as_quat()))
+    colors = np.repeat(FINGER_COLORS, 4, axis=0).copy()
+    labels = None
+    if sc.capsule_clearance is not None:
+        cl = sc.capsule_clearance.reshape(-1)
+        colors[cl < margin] = [255, 0, 0]
+        labels = [f"{c * 1e3:.1f} mm" if np.isfinite(c) else "" for c in cl]
+    radii = np.asarray(hand.link_radius, np.float32).reshape(-1)
+    return rr.Capsules3D(lengths=length.astype(np.float32), radii=radii, translations=a.astype(np.float32),
+                         quaternions=quats, colors=np.concatenate([colors, np.full((16, 1), 110, np.uint8)], axis=1),
+                         labels=labels)  # fmt: skip
 
 
 def _set_grasp_time(rec, k: int) -> None:

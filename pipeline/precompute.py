@@ -10,7 +10,11 @@ For each part of the catalog:
    estimated centre of mass, the observed resting pose, ``part_in_world``);
 3. per stable pose, per yaw of the part about the vertical: sampled contact candidates
    evaluated in one engine batch (:mod:`pipeline.candidates`), the best as the start;
-4. :func:`jaxgrasp.synthesize` over the pose's yaws (ranked grasps);
+4. :func:`jaxgrasp.synthesize` over the pose's yaws (ranked grasps); candidates, starts,
+   rasters and contact moves whose hand would come closer than ``clearance_margin_m`` to the
+   part or to the pose's floor are invalid (:mod:`jaxgrasp.collision`, the part's distance
+   field from :mod:`pipeline.clearance`), and every grasp is re-checked before it is stored,
+   with its smallest clearance as ``clearance_m``;
 5. :meth:`db.store.Store.replace_part`: the part's new grasp set in one transaction.
 
 A part that fails is reported (one line naming the part and the file or field), marked
@@ -29,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-CODE_VERSION = "0.1.0"
+CODE_VERSION = "0.2.0"  #: 0.2: collision-free grasps (a rerun recomputes the unchecked sets)
 KEEP_CANDIDATES = 1000  #: evaluated candidates stored per pose for inspection (best first)
 
 
@@ -42,6 +46,7 @@ class PrecomputeOptions:
     K: int = 8
     mode: str = "paper"
     extended: bool = False  #: also search p_m,y and ψ in the synthesis
+    clearance_margin_m: float | None = 0.003  #: smallest hand-part and hand-floor clearance [m]; None: no check
 
     def params(self) -> dict:
         return dataclasses.asdict(self)
@@ -70,6 +75,7 @@ class LoadedPart:
     poses: list  #: [(R_wm (3, 3), probability)]: resting poses, world +Z up
     geometry: dict  #: for the store (kind mesh | cloud)
     part_in_world: np.ndarray | None  #: (4, 4) captures only
+    floors: list | None = None  #: per pose, the floor in Σ_m: (up normal (3,), h), height = n·x - h
 
 
 def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
@@ -86,7 +92,11 @@ def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
             "points": part.points,
             "normals": part.normals,
         }
-        return LoadedPart(part.points, part.normals, part.mass_kg, stable_poses(part, opt.max_poses), geo, None)
+        from pipeline.clearance import mesh_floor
+
+        poses = stable_poses(part, opt.max_poses)
+        floors = [mesh_floor(R, part.mesh.vertices) for R, _ in poses]
+        return LoadedPart(part.points, part.normals, part.mass_kg, poses, geo, None, floors)
     from pipeline.capture import load_capture
 
     cap = load_capture(spec.path, spec.unit, spec.id)
@@ -95,15 +105,28 @@ def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
         keep = np.sort(np.random.default_rng(0).choice(len(P), opt.n_points, replace=False))
         P, N = P[keep], N[keep]
     geo = {"kind": "cloud", "vertices": cap.points_part, "faces": np.zeros((0, 3), int), "points": P, "normals": N}
-    return LoadedPart(P, N, float(spec.mass_kg), [(cap.R_rest, 1.0)], geo, cap.part_in_world)
+    from pipeline.clearance import plane_floor
+
+    floors = [plane_floor(cap.floor, cap.com_world)]  # the bucket floor found by RANSAC
+    return LoadedPart(P, N, float(spec.mass_kg), [(cap.R_rest, 1.0)], geo, cap.part_in_world, floors)
 
 
-def _part_grasps(hand, spec, opt: PrecomputeOptions):
-    """(the loaded part, poses for the store, grasp records, candidates evaluated, candidates)."""
+def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
+    """(the loaded part, poses for the store, grasp records, candidates evaluated, candidates).
+
+    stats : if given, one dict per stable pose is appended (seconds, candidate counts, grasps
+    found and removed by the final check, best ξ) and one {"sdf_s"} for the part's field."""
     from jaxgrasp import synthesis as S
+    from jaxgrasp.collision import Collision
     from pipeline import candidates as C
+    from pipeline import clearance as CLR
 
     part = load_part(spec, opt)
+    margin = opt.clearance_margin_m
+    t_sdf = time.perf_counter()
+    scene0 = None if margin is None else CLR.part_scene(part.geometry)
+    if stats is not None:
+        stats.append({"sdf_s": time.perf_counter() - t_sdf})
     obj = S.ObjectModel(part.points, part.normals, part.mass_kg, spec.friction, name=spec.id)
     poses = part.poses
     records, n_eval = [], 0
@@ -112,10 +135,14 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions):
     )
     cands = {}
     for k, (R_wm, _prob) in enumerate(poses):
+        t_pose = time.perf_counter()
+        coll = None if scene0 is None else Collision(CLR.with_floor(scene0, part.floors[k]), float(margin))
+        cstats: dict = {}
         Rs, idx, p0, evs = [], [], [], []
         for yaw in opt.yaws:
             R_hm = S.rot_y(yaw) @ C.R_HW @ R_wm
-            starts, ne, ev = C.best_candidates(hand, obj, R_hm, opt.n_candidates, keep=1, K=opt.K, mode=opt.mode)
+            starts, ne, ev = C.best_candidates(hand, obj, R_hm, opt.n_candidates, keep=1, K=opt.K, mode=opt.mode,
+                                               collision=coll, stats=cstats)  # fmt: skip
             n_eval += ne
             evs.append(ev)
             if starts:
@@ -126,13 +153,21 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions):
         m = np.concatenate([e["margin_N"] for e in evs])
         keep = np.argsort(-np.where(np.isfinite(m), m, -np.inf), kind="stable")[:KEEP_CANDIDATES]
         cands[k] = {"contacts_part_m": X[keep], "margin_N": m[keep]}
-        if not Rs:
-            continue
-        res = S.synthesize(hand, obj, np.stack(Rs), np.stack(idx), np.stack(p0), (0.0, 0.0), sopt)
-        n_eval += res.stats["grasps_evaluated"]
-        hist = res.stats["history_by_orientation"]
-        for g in res.grasps:
-            records.append(dict(g.record(), stable_pose=k, history=hist.get(g.orientation)))
+        pose_recs = []
+        if Rs:
+            res = S.synthesize(hand, obj, np.stack(Rs), np.stack(idx), np.stack(p0), (0.0, 0.0), sopt, collision=coll)
+            n_eval += res.stats["grasps_evaluated"]
+            hist = res.stats["history_by_orientation"]
+            pose_recs = [dict(g.record(), stable_pose=k, history=hist.get(g.orientation)) for g in res.grasps]
+        n_found = len(pose_recs)
+        if coll is not None and pose_recs:  # every grasp re-checked before it is stored
+            cl = CLR.record_clearance(hand, pose_recs, coll.scene)
+            pose_recs = [dict(r, clearance_m=float(c)) for r, c in zip(pose_recs, cl) if c >= coll.margin]
+        records += pose_recs
+        if stats is not None:
+            xi = [r["quality"]["xi_N"] for r in pose_recs]
+            stats.append({"pose": k, "seconds": time.perf_counter() - t_pose, **cstats, "grasps": len(pose_recs),
+                          "removed_at_store": n_found - len(pose_recs), "best_xi_N": max(xi) if xi else None})  # fmt: skip
     store_poses = [{"rotation": R.tolist(), "probability": p} for R, p in poses]
     return part, store_poses, records, n_eval, cands
 

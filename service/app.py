@@ -46,7 +46,15 @@ from starlette.routing import BaseRoute, Match, NoMatchFound, compile_path, get_
 
 from db.store import SCHEMA_VERSION, Store, StoreError
 from service import models as M
-from service.plan import TILT_TOL_DEG, PlanError, check_rotation, match_stable_pose, plan_grasp
+from service.plan import (
+    SCENE_MARGIN_M,
+    TILT_TOL_DEG,
+    PlanError,
+    check_rotation,
+    first_free,
+    match_stable_pose,
+    plan_grasp,
+)
 
 log = logging.getLogger("graspdb.service")
 
@@ -200,13 +208,16 @@ def _etag_matches(header: str | None, etag: str) -> bool:
 
 
 def create_app(db_path, *, token: str | None = None, capture_root=None, max_body_bytes: int = MAX_BODY_BYTES,
-               tilt_tol_deg: float = TILT_TOL_DEG, min_fitness: float = MIN_FITNESS) -> FastAPI:  # fmt: skip
+               tilt_tol_deg: float = TILT_TOL_DEG, min_fitness: float = MIN_FITNESS,
+               scene_margin_m: float = SCENE_MARGIN_M, hand=None) -> FastAPI:  # fmt: skip
     """The FastAPI app over the grasp database ``db_path`` (which must exist: StoreError otherwise).
 
     token : the bearer token for mutations (None: mutations are refused with 403)
     capture_root : folder under which plan requests may name stereo capture folders (None: off)
     max_body_bytes : request body limit; tilt_tol_deg : stable-pose match tolerance [deg];
     min_fitness : the smallest localization fitness accepted for a capture plan.
+    scene_margin_m : the smallest clearance of a capture plan's hand to the captured scene [m];
+    hand : the hand model of the stored grasps (default: the paper's hand).
     """
     db_path = Path(db_path)
     with Store(db_path, readonly=True) as st:  # fails clearly for a missing or foreign file
@@ -224,6 +235,14 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
             ) from None
     root = None if capture_root is None else Path(capture_root).resolve()
     local = threading.local()
+    hands = {}
+
+    def the_hand():
+        if "h" not in hands:
+            import jaxgrasp as jg
+
+            hands["h"] = jg.paper_hand() if hand is None else hand
+        return hands["h"]
 
     def store() -> Store:
         st = getattr(local, "store", None)
@@ -397,7 +416,7 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     # ------------------------------------------------------------------ plans
 
-    def capture_points(folder: str) -> tuple[np.ndarray, np.ndarray]:
+    def capture_points(folder: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if root is None:
             raise ApiError(
                 422, "capture: this server has no capture root (graspdb serve --capture-root DIR)", "capture"
@@ -408,16 +427,16 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         if not path.is_dir():
             raise ApiError(422, f"capture.folder: no such capture folder {folder!r}", "capture.folder")
         try:
-            from pipeline.capture import capture_cloud
+            from pipeline.capture import capture_scene
         except ImportError:
             raise ApiError(
                 501, "capture: stereo capture input is not available in this build (pipeline.capture)", "capture"
             ) from None
         try:
-            pts, nrm = capture_cloud(path, unit="m")
+            pts, nrm, scene = capture_scene(path, unit="m")
         except (ValueError, OSError) as exc:
             raise ApiError(422, f"capture.folder: {str(exc).splitlines()[0]}", "capture.folder") from None
-        return np.asarray(pts, dtype=float), np.asarray(nrm, dtype=float)
+        return np.asarray(pts, dtype=float), np.asarray(nrm, dtype=float), np.asarray(scene, dtype=float)
 
     @app.post(
         "/v1/plan",
@@ -442,16 +461,16 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
                 )
             poses = st.stable_poses(req.part_id)
             best = {}
-            for sp in poses:
-                top = st.grasps(req.part_id, stable_pose=sp["stable_pose"], limit=1)
+            for sp in poses:  # a capture plan may skip grasps that hit the scene: all of the pose's
+                top = st.grasps(req.part_id, stable_pose=sp["stable_pose"], limit=None if req.capture else 1)
                 if top:
-                    best[sp["stable_pose"]] = top[0]
+                    best[sp["stable_pose"]] = top
             geo = st.geometry(req.part_id) if req.capture is not None else None
         loc = None
         if req.capture is not None:
             if geo is None:
                 raise ApiError(409, f"part_id: part {req.part_id!r} has no stored geometry to localize", "part_id")
-            scene, scene_n = capture_points(req.capture.folder)
+            scene, scene_n, scene_all = capture_points(req.capture.folder)
             if len(scene) < 30:
                 raise ApiError(
                     422, f"capture: only {len(scene)} points of the part in the capture", "capture", fitness=0.0
@@ -470,9 +489,21 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         k, tilt = match_stable_pose(R_am, poses, req.stable_pose, tilt_tol_deg)
         if k not in best:
             raise ApiError(409, f"stable_pose: part {req.part_id!r} has no grasps for stable pose {k}", "stable_pose")
-        g = best[k]
-        out = plan_grasp(g, p_am, R_am)
-        return dict(out, grasp=g, stable_pose=k, tilt_deg=tilt, localization=loc,
+        check = None
+        if req.capture is None:
+            g = best[k][0]
+            out = plan_grasp(g, p_am, R_am)
+        else:  # the planned hand against the captured scene: the first free grasp of the pose
+            h = the_hand()
+            if best[k][0].get("hand_model", h.name) != h.name:
+                raise ApiError(409, f"part_id: grasps of {req.part_id!r} are for hand model {best[k][0]['hand_model']!r}, "
+                                    f"the server checks scenes for {h.name!r}", "part_id")  # fmt: skip
+            part_a = np.asarray(geo["points"], float) @ R_am.T + p_am
+            g, out, check = first_free(h, best[k], p_am, R_am, scene_all, part_a, scene_margin_m)
+            if g is None:
+                raise ApiError(409, f"capture: none of the {len(best[k])} grasps of stable pose {k} clears the captured scene by "
+                                    f"{scene_margin_m * 1e3:g} mm (best {check['clearance_m'] * 1e3:.1f} mm)", "capture")  # fmt: skip
+        return dict(out, grasp=g, stable_pose=k, tilt_deg=tilt, localization=loc, scene_check=check,
                     object_pose={"position_m": p_am.tolist(), "rotation": R_am.tolist()})  # fmt: skip
 
     # ------------------------------------------------------------------ runs

@@ -111,6 +111,10 @@ class Grasp(BaseModel):
     gravity_hand_N: Vec3 = Field(description="m·g in Σ_h [N]")
     prismatic_m: Annotated[list[Num], Field(min_length=2, max_length=2)] = Field(description="q11 and q21 [m]")
     fingers: Annotated[list[Finger], Field(min_length=4, max_length=4)]
+    clearance_m: float | None = Field(
+        None,
+        description="smallest clearance of the hand to the part and its stable pose's floor [m] (None: stored unchecked)",
+    )
     hand_model: str
     created_at: str
     inputs_hash: str
@@ -157,6 +161,22 @@ class Localization(BaseModel):
     points: int = Field(description="scene points used")
 
 
+class SkippedGrasp(BaseModel):
+    grasp_id: int
+    clearance_m: float = Field(description="its hand's clearance to the captured scene [m] (below the margin)")
+
+
+class SceneCheck(BaseModel):
+    """The planned hand against the captured scene (the bucket, other parts; the part left out)."""
+
+    clearance_m: float = Field(
+        description="smallest distance of the planned hand to a scene point [m] (the clearance used)"
+    )
+    margin_m: float = Field(description="the smallest clearance accepted [m]")
+    points: int = Field(description="scene points checked (the part's own points left out)")
+    skipped: list[SkippedGrasp] = Field(description="better-ranked grasps of the pose whose hand would hit the scene")
+
+
 class Plan(BaseModel):
     """A pick plan (eq. (51)): hand_pose ∘ object_in_hand = object_pose."""
 
@@ -173,6 +193,7 @@ class Plan(BaseModel):
     stable_pose: int
     tilt_deg: float = Field(description="angle between the observed up direction and the stable pose's, in Σ_m [deg]")
     localization: Localization | None = None
+    scene_check: SceneCheck | None = Field(None, description="with a capture: the hand checked against the scene")
 
 
 # ---------------------------------------------------------------------- runs

@@ -9,7 +9,9 @@ Frames: Σ_a is the arm base (the paper's Σ_w), Σ_h the hand, Σ_m the part. T
 The stable pose is matched by the up direction: the arm base's +Z is taken as up (the cell's
 arm stands upright), so the observed part's up in Σ_m is ``R_amᵀ e_z``; stable pose k rests
 with up ``R_wm,kᵀ e_z``. The closest one (or the requested one) is used when within
-``tilt_tol_deg``; its rank-1 grasp is planned.
+``tilt_tol_deg``; its rank-1 grasp is planned. With a capture, the planned hand is checked against the
+captured scene (the bucket, other parts; the part's own points left out) and the next stored
+grasp of the pose is taken while the hand would come closer than the margin (:func:`first_free`).
 """
 
 from __future__ import annotations
@@ -92,3 +94,33 @@ def plan_grasp(grasp: dict, p_am, R_am) -> dict:
         "joint_targets": [list(map(float, f["joints"])) for f in grasp["fingers"]],
         "force_refs_N": [list(map(float, f["force_hand_N"])) for f in grasp["fingers"]],
     }
+
+
+#: Default smallest clearance of the planned hand to the captured scene [m].
+SCENE_MARGIN_M = 0.003
+
+
+def first_free(hand, grasps: list[dict], p_am, R_am, scene_points, part_points, margin: float = SCENE_MARGIN_M):
+    """The first grasp (in the given order: by rank) whose planned hand clears the scene.
+
+    grasps : records of one stable pose; (p_am, R_am) the object pose; scene_points (S, 3) and
+    part_points (M, 3) (the part model placed at the pose) in Σ_a. One check per grasp,
+    :func:`pipeline.clearance.scene_clearance`. Returns (grasp or None, its plan or None,
+    {"clearance_m", "margin_m", "points", "skipped": [{"grasp_id", "clearance_m"}]}); without a
+    free grasp the first element is None and "clearance_m" is the best one seen."""
+    from pipeline.clearance import scene_clearance
+
+    skipped, best = [], -np.inf
+    for g in grasps:
+        plan = plan_grasp(g, p_am, R_am)
+        hp = plan["hand_pose"]
+        chk = scene_clearance(hand, g, hp["rotation"], hp["position_m"], scene_points, part_points)
+        if chk["clearance_m"] >= margin:
+            return (
+                g,
+                plan,
+                {"clearance_m": chk["clearance_m"], "margin_m": margin, "points": chk["points"], "skipped": skipped},
+            )
+        best = max(best, chk["clearance_m"])
+        skipped.append({"grasp_id": int(g["grasp_id"]), "clearance_m": chk["clearance_m"]})
+    return None, None, {"clearance_m": best, "margin_m": margin, "points": 0, "skipped": skipped}

@@ -77,6 +77,24 @@ drives:
 #   printed object positions put it.
 # link_com: centres of mass of links 3, 4, 5 in their own frames (paper: (X3c, Y3c),
 #   (X4c, Y4c), X5c; unprinted coordinates are 0). link_mass: m3, m4, m5.
+# Collision geometry (issue 18). NOT IN THE PAPER: the paper gives the link lengths, masses and
+# centres of mass, never a width. INFERRED, chosen as realistic for links of this length and
+# these motors (RSF-5A/RSF-3A geared motors are 16-20 mm across; the joint-5 rack a few mm):
+#   link_radius: capsule radii [m] of the four segments of jaxgrasp.finger_links, in order
+#     link 2 (the q1 slide to the joint-3 axis, Z12 long): 12 mm (houses the joint-2/3 drives),
+#     link 3 (joint 3 to joint 4, X34/Y34): 10 mm,
+#     links 4-5 (joint 4 to the end of the extending link 5, q5bar = X45 + q5): 8 mm,
+#     pad holder (end of link 5 to the pad, the Y45/Z45 offsets): 5 mm.
+#   pad_radius: the pad, a disc of this radius [m] at the contact facing Z5 (10 mm, urethane).
+#     The pad touches the part: the hand within pad_patch of the contact is its contact patch and
+#     is exempt from the part clearance (not from the floor's).
+#   pad_patch: 8 mm, the distance from the contact within which the hand may touch the part.
+#   base_box: the finger's base (the joint-2 housing on the q1 carriage) as a box in Sigma_i0 at
+#     q1 = 0, [centre, half sizes] [m]; it moves with q1 along z_b. 40 x 30 x 40 mm about the base.
+# palm: the palm as a box in Sigma_h, [centre, half sizes] [m]: 230 x 50 x 250 mm above the base
+#   plane (Y_h from -60 to -10 mm), covering the four bases and the q1 travel of fingers 0 and 1.
+palm: [[0.049, -0.035, 0.038], [0.115, 0.025, 0.125]]
+
 fingers:
   - # finger 0 (contact A)
     Z12: 0.062
@@ -95,6 +113,10 @@ fingers:
     base_origin: [0.018, 0.0, -0.050]
     link_mass: [0.408, 0.073, 0.081]
     link_com: [[0.022, 0.0105, 0.0], [0.0297, 0.0059, 0.0], [-0.124, 0.0, 0.0]]
+    link_radius: [0.012, 0.010, 0.008, 0.005]
+    pad_radius: 0.010
+    pad_patch: 0.008
+    base_box: [[0.0, 0.0, 0.0], [0.020, 0.015, 0.020]]
   - # finger 1 (contact B)
     Z12: 0.062
     X34: 0.0615
@@ -112,6 +134,10 @@ fingers:
     base_origin: [0.018, 0.0, 0.126]
     link_mass: [0.408, 0.073, 0.081]
     link_com: [[0.022, -0.0105, 0.0], [0.0297, -0.0059, 0.0], [-0.124, 0.0, 0.0]]
+    link_radius: [0.012, 0.010, 0.008, 0.005]
+    pad_radius: 0.010
+    pad_patch: 0.008
+    base_box: [[0.0, 0.0, 0.0], [0.020, 0.015, 0.020]]
   - # finger 2 (contact C)
     Z12: 0.062
     X34: 0.0615
@@ -129,6 +155,10 @@ fingers:
     base_origin: [-0.030, 0.0, 0.126]
     link_mass: [0.408, 0.073, 0.081]
     link_com: [[0.022, 0.0105, 0.0], [0.0297, 0.0059, 0.0], [-0.124, 0.0, 0.0]]
+    link_radius: [0.012, 0.010, 0.008, 0.005]
+    pad_radius: 0.010
+    pad_patch: 0.008
+    base_box: [[0.0, 0.0, 0.0], [0.020, 0.015, 0.020]]
   - # finger 3 (contact D)
     Z12: 0.062
     X34: 0.0615
@@ -146,3 +176,7 @@ fingers:
     base_origin: [-0.030, 0.0, -0.050]
     link_mass: [0.408, 0.073, 0.081]
     link_com: [[0.022, -0.0105, 0.0], [0.0297, -0.0059, 0.0], [-0.124, 0.0, 0.0]]
+    link_radius: [0.012, 0.010, 0.008, 0.005]
+    pad_radius: 0.010
+    pad_patch: 0.008
+    base_box: [[0.0, 0.0, 0.0], [0.020, 0.015, 0.020]]

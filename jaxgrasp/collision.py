@@ -1,0 +1,336 @@
+"""The hand's collision geometry and its batched clearance to the part and the floor (issue 18).
+
+Problem: the paper's reachable area (Sec. 3.2) is purely kinematic, so an IK-valid grasp may
+drive a finger's links through the part (a concave part, a flange, a tilted pad) or through
+the floor the part rests on. This module gives the hand a body and measures how far it stays
+from both, batched in JAX so that the synthesis can treat "collision-free" like the IK mask.
+
+The body (data in the hand file, ``jaxgrasp/data/paper_hand.yaml``, radii INFERRED there):
+
+* each finger is four capsules on the link chain of :func:`finger_links` (link 2, link 3,
+  links 4-5, the pad holder), with radii ``hand.link_radius``;
+* the pad is a disc of ``hand.pad_radius`` at the contact facing Z5; the hand within
+  ``hand.pad_patch`` of the contact is the contact patch and may touch the part;
+* each finger base is a box on its q1 carriage (``hand.base_box``), the palm a box in Σ_h.
+
+The part is a signed distance field :class:`PartScene` on a regular grid in Σ_m (positive
+outside, built once per part version by :mod:`pipeline.clearance`), with the floor of the
+stable pose as a plane in Σ_m (``height = floor_n · x_m - floor_h``) and a few surface samples
+for the boxes. The clearance of a capsule is ``sdf(x) - r`` at points ``x`` along its segment
+(:data:`SAMPLES` per segment, ~5 mm apart), min over the points; to the floor
+``height(x) - r``. A grasp is collision-free when every clearance is >= a margin.
+
+Shapes: joints ``q`` (…, 5) for one finger, (…, 4, B, 5) per finger and IK branch for a batch;
+poses ``R_hm`` (…, 3, 3) and ``p_m`` (…, 3) place the part in Σ_h (x_h = R_hm x_m + p_m). SI.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp.hand import N_FINGERS, Hand
+from jaxgrasp.kinematics import _arr, _check_index, _finger
+
+__all__ = [
+    "PartScene",
+    "SAMPLES",
+    "finger_links",
+    "finger_capsules",
+    "sdf_lookup",
+    "grasp_clearance",
+    "branch_clearance",
+]
+
+#: Sample points along the four capsule segments (link 2, link 3, links 4-5, pad holder),
+#: both ends included: <= 7 mm apart on the paper's hand (links 4-5 are 166-220 mm long). A
+#: point of the part nearest to a segment midway between two samples is seen from them
+#: sqrt(d² + h²/4) - d farther than it is: 0.5 mm at h = 7 mm and d = r + margin = 11 mm.
+SAMPLES = (10, 11, 33, 5)
+_SEG = np.concatenate([np.full(n, k) for k, n in enumerate(SAMPLES)])
+_T = np.concatenate([np.linspace(0.0, 1.0, n) for n in SAMPLES])
+#: Capsule names, in the order of :func:`finger_capsules`.
+CAPSULE_NAMES = ("link 2", "link 3", "links 4-5", "pad holder")
+#: A floor that is never reached (a free surface such as Example 3's point set).
+NO_FLOOR_M = 1e3
+
+
+class PartScene(NamedTuple):
+    """A part's signed distance field in Σ_m, the floor of one stable pose, and surface samples.
+
+    values  : (L,) the grid's signed distances [m], row-major over ``dims``, positive outside
+              (padded past prod(dims) to a bucketed length so that kernels compile once)
+    dims    : (3,) int32 grid size (nx, ny, nz); origin (3,) the position of cell (0, 0, 0) [m]
+    spacing : () grid step [m]
+    floor_n : (3,) unit up normal of the floor in Σ_m; floor_h : () the floor's height along it
+              [m]: a point's height above the floor is ``floor_n · x_m - floor_h``
+    points  : (P, 3) surface samples in Σ_m [m] (the box checks)
+    radius  : () the part's radius about the origin of Σ_m (its centre of mass) [m]
+    """
+
+    values: jax.Array
+    dims: jax.Array
+    origin: jax.Array
+    spacing: jax.Array
+    floor_n: jax.Array
+    floor_h: jax.Array
+    points: jax.Array
+    radius: jax.Array
+
+
+# --------------------------------------------------------------------------- link chain
+
+
+def _links_i0(F, q):
+    """Link points (…, 6, 3) of one finger in Σ_i0: eq. (1) split at its joints."""
+    q1, q2, q3, q4, q5 = (q[..., k] for k in range(5))
+    c2, s2 = jnp.cos(q2), jnp.sin(q2)
+    c3, s3, c34, s34 = jnp.cos(q3), jnp.sin(q3), jnp.cos(q3 + q4), jnp.sin(q3 + q4)
+    qb5 = F.x45 + q5
+    zero = jnp.zeros_like(q1)
+
+    def M(u, y, w):  # bending-plane coordinates (u, y) and offset w across it -> Σ_i0
+        return jnp.stack(jnp.broadcast_arrays(c2 * u + s2 * w, y, q1 + s2 * u - c2 * w), axis=-1)
+
+    u3, y3 = F.x34 * s3 + F.y34 * c3, F.z12 + F.x34 * c3 - F.y34 * s3
+    u4, y4 = u3 + qb5 * s34, y3 + qb5 * c34
+    base = jnp.stack([zero, zero, zero], axis=-1)
+    slide = jnp.stack([zero, zero, q1], axis=-1)
+    pts = [base, slide, M(zero, F.z12 + zero, zero), M(u3, y3, zero), M(u4, y4, zero),
+           M(u4 + F.y45 * c34, y4 - F.y45 * s34, F.z45 + zero)]  # fmt: skip
+    return jnp.stack(pts, axis=-2)
+
+
+def _links_h(hand: Hand, i: int, q):
+    return hand.p_h_i0[i] + _links_i0(_finger(hand, i), q) @ hand.R_h_i0[i].T
+
+
+_links_h_jit = jax.jit(_links_h, static_argnums=1)
+
+
+def finger_links(hand: Hand, i: int, q) -> jax.Array:
+    """Link points of finger i at joints q (…, 5) in Σ_h: (…, 6, 3) [m], pad last.
+
+    Eq. (1) split at its joints (the chain of :func:`jaxgrasp.finger_fk`): the base origin of
+    Σ_i0, the prismatic slide q1 along z_b, the joint-3 axis (Z12 along y_b), joint 4 (after
+    link 3), the end of the extending link 5 (q̄5 = X45 + q5), and the pad origin after the
+    pad offsets Y45 (in the bending plane) and Z45 (across it). The last point is FK(q).
+    """
+    _check_index(hand, i)
+    return _links_h_jit(hand, i, _arr("q", q, 5))
+
+
+def finger_capsules(hand: Hand, i: int, q) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The four capsules of finger i at joints q (…, 5), in Σ_h.
+
+    Returns (a (…, 4, 3), b (…, 4, 3), r (4,)): segment ends [m] and radii [m] of link 2
+    (slide → joint 3), link 3 (joint 3 → joint 4), links 4-5 (joint 4 → end of link 5) and
+    the pad holder (end of link 5 → pad), i.e. consecutive points 1..5 of :func:`finger_links`.
+    """
+    pts = finger_links(hand, i, q)
+    return pts[..., 1:5, :], pts[..., 2:6, :], hand.link_radius[i]
+
+
+# --------------------------------------------------------------------------- distance fields
+
+
+def sdf_lookup(scene: PartScene, x_m):
+    """Signed distance (…,) [m] of points x_m (…, 3) in Σ_m: trilinear in the grid, and outside
+    it the value at the nearest grid point plus the distance to it (the grid extends past the
+    part by more than any clearance asked for, so that is a bound well above any margin)."""
+    dims = scene.dims
+    hi = (dims - 1).astype(x_m.dtype)
+    g = (x_m - scene.origin) / scene.spacing
+    gc = jnp.clip(g, 0.0, hi)
+    out = jnp.sqrt(jnp.sum((g - gc) ** 2, axis=-1)) * scene.spacing
+    i0 = jnp.clip(jnp.floor(gc), 0.0, hi - 1.0)
+    f = gc - i0
+    i0 = i0.astype(jnp.int32)
+    ny, nz = dims[1], dims[2]
+    v = 0.0
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                idx = ((i0[..., 0] + dx) * ny + (i0[..., 1] + dy)) * nz + (i0[..., 2] + dz)
+                w = (
+                    (f[..., 0] if dx else 1.0 - f[..., 0])
+                    * (f[..., 1] if dy else 1.0 - f[..., 1])
+                    * (f[..., 2] if dz else 1.0 - f[..., 2])
+                )
+                v = v + w * scene.values[idx]
+    return v + out
+
+
+def _box_sdf(x, centre, half):
+    d = jnp.abs(x - centre) - half
+    return jnp.sqrt(jnp.sum(jnp.maximum(d, 0.0) ** 2, axis=-1)) + jnp.minimum(jnp.max(d, axis=-1), 0.0)
+
+
+def _corners(centre, half):
+    s = jnp.asarray(np.array(np.meshgrid([-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], indexing="ij")).reshape(3, 8).T)
+    return centre + s * half  # (8, 3)
+
+
+def _finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
+    """One finger, one pose: (part, floor) clearance [m] of its capsules; q (5,)."""
+    pts = _links_h(hand, i, q)  # (6, 3)
+    seg, t = jnp.asarray(_SEG), jnp.asarray(_T)
+    a, b = pts[1:5][seg], pts[2:6][seg]
+    x_h = a + t[:, None] * (b - a)  # (S, 3)
+    r = hand.link_radius[i][seg]
+    x_m = (x_h - p_m) @ R_hm  # Σ_h -> Σ_m
+    d_part = sdf_lookup(scene, x_m) - r
+    near_pad = jnp.sqrt(jnp.sum((x_h - pts[5]) ** 2, axis=-1)) <= hand.pad_patch[i]
+    part = jnp.min(jnp.where(near_pad, jnp.inf, d_part))
+    floor = jnp.min(x_m @ scene.floor_n - scene.floor_h - r)
+    return part, floor
+
+
+def _boxes(hand: Hand, q1s):
+    """The palm and the four bases as (centre, half sizes, R, o), a box frame being x = (x_h - o) R."""
+    out = [(hand.palm[0], hand.palm[1], jnp.eye(3), jnp.zeros(3))]
+    for i in range(N_FINGERS):
+        c = hand.base_box[i, 0] + jnp.stack([0.0, 0.0, q1s[i]])
+        out.append((c, hand.base_box[i, 1], hand.R_h_i0[i], hand.p_h_i0[i]))
+    return out
+
+
+def _body_bound(hand: Hand, q1s, R_hm, p_m, scene: PartScene):
+    """Palm and bases: (a lower bound of their clearance to the part, their floor clearance) [m].
+
+    The bound is a box's distance to the centre of mass minus the part's radius about it
+    (every point of the part is that close to it); :func:`branch_clearance` replaces it by the
+    value at the part's surface samples where it is small."""
+    up_h = R_hm @ scene.floor_n
+    h0 = scene.floor_h + up_h @ p_m  # height in Σ_h: up_h · x_h - h0
+    part, floor = jnp.inf, jnp.inf
+    for c, h, R, o in _boxes(hand, q1s):
+        part = jnp.minimum(part, _box_sdf((p_m - o) @ R, c, h) - scene.radius)
+        floor = jnp.minimum(floor, jnp.min((o + _corners(c, h) @ R.T) @ up_h - h0))
+    return part, floor
+
+
+def _body_exact(hand: Hand, q1s, R_hm, p_m, scene: PartScene):
+    """Palm and bases: clearance to the part's surface samples [m]."""
+    P_h = scene.points @ R_hm.T + p_m
+    part = jnp.inf
+    for c, h, R, o in _boxes(hand, q1s):
+        part = jnp.minimum(part, jnp.min(_box_sdf((P_h - o) @ R, c, h)))
+    return part
+
+
+@functools.cache
+def _finger_kernel(i: int):
+    return jax.jit(
+        jax.vmap(lambda hand, q, R, p, sc: _finger_clearance(hand, i, q, R, p, sc), in_axes=(None, 0, 0, 0, None))
+    )
+
+
+_body_bound_kernel = jax.jit(jax.vmap(_body_bound, in_axes=(None, 0, 0, 0, None)))
+_body_exact_kernel = jax.jit(jax.vmap(_body_exact, in_axes=(None, 0, 0, 0, None)))
+#: Below this bound [m] the palm and bases are checked against the part's surface samples.
+BODY_EXACT_BELOW_M = 0.05
+
+
+def _bucket(n: int) -> int:
+    from jaxgrasp.lp import bucket_size
+
+    return bucket_size(max(n, 1), minimum=8)
+
+
+def _pad(x: np.ndarray, nb: int) -> np.ndarray:
+    return np.concatenate([x, np.broadcast_to(x[:1], (nb - len(x),) + x.shape[1:])]) if nb > len(x) else x
+
+
+def _run(kernel, hand, arrays, scene) -> list:
+    N = len(arrays[0])
+    nb = _bucket(N)
+    out = kernel(hand, *[_pad(np.asarray(a, float), nb) for a in arrays], scene)
+    return [np.asarray(o)[:N] for o in (out if isinstance(out, tuple) else (out,))]
+
+
+def branch_clearance(hand: Hand, q, R_hm, p_m, scene: PartScene, valid=None) -> dict:
+    """Clearances of C grasp configurations, every finger and IK branch.
+
+    q (C, 4, B, 5) joints; R_hm (C, 3, 3), p_m (C, 3) the part in Σ_h; scene :class:`PartScene`;
+    valid (C, 4, B) bool: only these branches are checked (the others get +inf), so the cost
+    follows the IK-valid branches. Returns numpy {"part" (C, 4, B), "floor" (C, 4, B): the
+    finger's capsules; "body_part" (C,), "body_floor" (C,): the palm and bases, +inf where some
+    finger has no valid branch} [m]. Each finger's valid branches are one bucketed batch.
+    """
+    q = np.asarray(q, float)
+    C, _, B, _ = q.shape
+    R_hm = np.broadcast_to(np.asarray(R_hm, float), (C, 3, 3))
+    p_m = np.broadcast_to(np.asarray(p_m, float), (C, 3))
+    valid = np.ones((C, 4, B), bool) if valid is None else np.asarray(valid, bool)
+    part, floor = np.full((C, 4, B), np.inf), np.full((C, 4, B), np.inf)
+    for i in range(N_FINGERS):
+        c, b = np.nonzero(valid[:, i])
+        if len(c):
+            part[c, i, b], floor[c, i, b] = _run(_finger_kernel(i), hand, (q[c, i, b], R_hm[c], p_m[c]), scene)
+    body_part, body_floor = np.full(C, np.inf), np.full(C, np.inf)
+    live = np.flatnonzero(valid.any(axis=2).all(axis=1))  # configurations every finger reaches
+    if len(live):
+        q1s = q[live, :, 0, 0]
+        body_part[live], body_floor[live] = _run(_body_bound_kernel, hand, (q1s, R_hm[live], p_m[live]), scene)
+        near = live[body_part[live] < BODY_EXACT_BELOW_M]
+        if len(near):
+            (body_part[near],) = _run(_body_exact_kernel, hand, (q[near, :, 0, 0], R_hm[near], p_m[near]), scene)
+    return {"part": part, "floor": floor, "body_part": body_part, "body_floor": body_floor}
+
+
+def finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene) -> tuple[np.ndarray, np.ndarray]:
+    """Finger i's capsules only, for N configurations: q (N, 5), R_hm (N, 3, 3), p_m (N, 3).
+
+    Returns (part (N,), floor (N,)) clearances [m] (the reachable-area rasters use it)."""
+    q = np.asarray(q, float)
+    N = len(q)
+    if N == 0:
+        return np.zeros(0), np.zeros(0)
+    R_hm = np.broadcast_to(np.asarray(R_hm, float), (N, 3, 3))
+    p_m = np.broadcast_to(np.asarray(p_m, float), (N, 3))
+    part, floor = _run(_finger_kernel(i), hand, (q, R_hm, p_m), scene)
+    return part, floor
+
+
+def grasp_clearance(hand: Hand, joints, R_hm, p_m, scene: PartScene) -> dict:
+    """The clearances of N grasps at their joints (N, 4, 5) (a stored grasp's ``fingers[i].joints``).
+
+    Returns {"part" (N, 4), "floor" (N, 4), "body_part" (N,), "body_floor" (N,), "min" (N,)} [m].
+    """
+    j = np.asarray(joints, float)
+    out = branch_clearance(hand, j[:, :, None, :], R_hm, p_m, scene)
+    out = {k: (v[:, :, 0] if v.ndim == 3 else v) for k, v in out.items()}
+    out["min"] = np.minimum.reduce(
+        [out["part"].min(axis=1), out["floor"].min(axis=1), out["body_part"], out["body_floor"]]
+    )
+    return out
+
+
+def clear_mask(clear: dict, margin: float) -> np.ndarray:
+    """(C, 4, B) bool from :func:`branch_clearance`: the branch clears the part and the floor by
+    ``margin`` and so do the palm and bases of its configuration."""
+    body = (clear["body_part"] >= margin) & (clear["body_floor"] >= margin)
+    return (clear["part"] >= margin) & (clear["floor"] >= margin) & body[:, None, None]
+
+
+class Collision(NamedTuple):
+    """What the synthesis checks a configuration against: the part (and its floor) and the margin."""
+
+    scene: PartScene
+    margin: float  #: smallest clearance accepted [m]
+
+
+def narrow_valid(hand: Hand, fc, R_hm, p_m, collision: Collision | None):
+    """A :class:`jaxgrasp.grasp.FingerConstraints` (numpy, batched (C, 4, B, …)) with its IK mask
+    narrowed to the branches that clear the part and the floor by the margin (and whose palm
+    and bases do): collision-free becomes part of validity, like the joint limits."""
+    if collision is None:
+        return fc
+    clear = branch_clearance(hand, fc.q, R_hm, p_m, collision.scene, valid=fc.valid)
+    return fc._replace(valid=np.asarray(fc.valid) & clear_mask(clear, collision.margin))

@@ -1,0 +1,271 @@
+"""The part's side of the collision check: its signed distance field, the floor of each stable
+pose, the independent check of stored grasps, and the hand against a captured scene at pick time.
+
+* :func:`part_scene`: a part's :class:`jaxgrasp.collision.PartScene`, built once per part
+  version: for a mesh, the exact signed distance (Open3D's ray-casting scene, the same value
+  as trimesh's ``signed_distance`` with the sign flipped) sampled on a regular grid in Σ_m that
+  extends ``pad_m`` past the part; for a point set with normals (a stereo capture, Example 3's
+  free surface), the distance to the nearest sample, signed by that sample's normal.
+* :func:`mesh_floor`, :func:`plane_floor`: the floor a stable pose rests on, as a plane in Σ_m
+  (the lowest vertex along the pose's up direction; for a capture, the RANSAC floor).
+* :func:`independent_check`: trimesh's signed distance of link centreline points (not the
+  grid), the floor in the stable pose, and a dense capsule check: the benchmark's and the
+  tests' reference.
+* :func:`scene_clearance`: a planned hand (a grasp record placed at a pose in the arm frame)
+  against a scene point cloud in the arm frame, the part's own points excluded.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Grid step of a part's distance field [m] and how far it extends past the part [m].
+SDF_SPACING_M = 0.0025
+SDF_PAD_M = 0.03
+#: Default clearance margin of the hand to the part and the floor [m].
+MARGIN_M = 0.003
+#: Surface samples kept for the palm and base boxes (they are far from the part in practice).
+BOX_POINTS = 1024
+
+
+def _grid(lo: np.ndarray, hi: np.ndarray, spacing: float, pad: float):
+    lo = lo - pad
+    dims = np.ceil((hi + pad - lo) / spacing).astype(int) + 1
+    axes = [lo[k] + spacing * np.arange(dims[k]) for k in range(3)]
+    G = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    return lo, dims, G
+
+
+def mesh_sdf(vertices, faces, query) -> np.ndarray:
+    """Exact signed distance (Q,) [m] of query points (Q, 3) to a closed mesh, positive outside."""
+    import open3d as o3d
+
+    sc = o3d.t.geometry.RaycastingScene()
+    sc.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    return sc.compute_signed_distance(o3d.core.Tensor(np.asarray(query, np.float32))).numpy().astype(float)
+
+
+def cloud_sdf(points, normals_in, query) -> np.ndarray:
+    """Distance (Q,) of query points to the nearest of points (P, 3), negative behind its inward
+    normal's surface (inside): the sign a free surface or a partial scan allows."""
+    from scipy.spatial import cKDTree
+
+    P, N = np.asarray(points, float), np.asarray(normals_in, float)
+    d, j = cKDTree(P).query(np.asarray(query, float))
+    side = np.einsum("ij,ij->i", np.asarray(query, float) - P[j], N[j])  # > 0: inside (along inward n)
+    return np.where(side > 0, -d, d)
+
+
+def part_scene(
+    geometry: dict, floor=None, spacing: float = SDF_SPACING_M, pad: float = SDF_PAD_M, box_points: int = BOX_POINTS
+):
+    """A part's :class:`~jaxgrasp.collision.PartScene` from its stored geometry (Σ_m, m).
+
+    geometry : {"kind": "mesh" | "cloud", "vertices", "faces", "points", "normals" (inward)}
+    floor : (n (3,), h) the stable pose's floor in Σ_m (height = n·x - h), or None (no floor).
+    The grid's flat length is bucketed (and ``points`` padded) so that parts share compiled kernels.
+    """
+    import jax.numpy as jnp
+
+    from jaxgrasp.collision import NO_FLOOR_M, PartScene
+    from jaxgrasp.lp import bucket_size
+
+    pts, nrm = np.asarray(geometry["points"], float), np.asarray(geometry["normals"], float)
+    mesh = geometry["kind"] == "mesh" and len(geometry["faces"])
+    V = np.asarray(geometry["vertices"], float) if mesh else pts
+    lo, dims, G = _grid(V.min(axis=0), V.max(axis=0), spacing, pad)
+    vals = mesh_sdf(V, geometry["faces"], G) if mesh else cloud_sdf(pts, nrm, G)
+    L = bucket_size(len(vals), minimum=1 << 16)
+    vals = np.concatenate([vals, np.full(L - len(vals), pad)])
+    sub = pts if len(pts) <= box_points else pts[np.random.default_rng(0).choice(len(pts), box_points, replace=False)]
+    sub = np.concatenate([sub, np.broadcast_to(sub[:1], (box_points - len(sub), 3))]) if len(sub) < box_points else sub
+    n, h = (np.array([0.0, 0.0, 1.0]), -NO_FLOOR_M) if floor is None else (np.asarray(floor[0], float), float(floor[1]))
+    radius = float(np.max(np.linalg.norm(V, axis=1)))
+    return PartScene(jnp.asarray(vals), jnp.asarray(dims, jnp.int32), jnp.asarray(lo), jnp.float64(spacing),
+                     jnp.asarray(n), jnp.float64(h), jnp.asarray(sub), jnp.float64(radius))  # fmt: skip
+
+
+def with_floor(scene, floor):
+    """The same part with another stable pose's floor (n (3,), h) or None."""
+    import jax.numpy as jnp
+
+    from jaxgrasp.collision import NO_FLOOR_M
+
+    n, h = (np.array([0.0, 0.0, 1.0]), -NO_FLOOR_M) if floor is None else (np.asarray(floor[0], float), float(floor[1]))
+    return scene._replace(floor_n=jnp.asarray(n), floor_h=jnp.float64(h))
+
+
+def mesh_floor(R_wm, vertices) -> tuple[np.ndarray, float]:
+    """The floor of a resting pose R_wm (world +Z up) in Σ_m: (up normal (3,), height h), the
+    part's lowest vertex on it (height = n·x_m - h >= 0 on the part)."""
+    n = np.asarray(R_wm, float).T @ np.array([0.0, 0.0, 1.0])
+    return n, float(np.min(np.asarray(vertices, float) @ n))
+
+
+def plane_floor(plane_world, com_world) -> tuple[np.ndarray, float]:
+    """A capture's RANSAC floor n·x + d = 0 (world, n up) in its Σ_m (world axes, origin at the
+    centre of mass com_world): (n, h) with height = n·x_m - h."""
+    n = np.asarray(plane_world[:3], float)
+    d = float(plane_world[3])
+    return n, -(d + float(n @ np.asarray(com_world, float)))
+
+
+# --------------------------------------------------------------------------- independent check
+
+
+def record_pose(rec: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(joints (4, 5), R_hm (3, 3), p_m (3,)) of a grasp record."""
+    j = np.array([f["joints"] for f in rec["fingers"]], float)
+    return (
+        j,
+        np.asarray(rec["object_in_hand"]["rotation"], float),
+        np.asarray(rec["object_in_hand"]["position_m"], float),
+    )
+
+
+def record_clearance(hand, records: list[dict], scene) -> np.ndarray:
+    """The smallest clearance (N,) [m] of each grasp record's hand to the part and the floor of
+    ``scene`` (:func:`jaxgrasp.collision.grasp_clearance` at the stored joints)."""
+    from jaxgrasp.collision import grasp_clearance
+
+    if not records:
+        return np.zeros(0)
+    J, R, p = zip(*(record_pose(r) for r in records))
+    return grasp_clearance(hand, np.stack(J), np.stack(R), np.stack(p), scene)["min"]
+
+
+def capsule_clearances(hand, rec: dict, geometry: dict, floor=None) -> np.ndarray:
+    """Per finger and capsule (4, 4): the smallest clearance [m] to the part (outside the pad
+    patch) and to the floor (n, h) in Σ_m, from the exact distance to the stored mesh (or the
+    cloud's signed nearest-sample distance) at :data:`jaxgrasp.collision.SAMPLES` points."""
+    from jaxgrasp.collision import SAMPLES, finger_links
+
+    j, R, p = record_pose(rec)
+    seg = np.concatenate([np.full(n, k) for k, n in enumerate(SAMPLES)])
+    t = np.concatenate([np.linspace(0.0, 1.0, n) for n in SAMPLES])[:, None]
+    X, keep = [], []
+    for i in range(4):
+        L = np.asarray(finger_links(hand, i, j[i]))
+        x = L[1:5][seg] + t * (L[2:6][seg] - L[1:5][seg])
+        X.append((x - p) @ R)
+        keep.append(np.linalg.norm(x - L[5], axis=1) > float(np.asarray(hand.pad_patch)[i]))
+    X, keep = np.stack(X), np.stack(keep)  # (4, S, 3), (4, S)
+    mesh = geometry["kind"] == "mesh" and len(geometry["faces"])
+    flat = X.reshape(-1, 3)
+    sd = (
+        mesh_sdf(geometry["vertices"], geometry["faces"], flat)
+        if mesh
+        else cloud_sdf(geometry["points"], geometry["normals"], flat)
+    )
+    r = np.asarray(hand.link_radius)[:, seg]  # (4, S)
+    c = np.where(keep, sd.reshape(4, -1) - r, np.inf)
+    if floor is not None:
+        c = np.minimum(c, X @ np.asarray(floor[0], float) - float(floor[1]) - r)
+    out = np.full((4, 4), np.inf)
+    for k in range(4):
+        out[:, k] = c[:, seg == k].min(axis=1)
+    return out
+
+
+def _dense_capsule_points(links: np.ndarray, step: float = 0.001):
+    """Points every ``step`` along the four capsule segments of links (6, 3): (S, 3), segment (S,)."""
+    pts, seg = [], []
+    for k in range(4):
+        a, b = links[k + 1], links[k + 2]
+        n = max(2, int(np.ceil(np.linalg.norm(b - a) / step)) + 1)
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        pts.append(a + t * (b - a))
+        seg.append(np.full(n, k))
+    return np.concatenate(pts), np.concatenate(seg)
+
+
+def independent_check(hand, records: list[dict], mesh, floors: dict, margin: float = MARGIN_M, pad_exclusion: float = 0.008,
+                      tol: float = 0.001) -> list[dict]:  # fmt: skip
+    """Each grasp record against the part mesh (trimesh, Σ_m) without the grid, the floor of its
+    stable pose (floors {pose: (n, h)}), and the capsules (issue 18's acceptance).
+
+    Per record: "inside_m" the deepest centreline point farther than ``pad_exclusion`` from
+    the pad inside the part (trimesh signed distance, > 0 inside), "below_floor_m" the lowest
+    link point under the floor (> 0 below), "capsule_m" the smallest capsule clearance (every
+    1 mm, outside the pad patch), and "ok": inside <= tol, below <= tol, capsule >= margin - tol.
+    """
+    import trimesh
+
+    from jaxgrasp.collision import finger_links
+
+    out = []
+    for rec in records:
+        j, R, p = record_pose(rec)
+        P_all, seg_all, rad, dpad = [], [], [], []
+        for i in range(4):
+            L = np.asarray(finger_links(hand, i, j[i]))
+            P, seg = _dense_capsule_points(L)
+            P_all.append(P)
+            rad.append(np.asarray(hand.link_radius)[i][seg])
+            dpad.append(np.linalg.norm(P - L[5], axis=1))
+            seg_all.append(seg)
+        P, r, dp = np.concatenate(P_all), np.concatenate(rad), np.concatenate(dpad)
+        X = (P - p) @ R  # Σ_m
+        sd_in = trimesh.proximity.signed_distance(mesh, X)  # > 0 inside
+        far = dp > pad_exclusion
+        patch = dp > np.repeat(np.asarray(hand.pad_patch), [len(s) for s in seg_all])
+        inside = float(np.max(sd_in[far], initial=-np.inf))
+        caps = float(np.min((-sd_in - r)[patch], initial=np.inf))
+        fl = floors.get(int(rec.get("stable_pose", 0)))
+        below = -np.inf if fl is None else float(np.max(fl[1] - X @ np.asarray(fl[0], float)))
+        out.append({"inside_m": inside, "below_floor_m": below, "capsule_m": caps,
+                    "ok": inside <= tol and below <= tol and caps >= margin - tol})  # fmt: skip
+    return out
+
+
+# --------------------------------------------------------------------------- pick time
+
+
+def scene_clearance(hand, rec: dict, R_ah, p_ah, scene_points, part_points=None, exclude_m: float = 0.004) -> dict:
+    """The planned hand against a scene point cloud, both in the arm frame Σ_a.
+
+    rec : a grasp record (its joints); (R_ah (3, 3), p_ah (3,)) the hand pose in Σ_a (eq. 51);
+    scene_points (S, 3) [m], e.g. a capture's fused cloud (the bucket, other parts, the part);
+    part_points (M, 3): the part placed in Σ_a: scene points within ``exclude_m`` of it are the
+    part itself (its clearance is the stored one) and are left out.
+    Returns {"clearance_m": the smallest distance of a capsule (outside the pad patch) or box
+    to a scene point minus its radius (inf without points), "finger": the finger (-1: palm or
+    base; None without points), "points": the scene points used}.
+    """
+    from scipy.spatial import cKDTree
+
+    from jaxgrasp.collision import SAMPLES, finger_links
+
+    S = np.asarray(scene_points, float).reshape(-1, 3)
+    if part_points is not None and len(S):
+        d, _ = cKDTree(np.asarray(part_points, float)).query(S)
+        S = S[d > exclude_m]
+    if not len(S):
+        return {"clearance_m": float("inf"), "finger": None, "points": 0}
+    tree = cKDTree(S)
+    j, _, _ = record_pose(rec)
+    R_ah, p_ah = np.asarray(R_ah, float), np.asarray(p_ah, float)
+    best, who = np.inf, None
+    seg = np.concatenate([np.full(n, k) for k, n in enumerate(SAMPLES)])
+    t = np.concatenate([np.linspace(0.0, 1.0, n) for n in SAMPLES])[:, None]
+    for i in range(4):
+        L = np.asarray(finger_links(hand, i, j[i]))
+        x = L[1:5][seg] + t * (L[2:6][seg] - L[1:5][seg])
+        keep = np.linalg.norm(x - L[5], axis=1) > float(np.asarray(hand.pad_patch)[i])
+        d, _ = tree.query(x[keep] @ R_ah.T + p_ah)
+        c = float(np.min(d - np.asarray(hand.link_radius)[i][seg][keep]))
+        if c < best:
+            best, who = c, i
+    # boxes: scene points in the palm or a base box (box SDF of the scene points)
+    S_h = (S - p_ah) @ R_ah
+    palm = np.asarray(hand.palm)
+    boxes = [(palm[0], palm[1], np.eye(3), np.zeros(3))]
+    for i in range(4):
+        c = np.asarray(hand.base_box[i, 0]) + np.array([0.0, 0.0, j[i, 0]])
+        boxes.append((c, np.asarray(hand.base_box[i, 1]), np.asarray(hand.R_h_i0[i]), np.asarray(hand.p_h_i0[i])))
+    for c, h, R, o in boxes:
+        dd = np.abs((S_h - o) @ R - c) - h
+        sd = np.linalg.norm(np.maximum(dd, 0.0), axis=1) + np.minimum(dd.max(axis=1), 0.0)
+        if sd.min() < best:
+            best, who = float(sd.min()), -1
+    return {"clearance_m": float(best), "finger": who, "points": int(len(S))}
