@@ -4,7 +4,8 @@ The paper's grasp mathematics (Nakashima et al., *Synthesis of Stable Grasp by F
 Robot Hand for Pick-and-Place of Assembling Parts*), batched in JAX:
 
 * hand model and kinematics (§2): :func:`paper_hand`, :func:`finger_fk`, :func:`finger_ik`,
-  :func:`finger_jacobian`;
+  :func:`finger_jacobian`; the hand's body and its clearance to the part and the floor
+  (issue 18): :func:`finger_links`, :func:`finger_capsules` (:mod:`jaxgrasp.collision`);
 * equilibrium (25)-(26): :func:`equilibrium`;
 * constraint polyhedra (27)-(28): :func:`friction_cone`, :func:`paper_polyhedron`,
   :func:`triples_polyhedron`, :func:`exact_polyhedron`;
@@ -27,6 +28,7 @@ from jaxgrasp.lp import MarginResult, Resistance, bucket_size, default_direction
 from jaxgrasp.polyhedron import Cone, exact_polyhedron, friction_cone, paper_polyhedron, triples_polyhedron
 
 try:  # written alongside; keep the LP usable while they land
+    from jaxgrasp.collision import finger_capsules, finger_links
     from jaxgrasp.control import ControlGains, estimate_error_bound, estimate_force, ik_fixed_q34
     from jaxgrasp.control import simulate as simulate_control
     from jaxgrasp.hand import Hand, load_hand, paper_hand
@@ -55,9 +57,11 @@ __all__ = [
     "estimate_error_bound",
     "estimate_force",
     "exact_polyhedron",
+    "finger_capsules",
     "finger_fk",
     "finger_ik",
     "finger_jacobian",
+    "finger_links",
     "friction_cone",
     "grasp_map",
     "ik_fixed_q34",

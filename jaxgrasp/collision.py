@@ -43,12 +43,14 @@ __all__ = [
     "finger_links",
     "finger_capsules",
     "sdf_lookup",
+    "capsule_samples",
     "grasp_clearance",
     "branch_clearance",
 ]
 
 #: Sample points along the four capsule segments (link 2, link 3, links 4-5, pad holder),
-#: both ends included: <= 7 mm apart on the paper's hand (links 4-5 are 166-220 mm long). A
+#: both ends included (the pad holder's up to the pad patch): <= 7 mm apart on the paper's
+#: hand (links 4-5 are 166-220 mm long). A
 #: point of the part nearest to a segment midway between two samples is seen from them
 #: sqrt(d² + h²/4) - d farther than it is: 0.5 mm at h = 7 mm and d = r + margin = 11 mm.
 SAMPLES = (10, 11, 33, 5)
@@ -176,19 +178,42 @@ def _corners(centre, half):
     return centre + s * half  # (8, 3)
 
 
+def _samples(hand: Hand, i: int, q):
+    """Capsule sample points (…, S, 3) in Σ_h, radii (S,), in-patch mask (…, S), pad (…, 3).
+
+    The pad holder is sampled from the end of link 5 to the patch boundary (pad_patch from the
+    contact), so its part that must clear the part is sampled as densely as the rest."""
+    pts = _links_h(hand, i, q)  # (…, 6, 3)
+    seg, t = jnp.asarray(_SEG), jnp.asarray(_T)
+    hold = pts[..., 5, :] - pts[..., 4, :]
+    L = jnp.sqrt(jnp.sum(hold * hold, axis=-1))
+    t_max = jnp.clip(1.0 - hand.pad_patch[i] / jnp.where(L > 0, L, 1.0), 0.0, 1.0)
+    t = jnp.where(seg == 3, t * t_max[..., None], t)
+    a, b = pts[..., 1:5, :][..., seg, :], pts[..., 2:6, :][..., seg, :]
+    x = a + t[..., None] * (b - a)
+    d_pad = jnp.sqrt(jnp.sum((x - pts[..., 5:6, :]) ** 2, axis=-1))
+    return x, hand.link_radius[i][seg], d_pad < hand.pad_patch[i] * (1.0 - 1e-9), pts[..., 5, :]
+
+
+def capsule_samples(hand: Hand, i: int, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where finger i's capsules are checked at joints q (…, 5): points (…, S, 3) in Σ_h [m],
+    their capsule radii (S,) [m], and (…, S) True inside the pad patch (exempt from the part)."""
+    _check_index(hand, i)
+    x, r, patch, _ = _samples_jit(hand, i, _arr("q", q, 5))
+    return np.asarray(x), np.asarray(r), np.asarray(patch)
+
+
 def _finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
     """One finger, one pose: (part, floor) clearance [m] of its capsules; q (5,)."""
-    pts = _links_h(hand, i, q)  # (6, 3)
-    seg, t = jnp.asarray(_SEG), jnp.asarray(_T)
-    a, b = pts[1:5][seg], pts[2:6][seg]
-    x_h = a + t[:, None] * (b - a)  # (S, 3)
-    r = hand.link_radius[i][seg]
+    x_h, r, near_pad, _ = _samples(hand, i, q)
     x_m = (x_h - p_m) @ R_hm  # Σ_h -> Σ_m
     d_part = sdf_lookup(scene, x_m) - r
-    near_pad = jnp.sqrt(jnp.sum((x_h - pts[5]) ** 2, axis=-1)) <= hand.pad_patch[i]
     part = jnp.min(jnp.where(near_pad, jnp.inf, d_part))
     floor = jnp.min(x_m @ scene.floor_n - scene.floor_h - r)
     return part, floor
+
+
+_samples_jit = jax.jit(_samples, static_argnums=1)
 
 
 def _boxes(hand: Hand, q1s):

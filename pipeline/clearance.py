@@ -138,17 +138,16 @@ def capsule_clearances(hand, rec: dict, geometry: dict, floor=None) -> np.ndarra
     """Per finger and capsule (4, 4): the smallest clearance [m] to the part (outside the pad
     patch) and to the floor (n, h) in Σ_m, from the exact distance to the stored mesh (or the
     cloud's signed nearest-sample distance) at :data:`jaxgrasp.collision.SAMPLES` points."""
-    from jaxgrasp.collision import SAMPLES, finger_links
+    from jaxgrasp.collision import SAMPLES, capsule_samples
 
     j, R, p = record_pose(rec)
     seg = np.concatenate([np.full(n, k) for k, n in enumerate(SAMPLES)])
-    t = np.concatenate([np.linspace(0.0, 1.0, n) for n in SAMPLES])[:, None]
-    X, keep = [], []
+    X, keep, rad = [], [], []
     for i in range(4):
-        L = np.asarray(finger_links(hand, i, j[i]))
-        x = L[1:5][seg] + t * (L[2:6][seg] - L[1:5][seg])
+        x, r_i, patch = capsule_samples(hand, i, j[i])
         X.append((x - p) @ R)
-        keep.append(np.linalg.norm(x - L[5], axis=1) > float(np.asarray(hand.pad_patch)[i]))
+        keep.append(~patch)
+        rad.append(r_i)
     X, keep = np.stack(X), np.stack(keep)  # (4, S, 3), (4, S)
     mesh = geometry["kind"] == "mesh" and len(geometry["faces"])
     flat = X.reshape(-1, 3)
@@ -157,7 +156,7 @@ def capsule_clearances(hand, rec: dict, geometry: dict, floor=None) -> np.ndarra
         if mesh
         else cloud_sdf(geometry["points"], geometry["normals"], flat)
     )
-    r = np.asarray(hand.link_radius)[:, seg]  # (4, S)
+    r = np.stack(rad)  # (4, S)
     c = np.where(keep, sd.reshape(4, -1) - r, np.inf)
     if floor is not None:
         c = np.minimum(c, X @ np.asarray(floor[0], float) - float(floor[1]) - r)
@@ -234,7 +233,7 @@ def scene_clearance(hand, rec: dict, R_ah, p_ah, scene_points, part_points=None,
     """
     from scipy.spatial import cKDTree
 
-    from jaxgrasp.collision import SAMPLES, finger_links
+    from jaxgrasp.collision import capsule_samples
 
     S = np.asarray(scene_points, float).reshape(-1, 3)
     if part_points is not None and len(S):
@@ -246,14 +245,10 @@ def scene_clearance(hand, rec: dict, R_ah, p_ah, scene_points, part_points=None,
     j, _, _ = record_pose(rec)
     R_ah, p_ah = np.asarray(R_ah, float), np.asarray(p_ah, float)
     best, who = np.inf, None
-    seg = np.concatenate([np.full(n, k) for k, n in enumerate(SAMPLES)])
-    t = np.concatenate([np.linspace(0.0, 1.0, n) for n in SAMPLES])[:, None]
     for i in range(4):
-        L = np.asarray(finger_links(hand, i, j[i]))
-        x = L[1:5][seg] + t * (L[2:6][seg] - L[1:5][seg])
-        keep = np.linalg.norm(x - L[5], axis=1) > float(np.asarray(hand.pad_patch)[i])
-        d, _ = tree.query(x[keep] @ R_ah.T + p_ah)
-        c = float(np.min(d - np.asarray(hand.link_radius)[i][seg][keep]))
+        x, r, patch = capsule_samples(hand, i, j[i])
+        d, _ = tree.query(x[~patch] @ R_ah.T + p_ah)
+        c = float(np.min(d - r[~patch]))
         if c < best:
             best, who = c, i
     # boxes: scene points in the palm or a base box (box SDF of the scene points)

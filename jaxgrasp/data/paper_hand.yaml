@@ -88,7 +88,11 @@ drives:
 #   pad_radius: the pad, a disc of this radius [m] at the contact facing Z5 (10 mm, urethane).
 #     The pad touches the part: the hand within pad_patch of the contact is its contact patch and
 #     is exempt from the part clearance (not from the floor's).
-#   pad_patch: 8 mm, the distance from the contact within which the hand may touch the part.
+#   pad_patch: 15 mm, the distance from the contact within which the hand may touch the part:
+#     the pad disc (10 mm) and the end of the pad holder that carries it. The holder leaves the
+#     pad at 60 deg to the pad plane (Y45 = 24 mm along Z5, Z45 = 13.9 mm across), so on a flat
+#     face it is 15 sin 60 - 5 = 8 mm clear at the patch boundary; at the largest pad tilt
+#     (theta_bar = 40 deg, toward the holder) 15 sin 20 - 5 = 0.1 mm: such grasps are dropped.
 #   base_box: the finger's base (the joint-2 housing on the q1 carriage) as a box in Sigma_i0 at
 #     q1 = 0, [centre, half sizes] [m]; it moves with q1 along z_b. 40 x 30 x 40 mm about the base.
 # palm: the palm as a box in Sigma_h, [centre, half sizes] [m]: 230 x 50 x 250 mm above the base
@@ -115,7 +119,7 @@ fingers:
     link_com: [[0.022, 0.0105, 0.0], [0.0297, 0.0059, 0.0], [-0.124, 0.0, 0.0]]
     link_radius: [0.012, 0.010, 0.008, 0.005]
     pad_radius: 0.010
-    pad_patch: 0.008
+    pad_patch: 0.015
     base_box: [[0.0, 0.0, 0.0], [0.020, 0.015, 0.020]]
   - # finger 1 (contact B)
     Z12: 0.062
@@ -136,7 +140,7 @@ fingers:
     link_com: [[0.022, -0.0105, 0.0], [0.0297, -0.0059, 0.0], [-0.124, 0.0, 0.0]]
     link_radius: [0.012, 0.010, 0.008, 0.005]
     pad_radius: 0.010
-    pad_patch: 0.008
+    pad_patch: 0.015
     base_box: [[0.0, 0.0, 0.0], [0.020, 0.015, 0.020]]
   - # finger 2 (contact C)
     Z12: 0.062
@@ -157,7 +161,7 @@ fingers:
     link_com: [[0.022, 0.0105, 0.0], [0.0297, 0.0059, 0.0], [-0.124, 0.0, 0.0]]
     link_radius: [0.012, 0.010, 0.008, 0.005]
     pad_radius: 0.010
-    pad_patch: 0.008
+    pad_patch: 0.015
     base_box: [[0.0, 0.0, 0.0], [0.020, 0.015, 0.020]]
   - # finger 3 (contact D)
     Z12: 0.062
@@ -178,5 +182,5 @@ fingers:
     link_com: [[0.022, -0.0105, 0.0], [0.0297, -0.0059, 0.0], [-0.124, 0.0, 0.0]]
     link_radius: [0.012, 0.010, 0.008, 0.005]
     pad_radius: 0.010
-    pad_patch: 0.008
+    pad_patch: 0.015
     base_box: [[0.0, 0.0, 0.0], [0.020, 0.015, 0.020]]

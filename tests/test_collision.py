@@ -1,0 +1,284 @@
+"""Collision-free grasps (issue 18): the hand's capsules, the JAX clearance, the stored grasps.
+
+References are independent of the code under test: trimesh's signed distance (not the
+Open3D grid), the capsules rebuilt from ``finger_links`` with numpy, the floor from the
+stable pose's rotation and the mesh's vertices.
+"""
+
+from __future__ import annotations
+
+import copy
+import importlib.resources
+
+import numpy as np
+import pytest
+import trimesh
+import yaml
+
+import jaxgrasp as jg
+from jaxgrasp import collision as CL
+from jaxgrasp.hand import hand_from_dict
+from pipeline import clearance as CLR
+
+HAND = jg.paper_hand()
+
+
+def _sleeve():
+    from pipeline.samples import sample_meshes
+
+    m = sample_meshes()["flanged-sleeve"]
+    m.apply_scale(1e-3)
+    m.apply_translation(-m.center_mass)
+    return m
+
+
+def _geometry(m, n=2000):
+    pts, face = trimesh.sample.sample_surface(m, n, seed=0)
+    return {"kind": "mesh", "vertices": m.vertices, "faces": m.faces, "points": pts, "normals": -m.face_normals[face]}
+
+
+@pytest.fixture(scope="module")
+def sleeve():
+    m = _sleeve()
+    R_wm = np.eye(3)
+    floor = CLR.mesh_floor(R_wm, m.vertices)
+    return m, floor, CLR.part_scene(_geometry(m), floor)
+
+
+def _random_joints(i, n, seed):
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(HAND.q_lower)[i], np.asarray(HAND.q_upper)[i]
+    return rng.uniform(lo, hi, (n, 5))
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def test_capsules_are_the_finger_links():
+    for i in range(4):
+        q = _random_joints(i, 7, i)
+        L = np.asarray(jg.finger_links(HAND, i, q))
+        assert L.shape == (7, 6, 3)
+        # pad last: the FK of eq. (1); the inspection chain is the same function
+        np.testing.assert_allclose(L[:, -1], np.asarray(jg.kinematics.finger_fk_hand(HAND, i, q)), atol=1e-12)
+        from pipeline.inspection import finger_links as insp
+
+        np.testing.assert_allclose(insp(HAND, i, q[0]), L[0], atol=1e-12)
+        a, b, r = (np.asarray(x) for x in jg.finger_capsules(HAND, i, q))
+        np.testing.assert_allclose(a, L[:, 1:5])
+        np.testing.assert_allclose(b, L[:, 2:6])
+        np.testing.assert_allclose(r, np.asarray(HAND.link_radius)[i])
+        # segment lengths from the link parameters (independent of the chain code)
+        lengths = np.linalg.norm(b - a, axis=-1)
+        np.testing.assert_allclose(lengths[:, 0], abs(float(HAND.z12[i])), atol=1e-12)
+        np.testing.assert_allclose(lengths[:, 1], np.hypot(float(HAND.x34[i]), float(HAND.y34[i])), atol=1e-12)
+        np.testing.assert_allclose(lengths[:, 2], float(HAND.x45[i]) + q[:, 4], atol=1e-12)
+        np.testing.assert_allclose(lengths[:, 3], np.hypot(float(HAND.y45[i]), float(HAND.z45[i])), atol=1e-12)
+
+
+def test_sdf_grid_agrees_with_trimesh(sleeve):
+    m, _, scene = sleeve
+    rng = np.random.default_rng(3)
+    q = rng.uniform(m.bounds[0] - 0.025, m.bounds[1] + 0.025, (3000, 3))
+    ref = -trimesh.proximity.signed_distance(m, q)  # trimesh: > 0 inside
+    got = np.asarray(CL.sdf_lookup(scene, q))
+    err = got - ref
+    assert np.abs(err).max() < 1.5e-3  # at edges within a cell of the surface, and the medial axis inside
+    far = ref > 0.005  # outside, where clearances are decided (radius + margin >= 8 mm)
+    # trilinear on a distance field: above the true value (the unsafe side) by ~h²/8d at convex
+    # edges only; below it (safe) across the ridges over concave edges
+    assert err[far].max() < 2e-4 and err[far].min() > -8e-4
+    assert (np.sign(got) == np.sign(ref))[np.abs(ref) > 2e-3].all()
+    # outside the grid: at least the distance to it, so never a false collision
+    out = np.asarray(CL.sdf_lookup(scene, np.array([[0.5, 0.0, 0.0]])))
+    assert out[0] > 0.4
+
+
+def test_jax_clearance_against_numpy_reference(sleeve):
+    m, floor, scene = sleeve
+    R = np.eye(3)
+    for i in range(4):
+        q = _random_joints(i, 40, 10 + i)
+        # the part placed where finger i's pad is: clearances around zero, both signs
+        L = np.asarray(jg.finger_links(HAND, i, q))
+        rng = np.random.default_rng(i)
+        p = L[:, 5] + rng.normal(0.0, 0.02, (len(q), 3))
+        part, fl = CL.finger_clearance(HAND, i, q, R, p, scene)
+        ref_part, ref_floor = [], []
+        for k in range(len(q)):
+            x, seg = [], []
+            for s, n in enumerate(CL.SAMPLES):
+                a_, b_ = L[k, s + 1], L[k, s + 2]
+                # the pad holder from the end of link 5 up to the pad patch around the contact
+                end = 1.0 - float(HAND.pad_patch[i]) / np.linalg.norm(b_ - a_) if s == 3 else 1.0
+                t = np.linspace(0, end, n)[:, None]
+                x.append(a_ + t * (b_ - a_))
+                seg.append(np.full(n, s))
+            x, seg = np.concatenate(x), np.concatenate(seg)
+            r = np.asarray(HAND.link_radius)[i][seg]
+            xm = x - p[k]
+            keep = np.linalg.norm(x - L[k, 5], axis=1) > float(HAND.pad_patch[i]) - 1e-9
+            sd = -trimesh.proximity.signed_distance(m, xm)
+            ref_part.append(np.min(np.where(keep, sd - r, np.inf)))
+            ref_floor.append(np.min(xm @ floor[0] - floor[1] - r))
+        np.testing.assert_allclose(fl, ref_floor, atol=1e-9)
+        ref_part = np.array(ref_part)
+        assert np.abs(part - ref_part).max() < 1.5e-3
+        assert (np.sign(part) == np.sign(ref_part))[np.abs(ref_part) > 2e-3].all()
+
+
+def test_branch_clearance_masks_and_body(sleeve):
+    _, _, scene = sleeve
+    q = np.stack([_random_joints(i, 12, 20 + i) for i in range(4)], axis=1)[:, :, None, :].repeat(2, axis=2)
+    R = np.broadcast_to(np.eye(3), (12, 3, 3))
+    p = np.tile([0.0, 0.30, 0.04], (12, 1))
+    valid = np.ones((12, 4, 2), bool)
+    valid[0, 1, :] = False  # finger 1 unreachable in configuration 0
+    valid[1, 2, 1] = False
+    out = CL.branch_clearance(HAND, q, R, p, scene, valid=valid)
+    assert np.isinf(out["part"][0, 1]).all() and np.isinf(out["body_part"][0])
+    assert np.isinf(out["part"][1, 2, 1]) and np.isfinite(out["part"][1, 2, 0])
+    for i in range(4):
+        ref, _ = CL.finger_clearance(HAND, i, q[2:, i, 0], R[2:], p[2:], scene)
+        np.testing.assert_allclose(out["part"][2:, i, 0], ref)
+    # palm and bases: the part's samples against the boxes (numpy), where the bound is small
+    P_h = np.asarray(scene.points) + p[2]
+    palm = np.asarray(HAND.palm)
+    d = np.abs(P_h - palm[0]) - palm[1]
+    ref_palm = np.min(np.linalg.norm(np.maximum(d, 0), axis=1) + np.minimum(d.max(axis=1), 0))
+    assert out["body_part"][2] <= ref_palm + 1e-12
+
+
+# --------------------------------------------------------------------------- bad hand files
+
+
+@pytest.fixture()
+def paper_yaml():
+    res = importlib.resources.files("jaxgrasp").joinpath("data").joinpath("paper_hand.yaml")
+    return yaml.safe_load(res.read_text(encoding="utf-8"))
+
+
+@pytest.mark.parametrize(
+    "finger, field, value, message",
+    [
+        (2, "link_radius", [0.012, -0.01, 0.008, 0.005], "fingers[2].link_radius: the radius of link 3"),
+        (1, "link_radius", None, "fingers[1].link_radius: missing required field"),
+        (3, "Z12", 0.0, "fingers[3].Z12: link 2 has zero length"),
+        (0, "pad_radius", 0.0, "fingers[0].pad_radius: must be > 0"),
+        (1, "base_box", [[0, 0, 0], [0.02, 0.0, 0.02]], "fingers[1].base_box: half sizes"),
+    ],
+)
+def test_bad_hand_geometry_names_finger_and_field(paper_yaml, finger, field, value, message):
+    d = copy.deepcopy(paper_yaml)
+    if value is None:
+        del d["fingers"][finger][field]
+    else:
+        d["fingers"][finger][field] = value
+    with pytest.raises(ValueError) as exc:
+        hand_from_dict(d, "hand.yaml")
+    assert str(exc.value).startswith(f"hand.yaml: {message}")
+
+
+def test_zero_length_pad_holder(paper_yaml):
+    d = copy.deepcopy(paper_yaml)
+    d["fingers"][0]["Y45"] = 0.0
+    d["fingers"][0]["Z45"] = 0.0
+    with pytest.raises(ValueError, match=r"fingers\[0\]\.Y45: the pad holder \(Y45, Z45\) has zero length"):
+        hand_from_dict(d, "hand.yaml")
+    d = copy.deepcopy(paper_yaml)
+    del d["palm"]
+    with pytest.raises(ValueError, match="hand.yaml: palm: missing required field"):
+        hand_from_dict(d, "hand.yaml")
+
+
+# --------------------------------------------------------------------------- Example 3
+
+
+def test_example3_initial_on_the_mirror_point_set():
+    """Example 3's initial grasp against the mirror point set (a free surface: signed by its
+    normals, no floor): what the collision check changes there."""
+    from jaxgrasp.kinematics import EXAMPLE_R_HM, example_contacts_in_hand, example_p_m
+    from pipeline.examples import example3_contacts_m, mirror_point_set
+
+    pts, nrm, _ = mirror_point_set()
+    scene = CLR.part_scene(
+        {"kind": "cloud", "vertices": pts, "faces": np.zeros((0, 3), int), "points": pts, "normals": nrm}
+    )
+    c_m, n_m = example3_contacts_m()
+    p_m = example_p_m("example_3_initial")
+    ch, nh = example_contacts_in_hand(c_m, n_m, p_m)
+    q = np.zeros((1, 4, 4, 5))
+    valid = np.zeros((1, 4, 4), bool)
+    for i in range(4):
+        sol = jg.finger_ik(
+            HAND,
+            i,
+            jg.kinematics.point_hand_to_finger(HAND, i, ch[i]),
+            jg.kinematics.dir_hand_to_finger(HAND, i, nh[i]),
+        )
+        q[0, i], valid[0, i] = np.asarray(sol.q), np.asarray(sol.valid)
+    assert valid[0].any(axis=1).all()  # the printed contacts are reachable (kinematics unchanged)
+    out = CL.branch_clearance(HAND, q, EXAMPLE_R_HM[None], p_m[None], scene, valid=valid)
+    assert np.isfinite(out["floor"][valid]).all() and (out["floor"][valid] > 100.0).all()  # no floor
+    free = CL.clear_mask(out, CLR.MARGIN_M) & valid
+    # What the check changes there: fingers A-C (0-2) keep a branch clear by the 3 mm margin;
+    # D (finger 3, the tightest pad tilt, 36.6 of 40 deg) stays outside the surface but its pad
+    # holder comes within the margin, so a collision-checked Example 3 would need D moved (or a
+    # margin under its clearance). The paper's Example 3 (forces, optimization) runs without the
+    # check, as the paper's hand has no body: its figures are unchanged.
+    assert free[0, :3].any(axis=1).all(), np.round(out["part"][0] * 1e3, 1)
+    d = out["part"][0, 3][valid[0, 3]]
+    assert not free[0, 3].any() and 0.0 < d.max() < CLR.MARGIN_M
+    b3 = int(np.flatnonzero(valid[0, 3])[np.argmax(d)])
+    rec = {"fingers": [{"joints": q[0, i, b3 if i == 3 else int(np.flatnonzero(valid[0, i])[0])].tolist()} for i in range(4)],
+           "object_in_hand": {"rotation": EXAMPLE_R_HM.tolist(), "position_m": p_m.tolist()}}  # fmt: skip
+    cc = CLR.capsule_clearances(HAND, rec, {"kind": "cloud", "vertices": pts, "faces": np.zeros((0, 3), int), "points": pts,
+                                            "normals": nrm})  # fmt: skip
+    assert int(np.argmin(cc[3])) == 3  # the pad holder binds
+
+
+# --------------------------------------------------------------------------- stored grasps
+
+
+@pytest.fixture(scope="module")
+def sample_batch(tmp_path_factory):
+    """Two sample parts (the flanged sleeve and the L-bracket: a flange and an inner corner)
+    through precompute with the collision check, small options."""
+    from pipeline.precompute import PrecomputeOptions, precompute
+    from pipeline.samples import CATALOG, sample_meshes
+
+    d = tmp_path_factory.mktemp("collide")
+    for name in ("flanged-sleeve", "l-bracket"):
+        (d / f"{name}.stl").write_bytes(sample_meshes()[name].export(file_type="stl"))
+    lines = [
+        ln for ln in CATALOG.splitlines() if ln.startswith(("hand", "parts")) or "flanged" in ln or "bracket" in ln
+    ]
+    (d / "catalog.yaml").write_text("\n".join(lines) + "\n")
+    opt = PrecomputeOptions(max_poses=2, yaws=(0.0,), n_candidates=800)
+    summary = precompute(d / "catalog.yaml", d / "g.db", opt, out=open(d / "log.txt", "w"))
+    return d, summary, opt
+
+
+def test_every_stored_grasp_passes_the_independent_check(sample_batch):
+    from db.store import Store
+    from pipeline.mesh import load_mesh_part
+
+    d, summary, opt = sample_batch
+    n = 0
+    with Store(d / "g.db") as st:
+        for p in st.parts():
+            if p["grasps"] == 0:
+                continue
+            part = load_mesh_part(p["id"], d / f"{p['id']}.stl", 1e-3, 1.0)
+            geo = st.geometry(p["id"])
+            mesh = trimesh.Trimesh(geo["vertices"], geo["faces"])
+            np.testing.assert_allclose(mesh.bounds, part.mesh.bounds, atol=1e-9)
+            floors = {
+                int(s["stable_pose"]): CLR.mesh_floor(s["rotation"], mesh.vertices) for s in st.stable_poses(p["id"])
+            }
+            recs = st.grasps(p["id"])
+            for r, c in zip(recs, CLR.independent_check(HAND, recs, mesh, floors, margin=opt.clearance_margin_m)):
+                assert c["ok"], (p["id"], r["stable_pose"], r["rank"], c)
+                assert r["clearance_m"] >= opt.clearance_margin_m
+                n += 1
+    assert n > 0
