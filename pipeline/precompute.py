@@ -173,11 +173,17 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
 
 
 def precompute(
-    catalog_path, db_path, opt: PrecomputeOptions | None = None, out=sys.stdout, run_id: int | None = None
+    catalog_path,
+    db_path,
+    opt: PrecomputeOptions | None = None,
+    out=sys.stdout,
+    run_id: int | None = None,
+    stats: dict | None = None,
 ) -> dict:
     """Run the batch; returns a summary {"parts": [...], "failed": n, "skipped": n, "seconds": s}.
 
-    run_id: report progress in this existing ``runs`` row (the service creates it) instead of a new one."""
+    run_id: report progress in this existing ``runs`` row (the service creates it) instead of a new one.
+    stats: if given, stats[part_id] gets the per-pose figures of :func:`_part_grasps`."""
     import jaxgrasp as jg
     from db.store import Store
     from pipeline.catalog import load_catalog
@@ -212,7 +218,9 @@ def precompute(
                     print(f"[{n}/{total}] {spec.id}: unchanged, skipped", file=out, flush=True)
                     done += 1
                     continue
-                part, poses, records, n_eval, cands = _part_grasps(hand, spec, opt)
+                part, poses, records, n_eval, cands = _part_grasps(
+                    hand, spec, opt, None if stats is None else stats.setdefault(spec.id, [])
+                )
                 st.upsert_part(spec.id, spec.source, part.mass_kg, spec.friction, part.part_in_world)
                 if not records:
                     raise ValueError(
