@@ -20,10 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import (
+    _batch,
     _jax,  # noqa: F401  (float64)
     _linalg,
+    _validate,
 )
-from jaxgrasp import _validate as Val
 from jaxgrasp.equilibrium import equilibrium, grasp_map
 
 
@@ -34,14 +35,13 @@ class Ellipsoid(NamedTuple):
 
 
 def _sym3_eigh(A: jnp.ndarray, sweeps: int = 4):
-    """Eigen-decomposition of a symmetric 3×3 by cyclic Jacobi rotations (unrolled).
+    """Eigen-decomposition of a symmetric 3×3 A by cyclic Jacobi rotations (unrolled).
 
-    Jacobi converges quadratically: on the 10,000 benchmark grasps, three sweeps leave 1e-13
-    relative error in σ against numpy's SVD and four reach rounding (1.5e-15; five and six
-    give the same), so four it is. It is accurate to
-    rounding for small eigenvalues too, and it vectorizes under vmap where LAPACK's syevd
-    would run once per grasp. The rotations update the six distinct entries and the two
-    touched columns of V as scalars (Numerical Recipes' form): 3× faster than 3×3 products.
+    Jacobi converges quadratically: four sweeps reach rounding in σ against numpy's SVD on
+    the benchmark grasps (three do not; more change nothing). It is accurate to rounding for
+    small eigenvalues too, and it vectorizes under vmap where LAPACK's syevd would run once
+    per grasp. The rotations update the six distinct entries and the two touched columns of
+    V as scalars (Numerical Recipes' form), cheaper than 3×3 products.
     Returns (w (3,) descending, V (3, 3) columns).
     """
     a = {(i, j): A[i, j] for i in range(3) for j in range(i, 3)}
@@ -96,7 +96,7 @@ def _ellipsoid_one(contacts, p_m, margin):
         W_i = ((1 + p·p_i) I + (p − p_i) pᵀ) / (1 + |p|²)      (3, 3)
 
     a scaled identity plus a rank-one term: a few dozen multiplies instead of a 3×3 solve
-    with 12 right-hand sides (measured 2× faster batched). W Wᵀ = Σ_i W_i W_iᵀ is summed
+    with 12 right-hand sides. W Wᵀ = Σ_i W_i W_iᵀ is summed
     from the W_i themselves, not expanded, which keeps it accurate when |p| is large
     (lengths in mm) and the expanded terms would cancel.
     """
@@ -126,23 +126,19 @@ def disturbance_ellipsoid(contacts, p_m, margin) -> Ellipsoid:
     margin   : (…) d_min = V* from :func:`solve_margin` [N]
     Returns :class:`Ellipsoid` of numpy arrays (sigma descending, axes U as columns, xi = margin·σ_min).
     """
-    contacts = Val.as_float_array("contacts", contacts, (4, 3))
-    p_m = Val.as_float_array("p_m", p_m, (3,))
-    margin = Val.as_float_array("margin", margin, allow_inf=True)  # ±inf: unbounded / degenerate
-    lead = Val.batch_shape({"contacts": contacts.shape[:-2], "p_m": p_m.shape[:-1], "margin": margin.shape})
-    flat = [
-        np.broadcast_to(contacts, lead + (4, 3)).reshape(-1, 4, 3),
-        np.broadcast_to(p_m, lead + (3,)).reshape(-1, 3),
-        np.broadcast_to(margin, lead).reshape(-1),
-    ]
-    from jaxgrasp.lp import MAX_SLICE, _on_devices, _pad_batch, bucket_size
-
+    contacts = _validate.as_float_array("contacts", contacts, (4, 3))
+    p_m = _validate.as_float_array("p_m", p_m, (3,))
+    margin = _validate.as_float_array("margin", margin, allow_inf=True)  # ±inf: unbounded / degenerate
+    lead = _validate.batch_shape({"contacts": contacts.shape[:-2], "p_m": p_m.shape[:-1], "margin": margin.shape})
+    flat = _batch.flatten(lead, (contacts, 2), (p_m, 1), (margin, 0))
     n = flat[0].shape[0]
     parts = []
-    for lo in range(0, n, MAX_SLICE):  # bounded working memory for large batches
-        sl = [a[lo : lo + MAX_SLICE] for a in flat]
-        k, nb = sl[0].shape[0], bucket_size(sl[0].shape[0])
-        out = _on_devices(_ellipsoid_kernel, _pad_batch(sl, k, nb, device=False), nb)  # split across the cores
+    for lo in range(0, n, _batch.MAX_SLICE):  # bounded working memory for large batches
+        sl = [a[lo : lo + _batch.MAX_SLICE] for a in flat]
+        k, nb = sl[0].shape[0], _batch.bucket_size(sl[0].shape[0])
+        out = _batch.on_devices(
+            _ellipsoid_kernel, _batch.pad_batch(sl, k, nb, device=False), nb
+        )  # split across the cores
         parts.append(jax.tree_util.tree_map(lambda x: x[:k], out))
     res = parts[0] if len(parts) == 1 else jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, 0), *parts)
     return jax.tree_util.tree_map(lambda x: x.reshape(lead + x.shape[1:]), res)

@@ -52,8 +52,8 @@ def equilibrium(contacts: jnp.ndarray, p_m: jnp.ndarray, mg: jnp.ndarray) -> tup
 
 def equilibrium_np(contacts, p_m, mg) -> tuple[np.ndarray, np.ndarray]:
     """:func:`equilibrium` in numpy, for host-side callers with varying batch sizes: the
-    same A_e (…, 6, 12) and b_e (…, 6), without ~40 eager JAX dispatches per call (replacing
-    them cut the sample batch's glue from 5.6 to 3.3 s) and without a compile per batch shape."""
+    same A_e (…, 6, 12) and b_e (…, 6), without ~40 eager JAX dispatches per call and without
+    a compile per batch shape."""
     p = np.asarray(contacts, dtype=np.float64)  # (…, 4, 3)
     pm = np.asarray(p_m, dtype=np.float64)
     mg = np.asarray(mg, dtype=np.float64)

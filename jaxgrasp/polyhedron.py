@@ -33,7 +33,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp import (
+    _batch,
+    _jax,  # noqa: F401  (float64)
+)
 from jaxgrasp import _validate as V
 
 #: Edge maxima above this are clipped (N): a joint that cannot resist a direction at all
@@ -170,8 +173,6 @@ def _batched(fn, n_core: int):
         shapes = [np.shape(x)[: np.ndim(x) - c] for x, c in zip(arrays, core_ndims)]
         lead = np.broadcast_shapes(*shapes)
         if V.is_concrete(*arrays):
-            from jaxgrasp.lp import _host, _pad_batch, bucket_size
-
             flat = [
                 np.broadcast_to(np.asarray(x, np.float64), lead + np.shape(x)[np.ndim(x) - c :]).reshape(
                     (-1,) + np.shape(x)[np.ndim(x) - c :]
@@ -179,7 +180,7 @@ def _batched(fn, n_core: int):
                 for x, c in zip(arrays, core_ndims)
             ]
             n = flat[0].shape[0]
-            out = _host(kernel(K)(*_pad_batch(flat, n, bucket_size(n, minimum=8))))
+            out = _batch.host(kernel(K)(*_batch.pad_batch(flat, n, _batch.bucket_size(n, minimum=8))))
             return tuple(o[:n].reshape(lead + o.shape[1:]) for o in out)
         arrays = [jnp.asarray(x, jnp.float64) for x in arrays]
         flat = [

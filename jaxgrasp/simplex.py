@@ -1,6 +1,7 @@
 """Batched primal simplex for the inequality-form LP  max w[-1]  s.t.  M w <= c  (w ∈ R^7).
 
-This is the fast path of :mod:`jaxgrasp.lp`. The LP has only 7 variables and ~60 rows, so a
+The fast path of the engine's force LPs (:mod:`jaxgrasp._fallback` drives it, the IPM of
+:mod:`jaxgrasp._ipm` takes what it leaves). The LP has only 7 variables and ~60 rows, so a
 vertex method is far cheaper per step than an interior-point iteration: a pivot costs one
 product M·d (7×m, through the factored :class:`Blocks`) and a rank-one update of the 7×7
 basis inverse, against the IPM's normal matrix (7×7×m) and several products.
@@ -8,8 +9,10 @@ basis inverse, against the IPM's normal matrix (7×7×m) and several products.
 * Phase 0 starts from a feasible point with seven *virtual* rows e_j·w = w0_j (basis inverse
   = I) and pivots each of them out, moving so that the objective never decreases, until the
   basis is made of real rows (a vertex).
-* Phase 1 is Dantzig's rule: the basic row with the most negative multiplier leaves, the
-  first row hit along the edge enters.
+* Phase 1 picks the leaving row by steepest edge: among the basic rows with a negative
+  multiplier, the one whose edge raises the objective fastest per unit length; the first
+  row hit along the edge enters (ratio test). Phase 0 uses the same rate among the virtual
+  rows.
 * The right-hand side is perturbed by ~1e-11 relative (random, fixed seed) so that
   degenerate vertices, common in max–min problems, do not make the method cycle; the final
   vertex is recomputed from the unperturbed data and certified by the caller (KKT check).
@@ -187,8 +190,7 @@ class SimplexResult(NamedTuple):
 
 
 #: LPs per chunk: a chunk's data (~4.5 kB per LP) stays in the L2 cache through its pivots,
-#: and a slow LP holds up only its own chunk. Measured 1.75× faster than one loop over the
-#: whole batch on the 2-core development machine.
+#: and a slow LP holds up only its own chunk (bench/README.md, "The engine", has the figures).
 CHUNK = 128
 
 
@@ -221,8 +223,7 @@ def solve(M, c, mask, start: Resume, cnorm, max_pivots: int, key_seed: int = 0) 
 def row_buckets(R: int) -> tuple[int, ...]:
     """Rows per finger the pivot loop may run a chunk with (ascending, the last is R).
 
-    A pivot's cost grows with the rows it scans (measured on 2,560 LPs, 13 pivots: 14.8, 23.3,
-    26.7, 32.0 ms at R = 8, 12, 16, 20), and padding rows (masked: a = 0, b = +inf) at the end
+    A pivot's cost grows with the rows it scans, and padding rows (masked: a = 0, b = +inf) at the end
     of every finger can be cut off without changing a pivot. So a chunk whose LPs all end
     their fingers' real rows by R_k runs the loop on the first R_k rows. At most three
     shorter sizes (multiples of 4), so the compiled loop has at most four variants.

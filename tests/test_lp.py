@@ -450,18 +450,17 @@ def test_resistance_bad_input(resist_instances):
 def test_row_order_groups_by_rows_used(lp_instances):
     """Sorted by the rows they use, the LPs form runs of one bucket each; a batch that all
     uses one bucket is left alone."""
-    from jaxgrasp import lp as L
-    from jaxgrasp import simplex
+    from jaxgrasp import _batch, simplex
 
     b_f = lp_instances.b_f
-    order = L._row_order(b_f)
+    order = _batch.row_order(b_f)
     assert order is not None and np.array_equal(np.sort(order), np.arange(len(b_f)))
     used = (np.isfinite(b_f) * np.arange(1, b_f.shape[-1] + 1)).max(axis=(1, 2))
     k = np.searchsorted(np.asarray(simplex.row_buckets(b_f.shape[-1])), used)
     assert (np.diff(k[order]) >= 0).all()
     assert len(np.unique(k)) >= 2, "the shared set should mix polyhedron sizes"
     same = np.flatnonzero(k == k[0])
-    assert L._row_order(b_f[same]) is None
+    assert _batch.row_order(b_f[same]) is None
 
 
 def test_padding_rows_change_nothing(lp_instances, lp_engine):
@@ -498,7 +497,7 @@ def test_grasp_nullspace_matches_householder():
     """The 3×9 null space of a grasp-map A_e against the general 6×12 Householder one: the
     same least-norm f0, the same projector N Nᵀ, orthonormal, A_e N = 0, the same rank test,
     also for collinear contacts (rank-deficient) and tiny or far-away grasps."""
-    from jaxgrasp import lp as L
+    from jaxgrasp import _linalg
     from jaxgrasp.equilibrium import equilibrium
 
     inst = I.random_instances(200, seed=77)
@@ -509,9 +508,9 @@ def test_grasp_nullspace_matches_householder():
     mg = np.concatenate([inst.mg, inst.mg[:20], inst.mg, inst.mg])
     pm = np.concatenate([inst.p_m, line.mean(axis=1), inst.p_m * 1e-3, inst.p_m + 20.0])
     A_e, b_e = (np.asarray(x) for x in jax.vmap(equilibrium)(cs, pm, mg))
-    assert bool(np.all(jax.vmap(L._is_grasp_map)(A_e)))
-    Ng, fg, og = (np.asarray(x) for x in jax.vmap(L._grasp_nullspace)(A_e, b_e))
-    Nh, fh, oh = (np.asarray(x) for x in jax.vmap(L._householder_nullspace)(A_e, b_e))
+    assert bool(np.all(jax.vmap(_linalg.is_grasp_map)(A_e)))
+    Ng, fg, og = (np.asarray(x) for x in jax.vmap(_linalg.grasp_nullspace)(A_e, b_e))
+    Nh, fh, oh = (np.asarray(x) for x in jax.vmap(_linalg.householder_nullspace)(A_e, b_e))
     assert np.array_equal(og, oh) and not og[200:220].any() and og[:200].all()
     ok = og
     scale = np.abs(b_e).max(axis=1, keepdims=True) + np.abs(A_e).max(axis=(1, 2))[:, None] * np.abs(fh).max(
@@ -526,7 +525,7 @@ def test_grasp_nullspace_matches_householder():
     bent[0, 0, 0] = 1.0 + 1e-12
     bent[1, 4, 3] += 1e-9  # a moment block that is not skew
     bent[2, 1, 3] = 0.5
-    assert not np.asarray(jax.vmap(L._is_grasp_map)(bent)).any()
+    assert not np.asarray(jax.vmap(_linalg.is_grasp_map)(bent)).any()
 
 
 def test_solve_margin_general_A_e(lp_instances, lp_highs):

@@ -1,7 +1,7 @@
 """The simplex fast path against the interior-point path of the same LPs (and HiGHS via test_lp).
 
 Both solve ``max t s.t. M w <= c`` built by :mod:`jaxgrasp.lp` from the shared instances; the
-IPM + crossover is the slow, independent method next to the fast one. Also: a highly
+IPM + crossover (:mod:`jaxgrasp._ipm`) is the slow, independent method next to the fast one. Also: a highly
 degenerate LP (symmetric cones, many ties at the optimum) where an unperturbed simplex
 would cycle.
 """
@@ -11,21 +11,22 @@ from __future__ import annotations
 import numpy as np
 
 import jaxgrasp.lp as L
-from jaxgrasp import equilibrium, exact_polyhedron, solve_margin
+from jaxgrasp import _batch, _ipm, equilibrium, exact_polyhedron, simplex, solve_margin
+from jaxgrasp._fallback import SIMPLEX_PIVOTS, simplex_pass
 
 
 def _lp(inst):
-    args = L._pad_batch([inst.A_e, inst.b_e, inst.A_f, inst.b_f], len(inst.A_e), L.bucket_size(len(inst.A_e)))
+    args = _batch.pad_batch([inst.A_e, inst.b_e, inst.A_f, inst.b_f], len(inst.A_e), _batch.bucket_size(len(inst.A_e)))
     lp, N, f0, rank_ok, scale = L._margin_lp_b(*args)
     return lp, np.asarray(scale), np.asarray(rank_ok)
 
 
 def test_simplex_equals_ipm(lp_instances):
     lp, scale, rank_ok = _lp(lp_instances)
-    (y_s, t_s, z_s, cert_s, piv), _, _ = L._host(
-        L._simplex_pass(lp, L.simplex.fresh(L._margin_start(lp)), sum(L.SIMPLEX_PIVOTS))
+    (y_s, t_s, z_s, cert_s, piv), _, _ = _batch.host(
+        simplex_pass(lp, simplex.fresh(L._margin_start(lp)), sum(SIMPLEX_PIVOTS))
     )
-    y_i, t_i, z_i, cert_i, done_i, it = L._solve_lp_ipm(lp)
+    y_i, t_i, z_i, cert_i, done_i, it = _ipm.solve(lp)
     both = cert_s & (cert_i | done_i) & rank_ok
     assert both.mean() > 0.95, f"only {both.mean():.3f} certified by both paths"
     V_s, V_i = t_s * scale, t_i * scale
@@ -39,11 +40,11 @@ def test_simplex_equals_ipm(lp_instances):
 def test_resumed_passes_equal_one_pass(lp_instances):
     """Stopping a pass and resuming from its basis ends where one uninterrupted pass ends."""
     lp, scale, rank_ok = _lp(lp_instances)
-    start = L.simplex.fresh(L._margin_start(lp))
-    (_, t1, _, c1, p1), _, _ = L._host(L._simplex_pass(lp, start, 60))
-    (_, _, _, c_a, p_a), active, resume = L._host(L._simplex_pass(lp, start, 5))
+    start = simplex.fresh(L._margin_start(lp))
+    (_, t1, _, c1, p1), _, _ = _batch.host(simplex_pass(lp, start, 60))
+    (_, _, _, c_a, p_a), active, resume = _batch.host(simplex_pass(lp, start, 5))
     assert active.mean() > 0.5  # the short pass really stopped most LPs mid-way
-    (_, t2, _, c2, p2), _, _ = L._host(L._simplex_pass(lp, resume, 55))
+    (_, t2, _, c2, p2), _, _ = _batch.host(simplex_pass(lp, resume, 55))
     done = c1 & c2
     assert done.mean() > 0.95
     assert np.array_equal(p1[done], p2[done])  # the same pivot path
