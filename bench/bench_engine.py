@@ -10,10 +10,14 @@ On the same N seeded random instances (tests/instances.py) in one process:
 3. the ratio;
 4. peak memory per 100,000 grasps: a subprocess builds a 100,000 batch (tiled from N
    instances), records ru_maxrss after import and after building the inputs, runs the
-   engine, and reports the peak RSS minus the post-import baseline.
+   engine, and reports the peak RSS minus the post-import baseline;
+5. with ``--against DIR``: the engine of another checkout (e.g. the main branch) loaded in
+   the same process beside this one, both timed on the same batch in alternation (``--repeat``
+   rounds, each round one run of each), best of each and their ratio: a before/after check
+   that a noisy machine does not skew.
 
 Usage: python bench/bench_engine.py [--n 10000] [--repeat 5] [--highs-n N] [--quick]
-       [--mem-n 100000] [--no-mem] [--watchdog 1800]
+       [--mem-n 100000] [--no-mem] [--against DIR] [--watchdog 1800]
 """
 
 from __future__ import annotations
@@ -56,12 +60,67 @@ def _block(tree):
     return jax.block_until_ready(tree)
 
 
-def _engine(inst):
+def _engine(inst, jg=None):
     import jaxgrasp
 
-    res = jaxgrasp.solve_margin(inst.A_e, inst.b_e, inst.A_f, inst.b_f)
-    ell = jaxgrasp.disturbance_ellipsoid(inst.contacts, inst.p_m, res.margin)
+    jg = jg or jaxgrasp
+    res = jg.solve_margin(inst.A_e, inst.b_e, inst.A_f, inst.b_f)
+    ell = jg.disturbance_ellipsoid(inst.contacts, inst.p_m, res.margin)
     return _block((res, ell))
+
+
+class _Checkout:
+    """Another checkout's ``jaxgrasp``, imported beside this one in the same process.
+
+    Its modules are imported under the same names, so they are kept in a dict of their own
+    and swapped into ``sys.modules`` around each call (a module that imports lazily, inside
+    a function, must find its own siblings). Use ``with other: other.jg.solve_margin(...)``.
+    """
+
+    def __init__(self, root: Path):
+        mine = {k: v for k, v in sys.modules.items() if k == "jaxgrasp" or k.startswith("jaxgrasp.")}
+        for k in mine:
+            del sys.modules[k]
+        sys.path.insert(0, str(root))
+        try:
+            import jaxgrasp as other
+        finally:
+            sys.path.remove(str(root))
+        if not Path(other.__file__).resolve().is_relative_to(root.resolve()):
+            raise SystemExit(f"--against {root}: imported jaxgrasp from {other.__file__}, not from that checkout")
+        self.jg = other
+        self.modules = {k: v for k, v in sys.modules.items() if k == "jaxgrasp" or k.startswith("jaxgrasp.")}
+        self._mine = mine
+        self._swap(self._mine)
+
+    def _swap(self, mods):
+        for k in [k for k in sys.modules if k == "jaxgrasp" or k.startswith("jaxgrasp.")]:
+            del sys.modules[k]
+        sys.modules.update(mods)
+
+    def __enter__(self):
+        self._swap(self.modules)
+        return self
+
+    def __exit__(self, *exc):
+        self._swap(self._mine)
+
+
+def _interleaved(inst, other: _Checkout, repeat: int):
+    """Best times (s) of this engine and the other checkout's, timed in alternation."""
+    with other:
+        _engine(inst, other.jg)  # compile (or load) outside the timing
+    _engine(inst)
+    mine, theirs = [], []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        _engine(inst)
+        mine.append(time.perf_counter() - t0)
+        with other:
+            t0 = time.perf_counter()
+            _engine(inst, other.jg)
+            theirs.append(time.perf_counter() - t0)
+    return mine, theirs
 
 
 def _highs_problems(inst, n):
@@ -140,6 +199,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-mem", action="store_true", help="skip the memory subprocess")
     ap.add_argument("--quick", action="store_true", help="n=2000, HiGHS on 500, repeat 3, memory on 20000")
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--against", type=Path, default=None, help="another checkout to time in alternation")
     ap.add_argument("--_mem-child", dest="mem_child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--watchdog", type=float, default=1800, help="abort with a traceback after this many s (0: off)")
     args = ap.parse_args(argv)
@@ -191,6 +251,15 @@ def main(argv=None) -> int:
         f"engine steady state: best {best * 1e3:.1f} ms of {[round(t * 1e3, 1) for t in times]} ms "
         f"-> {rate:,.0f} grasps/s (margin LP + forces + ellipsoid), converged {conv:.2%}"
     )
+    if args.against is not None:
+        other = _Checkout(args.against)
+        mine, theirs = _interleaved(inst, other, args.repeat)
+        print(
+            f"interleaved against {args.against} ({args.repeat} rounds): this checkout best "
+            f"{min(mine) * 1e3:.1f} ms of {[round(t * 1e3, 1) for t in mine]}, the other best "
+            f"{min(theirs) * 1e3:.1f} ms of {[round(t * 1e3, 1) for t in theirs]}; "
+            f"this / other = {min(mine) / min(theirs):.3f}"
+        )
     # LP alone, for the like-for-like ratio
     lp_times = []
     for _ in range(args.repeat):

@@ -69,16 +69,19 @@ class _State(NamedTuple):
 
 
 def _Mw(lp: LP, y, t):
+    """M w (4, R) for w = (y (6,), t ())."""
     df = jnp.sum(lp.N4 * y[None, None, :], axis=-1)  # (4, 3)
     return jnp.sum(lp.Ah * df[:, None, :], axis=-1) + lp.a_t * t
 
 
 def _MTz(lp: LP, z, z_cap):
+    """Mᵀ z for row multipliers z (4, R) and the cap's z_cap: the y part (6,) and the t part ()."""
     u = jnp.sum(lp.Ah * z[..., None], axis=1)  # (4, 3)
     return jnp.sum(lp.N4 * u[:, :, None], axis=(0, 1)), jnp.sum(lp.a_t * z) + z_cap
 
 
 def _residuals(lp: LP, st: _State):
+    """Dual residuals (y part (6,), t part ()) and primal residuals (rows (4, R), cap ())."""
     ry, rt = _MTz(lp, st.z, st.z_cap)
     rt = rt - 1.0  # g = -e_t
     r_p = jnp.where(lp.mask, _Mw(lp, st.y, st.t) + st.s - lp.c, 0.0)
@@ -136,7 +139,7 @@ def _ipm_init(lp: LP) -> _State:
 
 
 def _ipm_step(lp: LP, st: _State) -> _State:
-    """One Mehrotra predictor–corrector step; a converged (done) grasp is left unchanged."""
+    """One Mehrotra predictor–corrector step; a converged (done) LP is left unchanged."""
     mask = lp.mask
     m_eff = jnp.sum(mask, dtype=lp.c.dtype) + 1.0
     s, z = st.s, st.z
@@ -205,7 +208,10 @@ def _ipm_step(lp: LP, st: _State) -> _State:
 
 
 def _vertex(Mfull, c, mask, rows, t_ipm, t_cap):
-    """Solve the rows ``rows`` (7,) as equalities; (w, z_B, certified)."""
+    """Solve the rows ``rows`` (7,) of Mfull (m, 7) w <= c (m,) as equalities.
+
+    Returns (w (7,), z_B (7,) their multipliers, certified: primal and dual feasible, below
+    the cap, and t within 1e-6 of the IPM's t_ipm)."""
     MB, cB = Mfull[rows], c[rows]
     g = jnp.zeros((7,), c.dtype).at[-1].set(-1.0)
     w = _linalg.solve(MB, cB)
@@ -251,12 +257,8 @@ def _crossover(lp: LP, st: _State):
     return jnp.where(ok, w[:6], st.y), jnp.where(ok, w[-1], st.t), jnp.where(ok, z, st.z), ok
 
 
-#: The first pass stops here; the few grasps still running get a second pass of their own.
-FIRST_PASS_ITERS = 24
-
-
 def _run_ipm(lp: LP, st: _State, max_iters: int) -> _State:
-    """IPM over a batch (leading axis B); stops when every grasp is done or at max_iters."""
+    """IPM over a batch (leading axis B); stops when every LP is done or at max_iters."""
     step = jax.vmap(_ipm_step)
 
     def cond(carry):
@@ -287,8 +289,7 @@ def _finish(lp: LP, st: _State):
 
 
 def solve(lp: LP):
-    """Batched IPM + crossover. lp: :class:`LP`, leaves with leading axis B (a multiple of
-    :data:`jaxgrasp._batch.STRAGGLER_BUCKET` or any size; one compile per size).
+    """Batched IPM + crossover. lp: :class:`LP`, leaves with leading axis B (one compile per B).
 
     Returns numpy (y (B, 6), t (B,), z (B, 4, R), certified (B,): crossover vertex with a
     KKT certificate, ipm_done (B,): gap and residuals below :data:`TOL`, iterations (B,)).

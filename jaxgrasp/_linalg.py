@@ -95,14 +95,13 @@ def cholesky_solve(H: jnp.ndarray, rhs_list: list[jnp.ndarray]) -> list[jnp.ndar
 
 
 def householder(A_e: jnp.ndarray):
-    """Householder QR of A_eᵀ (12, 6) = Q R, unrolled, Q kept as its six reflections.
+    """Householder QR of Aᵀ = Q R for A (n, m), n <= m (A_e (6, 12), or the (3, 9) of
+    :func:`grasp_nullspace`), unrolled, Q kept as its n reflections.
 
-    Returns vs (six unit vectors, lengths 12…7), R (6, 6) upper triangular, rank_ok (bool:
-    every |R_kk| is above 1e-10 of the largest entry, i.e. the contacts span a full-rank
-    grasp map). Written for any A (n, m), n <= m (here (6, 12) or the (3, 9) of
-    :func:`grasp_nullspace`). Column updates without ever forming Q: less memory traffic per
-    batch element than updating (m, n)/(m, m) arrays in place. Not LAPACK's QR: its custom
-    call wedged XLA:CPU under pmap.
+    Returns vs (n unit vectors, lengths m … m−n+1), R (n, n) upper triangular, rank_ok (bool:
+    every |R_kk| is above 1e-10 of A's largest entry; for A_e: the contacts span a full-rank
+    grasp map). Column updates without ever forming Q: less memory traffic per batch element
+    than updating (m, n)/(m, m) arrays in place.
     """
     X = A_e.T
     m, n = X.shape
@@ -125,7 +124,7 @@ def householder(A_e: jnp.ndarray):
 
 
 def q_apply(vs, Y: jnp.ndarray) -> jnp.ndarray:
-    """Q Y = H_0 H_1 … H_5 Y for Y (12, c)."""
+    """Q Y = H_0 H_1 … H_{n−1} Y for Y (m, c), the reflections vs of :func:`householder`."""
     for k in reversed(range(len(vs))):
         v, Yk = vs[k], Y[k:]
         Y = jnp.concatenate([Y[:k], Yk - 2.0 * v[:, None] * sum_minor((v[:, None] * Yk).T)[None, :]], 0)
@@ -133,7 +132,8 @@ def q_apply(vs, Y: jnp.ndarray) -> jnp.ndarray:
 
 
 def forward_sub(R, rank_ok, b):
-    """u = R^{-T} b (6,), forward substitution."""
+    """u = R^{-T} b (n,) by forward substitution, R (n, n) upper triangular, b (n,). Where
+    rank_ok is False the diagonal is replaced by 1 (u is then finite but meaningless)."""
     n = R.shape[0]
     u = []
     for i in range(n):
@@ -145,14 +145,15 @@ def forward_sub(R, rank_ok, b):
 
 
 def least_norm(vs, R, rank_ok, b):
-    """Least-norm f with A_e f = b, from A_e = Rᵀ Q1ᵀ: f = Q1 R^{-T} b = Q [u; 0]."""
+    """Least-norm f (m,) with A f = b (n,), from A = Rᵀ Q1ᵀ: f = Q1 R^{-T} b = Q [u; 0]."""
     u = forward_sub(R, rank_ok, b)
     pad = jnp.zeros((vs[0].shape[0] - u.shape[0],), u.dtype)
     return q_apply(vs, jnp.concatenate([u, pad])[:, None])[:, 0]
 
 
 def householder_nullspace(A_e: jnp.ndarray, b_e: jnp.ndarray, qr=None):
-    """Orthonormal null space N (12, 6), least-norm solution f0 (12,) of A_e f = b_e, rank_ok.
+    """Orthonormal null space N (12, 6) and least-norm solution f0 (12,) of A_e f = b_e, for
+    A_e (6, 12), b_e (6,); and rank_ok (see :func:`householder`). Every solution is f0 + N y.
 
     qr : the factors of :func:`householder` when the caller already has them."""
     vs, R, rank_ok = householder(A_e) if qr is None else qr

@@ -208,7 +208,7 @@ def directions(D: int = 14) -> np.ndarray:
 
 
 def highs_reference(inst: Instances) -> dict:
-    """HiGHS V*, forces and status for every instance (about 2 ms each)."""
+    """HiGHS V*, forces and status for every instance (one linprog each: the slow part of a test run)."""
     n = len(inst)
     V = np.full(n, np.nan)
     F = np.full((n, 4, 3), np.nan)
