@@ -292,7 +292,9 @@ def solve(lp: LP):
     """Batched IPM + crossover. lp: :class:`LP`, leaves with leading axis B (one compile per B).
 
     Returns numpy (y (B, 6), t (B,), z (B, 4, R), certified (B,): crossover vertex with a
-    KKT certificate, ipm_done (B,): gap and residuals below :data:`TOL`, iterations (B,)).
+    KKT certificate, ipm_done (B,): the IPM stopped, with gap and residuals below :data:`TOL`
+    or at a step that would have left finite values (the LP keeps its last finite point),
+    iterations (B,)).
     Where certified is False, (y, t, z) is the IPM's last point.
     """
     st = _batch.host(_ipm_first(lp))

@@ -20,8 +20,9 @@ thousands of grasps at once:
 4. What the simplex leaves uncertified goes to the interior-point method with crossover
    (:mod:`jaxgrasp._ipm`); :mod:`jaxgrasp._fallback` is that driver.
 
-``converged`` is true only with a KKT certificate (simplex or crossover) or an IPM duality
-gap and residuals below :data:`_ipm.TOL` (1e-10, relative); everything else reports
+``converged`` is true only with a KKT certificate (simplex or crossover) or when the IPM
+stopped (duality gap and residuals below :data:`_ipm.TOL`, 1e-10 relative, or, rarely, at a
+step that would turn non-finite: see :func:`_ipm.solve`); everything else reports
 ``converged = False`` (status 2).
 
 :func:`disturbance_resistance` solves, per grasp and direction u, the LP of the largest
