@@ -1,7 +1,7 @@
 """Accuracy of the batched force LP (jaxgrasp.solve_margin) against scipy HiGHS.
 
 Draws N seeded random grasp instances (tests/instances.py: exact and paper polyhedra, K in
-{4, 6, 8, 12}, about a third with V* < 0), solves them in one engine batch and one by one with
+{4, 6, 8, 12}, about 40 % with V* < 0), solves them in one engine batch and one by one with
 HiGHS (tight 1e-10 feasibility tolerances), and prints:
 
 - the share of instances with |V - V_HiGHS| <= 1e-6·max(1, |V_HiGHS|), the worst error;

@@ -15,8 +15,9 @@ A grasp instance (all in Σ_h, SI):
   padded with (a = 0, b = +inf) rows to a common R.
 
 A share (about 15 %) is built to be infeasible (V* < 0): tiny torque caps, a very heavy
-object, or all normals on one side with the gravity pushing the same way. The truth is
-always HiGHS's answer, the ``kind`` label is only how the instance was drawn.
+object, or all normals on one side with the gravity pushing the same way. Many of the others
+turn out infeasible too: in all about 40 % of a set have V* < 0. The truth is always
+HiGHS's answer, the ``kind`` label is only how the instance was drawn.
 """
 
 from __future__ import annotations
