@@ -25,9 +25,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import yaml
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp._validate import load_yaml_mapping, parse_yaml_mapping
 
 N_FINGERS = 4
 N_JOINTS = 5
@@ -246,24 +246,11 @@ def _check_drives(source: str, drives: Any, tau_max: np.ndarray) -> None:
 def load_hand(path: str | os.PathLike) -> Hand:
     """Load a hand YAML file (schema: ``jaxgrasp/data/paper_hand.yaml``) and check it.
 
-    Raises ValueError naming the file and the field for an unreadable file, invalid YAML, or a
-    missing, unknown, non-finite or wrongly shaped field.
+    Raises ValueError naming the file (and the field or YAML line) for a missing or unreadable
+    file, invalid YAML, or a missing, unknown, non-finite or wrongly shaped field.
     """
     source = os.fspath(path)
-    try:
-        with open(source, encoding="utf-8") as fh:
-            text = fh.read()
-    except OSError as exc:
-        raise ValueError(f"{source}: cannot read hand file ({exc.strerror or exc})") from None
-    return _from_text(text, source)
-
-
-def _from_text(text: str, source: str) -> Hand:
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{source}: invalid YAML ({exc})") from None
-    return hand_from_dict(data, source)
+    return hand_from_dict(load_yaml_mapping(source, what="hand file"), source)
 
 
 _PAPER_HAND: Hand | None = None
@@ -274,5 +261,6 @@ def paper_hand() -> Hand:
     global _PAPER_HAND
     if _PAPER_HAND is None:
         res = importlib.resources.files("jaxgrasp").joinpath("data").joinpath("paper_hand.yaml")
-        _PAPER_HAND = _from_text(res.read_text(encoding="utf-8"), "jaxgrasp/data/paper_hand.yaml")
+        source = "jaxgrasp/data/paper_hand.yaml"
+        _PAPER_HAND = hand_from_dict(parse_yaml_mapping(res.read_text(encoding="utf-8"), source), source)
     return _PAPER_HAND

@@ -28,7 +28,8 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
-import yaml
+
+from jaxgrasp._validate import load_yaml_mapping
 
 
 class CaptureError(ValueError):
@@ -103,18 +104,6 @@ def _matrix(where: str, field: str, v, shape) -> np.ndarray:
     return a
 
 
-def _yaml(path: Path, label: str) -> dict:
-    if not path.is_file():
-        raise CaptureError(f"{label}: {path}: missing")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise CaptureError(f"{label}: {path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-    if not isinstance(data, dict):
-        raise CaptureError(f"{label}: {path}: expected a mapping")
-    return data
-
-
 def _image(path: Path, label: str) -> np.ndarray:
     import cv2
 
@@ -135,7 +124,7 @@ CALIB_KEYS = {"image_size", "K1", "D1", "K2", "D2", "R", "T"}
 
 def _view(vdir: Path, label: str, scale: float, need_pose: bool) -> View:
     cal_path = vdir / "calibration.yaml"
-    cal = _yaml(cal_path, label)
+    cal = load_yaml_mapping(cal_path, error=CaptureError, label=label)
     where = f"{label}: {cal_path}"
     missing = sorted(CALIB_KEYS - set(cal))
     if missing:
@@ -156,7 +145,7 @@ def _view(vdir: Path, label: str, scale: float, need_pose: bool) -> View:
         raise CaptureError(f"{where}: T: the baseline is zero")
     pose_path = vdir / "camera_pose.yaml"
     if pose_path.is_file():
-        pose = _yaml(pose_path, label)
+        pose = load_yaml_mapping(pose_path, error=CaptureError, label=label)
         if "camera_pose" not in pose:
             raise CaptureError(f"{label}: {pose_path}: camera_pose: missing")
         Tw = _matrix(f"{label}: {pose_path}", "camera_pose", pose["camera_pose"], (4, 4)).copy()

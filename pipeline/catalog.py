@@ -20,7 +20,7 @@ import math
 import re
 from pathlib import Path
 
-import yaml
+from jaxgrasp._validate import load_yaml_mapping
 
 PART_KEYS = {"id", "mesh", "capture", "unit", "mass_kg", "density_kg_m3", "friction"}
 TOP_KEYS = {"hand", "parts"}
@@ -103,14 +103,7 @@ def load_catalog(path) -> Catalog:
     """Read and validate a catalog. Raises CatalogError when the file itself is unusable;
     problems of single parts land in ``Catalog.errors`` and the part is left out."""
     path = Path(path)
-    if not path.is_file():
-        raise CatalogError(f"{path}: catalog file not found")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise CatalogError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-    if not isinstance(data, dict):
-        raise CatalogError(f"{path}: expected a mapping with 'hand' and 'parts'")
+    data = load_yaml_mapping(path, what="catalog file", error=CatalogError)
     unknown = sorted(set(data) - TOP_KEYS)
     if unknown:
         raise CatalogError(f"{path}: unknown key(s) {', '.join(unknown)} (allowed: hand, parts)")

@@ -136,7 +136,7 @@ def _copy(src, tmp_path, name="cap"):
         (lambda d: _edit(d / "view-00" / "calibration.yaml", lambda c: c.pop("K2")), r"calibration.yaml: missing field\(s\) K2"),
         (lambda d: _edit(d / "view-00" / "calibration.yaml", lambda c: c.update(R=[[1, 0], [0, 1]])), r"calibration.yaml: R: expected shape \(3, 3\)"),
         (lambda d: _edit(d / "view-00" / "calibration.yaml", lambda c: c.update(focal=3)), r"calibration.yaml: unknown field\(s\) focal"),
-        (lambda d: (d / "view-00" / "calibration.yaml").write_text("K1: [1, 2\n"), r"calibration.yaml: not valid YAML"),
+        (lambda d: (d / "view-00" / "calibration.yaml").write_text("K1: [1, 2\n"), r"calibration.yaml: invalid YAML at line 2"),
         (lambda d: [shutil.rmtree(p) for p in list(d.iterdir()) if p.is_dir()], r"no view \(expected left.png"),
     ],
 )  # fmt: skip

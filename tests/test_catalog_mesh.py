@@ -90,7 +90,7 @@ def test_duplicate_ids(files):
 
 @pytest.mark.parametrize(
     "text, match",
-    [("parts: [\n", "not valid YAML"), ("- 1\n- 2\n", "expected a mapping"), ("parts: []\n", "non-empty list"),
+    [("parts: [\n", "invalid YAML at line 2"), ("- 1\n- 2\n", "expected a mapping"), ("parts: []\n", "non-empty list"),
      ("hand: paper\nparts:\n  - {id: a, mesh: box.stl, mass_kg: 1, friction: 1}\nextra: 1\n", "unknown key\\(s\\) extra"),
      ("hand: nohand.yaml\nparts:\n  - {id: a, mesh: box.stl, mass_kg: 1, friction: 1}\n", "hand: file not found")],
 )  # fmt: skip

@@ -177,14 +177,22 @@ def test_load_hand_errors_name_file_and_field(tmp_path, paper_yaml, path, value,
 
 
 def test_load_hand_bad_files(tmp_path):
-    with pytest.raises(ValueError, match="cannot read hand file"):
+    with pytest.raises(ValueError, match=r"missing\.yaml: hand file not found"):
         load_hand(tmp_path / "missing.yaml")
+    with pytest.raises(ValueError, match="cannot read hand file"):
+        load_hand(tmp_path)  # a folder
     f = tmp_path / "broken.yaml"
     f.write_text("name: [unclosed\n")
-    with pytest.raises(ValueError, match=r"broken\.yaml: invalid YAML"):
+    with pytest.raises(ValueError, match=r"broken\.yaml: invalid YAML at line 2, column 1: expected ','"):
         load_hand(f)
     f.write_text("- just\n- a list\n")
-    with pytest.raises(ValueError, match=r"broken\.yaml: <top>: expected a mapping"):
+    with pytest.raises(ValueError, match=r"broken\.yaml: expected a mapping at the top level, got list"):
+        load_hand(f)
+    f.write_text("")
+    with pytest.raises(ValueError, match=r"broken\.yaml: expected a mapping at the top level, got an empty file"):
+        load_hand(f)
+    f.write_bytes(b"name: \xff\n")
+    with pytest.raises(ValueError, match=r"broken\.yaml: cannot read hand file \(not UTF-8 text"):
         load_hand(f)
 
 
