@@ -21,19 +21,54 @@ Importing the package turns on float64 in JAX (see :mod:`jaxgrasp._jax`).
 
 from jaxgrasp import _jax  # noqa: F401  (float64 before anything else)
 from jaxgrasp._jax import enable_compilation_cache
-from jaxgrasp.ellipsoid import Ellipsoid, disturbance_ellipsoid
-from jaxgrasp.equilibrium import equilibrium, grasp_map, skew
-from jaxgrasp.lp import MarginResult, Resistance, bucket_size, default_directions, disturbance_resistance, solve_margin
-from jaxgrasp.polyhedron import Cone, exact_polyhedron, friction_cone, paper_polyhedron, triples_polyhedron
-
-try:  # written alongside; keep the LP usable while they land
-    from jaxgrasp.control import ControlGains, estimate_error_bound, estimate_force, ik_fixed_q34
-    from jaxgrasp.control import simulate as simulate_control
-    from jaxgrasp.hand import Hand, load_hand, paper_hand
-    from jaxgrasp.kinematics import finger_fk, finger_ik, finger_jacobian
-    from jaxgrasp.synthesis import Grasp, ObjectModel, SynthesisOptions, SynthesisResult, synthesize
-except ImportError:  # pragma: no cover
-    pass
+from jaxgrasp.control import (
+    ControlGains,
+    estimate_error_bound,
+    estimate_force,
+    ik_fixed_q34,
+)
+from jaxgrasp.control import simulate as simulate_control
+from jaxgrasp.ellipsoid import (
+    Ellipsoid,
+    disturbance_ellipsoid,
+)
+from jaxgrasp.equilibrium import (
+    equilibrium,
+    grasp_map,
+    skew,
+)
+from jaxgrasp.hand import (
+    Hand,
+    load_hand,
+    paper_hand,
+)
+from jaxgrasp.kinematics import (
+    finger_fk,
+    finger_ik,
+    finger_jacobian,
+)
+from jaxgrasp.lp import (
+    MarginResult,
+    Resistance,
+    bucket_size,
+    default_directions,
+    disturbance_resistance,
+    solve_margin,
+)
+from jaxgrasp.polyhedron import (
+    Cone,
+    exact_polyhedron,
+    friction_cone,
+    paper_polyhedron,
+    triples_polyhedron,
+)
+from jaxgrasp.synthesis import (
+    Grasp,
+    ObjectModel,
+    SynthesisOptions,
+    SynthesisResult,
+    synthesize,
+)
 
 __all__ = [
     "Cone",
@@ -64,9 +99,9 @@ __all__ = [
     "load_hand",
     "paper_hand",
     "paper_polyhedron",
-    "triples_polyhedron",
     "simulate_control",
     "skew",
     "solve_margin",
     "synthesize",
+    "triples_polyhedron",
 ]

@@ -25,12 +25,19 @@ def is_concrete(*xs) -> bool:
 
 
 def as_float_array(
-    name: str, x, trailing: tuple[int | None, ...] | None = None, *, allow_posinf: bool = False, allow_inf: bool = False
+    name: str,
+    x,
+    trailing: tuple[int | None, ...] | None = None,
+    *,
+    allow_posinf: bool = False,
+    allow_inf: bool = False,
+    batch: bool = True,
 ) -> np.ndarray:
     """Concrete float64 view of ``x`` with its trailing shape and finiteness checked.
 
     trailing : expected trailing dimensions (None = any size), e.g. ``(4, None, 3)``; None: any shape.
     allow_posinf : accept +inf (padding rows' b); allow_inf : accept ±inf. NaN is always rejected.
+    batch : accept leading (batch) dimensions before ``trailing``; False: the shape is ``trailing``.
     Raises ValueError naming ``name``: "expected a float array", "expected shape (..., 4, R, 3)",
     "contains NaN or inf (first at index [i, j]: nan)".
     """
@@ -40,8 +47,13 @@ def as_float_array(
         raise ValueError(f"{name}: expected a float array, got {type(x).__name__} ({exc})") from None
     if trailing is not None:
         nt = len(trailing)
-        if arr.ndim < nt or any(t is not None and s != t for s, t in zip(arr.shape[arr.ndim - nt :], trailing)):
-            want = "(..., " + ", ".join("R" if t is None else str(t) for t in trailing) + ")"
+        if (
+            arr.ndim < nt
+            or (not batch and arr.ndim != nt)
+            or any(t is not None and s != t for s, t in zip(arr.shape[arr.ndim - nt :], trailing))
+        ):
+            dims = ", ".join("R" if t is None else str(t) for t in trailing)
+            want = f"(..., {dims})" if batch else f"({dims})"
             raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
     # The common cases in one reduction and no temporary: a finite sum means no NaN and no
     # inf anywhere; a minimum above -inf means no NaN (it would propagate) and no -inf.

@@ -120,8 +120,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp._validate import as_float_array, as_jax_float_array, check_friction_bounds, check_nonzero
 from jaxgrasp.hand import N_FINGERS, Hand
 from jaxgrasp.kinematics import (
+    _check_index,
     _Finger,
     _fk,
     _jacobian,
@@ -185,26 +187,6 @@ _estimate_jit = jax.jit(_estimate)
 _bound_jit = jax.jit(_bound)
 
 
-def _arr(name, x, last):
-    if isinstance(x, jax.core.Tracer):
-        return x
-    try:
-        a = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected a float array, got {type(x).__name__}") from None
-    if a.ndim < len(last) or a.shape[a.ndim - len(last) :] != tuple(last):
-        raise ValueError(f"{name}: expected shape (..., {', '.join(map(str, last))}), got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name}: contains NaN or inf")
-    return jnp.asarray(a)
-
-
-def _check_friction(tau_fm, tau_fp):
-    for name, t in (("tau_fm", tau_fm), ("tau_fp", tau_fp)):
-        if not isinstance(t, jax.core.Tracer) and np.any(np.asarray(t) < 0):
-            raise ValueError(f"{name}: friction bounds must be >= 0 (Υ = [-tau_fm, tau_fp])")
-
-
 def estimate_force(J, tau, tau_fm, tau_fp) -> jax.Array:
     """Grasping-force estimate (47) with the joint friction at the mean of Υ (48).
 
@@ -215,9 +197,9 @@ def estimate_force(J, tau, tau_fm, tau_fp) -> jax.Array:
     >= 0, the largest friction in the negative and positive joint directions. Returns (…, 3) [N],
     the force the finger applies on the object in the frame of J.
     """
-    J, tau = _arr("J", J, (3, 4)), _arr("tau", tau, (4,))
-    tau_fm, tau_fp = _arr("tau_fm", tau_fm, (4,)), _arr("tau_fp", tau_fp, (4,))
-    _check_friction(tau_fm, tau_fp)
+    J, tau = as_jax_float_array("J", J, (3, 4)), as_jax_float_array("tau", tau, (4,))
+    tau_fm, tau_fp = as_jax_float_array("tau_fm", tau_fm, (4,)), as_jax_float_array("tau_fp", tau_fp, (4,))
+    check_friction_bounds(tau_fm, tau_fp)
     return _estimate_jit(J, tau, tau_fm, tau_fp)
 
 
@@ -228,9 +210,9 @@ def estimate_error_bound(J, tau_fm, tau_fp) -> jax.Array:
     so |f̂ - f|_k <= Σ_j |(Jᵀ)⁺_kj| w_j (tight: τ_f at a vertex of Υ). J : (…, 3, 4); tau_fm,
     tau_fp : (…, 4). Returns (…, 3) [N].
     """
-    J = _arr("J", J, (3, 4))
-    tau_fm, tau_fp = _arr("tau_fm", tau_fm, (4,)), _arr("tau_fp", tau_fp, (4,))
-    _check_friction(tau_fm, tau_fp)
+    J = as_jax_float_array("J", J, (3, 4))
+    tau_fm, tau_fp = as_jax_float_array("tau_fm", tau_fm, (4,)), as_jax_float_array("tau_fp", tau_fp, (4,))
+    check_friction_bounds(tau_fm, tau_fp)
     return _bound_jit(J, tau_fm, tau_fp)
 
 
@@ -303,10 +285,9 @@ def ik_fixed_q34(hand: Hand, i: int, p, q34, q1, q_ref):
     controller saturates there instead of jumping. Joint limits are not checked (the squeeze
     moves the joints by a few 0.01 rad around a valid grasp).
     """
-    if not isinstance(i, int) or not 0 <= i < N_FINGERS:
-        raise ValueError(f"i: finger index must be a Python int in 0..{N_FINGERS - 1}, got {i!r}")
-    p, q_ref = _arr("p", p, (3,)), _arr("q_ref", q_ref, (4,))
-    q34, q1 = _arr("q34", q34, ()), _arr("q1", q1, ())
+    _check_index(hand, i)
+    p, q_ref = as_jax_float_array("p", p, (3,)), as_jax_float_array("q_ref", q_ref, (4,))
+    q34, q1 = as_jax_float_array("q34", q34, ()), as_jax_float_array("q1", q1, ())
     return jax.jit(_ik34)(_finger_i(hand, i), p, q34, q1, q_ref)
 
 
@@ -372,10 +353,12 @@ class SimResult(NamedTuple):
 
     settle_s: np.ndarray  #: (T,) time after which ‖f̂ - f_d‖ <= 5 % ‖f_d‖ for all fingers (= duration if never)
     settle_true_s: np.ndarray  #: (T,) the same for the true contact force
-    err_est_rel: np.ndarray  #: (T, 4) final ‖f̂ - f_d‖ / ‖f_d‖ (the controlled quantity)
-    err_true_rel: np.ndarray  #: (T, 4) final ‖f - f_d‖ / ‖f_d‖
-    est_err_rel: np.ndarray  #: (T, 4) final estimation error ‖f̂ - f‖ / ‖f_d‖
-    est_bound_rel: np.ndarray  #: (T, 4) ‖|(Jᵀ)⁺| w‖ / ‖f_d‖ at the final pose (a priori bound on est_err_rel)
+    f_hat_tracking_err_rel: np.ndarray  #: (T, 4) final ‖f̂ - f_d‖ / ‖f_d‖ (the controlled quantity)
+    f_tracking_err_rel: np.ndarray  #: (T, 4) final ‖f - f_d‖ / ‖f_d‖
+    estimation_err_rel: np.ndarray  #: (T, 4) final estimation error ‖f̂ - f‖ / ‖f_d‖
+    estimation_bound_rel: (
+        np.ndarray
+    )  #: (T, 4) ‖|(Jᵀ)⁺| w‖ / ‖f_d‖ at the final pose (a priori bound on estimation_err_rel)
     f_final: np.ndarray  #: (T, 4, 3) final true contact force [N] (Σ_i0)
     f_hat_final: np.ndarray  #: (T, 4, 3) final estimate [N]
     tau_final: np.ndarray  #: (T, 4, 4) final commanded (saturated) torque
@@ -644,15 +627,11 @@ def simulate(hand: Hand, joints, f_d_hand, normals_hand, trials: Trials, mu: flo
         raise ValueError("dither: only with mode='dither'")
     dither = (Dither() if dither is None else dither) if mode == "dither" else None
     _n_avg(gains, dither)
-    joints = np.asarray(_arr("joints", joints, (N_FINGERS, 5)))
-    f_d_hand = np.asarray(_arr("f_d_hand", f_d_hand, (N_FINGERS, 3)))
-    normals_hand = np.asarray(_arr("normals_hand", normals_hand, (N_FINGERS, 3)))
-    if normals_hand.shape != (N_FINGERS, 3) or np.any(np.linalg.norm(normals_hand, axis=-1) < 1e-12):
-        raise ValueError(f"normals_hand: expected (4, 3) non-zero normals, got shape {normals_hand.shape}")
-    if joints.shape != (N_FINGERS, 5) or f_d_hand.shape != (N_FINGERS, 3):
-        raise ValueError(f"joints/f_d_hand: expected (4, 5) and (4, 3), got {joints.shape} and {f_d_hand.shape}")
-    if np.any(np.linalg.norm(f_d_hand, axis=-1) < 1e-9):
-        raise ValueError("f_d_hand: every finger needs a non-zero force reference")
+    joints = as_float_array("joints", joints, (N_FINGERS, 5), batch=False)
+    f_d_hand = as_float_array("f_d_hand", f_d_hand, (N_FINGERS, 3), batch=False)
+    normals_hand = as_float_array("normals_hand", normals_hand, (N_FINGERS, 3), batch=False)
+    check_nonzero("normals_hand", normals_hand, "normal")
+    check_nonzero("f_d_hand", f_d_hand, "force reference (every finger needs one)", tol=1e-9)
     if duration_s <= 0 or not np.isfinite(duration_s):
         raise ValueError(f"duration_s: must be > 0, got {duration_s}")
     T = trials.k_n.shape[0]
@@ -684,10 +663,10 @@ def simulate(hand: Hand, joints, f_d_hand, normals_hand, trials: Trials, mu: flo
     return SimResult(
         settle_s=np.max(o["bad_e"], axis=1) + dt,
         settle_true_s=np.max(o["bad_t"], axis=1) + dt,
-        err_est_rel=np.linalg.norm(o["fh_end"] - f_d[None], axis=-1) / fdn,
-        err_true_rel=np.linalg.norm(o["f_end"] - f_d[None], axis=-1) / fdn,
-        est_err_rel=np.linalg.norm(o["fh_end"] - o["f_end"], axis=-1) / fdn,
-        est_bound_rel=np.linalg.norm(o["bound"], axis=-1) / fdn,
+        f_hat_tracking_err_rel=np.linalg.norm(o["fh_end"] - f_d[None], axis=-1) / fdn,
+        f_tracking_err_rel=np.linalg.norm(o["f_end"] - f_d[None], axis=-1) / fdn,
+        estimation_err_rel=np.linalg.norm(o["fh_end"] - o["f_end"], axis=-1) / fdn,
+        estimation_bound_rel=np.linalg.norm(o["bound"], axis=-1) / fdn,
         f_final=o["f_end"],
         f_hat_final=o["fh_end"],
         tau_final=o["tau"],

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp._validate import as_jax_float_array, batch_shape, check_index, check_nonzero
 from jaxgrasp.hand import N_FINGERS, Hand
 
 __all__ = [
@@ -265,44 +266,10 @@ _f_max_jit = jax.jit(_f_max)
 # --------------------------------------------------------------------------- boundary checks
 
 
-def _is_traced(*xs) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in xs)
-
-
 def _check_index(hand, i) -> None:
     if not isinstance(hand, Hand):
         raise ValueError(f"hand: expected a jaxgrasp Hand, got {type(hand).__name__}")
-    if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= int(i) < N_FINGERS:
-        raise ValueError(f"i: finger index must be a Python int in 0..{N_FINGERS - 1}, got {i!r}")
-
-
-def _arr(name: str, x, last: int | None):
-    """Check a concrete input (float, trailing dimension ``last``, finite); tracers pass through."""
-    if _is_traced(x):
-        return x
-    try:
-        a = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected a float array, got {type(x).__name__}") from None
-    if last is not None and (a.ndim < 1 or a.shape[-1] != last):
-        raise ValueError(f"{name}: expected shape (..., {last}), got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name}: contains NaN or inf")
-    return jnp.asarray(a)
-
-
-def _nonzero(name: str, v):
-    if not _is_traced(v) and np.any(np.linalg.norm(np.asarray(v), axis=-1) < 1e-12):
-        raise ValueError(f"{name}: zero-length direction vector")
-    return v
-
-
-def _batch(**shapes) -> None:
-    try:
-        np.broadcast_shapes(*shapes.values())
-    except ValueError:
-        desc = ", ".join(f"{k} batch {v}" for k, v in shapes.items())
-        raise ValueError(f"mismatched batch shapes: {desc}") from None
+    check_index("i", i, N_FINGERS)
 
 
 # --------------------------------------------------------------------------- public API
@@ -314,7 +281,7 @@ def finger_fk(hand: Hand, i: int, q) -> jax.Array:
     q : (…, 5) joints (q1..q5) [m, rad, rad, rad, m]. Returns p : (…, 3) [m].
     """
     _check_index(hand, i)
-    return _fk_jit(_finger(hand, i), _arr("q", q, 5))
+    return _fk_jit(_finger(hand, i), as_jax_float_array("q", q, (5,)))
 
 
 def finger_frames(hand: Hand, i: int, q) -> tuple[jax.Array, jax.Array]:
@@ -324,13 +291,13 @@ def finger_frames(hand: Hand, i: int, q) -> tuple[jax.Array, jax.Array]:
     +(c2 c34, -s34, s2 c34) for fingers 1, 3 (the hand's ``pad_sign``).
     """
     _check_index(hand, i)
-    return _frames_jit(_finger(hand, i), _arr("q", q, 5))
+    return _frames_jit(_finger(hand, i), as_jax_float_array("q", q, (5,)))
 
 
 def finger_jacobian(hand: Hand, i: int, q) -> jax.Array:
     """J = dp/dq of :func:`finger_fk` by ``jax.jacfwd``. q : (…, 5). Returns (…, 3, 5)."""
     _check_index(hand, i)
-    return _jacobian_jit(_finger(hand, i), _arr("q", q, 5))
+    return _jacobian_jit(_finger(hand, i), as_jax_float_array("q", q, (5,)))
 
 
 def finger_ik(hand: Hand, i: int, p, n, q1=0.0) -> IKSolution:
@@ -347,10 +314,11 @@ def finger_ik(hand: Hand, i: int, p, n, q1=0.0) -> IKSolution:
     Validity also requires the FK round trip and |X5·n| within :data:`IK_TOL`.
     """
     _check_index(hand, i)
-    p = _arr("p", p, 3)
-    n = _nonzero("n", _arr("n", n, 3))
-    q1 = _arr("q1", q1, None)
-    _batch(p=jnp.shape(p)[:-1], n=jnp.shape(n)[:-1], q1=jnp.shape(q1))
+    p = as_jax_float_array("p", p, (3,))
+    n = as_jax_float_array("n", n, (3,))
+    check_nonzero("n", n)
+    q1 = as_jax_float_array("q1", q1)
+    batch_shape({"p": jnp.shape(p)[:-1], "n": jnp.shape(n)[:-1], "q1": jnp.shape(q1)})
     return _ik_jit(_finger(hand, i), p, n, q1)
 
 
@@ -361,8 +329,8 @@ def finger_torques(hand: Hand, i: int, q, f) -> jax.Array:
     Returns (…, 4): (τ2, τ3, τ4 [N·m], f5 [N]).
     """
     _check_index(hand, i)
-    q, f = _arr("q", q, 5), _arr("f", f, 3)
-    _batch(q=jnp.shape(q)[:-1], f=jnp.shape(f)[:-1])
+    q, f = as_jax_float_array("q", q, (5,)), as_jax_float_array("f", f, (3,))
+    batch_shape({"q": jnp.shape(q)[:-1], "f": jnp.shape(f)[:-1]})
     return _torques_jit(_finger(hand, i), q, f)
 
 
@@ -375,33 +343,34 @@ def f_max_along(hand: Hand, i: int, q, n_f) -> jax.Array:
     q : (…, 5); n_f : (…, 3) force direction in Σ_i0 (normalized here). Returns (…,) [N].
     """
     _check_index(hand, i)
-    q, n_f = _arr("q", q, 5), _nonzero("n_f", _arr("n_f", n_f, 3))
-    _batch(q=jnp.shape(q)[:-1], n_f=jnp.shape(n_f)[:-1])
+    q, n_f = as_jax_float_array("q", q, (5,)), as_jax_float_array("n_f", n_f, (3,))
+    check_nonzero("n_f", n_f)
+    batch_shape({"q": jnp.shape(q)[:-1], "n_f": jnp.shape(n_f)[:-1]})
     return _f_max_jit(_finger(hand, i), q, n_f)
 
 
 def point_finger_to_hand(hand: Hand, i: int, p) -> jax.Array:
     """Point (…, 3) in Σ_i0 -> Σ_h: p_h = p_h_i0 + R_h_i0 p."""
     _check_index(hand, i)
-    return hand.p_h_i0[i] + _arr("p", p, 3) @ hand.R_h_i0[i].T
+    return hand.p_h_i0[i] + as_jax_float_array("p", p, (3,)) @ hand.R_h_i0[i].T
 
 
 def point_hand_to_finger(hand: Hand, i: int, p_h) -> jax.Array:
     """Point (…, 3) in Σ_h -> Σ_i0: p = R_h_i0ᵀ (p_h - p_h_i0)."""
     _check_index(hand, i)
-    return (_arr("p_h", p_h, 3) - hand.p_h_i0[i]) @ hand.R_h_i0[i]
+    return (as_jax_float_array("p_h", p_h, (3,)) - hand.p_h_i0[i]) @ hand.R_h_i0[i]
 
 
 def dir_finger_to_hand(hand: Hand, i: int, v) -> jax.Array:
     """Direction/force (…, 3) in Σ_i0 -> Σ_h: R_h_i0 v."""
     _check_index(hand, i)
-    return _arr("v", v, 3) @ hand.R_h_i0[i].T
+    return as_jax_float_array("v", v, (3,)) @ hand.R_h_i0[i].T
 
 
 def dir_hand_to_finger(hand: Hand, i: int, v_h) -> jax.Array:
     """Direction/force (…, 3) in Σ_h -> Σ_i0: R_h_i0ᵀ v_h."""
     _check_index(hand, i)
-    return _arr("v_h", v_h, 3) @ hand.R_h_i0[i]
+    return as_jax_float_array("v_h", v_h, (3,)) @ hand.R_h_i0[i]
 
 
 def finger_fk_hand(hand: Hand, i: int, q) -> jax.Array:
@@ -412,8 +381,9 @@ def finger_fk_hand(hand: Hand, i: int, q) -> jax.Array:
 def finger_ik_hand(hand: Hand, i: int, p_h, n_h, q1=0.0) -> IKSolution:
     """:func:`finger_ik` for a contact point p_h and inward normal n_h given in Σ_h (…, 3)."""
     _check_index(hand, i)
-    p_h = _arr("p_h", p_h, 3)
-    n_h = _nonzero("n_h", _arr("n_h", n_h, 3))
+    p_h = as_jax_float_array("p_h", p_h, (3,))
+    n_h = as_jax_float_array("n_h", n_h, (3,))
+    check_nonzero("n_h", n_h)
     return finger_ik(hand, i, point_hand_to_finger(hand, i, p_h), dir_hand_to_finger(hand, i, n_h), q1)
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxgrasp import control as C
+from jaxgrasp import control
 
 
 def example3_grasp() -> dict:
@@ -62,7 +62,7 @@ def stored_grasp(db: str, part_id: str, stable_pose: int | None = None) -> dict:
 
 
 def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share: float = 0.2, seed: int = 0,
-        gains: C.ControlGains | None = None, mode: str = "paper", dither: C.Dither | None = None) -> tuple[dict, C.SimResult]:  # fmt: skip
+        gains: control.ControlGains | None = None, mode: str = "paper", dither: control.Dither | None = None) -> tuple[dict, control.SimResult]:  # fmt: skip
     """Simulate ``trials`` random plants on ``grasp`` and summarize (DESIGN.md's control-sim JSON).
 
     Keys: ``mode`` ("paper": the paper's controller; "dither": with the torque dither);
@@ -78,7 +78,7 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
     """
     import jaxgrasp as jg
 
-    gains = C.ControlGains() if gains is None else gains
+    gains = control.ControlGains() if gains is None else gains
     hand = jg.paper_hand()
     if grasp.get("hand_model") not in (None, hand.name):
         raise ValueError(
@@ -88,14 +88,14 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
         raise ValueError(f"--trials: must be in 1..100000, got {trials}")
     if not 0 < duration_s <= 120:
         raise ValueError(f"--duration: must be in (0, 120] s, got {duration_s}")
-    tr = C.random_trials(trials, seed=seed, friction_share=friction_share, hand=hand)
+    tr = control.random_trials(trials, seed=seed, friction_share=friction_share, hand=hand)
     t0 = time.perf_counter()
-    res = C.simulate(hand, grasp["joints"], grasp["f_d_hand"], grasp["normals_hand"], tr, mu=grasp["mu"],
+    res = control.simulate(hand, grasp["joints"], grasp["f_d_hand"], grasp["normals_hand"], tr, mu=grasp["mu"],
                      duration_s=duration_s, gains=gains, mode=mode, dither=dither)  # fmt: skip
     secs = time.perf_counter() - t0
     settled = res.settle_s <= duration_s - gains.dt * 0.5
     settled_true = res.settle_true_s <= duration_s - gains.dt * 0.5
-    true_ok = np.max(res.err_true_rel, axis=1) <= C.SETTLE_TOL
+    true_ok = np.max(res.f_tracking_err_rel, axis=1) <= control.SETTLE_TOL
     pct = lambda x, q: float(np.percentile(x, q))
     avg = " averaged over one dither period" if mode == "dither" else ""
     out = {
@@ -105,7 +105,7 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
         "true_force": "f, the simulated contact force" + avg,
         "trials": int(trials),
         "settle_s": float(np.median(res.settle_s)),
-        "final_error_rel": float(np.max(res.err_est_rel)),
+        "final_error_rel": float(np.max(res.f_hat_tracking_err_rel)),
         "friction_share": float(friction_share),
         "settle_s_max": float(np.max(res.settle_s)),
         "settle_s_p90": pct(res.settle_s, 90),
@@ -125,13 +125,13 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
         "estimation": {
             "what": "f = simulated contact force, f̂ = (Jᵀ)⁺(τ + mean of Υ) (47)-(48); relative to ‖f_d‖, at the end"
             + avg,
-            "est_error_rel_median": float(np.median(res.est_err_rel)),
-            "est_error_rel_max": float(np.max(res.est_err_rel)),
-            "est_error_rel_max_per_finger": np.max(res.est_err_rel, axis=0).tolist(),
-            "est_error_rel_median_per_finger": np.median(res.est_err_rel, axis=0).tolist(),
-            "bound_rel_max_per_finger": np.max(res.est_bound_rel, axis=0).tolist(),
-            "within_bound": bool(np.all(res.est_err_rel <= res.est_bound_rel * (1 + 1e-6) + 1e-9)),
-            "true_error_rel_max": float(np.max(res.err_true_rel)),
+            "est_error_rel_median": float(np.median(res.estimation_err_rel)),
+            "est_error_rel_max": float(np.max(res.estimation_err_rel)),
+            "est_error_rel_max_per_finger": np.max(res.estimation_err_rel, axis=0).tolist(),
+            "est_error_rel_median_per_finger": np.median(res.estimation_err_rel, axis=0).tolist(),
+            "bound_rel_max_per_finger": np.max(res.estimation_bound_rel, axis=0).tolist(),
+            "within_bound": bool(np.all(res.estimation_err_rel <= res.estimation_bound_rel * (1 + 1e-6) + 1e-9)),
+            "true_error_rel_max": float(np.max(res.f_tracking_err_rel)),
             "true_within_5pct_share": float(np.mean(true_ok)),
             "true_settle_s_median": float(np.median(res.settle_true_s)),
         },
@@ -149,7 +149,7 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
         },
     }
     if mode == "dither":
-        d = C.Dither() if dither is None else dither
+        d = control.Dither() if dither is None else dither
         tmax = np.asarray(hand.tau_max)[None]
         amp = np.minimum(np.maximum(d.gain * np.maximum(tr.tau_fm, tr.tau_fp), d.floor * tmax), d.cap * tmax)
         out["choices"]["dither"] = {
@@ -161,7 +161,7 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
     return out, res
 
 
-def plot(res: C.SimResult, grasp: dict, path: str, title: str | None = None) -> None:
+def plot(res: control.SimResult, grasp: dict, path: str, title: str | None = None) -> None:
     """Force against time for the traced trial: ‖f̂_i‖, ‖f_i‖ and ‖f_d,i‖ (top), the relative
     errors of the estimate f̂ (the controlled force) and of the true force f, with the 5 % line
     (bottom). In mode "dither" the true force is drawn averaged over one dither period (dotted)
@@ -199,7 +199,7 @@ def plot(res: C.SimResult, grasp: dict, path: str, title: str | None = None) -> 
         err_t = np.linalg.norm(f_tr[:, i] - f_d[i], axis=-1) / fdn[i]
         a1.semilogy(res.t, np.maximum(err, 1e-6), color=colors[i], lw=1.2, label=f"finger {i}")
         a1.semilogy(res.t, np.maximum(err_t, 1e-6), color=colors[i], lw=0.9, ls=":")
-    a1.axhline(C.SETTLE_TOL, color="k", ls="--", lw=0.8, label="5 %")
+    a1.axhline(control.SETTLE_TOL, color="k", ls="--", lw=0.8, label="5 %")
     a0.set_ylabel("force [N]" + ("; faint: instantaneous ‖f‖" if dith else ""))
     a0.legend(fontsize=7, ncol=2, loc="lower right")
     a1.set_ylabel("‖f̂ - f_d‖/‖f_d‖ (solid), ‖f - f_d‖/‖f_d‖ (dotted)", fontsize=8)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import jaxgrasp as jg
-from jaxgrasp import control as C
+from jaxgrasp import control
 from jaxgrasp.kinematics import finger_fk, finger_jacobian, finger_torques
 
 N_RAND = 200
@@ -40,13 +40,13 @@ def test_estimate_zero_friction_is_exact_pinv():
     f = rng.normal(scale=20.0, size=(N_RAND, 3))
     tau = np.einsum("nij,ni->nj", J, f)  # Jᵀ f
     z = np.zeros((N_RAND, 4))
-    est = np.asarray(C.estimate_force(J, tau, z, z))
+    est = np.asarray(control.estimate_force(J, tau, z, z))
     ref = np.stack([np.linalg.lstsq(J[k].T, tau[k], rcond=None)[0] for k in range(N_RAND)])
     assert np.allclose(est, ref, rtol=0, atol=1e-9 * np.abs(f).max())
     assert np.allclose(est, f, rtol=0, atol=1e-9 * np.abs(f).max())
     # τ not in the range of Jᵀ: still the least-squares solution (numpy's pinv)
     tau2 = tau + rng.normal(size=tau.shape)
-    est2 = np.asarray(C.estimate_force(J, tau2, z, z))
+    est2 = np.asarray(control.estimate_force(J, tau2, z, z))
     ref2 = np.einsum("nij,nj->ni", np.linalg.pinv(np.swapaxes(J, 1, 2)), tau2)
     assert np.allclose(est2, ref2, rtol=1e-9, atol=1e-9)
 
@@ -59,19 +59,19 @@ def test_estimate_known_friction_error_within_pinv_image_of_upsilon():
     fp = rng.uniform(0, 1.0, size=(N_RAND, 4))
     tau_f = rng.uniform(-fm, fp)  # the true friction, somewhere in Υ
     tau = np.einsum("nij,ni->nj", J, f) - tau_f  # (46): τ + τ_f = Jᵀ f
-    est = np.asarray(C.estimate_force(J, tau, fm, fp))
+    est = np.asarray(control.estimate_force(J, tau, fm, fp))
     P = np.linalg.pinv(np.swapaxes(J, 1, 2))  # (Jᵀ)⁺ by numpy's SVD
     expected = f + np.einsum("nij,nj->ni", P, 0.5 * (fp - fm) - tau_f)
     assert np.allclose(est, expected, rtol=0, atol=1e-9)
-    bound = np.asarray(C.estimate_error_bound(J, fm, fp))
+    bound = np.asarray(control.estimate_error_bound(J, fm, fp))
     assert np.allclose(bound, np.einsum("nij,nj->ni", np.abs(P), 0.5 * (fm + fp)), rtol=1e-10, atol=0)
     assert np.all(np.abs(est - f) <= bound + 1e-9)
     # the bound is attained: friction at the vertex of Υ that pushes component 0 furthest
     vert = np.where(P[:, 0, :] > 0, -fm, fp)
-    est_v = np.asarray(C.estimate_force(J, np.einsum("nij,ni->nj", J, f) - vert, fm, fp))
+    est_v = np.asarray(control.estimate_force(J, np.einsum("nij,ni->nj", J, f) - vert, fm, fp))
     assert np.allclose(np.abs(est_v - f)[:, 0], bound[:, 0], rtol=1e-9, atol=1e-9)
     # the mean of Υ itself is estimated exactly
-    est_m = np.asarray(C.estimate_force(J, np.einsum("nij,ni->nj", J, f) - 0.5 * (fp - fm), fm, fp))
+    est_m = np.asarray(control.estimate_force(J, np.einsum("nij,ni->nj", J, f) - 0.5 * (fp - fm), fm, fp))
     assert np.allclose(est_m, f, rtol=0, atol=1e-9)
 
 
@@ -83,7 +83,7 @@ def test_estimate_on_the_paper_finger_and_batch_shapes():
     J = np.asarray(finger_jacobian(hand, 0, q))[..., 1:]
     tau = np.asarray(finger_torques(hand, 0, q, f))  # eq. (18), independent code path
     z = np.zeros((2, 5, 4))
-    est = np.asarray(C.estimate_force(J, tau, z, z))
+    est = np.asarray(control.estimate_force(J, tau, z, z))
     assert est.shape == (2, 5, 3)
     assert np.allclose(est, f, atol=1e-8)
 
@@ -99,7 +99,7 @@ def test_estimate_on_the_paper_finger_and_batch_shapes():
 )
 def test_estimate_rejects_bad_input(args, match):
     with pytest.raises(ValueError, match=match):
-        C.estimate_force(*args)
+        control.estimate_force(*args)
 
 
 # --------------------------------------------------------------------------- g(p) under q3 + q4 = Q34
@@ -119,10 +119,10 @@ def test_ik_fixed_q34_round_trip(ex3):
         q0 = ex3["joints"][i]
         p0 = np.asarray(finger_fk(hand, i, q0))
         q34 = q0[2] + q0[3]
-        qa, ok = C.ik_fixed_q34(hand, i, p0, q34, q0[0], q0[1:])
+        qa, ok = control.ik_fixed_q34(hand, i, p0, q34, q0[0], q0[1:])
         assert bool(ok) and np.allclose(np.asarray(qa), q0[1:], atol=1e-10), (i, np.asarray(qa) - q0[1:])
         dp = rng.normal(scale=0.001, size=(32, 3))  # a 1 mm squeeze
-        qa, ok = C.ik_fixed_q34(hand, i, p0 + dp, np.full(32, q34), np.full(32, q0[0]), np.tile(q0[1:], (32, 1)))
+        qa, ok = control.ik_fixed_q34(hand, i, p0 + dp, np.full(32, q34), np.full(32, q0[0]), np.tile(q0[1:], (32, 1)))
         qa, ok = np.asarray(qa), np.asarray(ok)
         # finger 2's pad is almost on its joint-2 axis (σ3(J) = 3 mm): about half the moves are out of reach
         assert ok.all() if i != 2 else ok.mean() > 0.25, (i, ok.mean())
@@ -131,7 +131,9 @@ def test_ik_fixed_q34_round_trip(ex3):
         assert np.all(resid[ok] < 1e-12) and np.all(resid[~ok] > 1e-9) and np.all(resid < 0.005)
         assert np.allclose(qa[:, 1] + qa[:, 2], q34, atol=1e-12)
         # the branch nearest to the contact joints: a 0.1 mm step moves the joints continuously
-        qs, ok = C.ik_fixed_q34(hand, i, p0 + dp / 30, np.full(32, q34), np.full(32, q0[0]), np.tile(q0[1:], (32, 1)))
+        qs, ok = control.ik_fixed_q34(
+            hand, i, p0 + dp / 30, np.full(32, q34), np.full(32, q0[0]), np.tile(q0[1:], (32, 1))
+        )
         assert np.asarray(ok).all() and np.max(np.abs(np.asarray(qs) - q0[1:])) < 0.05
 
 
@@ -141,12 +143,12 @@ def test_ik_fixed_q34_round_trip(ex3):
 @pytest.fixture(scope="module")
 def sim(ex3):
     hand = jg.paper_hand()
-    tr = C.random_trials(T_SIM, seed=11, friction_share=0.2, hand=hand)
+    tr = control.random_trials(T_SIM, seed=11, friction_share=0.2, hand=hand)
     fm, fp = tr.tau_fm.copy(), tr.tau_fp.copy()
     fm[:3] = 0.0
     fp[:3] = 0.0
-    tr = C.Trials(fm, fp, tr.k_n, tr.k_t)
-    res = C.simulate(hand, ex3["joints"], ex3["f_d_hand"], ex3["normals_hand"], tr, mu=ex3["mu"], duration_s=10.0)
+    tr = control.Trials(fm, fp, tr.k_n, tr.k_t)
+    res = control.simulate(hand, ex3["joints"], ex3["f_d_hand"], ex3["normals_hand"], tr, mu=ex3["mu"], duration_s=10.0)
     return tr, res
 
 
@@ -162,7 +164,7 @@ def test_steady_state_without_friction_matches_the_spring_equilibrium(ex3, sim):
     R = np.asarray(hand.R_h_i0)
     for t in range(3):
         assert res.settle_s[t] <= 10.0 and res.settle_true_s[t] <= 10.0
-        assert np.all(res.err_true_rel[t] < 0.02), res.err_true_rel[t]
+        assert np.all(res.f_tracking_err_rel[t] < 0.02), res.f_tracking_err_rel[t]
         assert np.all(np.abs(res.qdot_final[t]) < 1e-2)
         for i in range(4):
             n = R[i].T @ ex3["normals_hand"][i]
@@ -185,7 +187,7 @@ def test_with_friction_the_estimate_settles_and_its_error_is_the_friction_image(
     hand = jg.paper_hand()
     for t in range(3, T_SIM):
         assert res.settle_s[t] <= 10.0
-        assert np.all(res.err_est_rel[t] <= C.SETTLE_TOL)
+        assert np.all(res.f_hat_tracking_err_rel[t] <= control.SETTLE_TOL)
         assert np.all(np.abs(res.qdot_final[t]) < 1e-4)  # (nearly) stuck: the hyperstatic case
         # friction inside Υ, and Jᵀ f = τ + τ_f at rest (46)
         assert np.all(res.tau_f_final[t] >= -tr.tau_fm[t] - 1e-12) and np.all(
@@ -200,31 +202,33 @@ def test_with_friction_the_estimate_settles_and_its_error_is_the_friction_image(
             mean = 0.5 * (tr.tau_fp[t, i] - tr.tau_fm[t, i])
             assert np.allclose(err, P @ (mean - res.tau_f_final[t, i]), atol=1e-3 * np.linalg.norm(res.f_final[t, i]))
             assert np.all(np.abs(err) <= np.abs(P) @ (0.5 * (tr.tau_fm[t, i] + tr.tau_fp[t, i])) + 1e-9)
-    assert np.all(res.est_err_rel[3:] <= res.est_bound_rel[3:] + 1e-9)
-    assert np.all(res.est_err_rel[:3] < 1e-3)  # no friction: the estimate is exact at rest (to the last creep)
+    assert np.all(res.estimation_err_rel[3:] <= res.estimation_bound_rel[3:] + 1e-9)
+    assert np.all(res.estimation_err_rel[:3] < 1e-3)  # no friction: the estimate is exact at rest (to the last creep)
 
 
 def test_trace_and_no_recompilation(ex3, sim):
     _, res = sim
     assert res.t.shape == (10_000,) and res.trace_f.shape == (10_000, 4, 3)
     assert np.allclose(res.trace_f[-1], res.f_final[0], atol=1e-3 * np.abs(res.f_final[0]).max())
-    n0 = C._sim_jit._cache_size()
-    tr2 = C.random_trials(T_SIM, seed=12, hand=jg.paper_hand())
-    C.simulate(jg.paper_hand(), ex3["joints"], ex3["f_d_hand"], ex3["normals_hand"], tr2, mu=ex3["mu"], duration_s=10.0)
-    assert C._sim_jit._cache_size() == n0
+    n0 = control._sim_jit._cache_size()
+    tr2 = control.random_trials(T_SIM, seed=12, hand=jg.paper_hand())
+    control.simulate(
+        jg.paper_hand(), ex3["joints"], ex3["f_d_hand"], ex3["normals_hand"], tr2, mu=ex3["mu"], duration_s=10.0
+    )
+    assert control._sim_jit._cache_size() == n0
 
 
 def test_simulate_rejects_bad_input(ex3):
     hand = jg.paper_hand()
-    tr = C.random_trials(2, seed=0, hand=hand)
+    tr = control.random_trials(2, seed=0, hand=hand)
     with pytest.raises(ValueError, match="joints"):
-        C.simulate(hand, ex3["joints"][:3], ex3["f_d_hand"], ex3["normals_hand"], tr)
+        control.simulate(hand, ex3["joints"][:3], ex3["f_d_hand"], ex3["normals_hand"], tr)
     with pytest.raises(ValueError, match="f_d_hand"):
-        C.simulate(hand, ex3["joints"], np.zeros((4, 3)), ex3["normals_hand"], tr)
+        control.simulate(hand, ex3["joints"], np.zeros((4, 3)), ex3["normals_hand"], tr)
     with pytest.raises(ValueError, match="trace_trial"):
-        C.simulate(hand, ex3["joints"], ex3["f_d_hand"], ex3["normals_hand"], tr, trace_trial=5)
+        control.simulate(hand, ex3["joints"], ex3["f_d_hand"], ex3["normals_hand"], tr, trace_trial=5)
     with pytest.raises(ValueError, match="friction_share"):
-        C.random_trials(2, friction_share=1.5)
+        control.random_trials(2, friction_share=1.5)
 
 
 # --------------------------------------------------------------------------- mode "dither"
@@ -236,8 +240,8 @@ def sim_dither(ex3, sim):
     tr, _ = sim
     fm, fp = tr.tau_fm.copy(), tr.tau_fp.copy()
     fm[5] = fp[5] = 0.2 * np.asarray(hand.tau_max)  # symmetric Υ at the full 20 %: its mean is 0
-    tr = C.Trials(fm, fp, tr.k_n, tr.k_t)
-    res = C.simulate(
+    tr = control.Trials(fm, fp, tr.k_n, tr.k_t)
+    res = control.simulate(
         hand, ex3["joints"], ex3["f_d_hand"], ex3["normals_hand"], tr, mu=ex3["mu"], duration_s=10.0, mode="dither"
     )
     return tr, res
@@ -271,16 +275,18 @@ def test_dither_true_force_reaches_f_d(ex3, sim, sim_dither):
     f_d = _f_d_fingers(ex3)
     assert res.mode == "dither" and paper.mode == "paper"
     # the period-averaged true force settles within 5 % of f_d in 10 s in every trial (the paper's mode: estimate only)
-    assert np.all(res.settle_true_s <= 10.0) and np.all(res.err_true_rel <= C.SETTLE_TOL), (
+    assert np.all(res.settle_true_s <= 10.0) and np.all(res.f_tracking_err_rel <= control.SETTLE_TOL), (
         res.settle_true_s,
-        res.err_true_rel,
+        res.f_tracking_err_rel,
     )
-    assert np.all(res.settle_s <= 10.0) and np.all(res.err_est_rel <= C.SETTLE_TOL)
+    assert np.all(res.settle_s <= 10.0) and np.all(res.f_hat_tracking_err_rel <= control.SETTLE_TOL)
     assert np.all(paper.settle_true_s[3:] >= 10.0)
     # independent of the estimator: the final period average of the simulated contact force against f_d
-    assert np.all(np.linalg.norm(res.f_final - f_d[None], axis=-1) <= C.SETTLE_TOL * np.linalg.norm(f_d, axis=-1)[None])
+    assert np.all(
+        np.linalg.norm(res.f_final - f_d[None], axis=-1) <= control.SETTLE_TOL * np.linalg.norm(f_d, axis=-1)[None]
+    )
     # the estimate is unbiased again: its error is a small fraction of the paper mode's on the same plants
-    assert np.max(res.est_err_rel[3:5]) < 0.01 and np.max(paper.est_err_rel[3:5]) > 0.1
+    assert np.max(res.estimation_err_rel[3:5]) < 0.01 and np.max(paper.estimation_err_rel[3:5]) > 0.1
     # the price is a ripple on the instantaneous force (the dither's floor dithers a joint without friction too)
     assert np.all(res.ripple_rel.max(axis=1) > 0.01) and np.all(res.ripple_rel < 0.3)
     assert np.all(paper.ripple_rel[:3] < 0.02)
@@ -290,23 +296,23 @@ def test_dither_true_force_reaches_f_d(ex3, sim, sim_dither):
 
 def test_dither_rejects_bad_input(ex3):
     hand = jg.paper_hand()
-    tr = C.random_trials(2, seed=0, hand=hand)
+    tr = control.random_trials(2, seed=0, hand=hand)
     args = (hand, ex3["joints"], ex3["f_d_hand"], ex3["normals_hand"], tr)
     with pytest.raises(ValueError, match="mode"):
-        C.simulate(*args, mode="sliding")
+        control.simulate(*args, mode="sliding")
     with pytest.raises(ValueError, match="dither: only with mode='dither'"):
-        C.simulate(*args, dither=C.Dither())
+        control.simulate(*args, dither=control.Dither())
     with pytest.raises(ValueError, match="dither.hz"):
-        C.simulate(*args, mode="dither", dither=C.Dither(hz=300.0))
+        control.simulate(*args, mode="dither", dither=control.Dither(hz=300.0))
 
 
 def test_cli_control_sim_dither_json(capsys, sim_dither):
     from pipeline.cli import main
 
-    n0 = C._sim_jit._cache_size()
+    n0 = control._sim_jit._cache_size()
     assert main(["control-sim", "--json", "--trials", str(T_SIM), "--mode", "dither"]) == 0
     rep = json.loads(capsys.readouterr().out)
-    assert C._sim_jit._cache_size() == n0  # the fixture's compilation is reused
+    assert control._sim_jit._cache_size() == n0  # the fixture's compilation is reused
     for k in (
         "trials",
         "settle_s",
@@ -319,9 +325,9 @@ def test_cli_control_sim_dither_json(capsys, sim_dither):
         assert k in rep, k
     assert rep["mode"] == "dither" and "period" in rep["controlled_force"] and "period" in rep["true_force"]
     assert rep["true_within_5pct_share"] >= 5 / 6 and rep["settle_s_true"] <= 10.0
-    assert rep["choices"]["dither"]["hz"] == C.Dither().hz
+    assert rep["choices"]["dither"]["hz"] == control.Dither().hz
     amp = rep["choices"]["dither"]["amplitude_share_of_tau_max_max"]
-    assert C.Dither().floor - 1e-12 <= min(amp) and max(amp) <= C.Dither().cap + 1e-12
+    assert control.Dither().floor - 1e-12 <= min(amp) and max(amp) <= control.Dither().cap + 1e-12
     assert 0 < rep["ripple"]["ripple_rel_max"] < 0.5
 
 
@@ -339,7 +345,7 @@ def test_cli_control_sim_json_and_plot(tmp_path, capsys, sim):
     for k in ("trials", "settle_s", "final_error_rel", "friction_share"):
         assert k in rep
     assert rep["trials"] == T_SIM and rep["friction_share"] == 0.2 and rep["mode"] == "paper"
-    assert rep["settle_s"] <= 10.0 and rep["final_error_rel"] <= C.SETTLE_TOL
+    assert rep["settle_s"] <= 10.0 and rep["final_error_rel"] <= control.SETTLE_TOL
     assert rep["estimation"]["within_bound"]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -386,5 +392,5 @@ def test_cli_control_sim_errors(tmp_path, capsys):
 
 
 def test_public_exports():
-    assert jg.estimate_force is C.estimate_force and jg.simulate_control is C.simulate
-    assert jg.ik_fixed_q34 is C.ik_fixed_q34 and jg.ControlGains is C.ControlGains
+    assert jg.estimate_force is control.estimate_force and jg.simulate_control is control.simulate
+    assert jg.ik_fixed_q34 is control.ik_fixed_q34 and jg.ControlGains is control.ControlGains

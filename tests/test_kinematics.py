@@ -18,19 +18,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxgrasp import kinematics as K
+from jaxgrasp import kinematics
 from jaxgrasp.hand import paper_hand
 from tests.conftest import examples_json_path
 
 HAND = paper_hand()
 N_POSES = 2048
 
-fk = jax.jit(K.finger_fk, static_argnums=1)
-frames = jax.jit(K.finger_frames, static_argnums=1)
-jac = jax.jit(K.finger_jacobian, static_argnums=1)
-ik = jax.jit(K.finger_ik, static_argnums=1)
-torques = jax.jit(K.finger_torques, static_argnums=1)
-fmax = jax.jit(K.f_max_along, static_argnums=1)
+fk = jax.jit(kinematics.finger_fk, static_argnums=1)
+frames = jax.jit(kinematics.finger_frames, static_argnums=1)
+jac = jax.jit(kinematics.finger_jacobian, static_argnums=1)
+ik = jax.jit(kinematics.finger_ik, static_argnums=1)
+torques = jax.jit(kinematics.finger_torques, static_argnums=1)
+fmax = jax.jit(kinematics.f_max_along, static_argnums=1)
 
 
 # --------------------------------------------------------------------------- numpy references
@@ -211,7 +211,7 @@ def test_ik_gradients_are_nan_free():
     p[16:20] = 0.0
 
     def loss(pp, nn):
-        s = K.finger_ik(HAND, 2, pp, nn, 0.0)
+        s = kinematics.finger_ik(HAND, 2, pp, nn, 0.0)
         return jnp.sum(jnp.where(s.valid[..., None], s.q, 0.0) ** 2)
 
     gp, gn = jax.jit(jax.grad(loss, argnums=(0, 1)))(jnp.asarray(p), jnp.asarray(n))
@@ -266,7 +266,7 @@ def test_f_max_ignores_unloaded_joint_and_has_finite_gradient():
     u = np.abs(np.asarray(torques(HAND, 0, q, z5)))
     expect = (np.asarray(HAND.tau_max[0])[:3] / u[:, :3]).min(axis=-1)
     np.testing.assert_allclose(np.asarray(fmax(HAND, 0, q, z5)), expect, rtol=1e-12)
-    g = jax.grad(lambda qq: jnp.sum(K.f_max_along(HAND, 0, qq, jnp.asarray(z5))))(jnp.asarray(q))
+    g = jax.grad(lambda qq: jnp.sum(kinematics.f_max_along(HAND, 0, qq, jnp.asarray(z5))))(jnp.asarray(q))
     assert np.isfinite(np.asarray(g)).all()
 
 
@@ -307,7 +307,7 @@ def test_ik_broadcasts_scalar_q1_and_single_normal():
     q[..., 0] = 0.02
     p = np.asarray(fk(HAND, 0, q))
     _, z5 = frames(HAND, 0, q[0, 0])
-    sol = K.finger_ik(HAND, 0, p, np.asarray(z5), 0.02)
+    sol = kinematics.finger_ik(HAND, 0, p, np.asarray(z5), 0.02)
     assert sol.q.shape == (2, 3, 4, 5)
     assert np.asarray(sol.valid)[0, 0].any()
 
@@ -319,17 +319,17 @@ def test_hand_frame_helpers_round_trip():
     rng = np.random.default_rng(13)
     pts = rng.normal(size=(5, 3))
     for i in range(4):
-        back = K.point_finger_to_hand(HAND, i, K.point_hand_to_finger(HAND, i, pts))
+        back = kinematics.point_finger_to_hand(HAND, i, kinematics.point_hand_to_finger(HAND, i, pts))
         np.testing.assert_allclose(np.asarray(back), pts, atol=1e-15)
-        vb = K.dir_finger_to_hand(HAND, i, K.dir_hand_to_finger(HAND, i, pts))
+        vb = kinematics.dir_finger_to_hand(HAND, i, kinematics.dir_hand_to_finger(HAND, i, pts))
         np.testing.assert_allclose(np.asarray(vb), pts, atol=1e-15)
         q = sample_q(i, 5, rng)
         p = np.asarray(fk(HAND, i, q))
         n = touching_normals(i, q, rng)
-        ph = K.point_finger_to_hand(HAND, i, p)
-        nh = K.dir_finger_to_hand(HAND, i, n)
-        np.testing.assert_allclose(np.asarray(K.finger_fk_hand(HAND, i, q)), np.asarray(ph), atol=1e-15)
-        s_h = K.finger_ik_hand(HAND, i, ph, nh, q[:, 0])
+        ph = kinematics.point_finger_to_hand(HAND, i, p)
+        nh = kinematics.dir_finger_to_hand(HAND, i, n)
+        np.testing.assert_allclose(np.asarray(kinematics.finger_fk_hand(HAND, i, q)), np.asarray(ph), atol=1e-15)
+        s_h = kinematics.finger_ik_hand(HAND, i, ph, nh, q[:, 0])
         s_0 = ik(HAND, i, p, n, q[:, 0])
         np.testing.assert_array_equal(np.asarray(s_h.valid), np.asarray(s_0.valid))
         np.testing.assert_allclose(np.asarray(s_h.q), np.asarray(s_0.q), atol=1e-9)
@@ -341,12 +341,12 @@ def test_layout_reading():
     reach = float(HAND.x45[0] + HAND.x34[0] + HAND.z12[0])
     push = []
     for i in range(4):
-        p = np.asarray(K.finger_fk(HAND, i, q0))
+        p = np.asarray(kinematics.finger_fk(HAND, i, q0))
         np.testing.assert_allclose(p[1], reach, atol=1e-15)
-        _, z5 = K.finger_frames(HAND, i, q0)
-        push.append(np.asarray(K.dir_finger_to_hand(HAND, i, z5)))
+        _, z5 = kinematics.finger_frames(HAND, i, q0)
+        push.append(np.asarray(kinematics.dir_finger_to_hand(HAND, i, z5)))
     np.testing.assert_allclose(np.array(push), [[0, 0, 1], [0, 0, -1], [0, 0, -1], [0, 0, 1]], atol=1e-15)
-    axis = lambda i, q1: np.asarray(K.point_finger_to_hand(HAND, i, [0.0, 0.0, q1]))  # q2 axis at y_b = 0
+    axis = lambda i, q1: np.asarray(kinematics.point_finger_to_hand(HAND, i, [0.0, 0.0, q1]))  # q2 axis at y_b = 0
     for q1 in (0.0, 0.05, 0.110):
         d03 = axis(0, q1) - axis(3, 0.0)
         d12 = axis(1, q1) - axis(2, 0.0)
@@ -383,9 +383,9 @@ def _example_ik(examples, key, ex_key, hand=HAND, q_s=(0.0, 0.0)):
     e = examples[ex_key]
     c = np.array([e["contacts_m_mm"][k] for k in "ABCD"], float) / 1000.0
     n = np.array([e["normals_m"][k] for k in "ABCD"], float)
-    ch, nh = K.example_contacts_in_hand(c, n, K.example_p_m(key))
+    ch, nh = kinematics.example_contacts_in_hand(c, n, kinematics.example_p_m(key))
     q1 = (q_s[0], q_s[1], 0.0, 0.0)
-    return [K.finger_ik_hand(hand, i, ch[i], nh[i], q1[i]) for i in range(4)]
+    return [kinematics.finger_ik_hand(hand, i, ch[i], nh[i], q1[i]) for i in range(4)]
 
 
 @pytest.mark.parametrize(
@@ -397,7 +397,9 @@ def test_example_contacts_reachable(examples, key, ex_key):
         assert tuple(examples["example_1"]["q11_q21_mm"]) == (0, 0)
     else:
         assert tuple(examples["example_3"]["initial"]["q_s_mm"]) == (0, 0)
-        assert tuple(np.array(K.EXAMPLE_P_M_XZ[key]) * 1000) == tuple(examples["example_3"]["initial"]["p_m_xz_mm"])
+        assert tuple(np.array(kinematics.EXAMPLE_P_M_XZ[key]) * 1000) == tuple(
+            examples["example_3"]["initial"]["p_m_xz_mm"]
+        )
     sols = _example_ik(examples, key, ex_key)
     assert all(bool(np.asarray(s.valid).any()) for s in sols), [np.asarray(s.valid).tolist() for s in sols]
     # margin: still reachable with theta_bar 3 deg smaller and all ranges shrunk by 1 deg / 1 mm
@@ -419,10 +421,10 @@ def test_example_normals_face_the_pads(examples):
         e = examples[ex_key]
         c = np.array([e["contacts_m_mm"][k] for k in "ABCD"], float) / 1000.0
         n = np.array([e["normals_m"][k] for k in "ABCD"], float)
-        _, nh = K.example_contacts_in_hand(c, n, K.example_p_m(key))
+        _, nh = kinematics.example_contacts_in_hand(c, n, kinematics.example_p_m(key))
         for i in range(4):
-            _, z5 = K.finger_frames(HAND, i, np.zeros(5))
-            assert float(np.asarray(K.dir_finger_to_hand(HAND, i, z5)) @ nh[i]) > 0.4
+            _, z5 = kinematics.finger_frames(HAND, i, np.zeros(5))
+            assert float(np.asarray(kinematics.dir_finger_to_hand(HAND, i, z5)) @ nh[i]) > 0.4
 
 
 # --------------------------------------------------------------------------- input validation
@@ -431,20 +433,20 @@ def test_example_normals_face_the_pads(examples):
 @pytest.mark.parametrize(
     "call, match",
     [
-        (lambda: K.finger_fk(HAND, 0, np.zeros(4)), r"q: expected shape \(\.\.\., 5\)"),
-        (lambda: K.finger_fk(HAND, 0, [0, 0, np.nan, 0, 0]), "q: contains NaN or inf"),
-        (lambda: K.finger_fk(HAND, 4, np.zeros(5)), "finger index"),
-        (lambda: K.finger_fk(HAND, True, np.zeros(5)), "finger index"),
-        (lambda: K.finger_fk(None, 0, np.zeros(5)), "hand: expected a jaxgrasp Hand"),
-        (lambda: K.finger_jacobian(HAND, 0, np.full(5, np.inf)), "q: contains NaN or inf"),
-        (lambda: K.finger_ik(HAND, 0, [0.0, 0.3, 0.0], [0.0, 0.0, 0.0]), "n: zero-length"),
-        (lambda: K.finger_ik(HAND, 0, [0.0, 0.3], [1.0, 0.0, 0.0]), r"p: expected shape \(\.\.\., 3\)"),
-        (lambda: K.finger_ik(HAND, 0, [0.0, 0.3, 0.0], [1.0, 0.0, 0.0], np.nan), "q1: contains NaN"),
-        (lambda: K.finger_ik(HAND, 0, np.zeros((2, 3)), np.ones((3, 3))), "mismatched batch shapes"),
-        (lambda: K.finger_ik_hand(HAND, 0, [0.0, 0.3, 0.0], [0.0, 0.0, 0.0]), "n_h: zero-length"),
-        (lambda: K.f_max_along(HAND, 0, np.zeros(5), np.zeros(3)), "n_f: zero-length"),
-        (lambda: K.finger_torques(HAND, 0, np.zeros(5), [1.0, np.inf, 0.0]), "f: contains NaN or inf"),
-        (lambda: K.example_p_m("example_2"), "unknown example"),
+        (lambda: kinematics.finger_fk(HAND, 0, np.zeros(4)), r"q: expected shape \(\.\.\., 5\)"),
+        (lambda: kinematics.finger_fk(HAND, 0, [0, 0, np.nan, 0, 0]), "q: contains NaN or inf"),
+        (lambda: kinematics.finger_fk(HAND, 4, np.zeros(5)), "finger index"),
+        (lambda: kinematics.finger_fk(HAND, True, np.zeros(5)), "finger index"),
+        (lambda: kinematics.finger_fk(None, 0, np.zeros(5)), "hand: expected a jaxgrasp Hand"),
+        (lambda: kinematics.finger_jacobian(HAND, 0, np.full(5, np.inf)), "q: contains NaN or inf"),
+        (lambda: kinematics.finger_ik(HAND, 0, [0.0, 0.3, 0.0], [0.0, 0.0, 0.0]), "n: zero-length"),
+        (lambda: kinematics.finger_ik(HAND, 0, [0.0, 0.3], [1.0, 0.0, 0.0]), r"p: expected shape \(\.\.\., 3\)"),
+        (lambda: kinematics.finger_ik(HAND, 0, [0.0, 0.3, 0.0], [1.0, 0.0, 0.0], np.nan), "q1: contains NaN"),
+        (lambda: kinematics.finger_ik(HAND, 0, np.zeros((2, 3)), np.ones((3, 3))), "mismatched batch shapes"),
+        (lambda: kinematics.finger_ik_hand(HAND, 0, [0.0, 0.3, 0.0], [0.0, 0.0, 0.0]), "n_h: zero-length"),
+        (lambda: kinematics.f_max_along(HAND, 0, np.zeros(5), np.zeros(3)), "n_f: zero-length"),
+        (lambda: kinematics.finger_torques(HAND, 0, np.zeros(5), [1.0, np.inf, 0.0]), "f: contains NaN or inf"),
+        (lambda: kinematics.example_p_m("example_2"), "unknown example"),
     ],
 )
 def test_bad_input_raises(call, match):
