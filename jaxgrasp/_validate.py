@@ -53,7 +53,7 @@ def as_float_array(
             or any(t is not None and s != t for s, t in zip(arr.shape[arr.ndim - nt :], trailing))
         ):
             dims = ", ".join("R" if t is None else str(t) for t in trailing)
-            want = f"(..., {dims})" if batch else f"({dims})"
+            want = f"(..., {dims})" if batch else f"({dims}{',' if nt == 1 else ''})"
             raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
     # The common cases in one reduction and no temporary: a finite sum means no NaN and no
     # inf anywhere; a minimum above -inf means no NaN (it would propagate) and no -inf.

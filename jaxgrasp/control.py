@@ -1,114 +1,66 @@
 """Sensorless force control of the grasp (paper Sec. 4, eqs. (46)-(50)) and a batched simulation of it.
 
-The paper realizes the optimal grasping forces with a position-based controller and no force
-sensor: the force each finger applies is *estimated* from its joint torques, and a force loop
-shifts the fingertip reference of a joint-space PID position loop.
+The problem: the grasp synthesis gives optimal contact forces f_d, but the hand has no force
+sensor. The paper realizes them with a position-based controller: the force each finger applies
+is *estimated* from its joint torques, and a force loop shifts the fingertip reference of a
+joint-space PID position loop. At rest the joint friction is hyperstatic (any value in the set
+Υ = {-τ_fm <= τ_f <= τ_fp} is possible), so the estimate is biased by an unknown amount that
+this module bounds and simulates.
 
-- :func:`estimate_force`    (46)-(48): f̂ = (Jᵀ)⁺ (τ + τ̄_f), τ̄_f the mean of the friction set
-                             Υ = {-τ_fm <= τ_f <= τ_fp}. The joint friction at rest is hyperstatic
-                             (any value in Υ is possible), so the mean is used.
-- :func:`estimate_error_bound`  the largest |f̂ - f| per component when the true τ_f is anywhere
-                             in Υ: |(Jᵀ)⁺| w, w = (τ_fm + τ_fp)/2 the half-width of Υ.
-- :func:`ik_fixed_q34`      the inverse kinematics g(p) of (50) under q3 + q4 = Q34(q2⁰), i.e. the
-                             pad's bending angle held at its value at first contact.
-- :func:`simulate`          the controller (49)-(50) on four fingers pressing a compliant object,
-                             batched over trials (``vmap`` over trials × fingers, ``lax.scan``
-                             over time), with per-trial random joint friction and contact
-                             stiffness, torque saturation at τ_max, at a 1 kHz control rate.
-- :func:`random_trials`     the random friction/stiffness draws used by the CLI and the tests.
-- :class:`Dither`           ``simulate(mode="dither")``: the paper's controller plus a torque
-                             dither, so that the true force converges despite the stiction (an
-                             extension, see the end of this docstring).
+- :func:`estimate_force`        (46)-(48): f̂ = (Jᵀ)⁺ (τ + τ̄_f), τ̄_f the mean of Υ.
+- :func:`estimate_error_bound`  the largest |f̂ - f| per component with τ_f anywhere in Υ.
+- :func:`ik_fixed_q34`          g(p) of (50): the IK with q3 + q4 held at its value at first contact.
+- :func:`simulate`              the controller (49)-(50) on four fingers pressing a compliant
+                                object, batched over random plants (``vmap`` over trials ×
+                                fingers, ``lax.scan`` over time); :func:`random_trials` draws them.
+- :class:`Dither`               ``simulate(mode="dither")``: an extension (NOT in the paper) that
+                                adds a torque dither so that the *true* force converges too.
 
-Paper symbols: τ (…, 4) are the actuated joints 2..5 (τ2, τ3, τ4 [N·m] and f5 [N] of the
-prismatic joint 5, the same order as :func:`jaxgrasp.kinematics.finger_torques`); J (…, 3, 4) is
-dp/d(q2..q5), so Jᵀ is 4×3 and (Jᵀ)⁺ is 3×4. q1 (the prismatic base joint) is fixed during the
-squeeze. f is the force the finger applies ON the object, in the finger's base frame Σ_i0.
+Shapes and frames: τ (…, 4) are the actuated joints 2..5 (τ2, τ3, τ4 [N·m], f5 [N]), the order
+of :func:`jaxgrasp.kinematics.finger_torques`; J (…, 3, 4) = dp/d(q2..q5), so (Jᵀ)⁺ is 3×4.
+q1 (the prismatic base joint) is fixed during the squeeze. f is the force the finger applies ON
+the object, in the finger's base frame Σ_i0.
 
-Choices where the paper is silent (each is a modelling choice, not the paper's):
+Choices where the paper is silent (modelling choices, not the paper's; figures: bench/README.md):
 
-- **Sign of the friction in (46).** The static balance at rest is Jᵀ f = τ + τ_f with
-  τ_f ∈ Υ = [-τ_fm, τ_fp] (τ_f is the friction torque acting on the joint, counted like τ).
-- **Joint dynamics.** Diagonal, constant joint inertia M (…, 4): M_jj = m_tip |J_j|² + I_rot,j, with
-  all three link masses m3 + m4 + m5 lumped at the pad (m_tip = 0.562 kg for the paper's hand),
-  J at the contact configuration, plus a reflected rotor inertia I_rot (default
-  (2e-3, 4e-3, 2e-3) kg·m² and 0.2 kg for joint 5: INFERRED, the paper gives no inertia).
-  No link gravity and no Coriolis terms (the squeeze moves the joints by a few 0.01 rad).
-  M q̈ = τ + τ_f - Jᵀ f_c, integrated with semi-implicit Euler at ``substeps`` per control step.
-- **Joint friction.** Coulomb friction with stiction equal to the sliding level, solved
-  implicitly per time step (a decoupled time-stepping / Karnopp model): the friction is the
-  torque in Υ that would stop the joint in this step, clipped to Υ; so a joint sticks when
-  |τ - (Jᵀ f_c)_j + M_j q̇_j/h| is inside Υ and slides with the bound opposing it otherwise. This is
-  the model under which the hyperstatic ambiguity is real: at rest τ_f can be any point of Υ.
-  The bounds τ_fm, τ_fp are drawn independently per joint and direction, uniform in
-  [0, friction_share·τ_max]; the estimator is given the trial's Υ (identified friction bounds).
-- **Contact.** The object is fixed; the pad origin p (FK of the finger) touches it at p0 = FK(q0)
-  with zero force at t = 0. Linear spring: f_c = k_n max(δ·n, 0) n + k_t δ_t, δ = p - p0, δ_t its
-  tangential part, with |k_t δ_t| capped at mu·(normal force) (the anchor does not slip; the cap
-  only bounds the force). n is the inward contact normal. k_n log-uniform in [10, 100] kN/m and
-  k_t = (0.5..1)·k_n per trial and finger (urethane pads; INFERRED).
-- **Controller.** (49) with diagonal gains scaled by M: K_p = M ω_p², K_v = 2 ζ M ω_p,
-  K_i = K_p ω_p / 2 (ω_p = 60 rad/s, ζ = 1); q̇_d = 0 (the reference moves slowly; differencing
-  it would feed the estimate's noise to the torque); the integral of (49) frozen while the torque
-  is saturated in the same direction (anti-windup); τ clipped at ±τ_max. (50) with matrix gains
-  K_fp = 1e-4 m/N · C_f and K_fi = 3e-4 m/(N·s) · C_f, where C_f = (S/k_ref + I)⁻¹ lowers the gains
-  in the directions where the estimate is hypersensitive (:func:`force_gain_shape`; the paper only
-  says "positive definite"). The force loop uses f̂ through a first-order low-pass (50 ms) so that
-  the inertial torques of a transient do not drive it; f̂ at step k uses τ of step k-1 and q of
-  step k. g(p_d) is :func:`ik_fixed_q34` on the branch nearest to the contact joints. Joint
-  limits are not enforced (the squeeze moves the joints by a few hundredths of a radian).
-  The gains were tuned on Example 3 (see bench/README.md): with ω_p = 100 rad/s the 1 kHz loop
-  goes unstable; without C_f (earlier gains) 16 trials with 20 % friction had a median settling
-  time of 9.7 s and some never settled.
-- **What the estimate cannot see.** At rest f̂ - f = (Jᵀ)⁺ (τ̄_f - τ_f) exactly; for a finger whose J
-  has a small singular value σ3 (Example 3: 3 to 59 mm, from the joint-2 lever), friction on
-  joint 2 of 0.56 N·m (20 % of 2.8 N·m) moves f̂ by up to 0.56/σ3 N. The controller drives f̂ to
-  f_d; the true force then differs by the estimation error, which :func:`simulate` reports.
-- **Settling.** A trial settles at the first time after which ‖f̂_i - f_d,i‖ <= 5 % ‖f_d,i‖ for
-  every finger i until the end; ``settle_true_s`` is the same for the simulated true force.
+- **Friction sign in (46).** At rest Jᵀ f = τ + τ_f with τ_f ∈ Υ, counted like τ.
+- **Joint dynamics.** Diagonal constant inertia M_jj = m_tip |J_j|² + I_rot,j (:func:`joint_inertia`):
+  the three link masses lumped at the pad, J at the contact pose, plus a reflected rotor
+  inertia :data:`I_ROTOR` (INFERRED: the paper gives none). No gravity or Coriolis terms (the
+  squeeze moves the joints by a few 0.01 rad). M q̈ = τ + τ_f - Jᵀ f_c, semi-implicit Euler.
+- **Joint friction.** Coulomb with stiction at the sliding level, solved implicitly per physics
+  step: τ_f is the torque that would stop the joint in this step, clipped to Υ. This is the
+  model under which the hyperstatic ambiguity is real. :func:`random_trials` draws the bounds
+  per joint and direction; the estimator is given each trial's Υ (identified friction).
+- **Contact.** Fixed object; the pad origin touches it at p0 = FK(q0) with zero force at t = 0.
+  Linear springs: f_c = k_n max(δ·n, 0) n + k_t δ_t (δ = p - p0, n the inward normal), the
+  tangential part capped at mu·(normal force) (the anchor does not slip).
+- **Controller.** (49) with diagonal gains scaled by M (:class:`ControlGains`); q̇_d = 0
+  (differencing the reference would feed the estimate's noise to the torque); anti-windup (the
+  integral frozen while the torque is saturated and the error pushes it further); τ clipped at ±τ_max.
+  (50) with matrix gains K_f · C_f, C_f = (S/k_ref + I)⁻¹ (:func:`force_gain_shape`) lowering
+  them where the estimate is hypersensitive (the paper only says "positive definite"). f̂ goes
+  through a first-order low-pass so that the inertial torques of a transient do not drive the
+  force loop; f̂ at step k uses τ of step k-1 and q of step k. g(p_d) takes the branch nearest
+  the contact joints; joint limits are not enforced.
+- **What the estimate cannot see.** At rest f̂ - f = (Jᵀ)⁺ (τ̄_f - τ_f) exactly: large where J has
+  a small singular value. The controller drives f̂ to f_d; :func:`simulate` reports the true
+  force's error too.
+- **Settling.** A trial settles at the first time after which ‖f̂_i - f_d,i‖ <= SETTLE_TOL ‖f_d,i‖
+  for every finger i until the end; ``settle_true_s`` is the same for the true force.
 
-**Mode "dither" (an extension; NOT in the paper).** ``simulate(mode="paper")``, the default, is
-the controller above. ``mode="dither"`` adds one thing to it so that the *true* force converges
-despite the unknown stiction: a zero-mean torque dither d_j(t) = A_j sin(2π f_dith t) on every
-joint, added to τ of (49) before the saturation (:class:`Dither`).
-
-- **Why it works.** At rest τ_f can be anywhere in Υ, so f̂ - f = (Jᵀ)⁺ (τ̄_f - τ_f) is unknown.
-  A joint that slides back and forth in every dither period has τ_f = -τ_fm while q̇ > 0 and
-  +τ_fp while q̇ < 0, for equal times, so τ_f averaged over a period is (τ_fp - τ_fm)/2 = τ̄_f,
-  exactly the mean that (48) assumes; the dither and the inertial torque M q̈ average to zero
-  over a period. The period-averaged f̂ is then unbiased, and driving it to f_d drives the
-  period-averaged true force to f_d. In the simulator's discrete time the equality is exact
-  when the joint slides in every physics step of the period (tested).
-- **Averaging.** The raw estimates of the last N = 1/(f_dith·dt) control steps (one period
-  exactly: the sampled sinusoid and its harmonics cancel) are averaged, then go through the
-  same 50 ms low-pass into (50). The settling test of the estimate uses that filtered f̂; the
-  test of the true force uses its plain average over the last period. The instantaneous true
-  force oscillates around it: ``SimResult.ripple_rel`` is its peak-to-peak over the last second.
-- **Amplitude.** A_j = min(max(4 · max(τ_fm,j, τ_fp,j), 0.2 τ_max,j), 0.6 τ_max,j), from the
-  trial's identified Υ (the estimator is already given Υ). It must exceed the friction bound for
-  the joint to break away every half period. Too small a dither leaves the joints sticking near
-  the reversals, and the dithered Coulomb friction then acts as a heavy viscous damping (about
-  2 τ_f/(π V), V the dither velocity amplitude) that slows the force loop. Measured on 32 trials
-  at 20 % friction and 250 Hz, without the floor and with the cap at 0.45: gain 2 gave 84 % of
-  the true forces settled in 10 s, gain 3 gave 100 %. The floor (the largest friction the hand is
-  specified for) is there for light friction: without it, 128 trials at 5 % friction gave 94 %
-  (seed 0) and 92 % (seed 1), the slow ones being finger 2 on soft contacts. With it they gave
-  100 % and 98 %. The price is that a frictionless joint is dithered too, with a ripple of up to
-  17 % of ‖f_d‖. Gain 4 with a cap of 0.6 τ_max instead of gain 3 with 0.45 removed the one
-  unstable trial in 512 at 20 % (seed 2): 99.2 % settled instead of 99.0 %, ripple up to 0.41
-  instead of 44 ‖f_d‖. A cap of 0.35 gave 87 %. Example 3's joint 4 holds 3.5 of its 5.6 N·m, so
-  its dither peaks saturate, in up to 29 % of the steps in 128 trials at 20 %.
-- **Frequency, 250 Hz** (4 control steps, 8 physics steps per period: the fastest whose period
-  is a whole number >= 4 of steps). The dither moves the pad against the contact spring; per
-  joint the force ripple is about A k/|M ω² - k|, and joint 5 (M ≈ 0.76 kg) on k_n up to
-  100 kN/m resonates at up to 58 Hz, so a 20-50 Hz dither sits on that resonance. Measured on
-  32 trials at 20 % (gain 2): 100 Hz, 31 % settled, ripple up to 3.6 ‖f_d‖; 125 Hz, 56 %,
-  ripple up to 8.6 ‖f_d‖ (finger 2 unstable); 250 Hz, 84 %, ripple up to 0.15 ‖f_d‖ (no floor in
-  these pilots). A real hand needs a torque (current) loop well above 250 Hz for this: an
-  assumption, not checked.
-- **Unchanged.** The gains of (49)-(50), C_f and the low-pass are the paper mode's. Unshaped
-  force gains (k_ref = 10⁶ or 10⁹, C_f ≈ I, on the idea that a sliding joint no longer shows the
-  stuck stiffness S) made finger 2 unstable again (72 % and 47 % settled).
+**Mode "dither".** A zero-mean torque dither d_j(t) = A_j sin(2π hz t) on every joint, added to
+τ of (49) before the saturation. A joint that slides back and forth every period has τ_f = -τ_fm
+while q̇ > 0 and +τ_fp while q̇ < 0 for equal times, so its period average is τ̄_f, exactly the
+mean that (48) assumes; the dither and M q̈ average to zero. The period-averaged f̂ is then
+unbiased, and driving it to f_d drives the period-averaged true force to f_d (exact in discrete
+time when the joint slides in every physics step of the period; tested). The raw estimates of
+the last period (a whole number of control steps, so the sampled sinusoid cancels) are
+averaged, then low-passed into (50); the settling tests use those averages, and
+``SimResult.ripple_rel`` reports the instantaneous force's peak-to-peak. The amplitude must
+exceed the friction bound so the joint breaks away every half period; the frequency sits above
+the pad-on-contact-spring resonance. The gains of (49)-(50), C_f and the low-pass are the paper
+mode's. How amplitude and frequency were chosen: bench/README.md.
 """
 
 from __future__ import annotations
@@ -120,7 +72,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
-from jaxgrasp._validate import as_float_array, as_jax_float_array, check_friction_bounds, check_nonzero
+from jaxgrasp._validate import as_float_array, as_jax_float_array, check_friction_bounds, check_nonzero, is_concrete
 from jaxgrasp.hand import N_FINGERS, Hand
 from jaxgrasp.kinematics import (
     _check_index,
@@ -142,6 +94,7 @@ __all__ = [
     "Trials",
     "estimate_error_bound",
     "estimate_force",
+    "dither_amplitude",
     "force_gain_shape",
     "ik_fixed_q34",
     "joint_inertia",
@@ -279,11 +232,10 @@ def ik_fixed_q34(hand: Hand, i: int, p, q34, q1, q_ref):
 
     p : (…, 3) [m] in Σ_i0; q34 : (…) the held bending angle Q34(q2⁰) (the contact's q3 + q4);
     q1 : (…) the fixed prismatic joint; q_ref : (…, 4) joints whose nearest branch is returned.
-    Returns (q (…, 4), ok (…) bool: q reaches p exactly). Out of reach (e.g. finger 2 of Example 3
-    sits where the pad is almost on the joint-2 axis, |(p_x, p_z - q1)| ≈ |Z45|, and about half of the
-    1 mm moves are out of reach under the constraint) q is the nearest boundary solution, so the
-    controller saturates there instead of jumping. Joint limits are not checked (the squeeze
-    moves the joints by a few 0.01 rad around a valid grasp).
+    Returns (q (…, 4), ok (…) bool: q reaches p exactly). Out of reach (near |(p_x, p_z - q1)| ≈
+    |Z45|, the pad almost on the joint-2 axis, as for finger 2 of Example 3) q is the nearest
+    boundary solution, so the controller saturates there instead of jumping. Joint limits are not
+    checked (the squeeze moves the joints by a few 0.01 rad around a valid grasp).
     """
     _check_index(hand, i)
     p, q_ref = as_jax_float_array("p", p, (3,)), as_jax_float_array("q_ref", q_ref, (4,))
@@ -325,11 +277,13 @@ class Dither(NamedTuple):
 
     A zero-mean sinusoid d_j(t) = A_j sin(2π hz t) is added to every joint torque of (49), with
     A_j = min(max(gain · max(τ_fm,j, τ_fp,j), floor · τ_max,j), cap · τ_max,j) (from the trial's
-    identified friction bounds, the same Υ the estimator is given). The estimate and the settling test are averaged
-    over exactly one dither period (``1/(hz·dt)`` control steps, an integer)."""
+    identified friction bounds, the same Υ the estimator is given). The estimate and the settling
+    test are averaged over exactly one dither period (``1/(hz·dt)`` control steps, an integer)."""
 
     hz: float = 250.0
-    """Dither frequency [Hz]: 4 control steps (8 physics steps) per period at 1 kHz."""
+    """Dither frequency [Hz]: the fastest whose period is a whole number >= 4 of control steps at
+    1 kHz, well above the pad's resonance on its contact spring. A real hand would need a torque
+    (current) loop well above it: assumed, not checked."""
     gain: float = 4.0
     """A_j = gain · max(τ_fm,j, τ_fp,j): above 1 so that the joint breaks away on every half period."""
     cap: float = 0.6
@@ -349,13 +303,17 @@ class Trials(NamedTuple):
 
 
 class SimResult(NamedTuple):
-    """Outcome of :func:`simulate` (numpy arrays; T trials, 4 fingers, S control steps)."""
+    """Outcome of :func:`simulate` (numpy arrays; T trials, 4 fingers, S control steps).
+
+    In mode "dither" the final forces and errors are averages over the last dither period."""
 
     settle_s: np.ndarray  #: (T,) time after which ‖f̂ - f_d‖ <= 5 % ‖f_d‖ for all fingers (= duration if never)
     settle_true_s: np.ndarray  #: (T,) the same for the true contact force
-    f_hat_tracking_err_rel: np.ndarray  #: (T, 4) final ‖f̂ - f_d‖ / ‖f_d‖ (the controlled quantity)
-    f_tracking_err_rel: np.ndarray  #: (T, 4) final ‖f - f_d‖ / ‖f_d‖
-    estimation_err_rel: np.ndarray  #: (T, 4) final estimation error ‖f̂ - f‖ / ‖f_d‖
+    f_hat_tracking_err_rel: (
+        np.ndarray
+    )  #: (T, 4) final ‖f̂ - f_d‖ / ‖f_d‖: the estimate (the controlled force) against f_d
+    f_tracking_err_rel: np.ndarray  #: (T, 4) final ‖f - f_d‖ / ‖f_d‖: the true contact force against f_d
+    estimation_err_rel: np.ndarray  #: (T, 4) final ‖f̂ - f‖ / ‖f_d‖: the estimate against the true force
     estimation_bound_rel: (
         np.ndarray
     )  #: (T, 4) ‖|(Jᵀ)⁺| w‖ / ‖f_d‖ at the final pose (a priori bound on estimation_err_rel)
@@ -393,8 +351,8 @@ def force_gain_shape(hand: Hand, i: int, q, M, gains: ControlGains) -> jax.Array
     S is the stiffness that the force *estimate* sees when every joint sticks: moving p_d by δp
     moves q_d by (dg/dp) δp, the PID answers with δτ = K_p δq_d and the estimate moves by
     (Jᵀ)⁺ δτ. Where a finger's Jacobian is nearly singular (a small singular value σ of J, e.g.
-    finger 2 of Example 3 where σ3 = 3 mm) S grows like K_p/σ² (~10⁶ N/m) and an unshaped force
-    loop goes unstable as soon as a joint sticks; C_f scales the gains down in those directions
+    finger 2 of Example 3) S grows like K_p/σ² and an unshaped force loop goes unstable as soon
+    as a joint sticks; C_f scales the gains down in those directions
     and leaves them alone (C_f ≈ I) where S << k_ref. M : (4,) joint inertia (for K_p).
     """
     F = _finger_i(hand, i)
@@ -486,11 +444,11 @@ def _init_state(P: _Plant, n_avg: int = 1) -> _State:
                   jnp.zeros((n_avg, 4)), -big, big)  # fmt: skip
 
 
-def _dither_amp(P: _Plant, d: Dither):
-    """A (4,): the dither amplitude per joint, gain · max(τ_fm, τ_fp), at least floor · τ_max, at most cap · τ_max."""
-    return jnp.minimum(
-        jnp.maximum(d.gain * jnp.maximum(P.tau_fm, P.tau_fp), d.floor * P.F.tau_max), d.cap * P.F.tau_max
-    )
+def dither_amplitude(d: Dither, tau_fm, tau_fp, tau_max):
+    """A (…, 4): the dither amplitude per joint, gain · max(τ_fm, τ_fp), at least floor · τ_max and at
+    most cap · τ_max; tau_fm, tau_fp, tau_max (…, 4) broadcast (numpy or jax arrays)."""
+    xp = jnp if not is_concrete(tau_fm, tau_fp, tau_max) else np
+    return xp.minimum(xp.maximum(d.gain * xp.maximum(tau_fm, tau_fp), d.floor * tau_max), d.cap * tau_max)
 
 
 def _step(P: _Plant, g: ControlGains, s: _State, t, dither: Dither | None = None, t_rip: float = 0.0) -> _State:
@@ -526,7 +484,7 @@ def _step(P: _Plant, g: ControlGains, s: _State, t, dither: Dither | None = None
     e = e.at[:3].set(_wrap(e[:3]))
     raw = -Kp * e - Kv * s.qd - Ki * s.e_int  # (49), q̇_d = 0
     if dither is not None:
-        raw = raw + _dither_amp(P, dither) * jnp.sin(2 * jnp.pi * dither.hz * t)
+        raw = raw + dither_amplitude(dither, P.tau_fm, P.tau_fp, F.tau_max) * jnp.sin(2 * jnp.pi * dither.hz * t)
     tau = jnp.clip(raw, -F.tau_max, F.tau_max)
     sat = raw != tau
     # anti-windup: freeze the integral where the torque is saturated and the error pushes it further
@@ -615,7 +573,8 @@ def simulate(hand: Hand, joints, f_d_hand, normals_hand, trials: Trials, mu: flo
     trace_trial : the trial whose forces are recorded at every step;
     mode : "paper" (the paper's controller (49)-(50), the default) or "dither" (the same with a
     torque dither and period averages, see the module docstring); dither : :class:`Dither`
-    (default ``Dither()``; only with mode "dither"; static).
+    (default ``Dither()``; only with mode "dither"; static); rotor : (4,) reflected rotor inertia
+    of joints 2..5 (:data:`I_ROTOR`).
 
     All T × 4 finger simulations run in one jitted ``lax.scan`` (vmap over trials and fingers).
     Returns :class:`SimResult`; forces there are in each finger's Σ_i0.

@@ -5,9 +5,11 @@ eq. (1) (errata item 1 form), the joint limits, the joint-side torque/force limi
 Theorem 3, the pad tolerance angle θ̄ of constraint (2), the base pose of Σ_i0 in the hand frame
 Σ_h, and the link masses and centres of mass. Everything is SI (m, rad, kg, N·m, N).
 
-The hand's data live in YAML: :func:`paper_hand` loads the bundled ``data/paper_hand.yaml``
-(the paper's hand, with every inferred value commented there), :func:`load_hand` loads a user
-file and checks it, raising ``ValueError`` naming the file and the field on any problem.
+The kinematics, statics and control all read these parameters; keeping them as data lets the
+same code serve another hand of this design. They live in YAML: :func:`paper_hand` loads the
+bundled ``data/paper_hand.yaml`` (the paper's hand, with every inferred value commented there),
+:func:`load_hand` loads a user file (:func:`jaxgrasp._validate.load_yaml_mapping`) and checks
+it, raising ``ValueError`` naming the file and the field (or the YAML line) on any problem.
 
 Frames: a point ``p_i0`` in the base frame Σ_i0 of finger i maps to Σ_h as
 ``p_h = p_h_i0[i] + R_h_i0[i] @ p_i0``. Joints are ``q = (q1, q2, q3, q4, q5)``: q1, q5
@@ -27,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
-from jaxgrasp._validate import load_yaml_mapping, parse_yaml_mapping
+from jaxgrasp._validate import as_float_array, load_yaml_mapping, parse_yaml_mapping
 
 N_FINGERS = 4
 N_JOINTS = 5
@@ -130,15 +132,7 @@ def _fail(source: str, field: str, msg: str):
 def _number_array(source: str, field: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
     if isinstance(value, bool) or value is None:
         _fail(source, field, f"expected a number array of shape {shape}, got {value!r}")
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        _fail(source, field, f"expected numbers of shape {shape}, got {value!r}")
-    if arr.shape != shape:
-        _fail(source, field, f"expected shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        _fail(source, field, f"values must be finite, got {value!r}")
-    return arr
+    return as_float_array(f"{source}: {field}", value, shape, batch=False)
 
 
 def _check_keys(source: str, where: str, data: Any, required: set[str], optional: set[str] = frozenset()):

@@ -1,6 +1,8 @@
 """Finger kinematics and statics of the paper's hand (Sec. 2.2): FK, closed-form IK, Jacobian, Theorem 3.
 
-Every function is written for ONE finger ``i`` (a static Python int 0..3) and broadcasts over
+The grasp synthesis must know whether a finger can touch a contact point with its pad along the
+contact normal (the IK with constraint (2)), and how much force it can hold there (Theorem 3);
+the control needs the Jacobian. Every function is written for ONE finger ``i`` (a static Python int 0..3) and broadcasts over
 leading batch axes; wrap with ``jax.jit(fn, static_argnums=1)`` or ``vmap`` as needed. Positions
 and directions are in the finger's base frame Σ_i0 unless a name says ``_hand`` (Σ_h). SI units.
 
@@ -12,8 +14,8 @@ and directions are in the finger's base frame Σ_i0 unless a name says ``_hand``
 - :func:`finger_torques`   eq. (18): τ = J[:, 1:5]ᵀ f for joints 2..5.
 - :func:`f_max_along`      Theorem 3: the largest force along n_f within the joint limits.
 
-Public functions check concrete (non-traced) inputs for shape, NaN/inf and zero normals and
-raise ``ValueError``; the traced core has no Python checks and never produces NaN (a "safe
+Public functions check concrete (non-traced) inputs for shape, NaN/inf and zero normals
+(:mod:`jaxgrasp._validate`) and raise ``ValueError`` naming the argument; the traced core has no Python checks and never produces NaN (a "safe
 where" guards every atan2/acos/sqrt/division, so gradients stay finite as well).
 
 Example data (Examples 1 and 3 of the paper): see :data:`EXAMPLE_R_HM`, :data:`EXAMPLE_P_M_XZ`,

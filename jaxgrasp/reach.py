@@ -29,7 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
-from jaxgrasp.hand import Hand
+from jaxgrasp._validate import as_float_array, check_index, check_normals
+from jaxgrasp.hand import N_FINGERS, Hand
 from jaxgrasp.kinematics import _finger, _ik
 
 #: Widths (in raster columns) of the rectangles covering a reachable area.
@@ -99,8 +100,10 @@ def finger_area(
     by q_i1 * shift). The raster passes through the contact itself, so a reachable contact
     always lies in some rectangle.
     """
-    c = np.asarray(contact_h, float)
-    n = np.asarray(normal_h, float)
+    check_index("i", i, N_FINGERS)
+    c = as_float_array("contact_h", contact_h, (3,), batch=False)
+    n = as_float_array("normal_h", normal_h, (3,), batch=False)
+    check_normals("normal_h", n)
     z_b = np.asarray(hand.R_h_i0[i])[:, 2]
     q1_max = float(np.asarray(hand.q_upper)[i, 0])
     shift = np.array([z_b[0], z_b[2]]) if q1_max > 0 else np.zeros(2)

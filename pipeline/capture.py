@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxgrasp._validate import load_yaml_mapping
+from jaxgrasp._validate import as_float_array, load_yaml_mapping
 
 
 class CaptureError(ValueError):
@@ -90,17 +90,13 @@ class CaptureCloud:
 def _matrix(where: str, field: str, v, shape) -> np.ndarray:
     """A finite array of ``shape``; shape None: an OpenCV distortion vector (4, 5, 8, 12 or 14)."""
     try:
-        a = np.asarray(v, dtype=float)
-    except (TypeError, ValueError):
-        raise CaptureError(f"{where}: {field}: expected numbers") from None
+        a = as_float_array(f"{where}: {field}", v, shape, batch=False)
+    except ValueError as exc:
+        raise CaptureError(str(exc)) from None
     if shape is None:
         a = a.ravel()
         if a.size not in (4, 5, 8, 12, 14):
             raise CaptureError(f"{where}: {field}: expected 4, 5, 8, 12 or 14 distortion coefficients, got {a.size}")
-    elif a.shape != shape:
-        raise CaptureError(f"{where}: {field}: expected shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise CaptureError(f"{where}: {field}: not finite")
     return a
 
 

@@ -150,8 +150,7 @@ def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share
     }
     if mode == "dither":
         d = control.Dither() if dither is None else dither
-        tmax = np.asarray(hand.tau_max)[None]
-        amp = np.minimum(np.maximum(d.gain * np.maximum(tr.tau_fm, tr.tau_fp), d.floor * tmax), d.cap * tmax)
+        amp = control.dither_amplitude(d, tr.tau_fm, tr.tau_fp, np.asarray(hand.tau_max)[None])
         out["choices"]["dither"] = {
             **d._asdict(),
             "what": "d_j = A_j sin(2π hz t) added to each joint torque of (49), A_j = min(max(gain·max(τ_fm,j, τ_fp,j), floor·τ_max,j), cap·τ_max,j); "

@@ -149,10 +149,14 @@ _DELETE = object()
         (("fingers", 1, "X99"), 0.1, r"fingers\[1\]\.X99: unknown field"),
         (("colour",), "red", r"colour: unknown field"),
         (("name",), _DELETE, r"name: missing required field"),
-        (("fingers", 0, "Z12"), float("nan"), r"fingers\[0\]\.Z12: values must be finite"),
-        (("fingers", 3, "tau_max"), [2.8, 11.2, float("inf"), 120.0], r"fingers\[3\]\.tau_max: values must be finite"),
+        (("fingers", 0, "Z12"), float("nan"), r"fingers\[0\]\.Z12: contains NaN or inf"),
+        (
+            ("fingers", 3, "tau_max"),
+            [2.8, 11.2, float("inf"), 120.0],
+            r"fingers\[3\]\.tau_max: contains NaN or inf \(first at index \[2\]: inf\)",
+        ),
         (("fingers", 0, "q_lower"), [0.0, 0.0, 0.0, 0.0], r"fingers\[0\]\.q_lower: expected shape \(5,\), got \(4,\)"),
-        (("fingers", 0, "base_origin"), "here", r"fingers\[0\]\.base_origin: expected numbers"),
+        (("fingers", 0, "base_origin"), "here", r"fingers\[0\]\.base_origin: expected a float array"),
         (
             ("fingers", 0, "base_rotation"),
             [[1, 0, 0], [0, 1, 0], [0, 0, -1]],

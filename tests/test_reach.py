@@ -96,3 +96,17 @@ def test_object_area_polytope_is_the_product_of_boxes(example3):
             in_boxes = in_boxes and bool(np.all(y2[2:] >= 0) and np.all(y2[2:] <= q_hi))
             assert in_poly == in_boxes
     assert hits > 10
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        ((4, [0.0, 0.3, 0.0], [1.0, 0.0, 0.0]), "i: finger index"),
+        ((0, [np.nan, 0.3, 0.0], [1.0, 0.0, 0.0]), r"contact_h: contains NaN or inf \(first at index \[0\]"),
+        ((0, [0.0, 0.3], [1.0, 0.0, 0.0]), r"contact_h: expected shape \(3,\), got \(2,\)"),
+        ((0, [0.0, 0.3, 0.0], [0.0, 0.0, 0.0]), "normal_h: zero-length normal"),
+    ],
+)
+def test_finger_area_rejects_bad_input(args, match):
+    with pytest.raises(ValueError, match=match):
+        reach.finger_area(HAND, *args)
