@@ -37,8 +37,8 @@ Choices where the paper is silent (modelling choices, not the paper's; figures: 
   tangential part capped at mu·(normal force) (the anchor does not slip).
 - **Controller.** (49) with diagonal gains scaled by M (:class:`ControlGains`); q̇_d = 0
   (differencing the reference would feed the estimate's noise to the torque); anti-windup (the
-  integral frozen while the torque is saturated and the error pushes it further); τ clipped at ±τ_max.
-  (50) with matrix gains K_f · C_f, C_f = (S/k_ref + I)⁻¹ (:func:`force_gain_shape`) lowering
+  integral frozen while the torque is saturated and the error pushes it further); τ clipped at
+  ±τ_max. (50) with matrix gains K_f · C_f, C_f = (S/k_ref + I)⁻¹ (:func:`force_gain_shape`) lowering
   them where the estimate is hypersensitive (the paper only says "positive definite"). f̂ goes
   through a first-order low-pass so that the inertial torques of a transient do not drive the
   force loop; f̂ at step k uses τ of step k-1 and q of step k. g(p_d) takes the branch nearest
