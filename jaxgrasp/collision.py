@@ -34,8 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp._validate import as_jax_float_array
 from jaxgrasp.hand import N_FINGERS, Hand
-from jaxgrasp.kinematics import _arr, _check_index, _finger
+from jaxgrasp.kinematics import _check_index, _finger
 
 __all__ = [
     "PartScene",
@@ -124,7 +125,7 @@ def finger_links(hand: Hand, i: int, q) -> jax.Array:
     pad offsets Y45 (in the bending plane) and Z45 (across it). The last point is FK(q).
     """
     _check_index(hand, i)
-    return _links_h_jit(hand, i, _arr("q", q, 5))
+    return _links_h_jit(hand, i, as_jax_float_array("q", q, (5,)))
 
 
 def finger_capsules(hand: Hand, i: int, q) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -199,7 +200,7 @@ def capsule_samples(hand: Hand, i: int, q) -> tuple[np.ndarray, np.ndarray, np.n
     """Where finger i's capsules are checked at joints q (…, 5): points (…, S, 3) in Σ_h [m],
     their capsule radii (S,) [m], and (…, S) True inside the pad patch (exempt from the part)."""
     _check_index(hand, i)
-    x, r, patch, _ = _samples_jit(hand, i, _arr("q", q, 5))
+    x, r, patch, _ = _samples_jit(hand, i, as_jax_float_array("q", q, (5,)))
     return np.asarray(x), np.asarray(r), np.asarray(patch)
 
 
