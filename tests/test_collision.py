@@ -282,3 +282,44 @@ def test_every_stored_grasp_passes_the_independent_check(sample_batch):
                 assert r["clearance_m"] >= opt.clearance_margin_m
                 n += 1
     assert n > 0
+
+
+def test_plan_skips_grasps_that_hit_the_scene(sample_batch):
+    """Pick time: the planned hand against a scene cloud in the arm frame (one check), the
+    next stored grasp taken while the hand would hit it."""
+    from db.store import Store
+    from service.plan import first_free, plan_grasp
+
+    d, _, _ = sample_batch
+    with Store(d / "g.db") as st:
+        pid = next(p["id"] for p in st.parts() if p["grasps"] >= 2)
+        k = st.grasps(pid)[0]["stable_pose"]
+        gs = st.grasps(pid, stable_pose=k)
+        geo = st.geometry(pid)
+        R_wm = np.asarray(next(s["rotation"] for s in st.stable_poses(pid) if s["stable_pose"] == k))
+    assert len(gs) >= 2
+    n, h = CLR.mesh_floor(R_wm, geo["vertices"])
+    p_am = np.array([0.5, 0.1, -h])  # resting on the floor z = 0 of the arm frame
+    part_a = np.asarray(geo["points"]) @ R_wm.T + p_am
+    xy = np.stack(np.meshgrid(np.linspace(0.2, 0.8, 40), np.linspace(-0.2, 0.4, 40)), -1).reshape(-1, 2)
+    floor = np.c_[xy, np.zeros(len(xy))]
+    scene = np.concatenate([floor, part_a])  # the part's own points are left out by the check
+    g, plan, chk = first_free(HAND, gs, p_am, R_wm, scene, part_a)
+    assert g["grasp_id"] == gs[0]["grasp_id"] and not chk["skipped"] and chk["clearance_m"] >= chk["margin_m"]
+    assert chk["points"] == len(floor)
+    # an obstacle on rank 1's finger 2 (its links 4-5, in the arm frame): rank 1 skipped
+    hp = plan_grasp(gs[0], p_am, R_wm)["hand_pose"]
+    L = np.asarray(jg.finger_links(HAND, 2, np.asarray(gs[0]["fingers"][2]["joints"])))
+    obst = (0.5 * (L[3] + L[4])) @ np.asarray(hp["rotation"]).T + np.asarray(hp["position_m"])
+    g2, _, chk2 = first_free(HAND, gs, p_am, R_wm, np.concatenate([scene, obst[None]]), part_a)
+    assert chk2["skipped"][0]["grasp_id"] == gs[0]["grasp_id"] and chk2["skipped"][0]["clearance_m"] < 0
+    if g2 is not None:
+        assert g2["grasp_id"] != gs[0]["grasp_id"] and chk2["clearance_m"] >= chk2["margin_m"]
+    # a scene point on every grasp's hand: none is free
+    blocks = []
+    for gg in gs:
+        hp = plan_grasp(gg, p_am, R_wm)["hand_pose"]
+        L = np.asarray(jg.finger_links(HAND, 0, np.asarray(gg["fingers"][0]["joints"])))
+        blocks.append((0.5 * (L[3] + L[4])) @ np.asarray(hp["rotation"]).T + np.asarray(hp["position_m"]))
+    g3, plan3, chk3 = first_free(HAND, gs, p_am, R_wm, np.concatenate([scene, np.array(blocks)]), part_a)
+    assert g3 is None and plan3 is None and len(chk3["skipped"]) == len(gs)
