@@ -13,6 +13,7 @@ and on every grasp found without it.
 
     python bench/bench_collision.py --meshes /tmp/meshes [--max-poses 2] [--candidates 600]
            [--yaws 1] [--json out.json]
+    python bench/bench_collision.py --meshes . --representation   # grid vs surface samples
 """
 
 from __future__ import annotations
@@ -56,6 +57,68 @@ def _public_parts(folder: Path, out: Path, extent_mm: float) -> tuple[list[str],
     return lines, skipped
 
 
+def representation(n_query: int = 20000, repeat: int = 3) -> list[dict]:
+    """The part's clearance representation, measured: the signed distance grid (the choice)
+    against the surface samples with normals (4,000, the synthesis's own; brute-force nearest
+    sample in JAX, signed by its normal), each against trimesh's signed distance at points
+    2-40 mm from the surface (where clearances are decided) of the sample meshes."""
+    import jax
+    import jax.numpy as jnp
+    import trimesh
+
+    from jaxgrasp.collision import sdf_lookup
+    from pipeline import clearance as CLR
+    from pipeline.samples import sample_meshes
+
+    @jax.jit
+    def by_samples(P, N, X):  # nearest sample, signed by its outward normal
+        d2 = jnp.sum((X[:, None, :] - P[None]) ** 2, axis=-1)
+        j = jnp.argmin(d2, axis=1)
+        side = jnp.sum((X - P[j]) * N[j], axis=-1)
+        return jnp.sign(side) * jnp.sqrt(d2[jnp.arange(len(X)), j])
+
+    look = jax.jit(sdf_lookup)
+    out = []
+    for name, m in sample_meshes().items():
+        m.apply_scale(1e-3)
+        m.apply_translation(-m.center_mass)
+        pts, face = trimesh.sample.sample_surface(m, 4000, seed=0)
+        geo = {
+            "kind": "mesh",
+            "vertices": m.vertices,
+            "faces": m.faces,
+            "points": pts,
+            "normals": -m.face_normals[face],
+        }
+        t0 = time.perf_counter()
+        scene = CLR.part_scene(geo)
+        build = time.perf_counter() - t0
+        rng = np.random.default_rng(0)
+        X = rng.uniform(m.bounds[0] - 0.04, m.bounds[1] + 0.04, (4 * n_query, 3))
+        ref = -trimesh.proximity.signed_distance(m, X)
+        keep = (np.abs(ref) > 0.002) & (np.abs(ref) < 0.04)
+        X, ref = X[keep][:n_query], ref[keep][:n_query]
+        Xj = jnp.asarray(X)
+        P, N = jnp.asarray(pts), jnp.asarray(m.face_normals[face])
+        res = {}
+        for label, fn in (("grid", lambda: look(scene, Xj)), ("samples", lambda: by_samples(P, N, Xj))):
+            jax.block_until_ready(fn())
+            ts = []
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                v = np.asarray(jax.block_until_ready(fn()))
+                ts.append(time.perf_counter() - t0)
+            e = v - ref
+            res[label] = {"us_per_point": 1e6 * min(ts) / len(X), "max_over_mm": 1e3 * float(e.max()),
+                          "max_abs_mm": 1e3 * float(np.abs(e).max()), "p99_abs_mm": 1e3 * float(np.percentile(np.abs(e), 99)),
+                          "sign_errors": int((np.sign(v) != np.sign(ref)).sum())}  # fmt: skip
+        out.append(
+            {"part": name, "build_s": build, "cells": int(np.prod(np.asarray(scene.dims))), "points": len(X), **res}
+        )
+        print(out[-1], flush=True)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--meshes", type=Path, required=True, help="folder of public meshes (not committed)")
@@ -65,11 +128,17 @@ def main(argv=None) -> int:
     ap.add_argument("--extent-mm", type=float, default=120.0)
     ap.add_argument("--only", default="", help="comma-separated part ids (default: all)")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--representation", action="store_true", help="only the grid-vs-samples measurement")
     args = ap.parse_args(argv)
 
     from jaxgrasp._jax import enable_compilation_cache
 
     enable_compilation_cache()
+    if args.representation:
+        rep = representation()
+        if args.json:
+            args.json.write_text(json.dumps(rep, indent=1))
+        return 0
     import trimesh
 
     import jaxgrasp as jg

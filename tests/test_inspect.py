@@ -87,7 +87,7 @@ P = f"/parts/{PART}"
 def test_entities_blueprint_and_size(rec):
     rrd, info = rec["rrd"], rec["info"]
     want = {"hand", "hand/part", "hand/part/mesh", "hand/part/candidates", "hand/contacts", "hand/normals", "hand/forces",
-            "hand/gravity", "hand/ellipsoid", "hand/fingers", "hand/object_area", "grasp", "xi_N"}  # fmt: skip
+            "hand/gravity", "hand/ellipsoid", "hand/fingers", "hand/capsules", "hand/object_area", "grasp", "xi_N"}  # fmt: skip
     want |= {f"hand/polyhedra/finger-{i}" for i in range(4)} | {f"history/V_N/grasp-{k}" for k in (1, 2, 3)}
     assert {f"{P}/{w}" for w in want} <= set(rrd)
     assert info["grasps"] == len(rec["grasps"]) == 3 and info["bytes"] < 1_000_000
@@ -170,6 +170,26 @@ def test_finger_links_end_at_the_contacts(rec):
             np.testing.assert_allclose(s[-1], np.asarray(jg.kinematics.finger_fk_hand(hand, i, q)), atol=1e-6)
             np.testing.assert_allclose(np.linalg.norm(s[1] - s[0]), abs(q[0]), atol=1e-7)  # the q1 slide
             np.testing.assert_allclose(np.linalg.norm(s[2] - s[1]), abs(float(hand.z12[i])), atol=1e-7)
+
+
+def test_capsules_are_the_links_and_clear(rec):
+    """The 16 link capsules per grasp: lengths and radii of the hand's capsules at the stored
+    joints; none red (every stored grasp clears the part and the floor by the margin)."""
+    rrd = rec["rrd"]
+    hand = jg.paper_hand()
+    lengths = by_grasp(rrd, f"{P}/hand/capsules", "Capsules3D:lengths")
+    radii = by_grasp(rrd, f"{P}/hand/capsules", "Capsules3D:radii")
+    colors = by_grasp(rrd, f"{P}/hand/capsules", "Capsules3D:colors")
+    for k, g in enumerate(rec["grasps"], start=1):
+        assert g["clearance_m"] >= OPT.clearance_margin_m
+        want = []
+        for i in range(4):
+            L = np.asarray(jg.finger_links(hand, i, np.array(g["fingers"][i]["joints"])))
+            want += np.linalg.norm(L[2:6] - L[1:5], axis=1).tolist()
+        np.testing.assert_allclose(lengths[k], want, atol=1e-6)
+        np.testing.assert_allclose(radii[k], np.asarray(hand.link_radius).reshape(-1), atol=1e-7)
+        red = np.uint32(0xFF00006E)  # rgba (255, 0, 0, 110)
+        assert red not in np.asarray(colors[k], np.uint32)
 
 
 def test_polyhedra_hold_the_force_within_the_friction_cone(rec):
