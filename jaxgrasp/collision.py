@@ -26,7 +26,6 @@ poses ``R_hm`` (…, 3, 3) and ``p_m`` (…, 3) place the part in Σ_h (x_h = R_
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -250,11 +249,9 @@ def _body_exact(hand: Hand, q1s, R_hm, p_m, scene: PartScene):
     return part
 
 
-@functools.cache
-def _finger_kernel(i: int):
-    return jax.jit(
-        jax.vmap(lambda hand, q, R, p, sc: _finger_clearance(hand, i, q, R, p, sc), in_axes=(None, 0, 0, 0, None))
-    )
+# The finger index is data here (its parameters gathered per element): one program serves
+# all four fingers, so a batch mixing them compiles once per size.
+_fingers_kernel = jax.jit(jax.vmap(_finger_clearance, in_axes=(None, 0, 0, 0, 0, None)))
 
 
 _body_bound_kernel = jax.jit(jax.vmap(_body_bound, in_axes=(None, 0, 0, 0, None)))
@@ -263,10 +260,13 @@ _body_exact_kernel = jax.jit(jax.vmap(_body_exact, in_axes=(None, 0, 0, 0, None)
 BODY_EXACT_BELOW_M = 0.05
 
 
-def _bucket(n: int) -> int:
-    from jaxgrasp.lp import bucket_size
+#: Largest batch of one kernel call; larger ones are split (so the compiled shapes are the
+#: powers of two from 64 to this: the raster checks come in every size).
+MAX_CHUNK = 16384
 
-    return bucket_size(max(n, 1), minimum=8)
+
+def _bucket(n: int) -> int:
+    return max(64, 1 << (max(n, 1) - 1).bit_length())
 
 
 def _pad(x: np.ndarray, nb: int) -> np.ndarray:
@@ -275,8 +275,11 @@ def _pad(x: np.ndarray, nb: int) -> np.ndarray:
 
 def _run(kernel, hand, arrays, scene) -> list:
     N = len(arrays[0])
+    if N > MAX_CHUNK:
+        parts = [_run(kernel, hand, [a[k : k + MAX_CHUNK] for a in arrays], scene) for k in range(0, N, MAX_CHUNK)]
+        return [np.concatenate(x) for x in zip(*parts)]
     nb = _bucket(N)
-    out = kernel(hand, *[_pad(np.asarray(a, float), nb) for a in arrays], scene)
+    out = kernel(hand, *[_pad(np.asarray(a), nb) for a in arrays], scene)
     return [np.asarray(o)[:N] for o in (out if isinstance(out, tuple) else (out,))]
 
 
@@ -295,10 +298,11 @@ def branch_clearance(hand: Hand, q, R_hm, p_m, scene: PartScene, valid=None) -> 
     p_m = np.broadcast_to(np.asarray(p_m, float), (C, 3))
     valid = np.ones((C, 4, B), bool) if valid is None else np.asarray(valid, bool)
     part, floor = np.full((C, 4, B), np.inf), np.full((C, 4, B), np.inf)
-    for i in range(N_FINGERS):
-        c, b = np.nonzero(valid[:, i])
-        if len(c):
-            part[c, i, b], floor[c, i, b] = _run(_finger_kernel(i), hand, (q[c, i, b], R_hm[c], p_m[c]), scene)
+    c, i, b = np.nonzero(valid)
+    if len(c):  # every finger's valid branches in one batch
+        part[c, i, b], floor[c, i, b] = _run(
+            _fingers_kernel, hand, (i.astype(np.int32), q[c, i, b], R_hm[c], p_m[c]), scene
+        )
     body_part, body_floor = np.full(C, np.inf), np.full(C, np.inf)
     live = np.flatnonzero(valid.any(axis=2).all(axis=1))  # configurations every finger reaches
     if len(live):
@@ -314,13 +318,14 @@ def finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene) -> tupl
     """Finger i's capsules only, for N configurations: q (N, 5), R_hm (N, 3, 3), p_m (N, 3).
 
     Returns (part (N,), floor (N,)) clearances [m] (the reachable-area rasters use it)."""
+    _check_index(hand, i)
     q = np.asarray(q, float)
     N = len(q)
     if N == 0:
         return np.zeros(0), np.zeros(0)
     R_hm = np.broadcast_to(np.asarray(R_hm, float), (N, 3, 3))
     p_m = np.broadcast_to(np.asarray(p_m, float), (N, 3))
-    part, floor = _run(_finger_kernel(i), hand, (q, R_hm, p_m), scene)
+    part, floor = _run(_fingers_kernel, hand, (np.full(N, i, np.int32), q, R_hm, p_m), scene)
     return part, floor
 
 

@@ -151,11 +151,13 @@ def finger_area(
             np.asarray(a)
             for a in _ik_raster_jit(hand, i, jnp.asarray(X), jnp.asarray(Z), jnp.asarray(c[1]), jnp.asarray(n))
         )
-        ix, iz, br = np.nonzero(ok)
-        if len(ix):
-            cells = np.stack([X[ix], np.full(len(ix), c[1]), Z[iz]], axis=1)
-            ok[ix, iz, br] = cell_clear(cells, q[ix, iz, br])
-        valid = ok.any(axis=-1)
+        # branch by branch, only for the cells no earlier branch has cleared: a cell needs one
+        valid = np.zeros(ok.shape[:2], bool)
+        for br in range(ok.shape[2]):
+            ix, iz = np.nonzero(ok[:, :, br] & ~valid)
+            if len(ix):
+                cells = np.stack([X[ix], np.full(len(ix), c[1]), Z[iz]], axis=1)
+                valid[ix, iz] = cell_clear(cells, q[ix, iz, br])
     idx = rectangles(valid)
     boxes = np.stack([X[idx[:, 0]], X[idx[:, 1]], Z[idx[:, 2]], Z[idx[:, 3]]], axis=1) if len(idx) else np.zeros((0, 4))
     return ReachArea(boxes, shift, (X, Z, valid))
