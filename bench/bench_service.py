@@ -118,7 +118,7 @@ def start_server(kind: str, db: Path, core: int | None) -> tuple[subprocess.Pope
         cmd = [
             sys.executable,
             "-m",
-            "pipeline.cli",
+            "graspdb",
             "serve",
             "--db",
             str(db),

@@ -1,7 +1,10 @@
 """graspdb store: the SQLite schema, migrations and the atomic reads and writes of ranked grasps.
 
-:class:`db.store.Store` is the whole interface (see its module docstring). The nightly batch
-(issue 4) writes through it; the CLI and the REST service read through it.
+The batch, the command line and the service share one database file and must never see a
+part's grasps half replaced; :class:`db.store.Store` is the whole interface (its module
+docstring has the model, docs/contracts.md "Database" the schema). The batch
+(:mod:`pipeline.precompute`) writes through it; the command line and the REST service read
+through it. It imports nothing of the other packages.
 """
 
 from db.store import SCHEMA_VERSION, Store, StoreError

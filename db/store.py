@@ -4,7 +4,7 @@ One file per database, opened in WAL mode with foreign keys on. The schema versi
 ``PRAGMA user_version``; :data:`MIGRATIONS` are applied in order, each in its own transaction,
 so an old file is brought forward on open and a new one is created from scratch.
 
-Model (DESIGN.md):
+Model (docs/contracts.md, "Database"):
 
 * ``parts``: one row per part type (``id`` from the catalog, ``source`` mesh | capture, mass,
   friction, ``part_in_world`` for captures) and a pointer to its *current* version;
@@ -71,7 +71,7 @@ MIGRATIONS: list[str] = [
         rank INTEGER NOT NULL CHECK (rank >= 1),
         xi_N REAL NOT NULL,
         margin_N REAL NOT NULL,
-        record TEXT NOT NULL,                     -- JSON grasp record (DESIGN.md)
+        record TEXT NOT NULL,                     -- JSON grasp record (docs/contracts.md)
         FOREIGN KEY (version_id, pose) REFERENCES stable_poses(version_id, pose) ON DELETE CASCADE,
         UNIQUE (version_id, pose, rank)
     );
@@ -245,7 +245,7 @@ class Store:
         """Store a part's new grasp set atomically; returns the new version id.
 
         poses      : [{"rotation": 3x3, "probability": p}] in pose order (index = stable_pose)
-        grasps     : records (DESIGN.md) with "stable_pose", "quality": {"xi_N", "margin_N", …}
+        grasps     : grasp records (docs/contracts.md) with "stable_pose", "quality": {"xi_N", "margin_N", …}
                      and everything else; ranks are assigned here per pose, by ξ descending. An
                      optional "history" ([[stage, V_N], …]) is stored beside the record, not in it.
         geometry   : optional {"kind": "mesh" | "cloud", "vertices" (V,3), "faces" (F,3) int,
@@ -345,7 +345,7 @@ class Store:
     # ------------------------------------------------------------------ reads
 
     def parts(self) -> list[dict]:
-        """One record per part type (DESIGN.md ``graspdb parts``), ordered by id."""
+        """One record per part type (the form of ``graspdb parts``, docs/contracts.md), ordered by id."""
         rows = self.con.execute(
             """SELECT p.*, (SELECT COUNT(*) FROM stable_poses s WHERE s.version_id = p.current_version) AS n_poses,
                       (SELECT COUNT(*) FROM grasps g WHERE g.version_id = p.current_version) AS n_grasps

@@ -1,14 +1,24 @@
-"""The ``graspdb`` command line.
+"""The ``graspdb`` command line: one console script in front of the batch, the store, the service
+and the paper's examples.
 
-    graspdb demo              the main job: the bundled sample catalog into SQLite, then Example 3
-    graspdb precompute CATALOG --db PATH [--rrd FILE.rrd]   the batch over a catalog (meshes and stereo captures)
+It sits above every other package (``jaxgrasp`` <- ``db`` <- ``pipeline`` <- ``service`` <- here),
+so it may import all of them and none of them imports it. Each subcommand imports what it needs
+when it runs, so ``graspdb --help`` and the light commands start without JAX or open3d.
+
+    graspdb demo [--out DIR]      the main job: the bundled sample catalog into SQLite, a recording, then Example 3
+    graspdb precompute CATALOG --db PATH [--max-poses 4] [--candidates 3000] [--rrd FILE.rrd] [--run-id N]
+                                  the batch over a catalog (meshes and stereo captures); :mod:`pipeline.precompute`
     graspdb parts --db PATH [--json]        the part types stored
     graspdb grasps --db PATH PART_ID [--stable-pose K] [--top N] [--json]
     graspdb inspect --db PATH PART_ID [--stable-pose K] [--top N] --out FILE.rrd [--spawn]
-    graspdb serve --db PATH [--host 127.0.0.1] [--port 8000]   the REST service (service/)
-    graspdb example3 [--json] the paper's Example 3 beside the paper's numbers
-    graspdb control-sim [--json] [--db PATH PART_ID] [--mode paper|dither] [--plot FILE.png]   the Sec. 4 force controller, simulated
+    graspdb serve --db PATH [--host 127.0.0.1] [--port 8000] [--token-file F] [--capture-root DIR] ...
+                                  the REST service (:mod:`service.app`)
+    graspdb example3 [--json] [--K 8] [--mode triples|paper|exact] [--no-optimize]
+                                  the paper's Example 3 beside the paper's numbers
+    graspdb control-sim [--json] [--db PATH PART_ID] [--mode paper|dither] [--plot FILE.png]
+                                  the Sec. 4 force controller, simulated
 
+The commands, flags and JSON forms are contracts: docs/contracts.md, "Command line".
 Errors in the input end the command with a one-line message (exit code 2), never a traceback.
 """
 
@@ -20,6 +30,8 @@ import sys
 import time
 
 import numpy as np
+
+from pipeline.precompute import add_arguments as precompute_arguments
 
 
 def _fmt_vec(v, unit="", nd=2):
@@ -177,29 +189,9 @@ def cmd_demo(args) -> int:
 
 
 def cmd_precompute(args) -> int:
-    from pipeline.precompute import PrecomputeOptions, precompute
+    from pipeline.precompute import run_command
 
-    opt = PrecomputeOptions(max_poses=args.max_poses, n_candidates=args.candidates)
-    summary = precompute(args.catalog, args.db, opt, run_id=args.run_id)
-    print()
-    print(f"{'part':24s} {'status':22s} {'poses':>5s} {'grasps':>6s} {'best xi [N]':>11s} {'evaluated':>10s} {'s':>6s}")
-    for r in summary["parts"]:
-        xi = f"{r['best_xi_N']:.1f}" if "best_xi_N" in r else ""
-        secs = f"{r['seconds']:.1f}" if "seconds" in r else ""
-        print(
-            f"{r['part'][:24]:24s} {r['status'][:22]:22s} {r.get('poses', ''):>5} {r.get('grasps', ''):>6} {xi:>11s} {r.get('evaluated', ''):>10} {secs:>6s}"
-        )
-        if r.get("message"):
-            print(f"    {r['message']}")
-    print(f"{len(summary['parts'])} parts, {summary['failed']} failed, {summary['seconds']:.1f} s; database {args.db}")
-    if args.rrd:
-        from pipeline.inspection import write_run_recording
-
-        r = write_run_recording(args.db, args.rrd, part_ids=[p["part"] for p in summary["parts"]])
-        print(
-            f"recording of the run: {r['path']} ({r['bytes'] / 1e6:.2f} MB, {r['parts']} parts, {r['grasps']} grasps, {r['seconds']:.1f} s)"
-        )
-    return 1 if summary["failed"] else 0
+    return run_command(args)
 
 
 def cmd_parts(args) -> int:
@@ -355,14 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.set_defaults(func=cmd_example3)
     p = sub.add_parser("precompute", help="run the batch over a catalog into a grasp database")
-    p.add_argument("catalog", help="catalog YAML (DESIGN.md)")
-    p.add_argument("--db", required=True, help="SQLite file (created if missing)")
-    p.add_argument("--max-poses", type=int, default=4, help="stable poses per part (default 4)")
-    p.add_argument("--candidates", type=int, default=3000, help="contact candidates per pose and yaw (default 3000)")
-    p.add_argument("--rrd", default=None, help="also write a rerun recording of the run (FILE.rrd)")
-    p.add_argument(
-        "--run-id", type=int, default=None, help="report progress in this existing run (the service creates it)"
-    )
+    precompute_arguments(p)
     p.set_defaults(func=cmd_precompute)
     q = sub.add_parser("parts", help="list the part types in a grasp database")
     q.add_argument("--db", required=True)

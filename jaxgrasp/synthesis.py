@@ -26,7 +26,7 @@ max–min margin V* (34)-(36):
   object about the approach axis Y_h, and the caller passes any number of approach
   orientations (the pipeline passes the part's stable resting poses).
 
-Everything is SI and in the paper's frames; the result records carry what DESIGN.md's grasp
+Everything is SI and in the paper's frames; the result records carry what docs/contracts.md's grasp
 record needs. The LPs go through :func:`jaxgrasp.solve_margin` (certified simplex); the
 ellipsoid and the exact resistance are computed for the returned grasps only.
 """
@@ -153,7 +153,7 @@ class Grasp(NamedTuple):
     mg_h: np.ndarray  #: (3,) m·g in Σ_h [N]
 
     def record(self) -> dict:
-        """The grasp in DESIGN.md's record form (without part_id, stable_pose, rank)."""
+        """The grasp in the record form of docs/contracts.md ("The grasp record") (without part_id, stable_pose, rank)."""
         return {
             "quality": {
                 "margin_N": self.margin,

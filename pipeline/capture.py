@@ -1,4 +1,4 @@
-"""Stereo capture sources: a capture folder (DESIGN.md) → the part's cleaned point cloud in the
+"""Stereo capture sources: a capture folder (docs/contracts.md, "Stereo capture folder") → the part's cleaned point cloud in the
 world frame, its estimated centre of mass and ``part_in_world``.
 
 Per view (OpenCV):
@@ -15,7 +15,7 @@ Then the fused cloud (Open3D): voxel downsampling (normals averaged), statistica
 removal, the bucket floor found by RANSAC as the largest plane and removed with everything
 below a margin above it, DBSCAN to keep the part's cluster (the largest) and drop distractors.
 
-The part's frame Σ_m has the world's axes (DESIGN.md) and its origin at the *estimated* centre
+The part's frame Σ_m has the world's axes (docs/contracts.md, Frames) and its origin at the *estimated* centre
 of mass: a camera never sees the face the part rests on, so the solid is estimated as the
 convex hull of the cloud and its shadow on the floor (each point dropped onto the floor
 plane), and its centroid taken (uniform density). The part rests on the floor: its stable

@@ -1,4 +1,4 @@
-"""The part catalog (YAML, DESIGN.md): loading and validation.
+"""The part catalog (YAML, docs/contracts.md "Catalog"): loading and validation.
 
     hand: paper            # or a path to a hand YAML
     parts:

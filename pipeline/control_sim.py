@@ -3,7 +3,7 @@
 :func:`example3_grasp` and :func:`stored_grasp` give the controller's inputs (joints at first
 contact, the optimal forces as references, the contact normals, the pad friction);
 :func:`run` simulates many random plants in one batch (:func:`jaxgrasp.control.simulate`) and
-summarizes them in DESIGN.md's JSON form; :func:`plot` draws force against time for one trial
+summarizes them in the JSON form of docs/contracts.md (Command line, control-sim); :func:`plot` draws force against time for one trial
 (matplotlib, imported lazily, Agg backend).
 """
 
@@ -63,7 +63,7 @@ def stored_grasp(db: str, part_id: str, stable_pose: int | None = None) -> dict:
 
 def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share: float = 0.2, seed: int = 0,
         gains: C.ControlGains | None = None, mode: str = "paper", dither: C.Dither | None = None) -> tuple[dict, C.SimResult]:  # fmt: skip
-    """Simulate ``trials`` random plants on ``grasp`` and summarize (DESIGN.md's control-sim JSON).
+    """Simulate ``trials`` random plants on ``grasp`` and summarize (docs/contracts.md, Command line: control-sim's JSON).
 
     Keys: ``mode`` ("paper": the paper's controller; "dither": with the torque dither);
     ``controlled_force`` (what ``settle_s`` and ``final_error_rel`` refer to); ``trials``;

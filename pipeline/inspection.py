@@ -190,7 +190,7 @@ def object_area_segments(hand, contacts_h, normals_h, q_s, p, half_width=0.06, s
 def grasp_scenes(
     hand, grasps: list[dict], mu: float, K: int = 8, mode: str = "paper", object_area: bool = True
 ) -> list[GraspScene]:
-    """Recompute what is drawn for each stored grasp record (DESIGN.md form); batched per call.
+    """Recompute what is drawn for each stored grasp record (docs/contracts.md, "The grasp record"); batched per call.
 
     The polyhedra are the synthesis's own (:func:`jaxgrasp.paper_polyhedron` or
     :func:`jaxgrasp.exact_polyhedron` with the Jacobian at the stored joints, mapped to Σ_h);

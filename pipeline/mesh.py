@@ -7,7 +7,7 @@
   small holes), or one with ~zero volume. The centre of mass of a uniform solid needs a
   closed surface, so open meshes are not guessed at.
 * Units: the catalog's ``unit`` scales the vertices to metres.
-* Σ_m: origin at the centre of mass (uniform density), axes of the mesh file (DESIGN.md).
+* Σ_m: origin at the centre of mass (uniform density), axes of the mesh file (docs/contracts.md, Frames).
 * Mass: the catalog's mass_kg, else density_kg_m3 × volume.
 * Surface points: area-weighted samples with the faces' *inward* normals (the finger pushes
   along +n), deterministic for a given seed.

@@ -20,6 +20,7 @@ in progress: finished parts are committed, and a rerun skips them.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import hashlib
 import json
@@ -140,7 +141,13 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions):
 def precompute(
     catalog_path, db_path, opt: PrecomputeOptions | None = None, out=sys.stdout, run_id: int | None = None
 ) -> dict:
-    """Run the batch; returns a summary {"parts": [...], "failed": n, "skipped": n, "seconds": s}.
+    """Run the batch over the catalog at ``catalog_path`` into the store at ``db_path``.
+
+    Progress goes to ``out`` (one line per part, a bar, an ETA). Returns the summary
+    {"parts": [one row per part: {"part", "status"} and, by status, "ok": "poses", "grasps",
+    "best_xi_N", "evaluated", "seconds"; "skipped (unchanged)": "grasps"; "failed": "message"],
+    "failed": number of failed parts, including catalog entries that did not validate,
+    "seconds": wall time}.
 
     run_id: report progress in this existing ``runs`` row (the service creates it) instead of a new one."""
     import jaxgrasp as jg
@@ -218,3 +225,75 @@ def precompute(
             )
         st.update_run(run, done, failed, status="failed" if failed else "done")
     return {"parts": rows, "failed": failed, "seconds": time.perf_counter() - t_all}
+
+
+# ---------------------------------------------------------------------- the command
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments of ``graspdb precompute`` (and of ``python -m pipeline.precompute``)."""
+    p.add_argument("catalog", help="catalog YAML (docs/contracts.md, Catalog)")
+    p.add_argument("--db", required=True, help="SQLite file (created if missing)")
+    p.add_argument("--max-poses", type=int, default=4, help="stable poses per part (default 4)")
+    p.add_argument("--candidates", type=int, default=3000, help="contact candidates per pose and yaw (default 3000)")
+    p.add_argument("--rrd", default=None, help="also write a rerun recording of the run (FILE.rrd)")
+    p.add_argument(
+        "--run-id", type=int, default=None, help="report progress in this existing run (the service creates it)"
+    )
+
+
+def print_summary(summary: dict, db_path) -> None:
+    """The table the command prints after the batch: one line per part, then the totals."""
+    print()
+    print(f"{'part':24s} {'status':22s} {'poses':>5s} {'grasps':>6s} {'best xi [N]':>11s} {'evaluated':>10s} {'s':>6s}")
+    for r in summary["parts"]:
+        xi = f"{r['best_xi_N']:.1f}" if "best_xi_N" in r else ""
+        secs = f"{r['seconds']:.1f}" if "seconds" in r else ""
+        print(
+            f"{r['part'][:24]:24s} {r['status'][:22]:22s} {r.get('poses', ''):>5} {r.get('grasps', ''):>6} {xi:>11s} {r.get('evaluated', ''):>10} {secs:>6s}"
+        )
+        if r.get("message"):
+            print(f"    {r['message']}")
+    print(f"{len(summary['parts'])} parts, {summary['failed']} failed, {summary['seconds']:.1f} s; database {db_path}")
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """``graspdb precompute``: the batch, its table, the optional recording; exit code 1 when a
+    part failed. Bad input raises (ValueError, OSError) for the caller to report in one line."""
+    opt = PrecomputeOptions(max_poses=args.max_poses, n_candidates=args.candidates)
+    summary = precompute(args.catalog, args.db, opt, run_id=args.run_id)
+    print_summary(summary, args.db)
+    if args.rrd:
+        from pipeline.inspection import write_run_recording
+
+        r = write_run_recording(args.db, args.rrd, part_ids=[p["part"] for p in summary["parts"]])
+        print(
+            f"recording of the run: {r['path']} ({r['bytes'] / 1e6:.2f} MB, {r['parts']} parts, {r['grasps']} grasps, {r['seconds']:.1f} s)"
+        )
+    return 1 if summary["failed"] else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m pipeline.precompute CATALOG --db PATH ...``: the same command without the
+    ``graspdb`` front end, so that the REST service's runs start the batch without depending
+    on the command line above it. Same arguments, output, errors and exit codes."""
+    ap = argparse.ArgumentParser(
+        prog="graspdb precompute", description="run the batch over a catalog into a grasp database"
+    )
+    add_arguments(ap)
+    args = ap.parse_args(argv)
+    try:
+        import jaxgrasp
+
+        jaxgrasp.enable_compilation_cache()
+        return run_command(args)
+    except (ValueError, OSError) as exc:  # CatalogError, StoreError, missing files: one line, no traceback
+        print(f"graspdb: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("graspdb: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

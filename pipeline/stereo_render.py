@@ -1,5 +1,5 @@
 """A synthetic stereo rig: renders a mesh resting on a bucket floor, lit by a projected
-random-dot pattern, into a capture folder of DESIGN.md's format (left/right PNG, calibration,
+random-dot pattern, into a capture folder (docs/contracts.md, "Stereo capture folder": left/right PNG, calibration,
 camera pose), with known ground truth. The demo's scanned part and the capture tests use it.
 
 The model, per view:

@@ -44,13 +44,16 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import BaseRoute, Match, NoMatchFound, compile_path, get_route_path
 
+import pipeline
 from db.store import SCHEMA_VERSION, Store, StoreError
-from service import models as M
+from service import models
 from service.plan import TILT_TOL_DEG, PlanError, check_rotation, match_stable_pose, plan_grasp
 
 log = logging.getLogger("graspdb.service")
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+#: The folder holding the ``pipeline`` package this server imports: a run's subprocess starts
+#: there with it first on PYTHONPATH, so that it runs the same code as the server (installed or not).
+REPO_ROOT = Path(pipeline.__file__).resolve().parent.parent
 #: Default request body limit [bytes]: a plan or run request is well under 1 KiB.
 MAX_BODY_BYTES = 64 * 1024
 #: Default smallest ICP fitness accepted for a capture's localization.
@@ -66,7 +69,7 @@ LIMIT_DEFAULT, LIMIT_MAX = 20, 500
 OFFSET_MAX = 1_000_000_000
 _GRASPS_QUERY_BOUNDS = {b"stable_pose": (0, POSE_MAX), b"limit": (1, LIMIT_MAX), b"offset": (0, OFFSET_MAX)}
 
-_ERR = {"model": M.Error}
+_ERR = {"model": models.Error}
 
 
 class ApiError(Exception):
@@ -294,12 +297,12 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     # ------------------------------------------------------------------ health
 
-    @app.get("/healthz", response_model=M.Health, tags=["health"])
+    @app.get("/healthz", response_model=models.Health, tags=["health"])
     def healthz():
         """The process is up."""
         return {"status": "ok"}
 
-    @app.get("/readyz", response_model=M.Ready, responses={503: _ERR}, tags=["health"])
+    @app.get("/readyz", response_model=models.Ready, responses={503: _ERR}, tags=["health"])
     def readyz():
         """The database can be read."""
         with store().snapshot() as st:
@@ -308,13 +311,13 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     # ------------------------------------------------------------------ parts and grasps
 
-    @app.get("/v1/parts", response_model=list[M.Part], responses={503: _ERR}, tags=["parts"])
+    @app.get("/v1/parts", response_model=list[models.Part], responses={503: _ERR}, tags=["parts"])
     def parts():
         """Every part type, by id."""
         with store().snapshot() as st:
             return st.parts()
 
-    @app.get("/v1/parts/{part_id}", response_model=M.PartDetail, responses={404: _ERR, 503: _ERR}, tags=["parts"])
+    @app.get("/v1/parts/{part_id}", response_model=models.PartDetail, responses={404: _ERR, 503: _ERR}, tags=["parts"])
     def part(part_id: str = PathParam(max_length=200)):
         """One part type with its stable poses."""
         with store().snapshot() as st:
@@ -356,7 +359,7 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     @app.get(
         "/v1/parts/{part_id}/grasps",
-        response_model=list[M.Grasp],
+        response_model=list[models.Grasp],
         responses={
             200: {"headers": list_headers},
             304: {"description": "not modified (If-None-Match matched the ETag)"},
@@ -385,7 +388,10 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
     app.router.routes.insert(0, FastGraspsRoute("/v1/parts/{part_id}/grasps", grasps_response))
 
     @app.get(
-        "/v1/grasps/{grasp_id}", response_model=M.Grasp, responses={404: _ERR, 422: _ERR, 503: _ERR}, tags=["grasps"]
+        "/v1/grasps/{grasp_id}",
+        response_model=models.Grasp,
+        responses={404: _ERR, 422: _ERR, 503: _ERR},
+        tags=["grasps"],
     )
     def grasp(grasp_id: int = PathParam(ge=1, le=MAX_ID)):
         """One grasp of a current grasp set."""
@@ -421,11 +427,11 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     @app.post(
         "/v1/plan",
-        response_model=M.Plan,
+        response_model=models.Plan,
         responses={404: _ERR, 409: _ERR, 413: _ERR, 422: _ERR, 501: _ERR, 503: _ERR},
         tags=["plans"],
     )
-    def plan(req: M.PlanRequest):
+    def plan(req: models.PlanRequest):
         """A pick plan: the best stored grasp of the matching stable pose, placed at the observed
         object pose (or at the pose localized in a stereo capture) by eq. (51)."""
         if (req.object_pose is None) == (req.capture is None):
@@ -479,13 +485,13 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     @app.post(
         "/v1/runs",
-        response_model=M.Run,
+        response_model=models.Run,
         status_code=202,
         responses={401: _ERR, 403: _ERR, 413: _ERR, 422: _ERR, 503: _ERR},
         dependencies=[Depends(require_token)],
         tags=["runs"],
     )
-    def start_run(req: M.RunRequest):
+    def start_run(req: models.RunRequest):
         """Start a precompute of a catalog (a file on the server) in a subprocess; follow it with
         GET /v1/runs/{id}."""
         cat = Path(req.catalog)
@@ -500,7 +506,7 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
             run_id = wst.start_run(str(cat), 0)
             row = wst.run(run_id)
         log_path = db_path.with_name(f"{db_path.name}.run-{run_id}.log")
-        cmd = [sys.executable, "-m", "pipeline.cli", "precompute", str(cat), "--db", str(db_path.resolve()),
+        cmd = [sys.executable, "-m", "pipeline.precompute", str(cat), "--db", str(db_path.resolve()),
                "--run-id", str(run_id), "--max-poses", str(req.max_poses), "--candidates", str(req.candidates)]  # fmt: skip
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")])))
         with open(log_path, "wb") as fh:
@@ -513,7 +519,7 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     app.state.runs = {}
 
-    @app.get("/v1/runs/{run_id}", response_model=M.Run, responses={404: _ERR, 422: _ERR, 503: _ERR}, tags=["runs"])
+    @app.get("/v1/runs/{run_id}", response_model=models.Run, responses={404: _ERR, 422: _ERR, 503: _ERR}, tags=["runs"])
     def get_run(run_id: int = PathParam(ge=1, le=MAX_ID)):
         """A precompute run's progress."""
         with store().snapshot() as st:

@@ -50,7 +50,7 @@ class Ready(BaseModel):
 
 
 class Part(BaseModel):
-    """One part type (DESIGN.md ``graspdb parts``)."""
+    """One part type, as ``graspdb parts`` lists it (docs/contracts.md, Command line)."""
 
     model_config = ConfigDict(extra="allow")
     id: str
@@ -99,7 +99,7 @@ class Finger(BaseModel):
 
 
 class Grasp(BaseModel):
-    """A grasp, as stored and as served (DESIGN.md), with its id in the database."""
+    """A grasp record, as stored and as served (docs/contracts.md, "The grasp record"), with its id in the database."""
 
     model_config = ConfigDict(extra="allow")
     grasp_id: int
@@ -130,7 +130,7 @@ class InputPose(BaseModel):
 
 
 class CaptureRef(BaseModel):
-    """A stereo capture folder (DESIGN.md), relative to the server's --capture-root."""
+    """A stereo capture folder (docs/contracts.md, "Stereo capture folder"), relative to the server's --capture-root."""
 
     model_config = ConfigDict(extra="forbid")
     folder: str = Field(min_length=1, max_length=4096)

@@ -1,7 +1,7 @@
-"""pipeline.cli: the ``graspdb`` command line (in-process through ``main(argv)``, and once as the
+"""graspdb.cli: the ``graspdb`` command line (in-process through ``main(argv)``, and once as the
 installed console script).
 
-Contracts (DESIGN.md, CLI): ``example3 --json`` has the keys {"paper", "ours": {"initial",
+Contracts (docs/contracts.md, "Command line"): ``example3 --json`` has the keys {"paper", "ours": {"initial",
 "optimized", "optimized_extended", "optimized_motor_limits"}, "choices"}; bad input ends with exit code 2 and a one-line message, never a
 traceback; an unknown subcommand is argparse's exit code 2.
 """
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.cli import main
+from graspdb.cli import main
 from pipeline.examples import example3_forces
 
 ROOT = Path(__file__).resolve().parent.parent

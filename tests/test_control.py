@@ -301,7 +301,7 @@ def test_dither_rejects_bad_input(ex3):
 
 
 def test_cli_control_sim_dither_json(capsys, sim_dither):
-    from pipeline.cli import main
+    from graspdb.cli import main
 
     n0 = C._sim_jit._cache_size()
     assert main(["control-sim", "--json", "--trials", str(T_SIM), "--mode", "dither"]) == 0
@@ -329,7 +329,7 @@ def test_cli_control_sim_dither_json(capsys, sim_dither):
 
 
 def test_cli_control_sim_json_and_plot(tmp_path, capsys, sim):
-    from pipeline.cli import main
+    from graspdb.cli import main
 
     png = tmp_path / "f.png"
     rc = main(["control-sim", "--json", "--trials", str(T_SIM), "--plot", str(png)])
@@ -345,10 +345,10 @@ def test_cli_control_sim_json_and_plot(tmp_path, capsys, sim):
 
 
 def test_cli_control_sim_stored_grasp_equals_example3(tmp_path, capsys, ex3, sim):
-    """The Example 3 grasp stored as a DESIGN.md record gives the same simulation as the default."""
+    """The Example 3 grasp stored as a grasp record (docs/contracts.md) gives the same simulation as the default."""
     from db.store import Store
+    from graspdb.cli import main
     from jaxgrasp.kinematics import EXAMPLE_R_HM
-    from pipeline.cli import main
     from pipeline.examples import example3_contacts_m
 
     c_m, n_m = example3_contacts_m()
@@ -376,7 +376,7 @@ def test_cli_control_sim_stored_grasp_equals_example3(tmp_path, capsys, ex3, sim
 
 
 def test_cli_control_sim_errors(tmp_path, capsys):
-    from pipeline.cli import main
+    from graspdb.cli import main
 
     assert main(["control-sim", "--db", str(tmp_path / "none.db"), "part"]) == 2
     err = capsys.readouterr().err

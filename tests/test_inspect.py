@@ -22,8 +22,8 @@ from rerun.chunk import RrdReader
 
 import jaxgrasp as jg
 from db.store import Store
+from graspdb.cli import main
 from pipeline import inspection as I
-from pipeline.cli import main
 from pipeline.precompute import PrecomputeOptions, precompute
 
 BOX_MM = (100.0, 60.0, 150.0)

@@ -18,7 +18,7 @@ from reference import numpy_ellipsoid
 
 import jaxgrasp as jg
 from db.store import Store
-from pipeline.cli import main
+from graspdb.cli import main
 from pipeline.precompute import PrecomputeOptions, precompute
 
 BOX_MM = (100.0, 60.0, 150.0)

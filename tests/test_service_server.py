@@ -25,7 +25,7 @@ import httpx
 import pytest
 
 from db.store import Store
-from pipeline.cli import build_parser
+from graspdb.cli import build_parser
 from tests.service_data import PART, db_copy, service_db
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -49,7 +49,7 @@ def server(tmp_path_factory):
     db = db_copy(data["db"], d / "g.db")
     (d / "token").write_text(TOKEN + "\n")
     port = _free_port()
-    cmd = [sys.executable, "-m", "pipeline.cli", "serve", "--db", str(db), "--port", str(port), "--token-file", str(d / "token"),
+    cmd = [sys.executable, "-m", "graspdb", "serve", "--db", str(db), "--port", str(port), "--token-file", str(d / "token"),
            "--log-level", "warning", "--no-access-log"]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
@@ -259,7 +259,7 @@ def test_etag_over_http(server):
 def test_cli_defaults_and_errors(tmp_path):
     a = build_parser().parse_args(["serve", "--db", "x.db"])
     assert a.host == "127.0.0.1" and a.port == 8000
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "serve", "--db", str(tmp_path / "missing.db")], cwd=ROOT, env=_env(),
+    r = subprocess.run([sys.executable, "-m", "graspdb", "serve", "--db", str(tmp_path / "missing.db")], cwd=ROOT, env=_env(),
                        capture_output=True, text=True, timeout=60)  # fmt: skip
     assert (
         r.returncode == 2
@@ -269,6 +269,6 @@ def test_cli_defaults_and_errors(tmp_path):
     )
     (tmp_path / "empty-token").write_text("\n")
     (tmp_path / "x.db").write_bytes(b"")
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "serve", "--db", str(tmp_path / "x.db"), "--token-file", str(tmp_path / "empty-token")],
+    r = subprocess.run([sys.executable, "-m", "graspdb", "serve", "--db", str(tmp_path / "x.db"), "--token-file", str(tmp_path / "empty-token")],
                        cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)  # fmt: skip
     assert r.returncode == 2 and "Traceback" not in r.stderr
