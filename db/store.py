@@ -1,8 +1,12 @@
 """The grasp store: SQLite schema, migrations, and the atomic reads and writes of ranked grasps.
 
+The batch writes a part's grasps while the service and the command line read them; the store
+makes each write all-or-nothing and each read consistent, on one SQLite file.
+
 One file per database, opened in WAL mode with foreign keys on. The schema version lives in
 ``PRAGMA user_version``; :data:`MIGRATIONS` are applied in order, each in its own transaction,
-so an old file is brought forward on open and a new one is created from scratch.
+so an old file is brought forward when it is opened for writing (a read-only open refuses it)
+and a new one is created from scratch.
 
 Model (docs/contracts.md, "Database"):
 
@@ -10,7 +14,10 @@ Model (docs/contracts.md, "Database"):
   friction, ``part_in_world`` for captures) and a pointer to its *current* version;
 * ``part_versions``: one row per distinct input (``inputs_hash`` covers the part's files, the
   hand model, the parameters and the code version), with its stable poses;
-* ``grasps``: the ranked grasps of a version and stable pose, each stored as its JSON record;
+* ``grasps``: the ranked grasps of a version and stable pose, each stored as its JSON record,
+  with its optimization history beside it (schema 2);
+* ``part_geometry`` and ``candidates`` (schema 2): a version's mesh or cloud and the evaluated
+  contact candidates per pose, as npz blobs (inspection, localization);
 * ``runs``: precompute runs and their progress.
 
 A part's grasp set is replaced by :meth:`Store.replace_part` in **one transaction**: the new

@@ -40,6 +40,11 @@ class MeshPart:
 
 def load_mesh_part(part_id: str, path, scale: float = 1.0, mass_kg=None, density_kg_m3=None, n_points: int = 4000,
                    seed: int = 0) -> MeshPart:  # fmt: skip
+    """Load, check and repair the mesh at ``path`` and put it in Σ_m (see the module docstring).
+
+    scale : metres per file unit; mass_kg, or else density_kg_m3 × volume, gives the mass;
+    n_points surface samples (seeded by ``seed``). Raises MeshError naming the part and the file.
+    """
     import trimesh
 
     path = Path(path)

@@ -30,18 +30,20 @@ from pathlib import Path
 
 import numpy as np
 
-CODE_VERSION = "0.1.0"
+CODE_VERSION = "0.1.0"  #: part of the inputs hash: a new version recomputes every part
 KEEP_CANDIDATES = 1000  #: evaluated candidates stored per pose for inspection (best first)
 
 
 @dataclasses.dataclass(frozen=True)
 class PrecomputeOptions:
+    """The batch's parameters; all of them go into the inputs hash and the stored ``params``."""
+
     n_points: int = 4000  #: surface samples per part
     max_poses: int = 4  #: stable poses kept per part (most likely first)
     yaws: tuple = (0.0, 1.5707963267948966)  #: rotations of the resting part about the vertical [rad]
     n_candidates: int = 3000  #: contact candidates per pose and yaw
-    K: int = 8
-    mode: str = "paper"
+    K: int = 8  #: friction-cone edges of the polyhedra (27)-(28)
+    mode: str = "paper"  #: the polyhedron construction (jaxgrasp.polyhedron.MODES)
     extended: bool = False  #: also search p_m,y and ψ in the synthesis
 
     def params(self) -> dict:
@@ -49,6 +51,8 @@ class PrecomputeOptions:
 
 
 def inputs_hash(spec, hand_name: str, opt: PrecomputeOptions) -> str:
+    """What a part's grasps depend on, hashed (32 hex digits): the mesh's bytes or every file of
+    the capture folder, the catalog entry, the hand's name, the options and CODE_VERSION."""
     h = hashlib.sha256()
     if spec.source == "mesh":
         h.update(Path(spec.path).read_bytes())

@@ -46,6 +46,7 @@ def _l_prism(leg_a: float, leg_b: float, thick: float, width: float):
 
 
 def sample_meshes() -> dict:
+    """The four sample meshes {part id: trimesh.Trimesh}, in millimetres as the STL files hold them."""
     import trimesh
 
     s = trimesh.creation.icosphere(subdivisions=4).vertices

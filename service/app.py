@@ -1,6 +1,9 @@
 """The REST service (v1) for the cell: parts, ranked grasps, pick plans and precompute runs.
 
+The cell needs, per part it picks, a grasp it can trust while the nightly batch may be
+rewriting the same database; this app serves the store's current state consistently and fast.
 Build the app with :func:`create_app` and run it with uvicorn (``graspdb serve --db PATH``).
+The endpoints and formats are the contract of docs/contracts.md, "REST API (v1)".
 
 - **Reads** go through read-only SQLite connections (one per worker thread) on a WAL
   database, so a precompute writing the same file never blocks them; every request reads in
@@ -10,6 +13,10 @@ Build the app with :func:`create_app` and run it with uvicorn (``graspdb serve -
   from ``$GRASPDB_TOKEN`` or a token file. 401 without a token, 403 with a wrong one (or when
   the server has none configured: mutations are then disabled).
 - Request bodies are limited (``max_body_bytes``, 413 beyond).
+- A run (``POST /v1/runs``) is the batch in a subprocess, ``python -m pipeline.precompute
+  CATALOG --db PATH --run-id N``, whose output goes to ``<db>.run-<N>.log`` beside the
+  database; it reports its progress into the ``runs`` row, and a run that dies before it
+  finishes is marked failed when the subprocess ends.
 - Grasp lists are paged (``limit``, ``offset``; ``X-Total-Count``, ``Link: rel="next"``) and
   carry an ``ETag`` (a hash of the body) with ``Cache-Control: no-cache``; a matching
   ``If-None-Match`` gets 304.
@@ -161,8 +168,8 @@ class FastGraspsRoute(BaseRoute):
     """``GET /v1/parts/{part_id}/grasps`` for plain, valid queries, ahead of FastAPI's routes.
 
     Why it bypasses FastAPI: this is the cell's hot path, and FastAPI's per-request routing,
-    dependency and parameter handling cost about a third of a request's server time
-    (bench/README.md, "The REST service"). This route takes only the requests that
+    dependency and parameter handling are a large share of a request's server time (measured
+    in bench/README.md, "The REST service"). This route takes only the requests that
     :func:`fast_grasps_args` accepts and answers them with ``respond`` (the same function the
     FastAPI route calls); every other request (HEAD, a parameter out of bounds, malformed or
     unknown) falls through to the FastAPI route declared for the same path, which validates it

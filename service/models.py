@@ -94,8 +94,10 @@ class Finger(BaseModel):
     contact_part_m: Vec3 = Field(description="contact point in Σ_m [m]")
     normal_part: Vec3 = Field(description="inward surface normal at the contact, in Σ_m")
     force_hand_N: Vec3 = Field(description="contact force in Σ_h [N]")
-    joints: Vec5 = Field(description="q1..q5 (q1 prismatic [m], the others [rad])")
-    torques_Nm: Annotated[list[Num], Field(min_length=4, max_length=4)]
+    joints: Vec5 = Field(description="q1..q5 [m, rad, rad, rad, m] (q1 and q5 prismatic)")
+    torques_Nm: Annotated[list[Num], Field(min_length=4, max_length=4)] = Field(
+        description="Jᵀf: torques of joints 2..4 [N·m], then the force of joint 5 [N]"
+    )
 
 
 class Grasp(BaseModel):
