@@ -190,12 +190,14 @@ def object_area_segments(hand, contacts_h, normals_h, q_s, p, half_width=0.06, s
 def grasp_scenes(
     hand, grasps: list[dict], mu: float, K: int = 8, mode: str = "paper", object_area: bool = True
 ) -> list[GraspScene]:
-    """Recompute what is drawn for each stored grasp record (docs/contracts.md, "The grasp record"); batched per call.
+    """Recompute what is drawn for each stored grasp record (docs/contracts.md, "The grasp
+    record"); batched per call.
 
-    The polyhedra are the synthesis's own (:func:`jaxgrasp.paper_polyhedron` or
-    :func:`jaxgrasp.exact_polyhedron` with the Jacobian at the stored joints, mapped to Σ_h);
-    the ellipsoid's axes come from :func:`jaxgrasp.disturbance_ellipsoid`, its half-sizes from
-    the stored d_min and σ.
+    The polyhedra are rebuilt with the Jacobian at the stored joints, mapped to Σ_h:
+    :func:`jaxgrasp.paper_polyhedron` for ``mode`` "paper" (the batch's default, so the
+    synthesis's own), :func:`jaxgrasp.exact_polyhedron` for any other mode (a "triples" grasp
+    is drawn with the exact set, not with its own cap). The ellipsoid's axes come from
+    :func:`jaxgrasp.disturbance_ellipsoid`, its half-sizes from the stored d_min and σ.
     """
     import jaxgrasp as jg
 
