@@ -39,6 +39,8 @@ def _fmt_vec(v, unit="", nd=2):
 
 
 def _example3_report(K: int, mode: str, optimize: bool = True) -> dict:
+    """The ``example3 --json`` report (docs/contracts.md, Command line): the paper's numbers, ours
+    at the initial configuration and, with ``optimize``, after the synthesis."""
     from pipeline.examples import example3_forces, example3_optimized_summary, example3_sensitivity, paper_examples
 
     r = example3_forces(K=K, mode=mode)
@@ -411,6 +413,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one ``graspdb`` command (``argv`` default: the process's); returns its exit code:
+    0, 1 (the command ran but a part failed), 2 (bad input, one line on stderr), 130 (Ctrl-C)."""
     args = build_parser().parse_args(argv)
     try:
         import jaxgrasp
