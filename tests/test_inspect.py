@@ -12,25 +12,19 @@ cone, the object area holds the centre of mass, the history is the stored one. A
 
 from __future__ import annotations
 
-import io
 from collections import defaultdict
 
 import numpy as np
 import pytest
-import trimesh
 from rerun.chunk import RrdReader
 
 import jaxgrasp as jg
 from db.store import Store
 from pipeline import inspection as I
 from pipeline.cli import main
-from pipeline.precompute import PrecomputeOptions, precompute
+from tests._shared_box import MU, PART, box_batch
 
-BOX_MM = (100.0, 60.0, 150.0)
-MU = 1.0
-OPT = PrecomputeOptions(max_poses=1, yaws=(0.0,), n_candidates=800)
 SCALE = I.FORCE_SCALE_M_PER_N
-PART = "box-part"
 
 
 def read_rrd(path) -> dict:
@@ -53,12 +47,9 @@ def by_grasp(rrd: dict, entity: str, column: str) -> dict:
 
 @pytest.fixture(scope="module")
 def db(tmp_path_factory):
-    d = tmp_path_factory.mktemp("cat")
-    trimesh.creation.box(BOX_MM).export(d / "box.stl")
-    (d / "catalog.yaml").write_text(
-        f"hand: paper\nparts:\n  - {{id: {PART}, mesh: box.stl, unit: mm, mass_kg: 0.5, friction: {MU}}}\n"
-    )
-    precompute(d / "catalog.yaml", d / "g.db", OPT, out=io.StringIO())
+    """The box precomputed once per session (tests/_shared_box.py: also used by
+    tests/test_precompute.py); this module's own copy of the database."""
+    d, _, _ = box_batch(tmp_path_factory, "cat")
     return d / "g.db"
 
 

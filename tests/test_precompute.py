@@ -19,24 +19,18 @@ from reference import numpy_ellipsoid
 import jaxgrasp as jg
 from db.store import Store
 from pipeline.cli import main
-from pipeline.precompute import PrecomputeOptions, precompute
+from pipeline.precompute import precompute
+from tests._shared_box import BOX_MM, box_batch
+from tests._shared_box import options as _box_options
 
-BOX_MM = (100.0, 60.0, 150.0)
-OPT = PrecomputeOptions(max_poses=1, yaws=(0.0,), n_candidates=800)
+OPT = _box_options()  # max_poses=1, yaws=(0.0,), n_candidates=800: the shared batch's options
 
 
 @pytest.fixture(scope="module")
 def batch(tmp_path_factory):
-    d = tmp_path_factory.mktemp("cat")
-    trimesh.creation.box(BOX_MM).export(d / "box.stl")
-    (d / "catalog.yaml").write_text(
-        "hand: paper\nparts:\n"
-        "  - {id: box-part, mesh: box.stl, unit: mm, mass_kg: 0.5, friction: 1.0}\n"
-        "  - {id: broken, mesh: missing.stl, mass_kg: 1, friction: 1}\n"
-    )
-    out = io.StringIO()
-    summary = precompute(d / "catalog.yaml", d / "g.db", OPT, out=out)
-    return d, summary, out.getvalue()
+    """The box and a part with a missing mesh, precomputed once per session (tests/_shared_box.py);
+    this module's own copy of the folder, since a test here reruns the batch on it."""
+    return box_batch(tmp_path_factory, "cat")
 
 
 def test_bad_part_reported_rest_kept(batch):
