@@ -1,13 +1,14 @@
 """pipeline.inspection: the .rrd recordings, read back with rerun's own reader and checked.
 
 The one-pose box batch (tests/_shared_box.py, shared with tests/test_precompute.py) is
-precomputed once; its recording is opened with ``rerun.chunk.RrdReader`` (rerun-sdk 0.41:
-the file's chunks as Arrow record batches) and the logged values are compared with the stored records and with independent numpy: the force
-arrows are the stored forces at the contacts (c_h = p + R c_m) times the drawing scale, the
-ellipsoid's half-sizes are d_min·σ (σ also from numpy's SVD of G⁺A_e), each finger's links end
-at its contact (and start at its base), the polyhedra hold the force and lie in the friction
-cone, the object area holds the centre of mass, the history is the stored one. Also the CLI
-(inspect, errors, --spawn without a viewer, precompute --rrd) and the run recording.
+precomputed once; its recording is opened with ``rerun.chunk.RrdReader`` (rerun-sdk 0.41: the
+file's chunks as Arrow record batches) and the logged values are compared with the stored
+records and with independent numpy: the force arrows are the stored forces at the contacts (c_h
+= p + R c_m) times the drawing scale, the ellipsoid's half-sizes are d_min·σ (σ also from
+numpy's SVD of G⁺A_e), each finger's links end at its contact (and start at its base), the
+polyhedra hold the force and lie in the friction cone, the object area holds the centre of
+mass, the history is the stored one. Also the CLI (inspect, errors, --spawn without a viewer,
+precompute --rrd) and the run recording.
 """
 
 from __future__ import annotations
