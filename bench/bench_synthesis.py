@@ -3,7 +3,7 @@
 Runs Example 3 from the paper's initial values on the mirror-like point set
 (pipeline.examples.mirror_point_set), for one object and one orientation, in the paper's scope
 (x = p_m,xz, q_s and the contacts) and extended (also p_m,y and ψ about Y_h), with eq. (28) as
-printed ("triples", Example 3's polyhedron) and with its hull cap ("paper", the catalog's);
+printed ("printed", Example 3's polyhedron) and with its hull cap ("hull", the catalog's);
 then with the motor torques read literally as joint limits (the sensitivity case of
 `graspdb example3`), paper scope. Each case runs once to compile (or load the persistent cache),
 then ``--repeat`` times; the best run is reported with its stage times and the number of
@@ -67,14 +67,14 @@ def main(argv=None) -> int:
         "motor torques as limits": dataclasses.replace(hand, tau_max=jax.numpy.asarray(lit)),
     }
     paper_scope = {"grid_y": (0.0,), "grid_psi": (0.0,)}
-    # (hand, polyhedron, scope): eq. (28) as printed ("triples", Example 3's) and the hull cap
-    # ("paper", the catalog's default); each in the paper's scope and extended.
+    # (hand, polyhedron, scope): eq. (28) as printed ("printed", Example 3's) and the hull cap
+    # ("hull", the catalog's default); each in the paper's scope and extended.
     cases = [
         ("geared (default)", mode, sname, kw)
-        for mode in ("triples", "paper")
+        for mode in ("printed", "hull")
         for sname, kw in (("paper scope", paper_scope), ("extended (+p_m,y, psi)", {}))
     ]
-    cases += [("motor torques as limits", mode, "paper scope", paper_scope) for mode in ("triples", "paper")]
+    cases += [("motor torques as limits", mode, "paper scope", paper_scope) for mode in ("printed", "hull")]
     p0 = example_p_m("example_3_initial")
     print(f"point set: {len(pts)} points; initial contacts A-D = indices {idx.tolist()}")
     worst = 0.0

@@ -88,7 +88,7 @@ def main() -> int:
         ch, nh = example_contacts_in_hand(c_m, n_m, p)  # optimized: A, B moved in the paper (unknown), C, D as printed
         A_e, b_e = equilibrium(ch, p, mg)
         res = np.asarray(A_e) @ Fh.reshape(-1) - np.asarray(b_e)
-        fc = _constraints(h, ch, nh, np.asarray(qs), np.float64(mu), K=8, mode="paper")
+        fc = _constraints(h, ch, nh, np.asarray(qs), np.float64(mu), K=8, mode="hull")
         print(
             f"  {key}: equilibrium residual |force| {np.abs(res[:3]).max():.2f} N, |moment| {np.abs(res[3:]).max():.3f} N·m"
         )

@@ -6,8 +6,8 @@ Robot Hand for Pick-and-Place of Assembling Parts*), batched in JAX:
 * hand model and kinematics (§2): :func:`paper_hand`, :func:`finger_fk`, :func:`finger_ik`,
   :func:`finger_jacobian`;
 * equilibrium (25)-(26): :func:`equilibrium`;
-* constraint polyhedra (27)-(28): :func:`friction_cone`, :func:`paper_polyhedron`,
-  :func:`triples_polyhedron`, :func:`exact_polyhedron`;
+* constraint polyhedra (27)-(28): :func:`friction_cone`, :func:`hull_polyhedron`,
+  :func:`printed_polyhedron`, :func:`exact_polyhedron`;
 * the max–min force problem (34)-(36): :func:`solve_margin`;
 * disturbance resistance (39)-(43): :func:`disturbance_ellipsoid`, and the exact
   per-direction LP :func:`disturbance_resistance`;
@@ -24,7 +24,7 @@ from jaxgrasp._jax import enable_compilation_cache
 from jaxgrasp.ellipsoid import Ellipsoid, disturbance_ellipsoid
 from jaxgrasp.equilibrium import equilibrium, grasp_map, skew
 from jaxgrasp.lp import MarginResult, Resistance, bucket_size, default_directions, disturbance_resistance, solve_margin
-from jaxgrasp.polyhedron import Cone, exact_polyhedron, friction_cone, paper_polyhedron, triples_polyhedron
+from jaxgrasp.polyhedron import Cone, exact_polyhedron, friction_cone, hull_polyhedron, printed_polyhedron
 
 try:  # written alongside; keep the LP usable while they land
     from jaxgrasp.control import ControlGains, estimate_error_bound, estimate_force, ik_fixed_q34
@@ -60,11 +60,11 @@ __all__ = [
     "finger_jacobian",
     "friction_cone",
     "grasp_map",
+    "hull_polyhedron",
     "ik_fixed_q34",
     "load_hand",
     "paper_hand",
-    "paper_polyhedron",
-    "triples_polyhedron",
+    "printed_polyhedron",
     "simulate_control",
     "skew",
     "solve_margin",

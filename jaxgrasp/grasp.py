@@ -1,11 +1,16 @@
 """From a grasp configuration to the force problem: IK of every finger, the Jacobians mapped to
 Σ_h, and the constraint polyhedra — the glue between :mod:`kinematics` and :mod:`lp`.
 
-A grasp configuration is the four contacts and inward normals in Σ_h, the prismatic joints
-q_s = (q11, q21) and the friction μ. Each finger has up to four IK branches (Theorem 2);
-:func:`finger_constraints` returns all of them with their validity, and
-:func:`branch_problems` enumerates the combinations of valid branches as one batch of LPs,
-so that the best arm configuration of the fingers is chosen by the same batched solve.
+Problem: a grasp configuration (the four contacts and inward normals in Σ_h, the prismatic
+joints q_s = (q11, q21) and the friction μ) does not fix the arm posture: each finger has up
+to four IK branches (Theorem 2), and the margin V* depends on which branch every finger takes.
+
+* :func:`finger_constraints` returns all branches with their validity, Jacobians and polyhedra;
+* :func:`branch_combinations` enumerates the combinations of valid branches of a batch of
+  configurations (the one enumerator of the code base: examples and synthesis use it);
+* :func:`branch_problems` stacks one configuration's combinations as one batch of LPs;
+* :func:`best_combination` picks each configuration's combination with the largest V*,
+  so the best arm posture of the fingers is chosen by the same batched solve.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from jaxgrasp._validate import check_K
 from jaxgrasp.equilibrium import equilibrium_np
 from jaxgrasp.hand import Hand
 from jaxgrasp.kinematics import _finger, _ik, _jacobian
-from jaxgrasp.polyhedron import MODES, _exact_one, _paper_one, _triples_one
+from jaxgrasp.polyhedron import DEFAULT_MODE, ONE_FINGER, check_mode
 
 N_BRANCHES = 4
 
@@ -45,25 +50,24 @@ def _one_finger(hand: Hand, i: int, p_h, n_h, q1, mu, K: int, mode: str):
     sol = _ik(F, p, n, q1)
     J = _jacobian(F, sol.q)  # (4, 3, 5) in Σ_i0
     JT = jnp.swapaxes(J[:, :, 1:], -1, -2) @ R.T  # (4, 4, 3): τ from f in Σ_h
-    build = {"paper": _paper_one, "triples": _triples_one, "exact": _exact_one}[mode]
+    build = ONE_FINGER[mode]
     A, b = jax.vmap(lambda jt: build(n_h, mu, jt, F.tau_max, K))(JT)
     return sol.q, sol.valid, JT, A, b
 
 
 def finger_constraints(
-    hand: Hand, contacts_h, normals_h, q_s, mu, K: int = 8, mode: str = "paper"
+    hand: Hand, contacts_h, normals_h, q_s, mu, K: int = 8, mode: str = DEFAULT_MODE
 ) -> FingerConstraints:
     """IK branches and constraint polyhedra of the four fingers for one grasp configuration.
 
     contacts_h : (4, 3) contact points in Σ_h [m];  normals_h : (4, 3) inward normals in Σ_h
     q_s : (2,) prismatic joints (q11, q21) [m];  mu : () friction;  K : cone edges (static)
-    mode : "paper" (eq. 28, the cone capped by the hull faces of Theorem 3's edge maxima:
-           2K-2 rows), "triples" (eq. 28 as printed: a cap plane through every triple of
-           tips, K + C(K,3) rows) or "exact" (|JT f| <= τ_max: K + 8 rows).
+    mode : "hull" (eq. 28, the cone capped by the hull faces of Theorem 3's edge maxima:
+           2K-2 rows), "printed" (eq. 28 as printed: a cap plane through every triple of
+           tips, K + C(K,3) rows) or "exact" (|JT f| <= τ_max: K + 8 rows); static.
     Traceable (use inside jit/vmap); finger index and K are static.
     """
-    if mode not in MODES:
-        raise ValueError(f"mode: expected one of {', '.join(repr(m) for m in MODES)}, got {mode!r}")
+    mode = check_mode(mode)
     K = check_K(K)
     parts = []
     for i in range(4):
@@ -72,18 +76,46 @@ def finger_constraints(
     return FingerConstraints(*(jnp.stack(x) for x in zip(*parts)))
 
 
-def branch_combinations(valid: np.ndarray) -> np.ndarray:
-    """All combinations of valid IK branches, one per finger: (C, 4) int, C <= 4**4.
+#: Every tuple of branch indices, one per finger, in lexicographic order: (4**4, 4).
+_ALL_COMBOS = np.array(list(itertools.product(range(N_BRANCHES), repeat=4)), int)
 
-    valid : (4, 4) bool. Empty (0, 4) when some finger has no valid branch."""
-    choices = [np.flatnonzero(valid[i]) for i in range(4)]
-    if any(len(c) == 0 for c in choices):
-        return np.zeros((0, 4), int)
-    return np.array(list(itertools.product(*choices)), int)
+
+def branch_combinations(valid: np.ndarray, max_combos: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The combinations of valid IK branches, one per finger, of N configurations.
+
+    valid : (N, 4, 4) bool (configuration, finger, branch).
+    Returns owners (L,) int, the configuration of each combination, and combos (L, 4) int,
+    configuration by configuration, each in lexicographic order of the branch indices; at
+    most ``max_combos`` per configuration (the first ones in that order). A configuration in
+    which some finger has no valid branch has none."""
+    valid = np.asarray(valid, bool)
+    ok = valid[:, np.arange(4), _ALL_COMBOS].all(axis=-1)  # (N, 4**4)
+    if max_combos is not None:
+        ok &= np.cumsum(ok, axis=1) <= max_combos
+    owners, j = np.nonzero(ok)  # row-major: by configuration, then lexicographic
+    return owners, _ALL_COMBOS[j]
+
+
+def best_combination(V: np.ndarray, owners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per configuration, the combination with the largest margin (the first one on ties).
+
+    V (L,) margins of the combinations (-inf where the LP is not certified), owners (L,) from
+    :func:`branch_combinations`. Returns (configurations (M,), rows (M,) into V) for the M
+    configurations that own at least one combination."""
+    V, owners = np.asarray(V), np.asarray(owners)
+    if len(owners) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    order = np.lexsort((-V, owners))  # per owner, best V first; stable: the first on ties
+    first = order[np.r_[True, owners[order][1:] != owners[order][:-1]]]
+    return owners[first], first
 
 
 def branch_problems(fc: FingerConstraints, combos: np.ndarray, contacts_h, p_m, mg):
-    """The force LPs (A_e, b_e, A_f, b_f) of each branch combination: (C, …) batches."""
+    """The force LPs (A_e, b_e, A_f, b_f) of one configuration's branch combinations.
+
+    fc : :class:`FingerConstraints` of one configuration; combos (C, 4) branch indices;
+    contacts_h (4, 3), p_m (3,), mg (3,) in Σ_h. Returns A_e (C, 6, 12), b_e (C, 6),
+    A_f (C, 4, R, 3), b_f (C, 4, R)."""
     combos = np.asarray(combos)
     fingers = np.arange(4)[None, :]
     A_f = np.asarray(fc.A)[fingers, combos]  # (C, 4, R, 3)

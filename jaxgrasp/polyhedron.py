@@ -1,23 +1,24 @@
 """Constraint polyhedra of one finger force, paper eqs. (27)-(28).
 
-A finger force ``f`` (3,) in Σ_h is admissible when it lies in the polyhedron ``A f <= b``.
-Two constructions are provided, both starting from the inscribed K-gon friction cone (27):
+Problem: the max–min force LP needs the admissible forces of each finger as linear
+inequalities. A finger force ``f`` (3,) in Σ_h is admissible when it lies in the polyhedron
+``A f <= b``. Three constructions are provided, all starting from the inscribed K-gon friction
+cone (27), named by the ``mode`` of the grasp and synthesis functions (:data:`MODES`):
 
-* :func:`paper_polyhedron` is the paper's: the K cone edges ``v_k`` are cut at the largest force
+* ``"hull"``, :func:`hull_polyhedron`: the K cone edges ``v_k`` are cut at the largest force
   the joints can push along them, ``f_max,k`` (Theorem 3), and the cone is capped by the
   faces of ``conv{0, f_max,1 v_1, …, f_max,K v_K}`` that do not contain the origin. A convex
   K-gon's cap has at most K-2 faces, so the polyhedron has ``2K - 2`` rows; unused cap slots
-  are padding rows (``a = 0``, ``b = +inf``).
-* :func:`triples_polyhedron` is eq. (28) as printed: ``A_f`` has ``K + N_K`` rows with
-  ``N_K = C(K, 3)``, i.e. EVERY triple of tips spans a cap plane (oriented to keep the origin),
-  not only the hull's faces. Planes through non-adjacent tips cut into the hull, so this set is
-  smaller than :func:`paper_polyhedron`'s wherever the edge maxima differ. It reproduces the
-  paper's Example 3 regime (ξ_0 = 7.8 N against the printed 7.1 N; the hull gives 23.5 N), so
-  the paper's figures were computed with it; the hull version is the tight reading of the same
-  construction (every point of the hull is a convex combination of admissible tip forces).
-* :func:`exact_polyhedron` is the cone intersected with the joint-torque half-spaces
-  ``|J^T f| <= tau_max`` (``K + 8`` rows). The paper's polyhedron is the inscribed subset of it
-  spanned by the edge maxima; this one is the true admissible set under the cone model.
+  are padding rows (``a = 0``, ``b = +inf``). This is the tight reading of eq. (28): every
+  point of the hull is a convex combination of admissible tip forces. :data:`DEFAULT_MODE`.
+* ``"printed"``, :func:`printed_polyhedron`: eq. (28) as printed: ``A_f`` has ``K + N_K``
+  rows with ``N_K = C(K, 3)``, i.e. EVERY triple of tips spans a cap plane (oriented to keep
+  the origin), not only the hull's faces. Planes through non-adjacent tips cut into the hull,
+  so this set is smaller than the hull's wherever the edge maxima differ. It reproduces the
+  paper's Example 3 regime (see bench/README.md), so the paper's figures were computed with it.
+* ``"exact"``, :func:`exact_polyhedron`: the cone intersected with the joint-torque
+  half-spaces ``|J^T f| <= tau_max`` (``K + 8`` rows), the true admissible set under the cone
+  model. printed ⊆ hull ⊆ exact.
 
 ``JT`` (4, 3) maps the finger force to the torques of joints 2..5 (``tau = JT f``), i.e. the
 transpose of the position Jacobian's columns 2..5, expressed for forces in Σ_h.
@@ -33,8 +34,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _jax  # noqa: F401  (float64)
-from jaxgrasp import _validate as V
+from jaxgrasp import (
+    _jax,  # noqa: F401  (float64)
+    _validate,
+)
 
 #: Edge maxima above this are clipped (N): a joint that cannot resist a direction at all
 #: (u = 0) would otherwise put a tip at infinity and break the cap's geometry.
@@ -101,7 +104,7 @@ def _triple_planes(tips: jnp.ndarray, K: int):
     return w, d, ok & (d > 1e-12 * scale), tri, scale
 
 
-def _cap_one(tips: jnp.ndarray, K: int):
+def _cap_hull_one(tips: jnp.ndarray, K: int):
     """Faces of conv{0, tips} not through the origin, as ≤ K-2 rows (a, b) plus padding.
 
     Every triple of tips spans a candidate plane; it is a face when no tip lies beyond it.
@@ -127,7 +130,7 @@ def _cap_one(tips: jnp.ndarray, K: int):
     return A, b
 
 
-def _cap_triples_one(tips: jnp.ndarray, K: int):
+def _cap_printed_one(tips: jnp.ndarray, K: int):
     """Eq. (28)'s N_K = C(K, 3) cap rows as printed: every triple's plane; degenerate triples
     become padding rows (a = 0, b = +inf)."""
     w, d, ok, _, _ = _triple_planes(tips, K)
@@ -142,12 +145,12 @@ def _capped_one(n, mu, JT, tau_max, K: int, cap):
     return jnp.concatenate([a, A_cap], 0), jnp.concatenate([b0, b_cap], 0)
 
 
-def _paper_one(n, mu, JT, tau_max, K: int):
-    return _capped_one(n, mu, JT, tau_max, K, _cap_one)
+def _hull_one(n, mu, JT, tau_max, K: int):
+    return _capped_one(n, mu, JT, tau_max, K, _cap_hull_one)
 
 
-def _triples_one(n, mu, JT, tau_max, K: int):
-    return _capped_one(n, mu, JT, tau_max, K, _cap_triples_one)
+def _printed_one(n, mu, JT, tau_max, K: int):
+    return _capped_one(n, mu, JT, tau_max, K, _cap_printed_one)
 
 
 def _exact_one(n, mu, JT, tau_max, K: int):
@@ -169,7 +172,7 @@ def _batched(fn, n_core: int):
     def call(arrays, core_ndims, K):
         shapes = [np.shape(x)[: np.ndim(x) - c] for x, c in zip(arrays, core_ndims)]
         lead = np.broadcast_shapes(*shapes)
-        if V.is_concrete(*arrays):
+        if _validate.is_concrete(*arrays):
             from jaxgrasp.lp import _host, _pad_batch, bucket_size
 
             flat = [
@@ -193,26 +196,26 @@ def _batched(fn, n_core: int):
 
 
 _cone_b = _batched(_cone_one, 2)
-_paper_b = _batched(_paper_one, 4)
+_hull_b = _batched(_hull_one, 4)
 _exact_b = _batched(_exact_one, 4)
-_triples_b = _batched(_triples_one, 4)
+_printed_b = _batched(_printed_one, 4)
 
 
 def _check(n, mu, K, JT=None, tau_max=None):
-    K = V.check_K(K)
-    if V.is_concrete(n, mu, JT, tau_max):
-        n_ = V.as_float_array("n", n, (3,))
-        V.check_normals("n", n_)
-        mu_ = V.as_float_array("mu", mu)
-        V.check_friction(mu_)
+    K = _validate.check_K(K)
+    if _validate.is_concrete(n, mu, JT, tau_max):
+        n_ = _validate.as_float_array("n", n, (3,))
+        _validate.check_normals("n", n_)
+        mu_ = _validate.as_float_array("mu", mu)
+        _validate.check_friction(mu_)
         shapes = {"n": n_.shape[:-1], "mu": mu_.shape}
         if JT is not None:
-            JT_ = V.as_float_array("JT", JT, (4, 3))
-            tm = V.as_float_array("tau_max", tau_max, (4,))
+            JT_ = _validate.as_float_array("JT", JT, (4, 3))
+            tm = _validate.as_float_array("tau_max", tau_max, (4,))
             if (tm <= 0).any():
                 raise ValueError(f"tau_max: joint limits must be > 0, got {float(tm.min())}")
             shapes.update({"JT": JT_.shape[:-2], "tau_max": tm.shape[:-1]})
-        V.batch_shape(shapes)
+        _validate.batch_shape(shapes)
     return K
 
 
@@ -231,35 +234,71 @@ def friction_cone(n, mu, K: int) -> Cone:
     return Cone(*_cone_b((n, mu), (1, 0), K))
 
 
-def paper_polyhedron(n, mu, K: int, JT, tau_max) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """The paper's constraint polyhedron (28): the cone capped at Theorem 3's edge maxima.
+def hull_polyhedron(n, mu, K: int, JT, tau_max) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Mode ``"hull"``: the cone (27) capped by the hull faces of Theorem 3's edge maxima (28).
 
     n (…, 3), mu (…), JT (…, 4, 3), tau_max (…, 4) → A (…, 2K-2, 3), b (…, 2K-2).
     Rows 0..K-1 are the cone facets (b = 0), rows K.. the cap faces, padded with a = 0, b = +inf.
     """
     K = _check(n, mu, K, JT, tau_max)
-    return _paper_b((n, mu, JT, tau_max), (1, 0, 2, 1), K)
+    return _hull_b((n, mu, JT, tau_max), (1, 0, 2, 1), K)
 
 
-def triples_polyhedron(n, mu, K: int, JT, tau_max) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Eq. (28) as printed: the cone capped by the planes through every triple of Theorem 3's tips.
+def printed_polyhedron(n, mu, K: int, JT, tau_max) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Mode ``"printed"``, eq. (28) as printed: the cone capped by the planes through every triple
+    of Theorem 3's tips.
 
     n (…, 3), mu (…), JT (…, 4, 3), tau_max (…, 4) → A (…, K + C(K,3), 3), b (…, K + C(K,3)).
     Rows 0..K-1 are the cone facets (b = 0), then one row per tip triple in
     ``itertools.combinations`` order (degenerate ones padded with a = 0, b = +inf).
     """
     K = _check(n, mu, K, JT, tau_max)
-    return _triples_b((n, mu, JT, tau_max), (1, 0, 2, 1), K)
-
-
-#: The polyhedron kinds by name (the ``mode`` of grasp and synthesis functions).
-MODES = ("paper", "triples", "exact")
+    return _printed_b((n, mu, JT, tau_max), (1, 0, 2, 1), K)
 
 
 def exact_polyhedron(n, mu, K: int, JT, tau_max) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Cone (27) ∩ {|JT f| <= tau_max}: the admissible forces under the K-gon cone model.
+    """Mode ``"exact"``: cone (27) ∩ {|JT f| <= tau_max}: the admissible forces under the K-gon cone model.
 
     n (…, 3), mu (…), JT (…, 4, 3), tau_max (…, 4) → A (…, K+8, 3), b (…, K+8).
     """
     K = _check(n, mu, K, JT, tau_max)
     return _exact_b((n, mu, JT, tau_max), (1, 0, 2, 1), K)
+
+
+# ----------------------------------------------------------------------------------------
+# The modes by name
+
+#: The polyhedron kinds by name (the ``mode`` of grasp, synthesis, the batch and the CLI).
+MODES = ("hull", "printed", "exact")
+
+#: The one default wherever a polyhedron is chosen (synthesis, the catalog's batch, the CLI's
+#: batch commands, inspection): the hull cap, the tight and still safe reading of Theorem 3
+#: (printed ⊆ hull ⊆ exact). Example 3 uses the printed cap instead (it reproduces the paper):
+#: ``pipeline.examples.EXAMPLE3_MODE``.
+DEFAULT_MODE = "hull"
+
+#: Names used before the modes were named for what they are, refused with the new name.
+RENAMED_MODES = {"paper": "hull", "triples": "printed"}
+
+#: Per-finger traced builders (n, mu, JT, tau_max, K) -> (A, b) of each mode, for callers that
+#: vmap over IK branches inside their own jit (:mod:`jaxgrasp.grasp`).
+ONE_FINGER = {"hull": _hull_one, "printed": _printed_one, "exact": _exact_one}
+
+_BUILDERS = {"hull": hull_polyhedron, "printed": printed_polyhedron, "exact": exact_polyhedron}
+
+
+def check_mode(mode) -> str:
+    """``mode`` if it names a polyhedron (:data:`MODES`), else ValueError listing the names (and,
+    for a former name, what it was renamed to)."""
+    if isinstance(mode, str) and mode in MODES:
+        return mode
+    allowed = ", ".join(repr(m) for m in MODES)
+    if isinstance(mode, str) and mode in RENAMED_MODES:
+        raise ValueError(f"mode: {mode!r} was renamed to {RENAMED_MODES[mode]!r} (allowed: {allowed})")
+    raise ValueError(f"mode: expected one of {allowed}, got {mode!r}")
+
+
+def constraint_polyhedron(n, mu, K: int, JT, tau_max, mode: str = DEFAULT_MODE) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The polyhedron of ``mode`` (:data:`MODES`): :func:`hull_polyhedron`,
+    :func:`printed_polyhedron` or :func:`exact_polyhedron` with the same arguments."""
+    return _BUILDERS[check_mode(mode)](n, mu, K, JT, tau_max)

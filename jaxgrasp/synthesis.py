@@ -50,10 +50,10 @@ from jaxgrasp import (
 from jaxgrasp._validate import as_float_array, check_K
 from jaxgrasp.ellipsoid import disturbance_ellipsoid
 from jaxgrasp.equilibrium import equilibrium_np
-from jaxgrasp.grasp import finger_constraints
+from jaxgrasp.grasp import best_combination, branch_combinations, finger_constraints
 from jaxgrasp.hand import Hand
 from jaxgrasp.lp import bucket_size, disturbance_resistance, solve_margin
-from jaxgrasp.polyhedron import MODES
+from jaxgrasp.polyhedron import DEFAULT_MODE, check_mode
 from jaxgrasp.qp import project_polytope
 
 G_MS2 = 9.81
@@ -103,7 +103,7 @@ class SynthesisOptions:
     """Knobs of :func:`synthesize` (defaults are the ones measured in bench/README.md)."""
 
     K: int = 8  #: friction-cone edges
-    mode: str = "paper"  #: polyhedron: "paper" (eq. 28, hull cap), "triples" (eq. 28 as printed) or "exact"
+    mode: str = DEFAULT_MODE  #: polyhedron (jaxgrasp.polyhedron.MODES): "hull", "printed" or "exact"
     grid_xz: tuple = (-0.015, -0.0075, 0.0, 0.0075, 0.015)  #: start offsets of p_m,x and p_m,z [m]
     grid_qs: tuple = (0.0, 0.02, 0.04, 0.06)  #: start values of q11 and q21 [m]
     grid_y: tuple = (-0.01, 0.0, 0.01)  #: start offsets of p_m,y [m] (past the paper)
@@ -123,8 +123,7 @@ class SynthesisOptions:
 
     def __post_init__(self):
         check_K(self.K)
-        if self.mode not in MODES:
-            raise ValueError(f"mode: expected one of {', '.join(repr(m) for m in MODES)}, got {self.mode!r}")
+        check_mode(self.mode)
         for name in ("n_starts", "pg_iters", "n_candidates", "n_single", "rounds", "n_results"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)!r}")
@@ -244,21 +243,12 @@ def _solve_rows(fc, pick, contacts_h, p_m, mg, branches=None, max_combos: int = 
         sel[ni, fi, br[ni, fi]] = True
         valid = np.where(fixed[:, :, None], valid & sel, valid)
     reachable = valid.any(axis=2).all(axis=1)
-    owners, combos = [], []
-    for n in np.flatnonzero(reachable):
-        choices = [np.flatnonzero(valid[n, i]) for i in range(4)]
-        for k, combo in enumerate(itertools.product(*choices)):
-            if k >= max_combos:
-                break
-            owners.append(n)
-            combos.append(combo)
+    owners, combos = branch_combinations(valid, max_combos)
     R = fc.A.shape[3]
     out = _Eval(np.full(N, -np.inf), np.zeros((N, 4), int), np.zeros((N, 4, 3)), np.zeros((N, 4, R)), np.zeros(N, bool),
                 np.zeros((N, 4, 5)), np.zeros((N, 4, 4, 3)), reachable, len(owners))  # fmt: skip
-    if not owners:
+    if not len(owners):
         return out
-    owners = np.asarray(owners)
-    combos = np.asarray(combos)
     cfg = pick[owners]  # (L, 4)
     A_f = fc.A[cfg, fing, combos]  # (L, 4, R, 3)
     b_f = fc.b[cfg, fing, combos]
@@ -267,9 +257,7 @@ def _solve_rows(fc, pick, contacts_h, p_m, mg, branches=None, max_combos: int = 
     )
     res = solve_margin(np.asarray(A_e), np.asarray(b_e), A_f, b_f)
     V = np.where(res.converged, res.margin, -np.inf)
-    order = np.lexsort((-V, owners))  # per owner, best V first
-    first = order[np.r_[True, owners[order][1:] != owners[order][:-1]]]
-    n = owners[first]
+    n, first = best_combination(V, owners)
     out.margin[n] = V[first]
     out.branches[n] = combos[first]
     out.forces[n] = res.forces[first]
@@ -281,7 +269,7 @@ def _solve_rows(fc, pick, contacts_h, p_m, mg, branches=None, max_combos: int = 
 
 
 def evaluate(
-    hand: Hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, mode="paper", branches=None, max_combos: int = 64
+    hand: Hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, mode=DEFAULT_MODE, branches=None, max_combos: int = 64
 ) -> _Eval:
     """V* of C grasp configurations, each at its best IK-branch combination (one LP batch).
 
@@ -320,7 +308,7 @@ def _grad_batch(K: int, mode: str):
     return jax.jit(jax.vmap(lambda hand, *a: g(hand, *a, K=K, mode=mode), in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, None)))
 
 
-def margin_gradient(hand, x, p_y, c_m, n_m, R_hm, branches, forces, duals, mu, K=8, mode="paper") -> np.ndarray:
+def margin_gradient(hand, x, p_y, c_m, n_m, R_hm, branches, forces, duals, mu, K=8, mode=DEFAULT_MODE) -> np.ndarray:
     """∂V*/∂x (C, 4) for C grasps by the envelope theorem (see the module docstring).
 
     x (C, 4), p_y (C,), c_m, n_m (C, 4, 3) contacts/normals in Σ_m, R_hm (C, 3, 3), branches

@@ -162,7 +162,9 @@ def cmd_demo(args) -> int:
                       f"exact resistance {q['resist_min_N']:.1f} N")  # fmt: skip
     print()
     print("and the paper's Example 3 beside the paper:")
-    rep = _example3_report(8, "paper")
+    from jaxgrasp.polyhedron import DEFAULT_MODE
+
+    rep = _example3_report(8, DEFAULT_MODE)  # the catalog's polyhedron, as for the grasps above
     _print_example3(rep)
     from pipeline.inspection import write_run_recording
 
@@ -344,11 +346,14 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("example3", help="reproduce the paper's Example 3 beside the paper's numbers")
     e.add_argument("--json", action="store_true", help="print JSON")
     e.add_argument("--K", type=int, default=8, help="friction-cone edges (default 8)")
+    from jaxgrasp.polyhedron import MODES
+    from pipeline.examples import EXAMPLE3_MODE
+
     e.add_argument(
         "--mode",
-        choices=("triples", "paper", "exact"),
-        default="triples",
-        help="constraint polyhedron: eq. (28) as printed (triples, default), its hull cap (paper), or exact",
+        choices=MODES,
+        default=EXAMPLE3_MODE,
+        help=f"constraint polyhedron: eq. (28) as printed (printed), its hull cap (hull) or exact (default {EXAMPLE3_MODE}: it reproduces the paper)",
     )
     e.add_argument(
         "--no-optimize", dest="optimize", action="store_false", help="forces at the initial configuration only"

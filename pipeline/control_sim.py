@@ -15,19 +15,20 @@ from pathlib import Path
 import numpy as np
 
 from jaxgrasp import control as C
+from jaxgrasp.polyhedron import DEFAULT_MODE
 
 
 def example3_grasp() -> dict:
     """Example 3 at the paper's initial configuration (pipeline.examples.example3_forces): the
     engine's optimal forces are the references. Returns the controller inputs (SI, Σ_h).
 
-    The forces come from the hull-cap polyhedron (mode "paper"), the one the catalog's stored
+    The forces come from the hull-cap polyhedron (mode "hull"), the one the catalog's stored
     grasps use, so the default run and a ``--db`` run are alike; Example 3 itself is reported
-    with eq. (28) as printed ("triples"), whose initial forces are about half as large."""
+    with eq. (28) as printed ("printed"), whose initial forces are about half as large."""
     from jaxgrasp.kinematics import example_contacts_in_hand, example_p_m
     from pipeline.examples import example3_contacts_m, example3_forces, paper_examples
 
-    ours = example3_forces(mode="paper")["ours"]
+    ours = example3_forces(mode=DEFAULT_MODE)["ours"]
     c_m, n_m = example3_contacts_m()
     _, n_h = example_contacts_in_hand(c_m, n_m, example_p_m("example_3_initial"))
     mu = float(paper_examples()["hand_sec_2_1"]["friction_mu_urethane_mirror"])

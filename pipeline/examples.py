@@ -18,8 +18,9 @@ import jax
 import numpy as np
 
 import jaxgrasp as jg
-from jaxgrasp.grasp import branch_combinations, branch_problems, finger_constraints
+from jaxgrasp.grasp import best_combination, branch_combinations, branch_problems, finger_constraints
 from jaxgrasp.kinematics import EXAMPLE_R_HM, example_contacts_in_hand, example_p_m
+from jaxgrasp.polyhedron import DEFAULT_MODE
 
 G_MS2 = 9.81
 LETTERS = "ABCD"
@@ -43,13 +44,13 @@ def example3_contacts_m() -> tuple[np.ndarray, np.ndarray]:
 _constraints = jax.jit(finger_constraints, static_argnames=("K", "mode"))
 
 
-def evaluate_configuration(hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, mode="paper"):
+def evaluate_configuration(hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, mode=DEFAULT_MODE):
     """Best IK-branch combination of one grasp configuration: dict of arrays (SI, Σ_h)."""
     fc = _constraints(
         hand, np.asarray(contacts_h), np.asarray(normals_h), np.asarray(q_s), np.float64(mu), K=K, mode=mode
     )
     valid = np.asarray(fc.valid)
-    combos = branch_combinations(valid)
+    _, combos = branch_combinations(valid[None])
     if len(combos) == 0:
         bad = [LETTERS[i] for i in range(4) if not valid[i].any()]
         raise ValueError(
@@ -57,7 +58,9 @@ def evaluate_configuration(hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, m
         )
     A_e, b_e, A_f, b_f = branch_problems(fc, combos, contacts_h, p_m, mg)
     res = jg.solve_margin(A_e, b_e, A_f, b_f)
-    k = int(np.argmax(np.where(np.asarray(res.converged), np.asarray(res.margin), -np.inf)))
+    _, (k,) = best_combination(
+        np.where(np.asarray(res.converged), np.asarray(res.margin), -np.inf), np.zeros(len(combos), int)
+    )
     branch = combos[k]
     margin = float(res.margin[k])
     ell = jg.disturbance_ellipsoid(contacts_h, p_m, margin)
@@ -81,21 +84,22 @@ def evaluate_configuration(hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, m
 
 
 #: The polyhedron Example 3 is reproduced with: eq. (28) as printed (K + C(K,3) rows, a cap
-#: plane through every triple of tips). With it the initial ξ is 7.8 N against the paper's 7.1 N
-#: and the LP is friction-bound at ~4 N on every finger, like the printed forces (3.3-3.6 N);
-#: with the hull cap ("paper", the pipeline's default) it is 23.5 N. See bench/README.md.
-EXAMPLE3_MODE = "triples"
+#: plane through every triple of tips). With it the initial pose is in the paper's regime (the
+#: LP friction-bound on every finger, like the printed forces); with the hull cap (the
+#: catalog's :data:`jaxgrasp.polyhedron.DEFAULT_MODE`) it is about three times stronger than
+#: printed. Figures: bench/README.md.
+EXAMPLE3_MODE = "printed"
 
 POLYHEDRON_TEXT = {
-    "paper": "paper, hull cap (eq. 28: inscribed {K}-gon cone capped by the hull faces of Theorem 3's edge maxima, 2K-2 rows)",
-    "triples": "triples (eq. 28 as printed: inscribed {K}-gon cone and a cap plane through every triple of Theorem 3's edge maxima, K + C(K,3) rows)",
+    "hull": "hull (eq. 28 read tightly: inscribed {K}-gon cone capped by the hull faces of Theorem 3's edge maxima, 2K-2 rows)",
+    "printed": "printed (eq. 28 as printed: inscribed {K}-gon cone and a cap plane through every triple of Theorem 3's edge maxima, K + C(K,3) rows)",
     "exact": "exact ({K}-gon cone ∩ |Jᵀf| <= τ_max)",
 }
 
 
 def _other_cap(mode: str) -> str:
     """The cap reading of eq. (28) to show beside ``mode``."""
-    return "paper" if mode == "triples" else "triples"
+    return "hull" if mode == "printed" else "printed"
 
 
 def example3_forces(K: int = 8, mode: str = EXAMPLE3_MODE, hand=None) -> dict:
@@ -148,7 +152,9 @@ def example3_forces(K: int = 8, mode: str = EXAMPLE3_MODE, hand=None) -> dict:
             "mu": mu,
             "p_m_y_m": float(p_m[1]),
             "frame_map": "(X_h, Y_h, Z_h) = (Z_m, Y_m, -X_m) (the printed map is a reflection; see jaxgrasp/kinematics.py)",
-            "tau_max": "joints 2..5: 2.8, 11.2, 5.6 N·m and 120 N (see jaxgrasp/data/paper_hand.yaml)",
+            "tau_max": "joints 2..5: {:g}, {:g}, {:g} N·m and {:g} N (see jaxgrasp/data/paper_hand.yaml)".format(
+                *np.asarray(hand.tau_max)[0]
+            ),
             "ik_branch": "per finger, the branch combination with the largest margin",
             "units": "SI; the ellipsoid's σ mix N and N·m, so they depend on the length unit (mm variant reported too)",
         },
@@ -198,7 +204,18 @@ def example3_sensitivity(K: int = 8, mode: str = EXAMPLE3_MODE) -> dict:
 # Example 3 optimized: a mirror-like point set through the paper's contacts, then synthesis
 
 
-def mirror_point_set(patch_radius: float = 0.03, curvature_radius: float = 0.12, spacing: float = 0.002):
+#: The mirror-like point set's shape: caps of this radius of curvature [m] extending this far
+#: along the surface [m] around each contact, on an ellipsoid body of these semi-axes [m].
+MIRROR_CURVATURE_RADIUS_M = 0.12
+MIRROR_PATCH_RADIUS_M = 0.03
+MIRROR_SEMI_AXES_M = (0.090, 0.045, 0.060)
+
+
+def mirror_point_set(
+    patch_radius: float = MIRROR_PATCH_RADIUS_M,
+    curvature_radius: float = MIRROR_CURVATURE_RADIUS_M,
+    spacing: float = 0.002,
+):
     """A door-mirror-like point set in Σ_m that passes through Example 3's contacts A-D.
 
     The paper's point cloud (Fig. 8) is not available, so we build one (returns points (P, 3)
@@ -231,7 +248,7 @@ def mirror_point_set(patch_radius: float = 0.03, curvature_radius: float = 0.12,
         pts.append(centre - curvature_radius * d)
         nrm.append(d)
     # Ellipsoid body (Fibonacci sphere, scaled); normals from the implicit function.
-    semi = np.array([0.090, 0.045, 0.060])
+    semi = np.array(MIRROR_SEMI_AXES_M)
     k = np.arange(3000) + 0.5
     phi = np.arccos(1 - 2 * k / len(k))
     th = np.pi * (1 + 5**0.5) * k
@@ -332,21 +349,33 @@ def _example3_optimized_summary(K: int, mode: str, initial_xi: float | None) -> 
         r["grasp"], example3_forces(K=K, mode=mode, hand=lit)["ours"]["xi_N"], r["stats"], lit
     )
     other = _other_cap(mode)
+    other_initial = example3_forces(K=K, mode=other)["ours"]
     r = example3_optimized(K=K, mode=other, extended=False)
-    out["paper_scope_other_cap"] = dict(
-        _summary(r["grasp"], example3_forces(K=K, mode=other)["ours"]["xi_N"], r["stats"], hand), mode=other
-    )
+    out["paper_scope_other_cap"] = dict(_summary(r["grasp"], other_initial["xi_N"], r["stats"], hand), mode=other)
     out["choices"] = {
-        "point_set": "door-mirror-like (pipeline.examples.mirror_point_set): spherical caps (R = 0.12 m, 30 mm) tangent at A-D "
-        "with the printed normals, on an ellipsoid body (90/45/60 mm)",
+        "point_set": "door-mirror-like (pipeline.examples.mirror_point_set): spherical caps "
+        f"(R = {MIRROR_CURVATURE_RADIUS_M:g} m, {MIRROR_PATCH_RADIUS_M * 1e3:g} mm) tangent at A-D with the printed normals, "
+        f"on an ellipsoid body ({'/'.join(f'{a * 1e3:g}' for a in MIRROR_SEMI_AXES_M)} mm)",
         "synthesis": "grid of starts -> projected gradient (44) (envelope-theorem gradient, exact projection) <-> contact search (45), "
         "see jaxgrasp/synthesis.py",
-        "why_gain": "eq. (28) as printed (a cap plane through every one of the C(K,3) tip triples) puts the initial pose in the "
-        "paper's regime: xi_0 = 7.84 N (paper 7.1 N), the LP friction-bound at 3.96 N on every finger like the printed forces "
-        "(3.3-3.6 N from their friction facets). The synthesis reaches 15.96 N in the paper's scope (2.04x) and 19.75 N with "
-        "p_m,y and psi (2.52x), short of the paper's 22 N: the paper's optimum (q_s = (36, 13) mm, p_m,xz = (-2.8, 76) mm) "
-        "lies outside our inferred reachable set (A, B, D out of reach there; Fig. 5, the layout, is missing). With the hull "
-        "cap (mode 'paper', the catalog's default) the initial pose is already strong (23.46 N) and the gain is 1.16x; no base "
-        "layout changes that (bench/search_hand_layout.py --xi0). Figures: bench/README.md.",
+        "why_gain": _why_gain(K, mode, initial_xi, other_initial["xi_N"], out),
     }
     return out
+
+
+def _why_gain(K: int, mode: str, initial_xi: float, other_initial_xi: float, out: dict) -> str:
+    """The explanation beside the optimized Example 3, with this run's figures."""
+    ex = paper_examples()["example_3"]
+    popt = ex["optimized"]
+    ps, ext, oc = out["paper_scope"], out["extended"], out["paper_scope_other_cap"]
+    V0 = example3_forces(K=K, mode=mode)["ours"]["margin_N"]
+    reach = "short of" if ext["xi_N"] < popt["xi_N"] else "against"
+    return (
+        f"with the cap {mode!r} the initial pose gives xi_0 = {initial_xi:.2f} N (paper {ex['initial']['xi_N']} N), "
+        f"V* = {V0:.2f} N. The synthesis reaches {ps['xi_N']:.2f} N in the paper's scope ({ps['xi_gain']:.2f}x) and "
+        f"{ext['xi_N']:.2f} N with p_m,y and psi ({ext['xi_gain']:.2f}x), {reach} the paper's {popt['xi_N']} N: the "
+        f"paper's optimum (q_s = {tuple(popt['q_s_mm'])} mm, p_m,xz = {tuple(popt['p_m_xz_mm'])} mm) lies outside our "
+        f"inferred reachable set (Fig. 5, the layout, is missing). With the cap {oc['mode']!r} the initial pose gives "
+        f"xi_0 = {other_initial_xi:.2f} N and the gain is {oc['xi_gain']:.2f}x; no base layout changes that "
+        "(bench/search_hand_layout.py --xi0). Figures: bench/README.md."
+    )

@@ -52,6 +52,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from jaxgrasp.polyhedron import DEFAULT_MODE, RENAMED_MODES, constraint_polyhedron
+
 #: Drawing scale of forces (arrows, polyhedra, ellipsoid, gravity) [m per N].
 FORCE_SCALE_M_PER_N = 1e-3
 #: Length of the drawn contact normals [m].
@@ -188,12 +190,12 @@ def object_area_segments(hand, contacts_h, normals_h, q_s, p, half_width=0.06, s
 
 
 def grasp_scenes(
-    hand, grasps: list[dict], mu: float, K: int = 8, mode: str = "paper", object_area: bool = True
+    hand, grasps: list[dict], mu: float, K: int = 8, mode: str = DEFAULT_MODE, object_area: bool = True
 ) -> list[GraspScene]:
     """Recompute what is drawn for each stored grasp record (DESIGN.md form); batched per call.
 
-    The polyhedra are the synthesis's own (:func:`jaxgrasp.paper_polyhedron` or
-    :func:`jaxgrasp.exact_polyhedron` with the Jacobian at the stored joints, mapped to Σ_h);
+    The polyhedra are the synthesis's own (:func:`jaxgrasp.polyhedron.constraint_polyhedron` of
+    ``mode`` with the Jacobian at the stored joints, mapped to Σ_h);
     the ellipsoid's axes come from :func:`jaxgrasp.disturbance_ellipsoid`, its half-sizes from
     the stored d_min and σ.
     """
@@ -219,8 +221,7 @@ def grasp_scenes(
     for i in range(4):
         J = np.asarray(jg.finger_jacobian(hand, i, joints[:, i]))  # (N, 3, 5) in Σ_i0
         JT[:, i] = np.swapaxes(J[:, :, 1:], -1, -2) @ np.asarray(hand.R_h_i0[i]).T
-    build = jg.paper_polyhedron if mode == "paper" else jg.exact_polyhedron
-    A, b = build(normals, np.full((N, 4), float(mu)), K, JT, np.broadcast_to(tau_max, (N, 4, 4)))
+    A, b = constraint_polyhedron(normals, np.full((N, 4), float(mu)), K, JT, np.broadcast_to(tau_max, (N, 4, 4)), mode)
     A, b = np.asarray(A), np.asarray(b)
     ell = jg.disturbance_ellipsoid(contacts, p, margin)
     out = []
@@ -324,7 +325,9 @@ def blueprint(part_ids: list[str], run: bool):
 def _part_params(st, part_id: str) -> dict:
     """K and mode of the part's current version (the store keeps its run parameters)."""
     params = st.params(part_id) or {}
-    return {"K": int(params.get("K", 8)), "mode": str(params.get("mode", "paper"))}
+    mode = str(params.get("mode", DEFAULT_MODE))
+    # Databases written before the modes were renamed store the old names of the same polyhedra.
+    return {"K": int(params.get("K", 8)), "mode": RENAMED_MODES.get(mode, mode)}
 
 
 def select_grasps(st, part_id: str, stable_pose: int | None, top: int | None) -> list[dict]:

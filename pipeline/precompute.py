@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxgrasp.polyhedron import DEFAULT_MODE
+
 CODE_VERSION = "0.1.0"
 KEEP_CANDIDATES = 1000  #: evaluated candidates stored per pose for inspection (best first)
 
@@ -40,7 +42,7 @@ class PrecomputeOptions:
     yaws: tuple = (0.0, 1.5707963267948966)  #: rotations of the resting part about the vertical [rad]
     n_candidates: int = 3000  #: contact candidates per pose and yaw
     K: int = 8
-    mode: str = "paper"
+    mode: str = DEFAULT_MODE  #: polyhedron (jaxgrasp.polyhedron.MODES); stored with the run's parameters
     extended: bool = False  #: also search p_m,y and ψ in the synthesis
 
     def params(self) -> dict:

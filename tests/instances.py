@@ -7,11 +7,11 @@ A grasp instance (all in Σ_h, SI):
 - contacts (4, 3): spread 0.05-0.2 m around a random centre within 0.4 m of the origin;
 - normals (4, 3): inward, mostly "opposing" (pointing at the object's centre, with noise),
   some "random-ish" (large noise);
-- mu in [0.2, 3]; K in {4, 6, 8, 12} (paper mode only with 2K-2 <= R);
+- mu in [0.2, 3]; K in {4, 6, 8, 12} (hull mode only with 2K-2 <= R);
 - mass 0.05-5 kg, gravity 9.81 m/s² along a random direction, p_m near the centre;
 - per finger a random JT (4, 3) with entries of magnitude 0.05-0.3 m and random signs, and
   torque caps tau_max (4,) in [0.5, 15] N·m;
-- A_f built by the exact mode (cone + 8 torque rows) or the paper mode (cone + hull cap),
+- A_f built by the exact mode (cone + 8 torque rows) or the hull mode (cone + hull cap),
   padded with (a = 0, b = +inf) rows to a common R.
 
 A share (about 15 %) is built to be infeasible (V* < 0): tiny torque caps, a very heavy
@@ -47,7 +47,7 @@ class Instances:
     K: np.ndarray  # (n,) int
     JT: np.ndarray  # (n, 4, 4, 3)
     tau_max: np.ndarray  # (n, 4, 4)
-    mode: np.ndarray  # (n,) str: "exact" | "paper"
+    mode: np.ndarray  # (n,) str: "exact" | "hull"
     kind: np.ndarray  # (n,) str, one of KINDS
 
     def __len__(self) -> int:
@@ -113,8 +113,8 @@ def _draw_one(rng: np.random.Generator, R: int, kind: str, mode: str | None = No
 
     Ks = [k for k in (4, 6, 8, 12) if k + 8 <= R]
     if mode is None:
-        mode = "exact" if rng.uniform() < 0.5 else "paper"
-    if mode == "paper":
+        mode = "exact" if rng.uniform() < 0.5 else "hull"
+    if mode == "hull":
         Ks = [k for k in Ks if 2 * k - 2 <= R]
     K = int(rng.choice(Ks))
     A_f = np.zeros((4, R, 3))
@@ -123,7 +123,7 @@ def _draw_one(rng: np.random.Generator, R: int, kind: str, mode: str | None = No
         if mode == "exact":
             A, b = ref.np_exact_polyhedron(normals[i], mu, K, JT[i], tau[i])
         else:
-            A, b = ref.np_paper_polyhedron(normals[i], mu, K, JT[i], tau[i])
+            A, b = ref.np_hull_polyhedron(normals[i], mu, K, JT[i], tau[i])
         A_f[i], b_f[i] = ref.pad_rows(A, b, R)
     return dict(
         A_e=A_e,
@@ -160,7 +160,7 @@ def random_instances(n: int, seed: int, R: int = 20, kinds=None, mode: str | Non
     """n seeded random grasp LPs (see the module docstring). Deterministic in (n, seed, R).
 
     kinds : optional sequence of kind names to draw from (uniformly); default the mix above.
-    mode  : force "exact" or "paper"; default half and half.
+    mode  : force "exact" or "hull"; default half and half.
     """
     rng = np.random.default_rng(seed)
     if kinds is None:

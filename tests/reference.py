@@ -6,9 +6,11 @@ rather than fast:
 - ``np_equilibrium``       eq. (26): A_e = [G(p_0) … G(p_3)], b_e = -G(p_m) m g.
 - ``np_friction_cone``     the K-gon cone inscribed in |t·f| <= mu n·f (eq. 27).
 - ``np_exact_polyhedron``  cone facets, then the 8 torque half-spaces ±JT[j]·f <= tau_max[j].
-- ``np_paper_polyhedron``  eq. (28): cone facets, then the cap = the facets of
+- ``np_hull_polyhedron``   eq. (28) read tightly: cone facets, then the cap = the facets of
                            conv{0, t_1..t_K} (scipy ConvexHull) that do not pass through 0,
                            t_k = f_max,k v_k, f_max,k from Theorem 3 (eq. 19).
+- ``np_printed_polyhedron`` eq. (28) as printed: cone facets, then the plane through every
+                           triple of tips.
 - ``highs_margin``         V* of eqs. (34)-(36) by ``scipy.optimize.linprog(method="highs")``.
 - ``highs_resistance``     max t s.t. A_e f = b_e - G(p_m) u t, A_f f <= b_f, by HiGHS.
 - ``numpy_ellipsoid``      SVD of G(p_m)^+ A_e (eqs. 39-43) by np.linalg.pinv / np.linalg.svd.
@@ -114,16 +116,16 @@ def np_exact_polyhedron(
     return np.vstack([A_c, JT, -JT]), np.concatenate([b_c, tau, tau])
 
 
-def paper_tips(n, mu, K, JT, tau_max, t1=None) -> np.ndarray:
+def edge_tips(n, mu, K, JT, tau_max, t1=None) -> np.ndarray:
     """t_k = f_max,k v_k (K, 3), the polyhedron's vertices besides 0 (Theorem 3)."""
     _, _, edges = np_friction_cone(n, mu, K, t1)
     return theorem3_fmax(JT, tau_max, edges)[:, None] * edges
 
 
-def np_paper_polyhedron(
+def np_hull_polyhedron(
     n: np.ndarray, mu: float, K: int, JT: np.ndarray, tau_max: np.ndarray, t1: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. (28): cone facets (K), then the cap facets of conv{0, t_1..t_K} not through 0.
+    """Eq. (28), hull cap: cone facets (K), then the cap facets of conv{0, t_1..t_K} not through 0.
 
     The cap comes from scipy's ConvexHull (Qhull, triangulated): a triangulated cap over K
     extreme points has K-2 triangles; coplanar triangles repeat the same plane, which is
@@ -131,7 +133,7 @@ def np_paper_polyhedron(
     Returns A (2K-2, 3), b (2K-2,).
     """
     A_c, b_c, _ = np_friction_cone(n, mu, K, t1)
-    tips = paper_tips(n, mu, K, JT, tau_max, t1)
+    tips = edge_tips(n, mu, K, JT, tau_max, t1)
     pts = np.vstack([np.zeros(3), tips])
     hull = ConvexHull(pts)
     eq = hull.equations  # a·x + c <= 0 inside, |a| = 1
@@ -147,7 +149,7 @@ def np_paper_polyhedron(
     return A, b
 
 
-def np_triples_polyhedron(
+def np_printed_polyhedron(
     n: np.ndarray, mu: float, K: int, JT: np.ndarray, tau_max: np.ndarray, t1: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Eq. (28) as printed: cone facets (K), then for every triple of tips (K choose 3) the
@@ -156,7 +158,7 @@ def np_triples_polyhedron(
     Returns A (K + T, 3), b (K + T,) with T <= C(K, 3), in no particular order.
     """
     A_c, b_c, _ = np_friction_cone(n, mu, K, t1)
-    tips = paper_tips(n, mu, K, JT, tau_max, t1)
+    tips = edge_tips(n, mu, K, JT, tau_max, t1)
     scale = np.max(np.linalg.norm(tips, axis=1))
     rows, rhs = [], []
     for i, j, k in itertools.combinations(range(K), 3):

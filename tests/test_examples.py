@@ -195,8 +195,8 @@ def test_sensitivity_smaller_limits_smaller_xi(result):
     assert len(ours) == 1 and ours[0]["xi_N"] == pytest.approx(result["ours"]["xi_N"], rel=1e-12)
     # The printed cap (every tip triple) lies inside the hull cap, so its V* cannot be larger.
     by_mode = {e["mode"]: e for e in entries if e["tau_max_finger0"] == ours[0]["tau_max_finger0"]}
-    assert set(by_mode) == {"paper", "triples"}
-    assert by_mode["triples"]["margin_N"] <= by_mode["paper"]["margin_N"] + 1e-9
+    assert set(by_mode) == {"hull", "printed"}
+    assert by_mode["printed"]["margin_N"] <= by_mode["hull"]["margin_N"] + 1e-9
 
 
 def test_unreachable_contact_names_it(geometry):

@@ -3,8 +3,9 @@
 The configuration is Example 3's initial one (contacts A-D, q_s = 0, p_m,xz = (10, 63) mm, our
 reading of the frames in jaxgrasp.kinematics). Checks, per finger and valid IK branch: the FK in
 Σ_h lands on the contact, JT is the transpose of a central finite-difference Jacobian of the FK
-w.r.t. joints 2..5, and the polyhedron rows are :func:`jaxgrasp.paper_polyhedron` called
-directly. :func:`branch_combinations` is checked against a brute force over all 4**4 tuples.
+w.r.t. joints 2..5, and the polyhedron rows are :func:`jaxgrasp.hull_polyhedron` called
+directly. :func:`branch_combinations` is checked against a brute force over all 4**4 tuples
+and a naive loop (order, truncation, batches), :func:`best_combination` against a naive loop.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 
 import jaxgrasp as jg
-from jaxgrasp.grasp import branch_combinations, branch_problems, finger_constraints
+from jaxgrasp.grasp import best_combination, branch_combinations, branch_problems, finger_constraints
 from jaxgrasp.kinematics import finger_fk_hand
 from pipeline.examples import G_MS2, example3_contacts_m, example_contacts_in_hand, example_p_m, paper_examples
 
@@ -39,7 +40,7 @@ def config():
 
 def _fc(cfg, contacts_h=None):
     c = cfg["contacts_h"] if contacts_h is None else contacts_h
-    fc = constraints(HAND, c, cfg["normals_h"], cfg["q_s"], cfg["mu"], K=K, mode="paper")
+    fc = constraints(HAND, c, cfg["normals_h"], cfg["q_s"], cfg["mu"], K=K, mode="hull")
     return jax.tree_util.tree_map(np.asarray, fc)
 
 
@@ -87,11 +88,11 @@ def test_JT_is_finite_difference_jacobian(fc):
         assert np.all(np.linalg.norm(fd, axis=-1) > 1e-3)
 
 
-def test_polyhedron_rows_are_paper_polyhedron(config, fc):
+def test_polyhedron_rows_are_hull_polyhedron(config, fc):
     idx = [(i, k) for i in range(4) for k in np.flatnonzero(fc.valid[i])]
     fi = np.array([i for i, _ in idx])
     fk = np.array([k for _, k in idx])
-    A, b = jg.paper_polyhedron(
+    A, b = jg.hull_polyhedron(
         config["normals_h"][fi], np.full(len(idx), config["mu"]), K, fc.JT[fi, fk], np.asarray(HAND.tau_max)[fi]
     )
     A, b = np.asarray(A), np.asarray(b)
@@ -114,30 +115,69 @@ def _brute_force(valid):
     ],
 )
 def test_branch_combinations_is_product_of_valid(valid):
-    c = branch_combinations(valid)
+    owners, c = branch_combinations(valid[None])
     assert c.shape == (int(np.prod(valid.sum(axis=1))), 4)
-    assert np.issubdtype(c.dtype, np.integer)
+    assert np.issubdtype(c.dtype, np.integer) and np.all(owners == 0)
     rows = {tuple(int(x) for x in r) for r in c}
     assert len(rows) == len(c)  # no duplicates
     assert rows == _brute_force(valid)
+
+
+def _naive_combinations(valid, max_combos=None):
+    """The loop the enumerator replaces: per configuration, itertools.product of each finger's
+    valid branches, the first max_combos of them."""
+    owners, combos = [], []
+    for n in range(len(valid)):
+        choices = [np.flatnonzero(valid[n, i]) for i in range(4)]
+        for k, combo in enumerate(itertools.product(*choices)):
+            if max_combos is not None and k >= max_combos:
+                break
+            owners.append(n)
+            combos.append(combo)
+    return np.array(owners, int), np.array(combos, int).reshape(-1, 4)
+
+
+@pytest.mark.parametrize("max_combos", [None, 1, 5, 64])
+def test_branch_combinations_batched_order_and_truncation(max_combos):
+    valid = np.random.default_rng(3).uniform(size=(40, 4, 4)) < 0.7
+    valid[5, 2] = False  # one configuration with an unreachable finger
+    valid[6] = True  # one with all 256 combinations
+    owners, combos = branch_combinations(valid, max_combos)
+    o_ref, c_ref = _naive_combinations(valid, max_combos)
+    np.testing.assert_array_equal(owners, o_ref)
+    np.testing.assert_array_equal(combos, c_ref)
+    assert 5 not in owners
+
+
+def test_best_combination_is_the_first_best_per_configuration():
+    rng = np.random.default_rng(4)
+    owners = np.sort(rng.integers(0, 12, size=200))
+    V = np.round(rng.normal(size=200), 1)  # ties on purpose
+    V[rng.uniform(size=200) < 0.2] = -np.inf  # not certified
+    confs, rows = best_combination(V, owners)
+    np.testing.assert_array_equal(confs, np.unique(owners))
+    for n, r in zip(confs, rows):
+        mine = np.flatnonzero(owners == n)
+        assert r == mine[int(np.argmax(V[mine]))]  # argmax: the first of the best
+    assert [len(x) for x in best_combination(np.zeros(0), np.zeros(0, int))] == [0, 0]
 
 
 @pytest.mark.parametrize("finger", range(4))
 def test_branch_combinations_empty_when_a_finger_has_none(finger):
     valid = np.ones((4, 4), bool)
     valid[finger] = False
-    c = branch_combinations(valid)
-    assert c.shape == (0, 4)
+    owners, c = branch_combinations(valid[None])
+    assert c.shape == (0, 4) and owners.shape == (0,)
 
 
 def test_branch_combinations_of_example3(fc):
-    c = branch_combinations(fc.valid)
+    _, c = branch_combinations(fc.valid[None])
     assert len(c) == int(np.prod(fc.valid.sum(axis=1))) >= 1
     assert {tuple(int(x) for x in r) for r in c} == _brute_force(fc.valid)
 
 
 def test_branch_problems(config, fc):
-    combos = branch_combinations(fc.valid)
+    _, combos = branch_combinations(fc.valid[None])
     A_e, b_e, A_f, b_f = (
         np.asarray(x) for x in branch_problems(fc, combos, config["contacts_h"], config["p_m"], config["mg"])
     )
@@ -166,12 +206,12 @@ def test_unreachable_contact_has_no_branch(config, fc, finger):
     assert not moved.valid[finger].any(), moved.valid[finger]
     others = [i for i in range(4) if i != finger]
     np.testing.assert_array_equal(moved.valid[others], fc.valid[others])
-    assert branch_combinations(moved.valid).shape == (0, 4)
+    assert branch_combinations(moved.valid[None])[1].shape == (0, 4)
     assert np.isfinite(moved.q).all()  # invalid branches hold finite filler, never NaN
 
 
 def test_bad_K_is_a_value_error(config):
-    """K < 3 is rejected at the boundary (as paper_polyhedron does), not an IndexError deep inside."""
+    """K < 3 is rejected at the boundary (as hull_polyhedron does), not an IndexError deep inside."""
     with pytest.raises(ValueError, match="K"):
         finger_constraints(HAND, config["contacts_h"], config["normals_h"], config["q_s"], config["mu"], K=2)
 

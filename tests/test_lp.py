@@ -1,6 +1,6 @@
 """solve_margin and disturbance_resistance against scipy HiGHS (tests/reference.py).
 
-The shared set (conftest.LP_BATCH instances, exact and paper polyhedra, about a third with
+The shared set (conftest.LP_BATCH instances, exact and hull polyhedra, about a third with
 V* < 0) is solved in one batch; HiGHS solves it one instance at a time.
 """
 
@@ -45,7 +45,7 @@ def test_instance_mix(lp_instances, lp_highs):
     # The set must exercise both signs and both polyhedron modes.
     neg = lp_highs["V"] < 0
     assert 0.1 <= neg.mean() <= 0.6, neg.mean()
-    assert {"exact", "paper"} <= set(lp_instances.mode)
+    assert {"exact", "hull"} <= set(lp_instances.mode)
     assert set(lp_instances.K) == {4, 6, 8, 12}
 
 

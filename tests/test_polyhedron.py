@@ -3,7 +3,7 @@
 - friction_cone: edges on the circular cone |t·f| = mu n·f, equally spaced, facets through
   adjacent edges; equal (as sets) to the numpy construction started at the engine's first edge.
 - exact_polyhedron: cone rows then ±JT[j]·f <= tau_max[j].
-- paper_polyhedron (28): its feasible set is conv{0, t_1..t_K} (scipy ConvexHull), checked by
+- hull_polyhedron (28): its feasible set is conv{0, t_1..t_K} (scipy ConvexHull), checked by
   vertices and by sampled points; it lies inside the exact polyhedron.
 - Example 2 of the paper: all joints 0, n = (0, 0, -1), mu = 2.86, on the paper hand.
 """
@@ -49,15 +49,15 @@ def _same_row_sets(A1, b1, A2, b2, tol=1e-9):
 
 @pytest.fixture(scope="module", params=KS)
 def built(request):
-    from jaxgrasp import exact_polyhedron, friction_cone, paper_polyhedron
+    from jaxgrasp import exact_polyhedron, friction_cone, hull_polyhedron
 
     K = request.param
     normals, mu, JT, tau = _draw(K, seed=100 + K)
     cone = friction_cone(normals, mu, K)
     exact = exact_polyhedron(normals, mu, K, JT, tau)
-    paper = paper_polyhedron(normals, mu, K, JT, tau)
+    hull = hull_polyhedron(normals, mu, K, JT, tau)
     to_np = lambda t: tuple(np.asarray(x) for x in t)
-    return K, (normals, mu, JT, tau), to_np(cone), to_np(exact), to_np(paper)
+    return K, (normals, mu, JT, tau), to_np(cone), to_np(exact), to_np(hull)
 
 
 def _t1(normal, edge0):
@@ -124,14 +124,14 @@ def test_exact_equals_reference(built):
         assert np.allclose(np.sort(b[j, K:]), np.sort(br[K:]), rtol=1e-14)
 
 
-# --------------------------------------------------------------------------- paper
+# --------------------------------------------------------------------------- hull
 
 
 def _tips(JT, tau, edges):
     return ref.theorem3_fmax(JT, tau, edges)[:, None] * edges
 
 
-def test_paper_shape_and_padding(built):
+def test_hull_shape_and_padding(built):
     K, _, (Ac, bc, _), _, (A, b) = built
     assert A.shape == (N_POLY, 2 * K - 2, 3) and b.shape == (N_POLY, 2 * K - 2)
     assert np.allclose(A[:, :K], Ac, atol=1e-14) and np.allclose(b[:, :K], 0.0)
@@ -142,7 +142,7 @@ def test_paper_shape_and_padding(built):
     assert (~pad).sum(axis=1).min() >= 1
 
 
-def test_paper_vertices(built):
+def test_hull_vertices(built):
     """0 and every tip t_k = f_max,k v_k satisfy all rows; every tip is on the cap; every real
     cap plane is a face (>= 3 tips on it)."""
     K, (_, _, JT, tau), (_, _, edges), _, (A, b) = built
@@ -159,7 +159,7 @@ def test_paper_vertices(built):
         assert ((np.abs(cap) <= 1e-9 * scale).sum(axis=0) >= 3).all(), "a cap row is not a face"
 
 
-def test_paper_feasible_set_equals_hull(built):
+def test_hull_feasible_set_equals_the_convex_hull(built):
     """Sampled points: inside the engine's polyhedron <=> inside ConvexHull({0} ∪ tips)."""
     K, (normals, mu, JT, tau), (_, _, edges), _, (A, b) = built
     rng = np.random.default_rng(7 * K)
@@ -183,14 +183,14 @@ def test_paper_feasible_set_equals_hull(built):
         assert ((margin_ref <= 0) == (margin_eng <= 0))[clear].all()
         assert ((margin_ref <= 0) & clear).sum() > 200  # the test saw the inside
         # and against the numpy reference builder started at the engine's first edge
-        Ar, br = ref.np_paper_polyhedron(normals[j], mu[j], K, JT[j], tau[j], t1=_t1(normals[j], edges[j, 0]))
+        Ar, br = ref.np_hull_polyhedron(normals[j], mu[j], K, JT[j], tau[j], t1=_t1(normals[j], edges[j, 0]))
         rr = ref.real_rows(Ar, br)
         Ar, br = _unit_rows(Ar[rr], br[rr])
         h_np = (pts @ Ar.T - br).max(axis=1)
         assert ((h_np <= 0) == (margin_eng <= 0))[clear].all()
 
 
-def test_exact_contains_paper(built):
+def test_exact_contains_hull(built):
     """conv{0, tips} ⊆ exact polyhedron: each tip meets the exact rows, one joint tight."""
     K, (_, _, JT, tau), (_, _, edges), (A, b), (Ap, bp) = built
     for j in range(N_POLY):
@@ -199,7 +199,7 @@ def test_exact_contains_paper(built):
         assert (tips @ A[j].T - b[j] <= 1e-9 * np.maximum(1.0, b[j])).all()
         load = np.abs(tips @ JT[j].T) / tau[j]  # (K, 4)
         assert np.allclose(load.max(axis=1), 1.0, atol=1e-12)
-        # vertices of the engine's paper polyhedron, from the engine's own rows
+        # vertices of the engine's hull polyhedron, from the engine's own rows
         real = ref.real_rows(Ap[j], bp[j])
         from scipy.spatial import HalfspaceIntersection
 
@@ -215,10 +215,10 @@ def test_exact_contains_paper(built):
 
 
 def test_builders_batch_shapes():
-    from jaxgrasp import exact_polyhedron, friction_cone, paper_polyhedron
+    from jaxgrasp import exact_polyhedron, friction_cone, hull_polyhedron
 
     normals, mu, JT, tau = _draw(6, seed=1, n=10)
-    flat = [np.asarray(x) for x in paper_polyhedron(normals, mu, 6, JT, tau)]
+    flat = [np.asarray(x) for x in hull_polyhedron(normals, mu, 6, JT, tau)]
     for shape in [(), (2, 5)]:
         n = int(np.prod(shape))
         args = (
@@ -227,7 +227,7 @@ def test_builders_batch_shapes():
             JT[:n].reshape(shape + (4, 3)),
             tau[:n].reshape(shape + (4,)),
         )
-        A, b = paper_polyhedron(args[0], args[1], 6, args[2], args[3])
+        A, b = hull_polyhedron(args[0], args[1], 6, args[2], args[3])
         assert A.shape == shape + (10, 3) and b.shape == shape + (10,)
         assert np.array_equal(np.asarray(A).reshape(n, 10, 3), flat[0][:n])
         A, b = exact_polyhedron(args[0], args[1], 6, args[2], args[3])
@@ -256,7 +256,7 @@ def test_builders_batch_shapes():
     ],
 )
 def test_builders_bad_input(case):
-    from jaxgrasp import exact_polyhedron, friction_cone, paper_polyhedron
+    from jaxgrasp import exact_polyhedron, friction_cone, hull_polyhedron
 
     normals, mu, JT, tau = _draw(6, seed=2, n=3)
     K = 6
@@ -282,7 +282,7 @@ def test_builders_bad_input(case):
         mu = mu[:2]
     elif case == "inf_JT":
         JT[1, 1, 1] = np.inf
-    builders = [exact_polyhedron, paper_polyhedron]
+    builders = [exact_polyhedron, hull_polyhedron]
     if case not in ("JT_shape", "tau_shape", "tau_nonpos", "inf_JT"):
         with pytest.raises(ValueError):
             friction_cone(normals, mu, K)
@@ -308,7 +308,7 @@ def test_example2_paper_hand(finger):
     from pathlib import Path
 
     import jaxgrasp
-    from jaxgrasp import exact_polyhedron, paper_polyhedron
+    from jaxgrasp import exact_polyhedron, hull_polyhedron
     from jaxgrasp.kinematics import dir_hand_to_finger, f_max_along
 
     ex2 = json.loads((Path("/work/shared/seed/examples.json")).read_text())["example_2"]
@@ -321,7 +321,7 @@ def test_example2_paper_hand(finger):
     R = np.asarray(hand.R_h_i0[finger])
     JT = J[:, 1:].T @ R.T  # tau = J[:, 1:]ᵀ f_i0 with f_i0 = Rᵀ f_h
     tau = np.asarray(hand.tau_max[finger])
-    A, b = (np.asarray(x) for x in paper_polyhedron(n, mu, K, JT, tau))
+    A, b = (np.asarray(x) for x in hull_polyhedron(n, mu, K, JT, tau))
     Ax, bx = (np.asarray(x) for x in exact_polyhedron(n, mu, K, JT, tau))
     edges = np.asarray(jaxgrasp.friction_cone(n, mu, K).edges)
     fmax = ref.theorem3_fmax(JT, tau, edges)
@@ -334,7 +334,7 @@ def test_example2_paper_hand(finger):
     Au, bu = _unit_rows(A[real], b[real])
     scale = np.max(np.linalg.norm(tips, axis=1))
     assert (bu[None] - tips @ Au.T >= -1e-9 * scale).all()
-    Ar, br = ref.np_paper_polyhedron(n, mu, K, JT, tau, t1=_t1(n, edges[0]))
+    Ar, br = ref.np_hull_polyhedron(n, mu, K, JT, tau, t1=_t1(n, edges[0]))
     rng = np.random.default_rng(2)
     pts = rng.uniform(-1.2 * scale, 1.2 * scale, size=(20000, 3))
     rr = ref.real_rows(Ar, br)
@@ -351,24 +351,24 @@ def test_example2_paper_hand(finger):
 
 
 @pytest.mark.parametrize("K", (4, 6, 8))
-def test_triples_equals_reference_and_lies_inside_the_hull(K):
-    """triples_polyhedron: K + C(K,3) rows; its real rows are the numpy reference's planes
+def test_printed_equals_reference_and_lies_inside_the_hull(K):
+    """printed_polyhedron: K + C(K,3) rows; its real rows are the numpy reference's planes
     through every triple of tips (as a set), and its feasible set is inside the hull cap's
     (every triple plane keeps the origin; a plane that is not a hull face cuts into it)."""
     from math import comb
 
-    from jaxgrasp import paper_polyhedron, triples_polyhedron
+    from jaxgrasp import hull_polyhedron, printed_polyhedron
 
     normals, mu, JT, tau = _draw(K, seed=300 + K, n=8)
-    A, b = (np.asarray(x) for x in triples_polyhedron(normals, mu, K, JT, tau))
-    Ah, bh = (np.asarray(x) for x in paper_polyhedron(normals, mu, K, JT, tau))
+    A, b = (np.asarray(x) for x in printed_polyhedron(normals, mu, K, JT, tau))
+    Ah, bh = (np.asarray(x) for x in hull_polyhedron(normals, mu, K, JT, tau))
     assert A.shape == (8, K + comb(K, 3), 3) and b.shape == (8, K + comb(K, 3))
     rng = np.random.default_rng(K)
     cut = 0
     for j in range(8):
         real = ref.real_rows(A[j], b[j])
         assert np.all(b[j][real][K:] > 0)
-        Ar, br = ref.np_triples_polyhedron(normals[j], mu[j], K, JT[j], tau[j])
+        Ar, br = ref.np_printed_polyhedron(normals[j], mu[j], K, JT[j], tau[j])
         assert real.sum() == len(br)
         assert _same_row_sets(A[j][real], b[j][real], Ar, br)
         # the hull's cap faces are among the triple planes
@@ -378,15 +378,36 @@ def test_triples_equals_reference_and_lies_inside_the_hull(K):
         X, Y = np.hstack([Ahu[K:], bhu[K:, None]]), np.hstack([Au[K:], bu[K:, None]])
         scale = np.max(bhu[K:])
         assert (np.linalg.norm((X[:, None] - Y[None]) / np.array([1, 1, 1, scale]), axis=-1).min(axis=1) <= 1e-9).all()
-        # points of the hull (and around it): inside the triples set => inside the hull
+        # points of the hull (and around it): inside the printed set => inside the hull
         _, _, edges = ref.np_friction_cone(normals[j], mu[j], K)
-        verts = np.vstack([np.zeros(3), ref.paper_tips(normals[j], mu[j], K, JT[j], tau[j])])
+        verts = np.vstack([np.zeros(3), ref.edge_tips(normals[j], mu[j], K, JT[j], tau[j])])
         w = rng.dirichlet(np.full(K + 1, 0.5), size=4000)
-        # shrunk toward the origin (the triples set is the hull cut down, around 0), plus noise
+        # shrunk toward the origin (the printed set is the hull cut down, around 0), plus noise
         pts = (w @ verts) * rng.uniform(0.0, 1.2, size=(4000, 1)) + rng.normal(size=(4000, 3)) * 0.02 * scale
         inside_t = (pts @ Au.T - bu).max(axis=1) <= -1e-9 * scale
         inside_h = (pts @ Ahu.T - bhu).max(axis=1) <= 1e-9 * scale
         assert inside_t.sum() > 200
-        assert np.all(inside_h[inside_t])  # triples ⊆ hull
+        assert np.all(inside_h[inside_t])  # printed ⊆ hull
         cut += int((inside_h & ~inside_t).sum())
     assert cut > 0  # and strictly smaller somewhere, so the two modes differ
+
+
+# --------------------------------------------------------------------------- mode names
+
+
+def test_mode_names_and_dispatch():
+    """The modes are named for what they are; a former name is refused with its new name, an
+    unknown one with the list; constraint_polyhedron returns the named builder's rows."""
+    from jaxgrasp import exact_polyhedron, hull_polyhedron, printed_polyhedron
+    from jaxgrasp import polyhedron as P
+
+    assert P.MODES == ("hull", "printed", "exact") and P.DEFAULT_MODE in P.MODES
+    for old, new in (("paper", "hull"), ("triples", "printed")):
+        with pytest.raises(ValueError, match=f"'{old}' was renamed to '{new}'"):
+            P.check_mode(old)
+    with pytest.raises(ValueError, match="expected one of 'hull', 'printed', 'exact', got 'tight'"):
+        P.check_mode("tight")
+    normals, mu, JT, tau = _draw(6, 11, n=3)
+    for mode, build in (("hull", hull_polyhedron), ("printed", printed_polyhedron), ("exact", exact_polyhedron)):
+        for x, y in zip(P.constraint_polyhedron(normals, mu, 6, JT, tau, mode), build(normals, mu, 6, JT, tau)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

@@ -18,8 +18,9 @@ import pytest
 import jaxgrasp as jg
 from jaxgrasp import synthesis as S
 from jaxgrasp.kinematics import EXAMPLE_R_HM, example_p_m, finger_ik_hand
+from jaxgrasp.polyhedron import DEFAULT_MODE
 from pipeline.examples import EXAMPLE3_MODE, example3_forces, mirror_point_set, paper_examples
-from tests.reference import highs_margin, np_equilibrium, np_paper_polyhedron, np_triples_polyhedron, pad_rows
+from tests.reference import highs_margin, np_equilibrium, np_hull_polyhedron, np_printed_polyhedron, pad_rows
 from tests.test_kinematics import finger_params, np_fk
 
 HAND = jg.paper_hand()
@@ -40,10 +41,10 @@ def mirror():
     return obj, idx
 
 
-@pytest.fixture(scope="module", params=["paper", EXAMPLE3_MODE])
+@pytest.fixture(scope="module", params=[DEFAULT_MODE, EXAMPLE3_MODE])
 def result(mirror, request):
-    """Example 3 synthesized in the paper's scope, with the hull cap ("paper", the pipeline's
-    default) and with eq. (28) as printed ("triples", Example 3's)."""
+    """Example 3 synthesized in the paper's scope, with the hull cap ("hull", the pipeline's
+    default) and with eq. (28) as printed ("printed", Example 3's)."""
     obj, idx = mirror
     opt = dataclasses.replace(PAPER_SCOPE, mode=request.param)
     return S.synthesize(HAND, obj, EXAMPLE_R_HM, idx, example_p_m("example_3_initial"), (0.0, 0.0), opt)
@@ -102,9 +103,9 @@ def test_every_grasp_is_valid_independently(result, mirror):
             assert z5 @ n_i0 >= np.cos(float(HAND.theta_bar[i])) - 1e-9
             JT_h = (_np_jacobian(P, q)[:, 1:]).T @ R.T  # τ = JT_h f_h
             assert np.allclose(JT_h @ g.forces_h[i], g.torques[i], rtol=1e-6, atol=1e-6)
-            build = np_triples_polyhedron if _mode(result) == "triples" else np_paper_polyhedron
+            build = np_printed_polyhedron if _mode(result) == "printed" else np_hull_polyhedron
             A, b = build(normals_h[i], obj.mu, PAPER_SCOPE.K, JT_h, np.asarray(HAND.tau_max)[i])
-            if build is np_triples_polyhedron:  # pad to a common row count for the stacked LP
+            if build is np_printed_polyhedron:  # pad to a common row count for the stacked LP
                 A, b = pad_rows(A, b, PAPER_SCOPE.K + 56)
             A_f.append(A)
             b_f.append(b)
@@ -150,7 +151,7 @@ def test_example3_raises_xi_and_balances_the_ellipsoid(result):
     mode = _mode(result)
     xi0 = example3_forces(mode=mode)["ours"]["xi_N"]
     g = result.grasps[0]
-    assert g.xi >= xi0 * (2.0 if mode == "triples" else 1.1), (mode, xi0, g.xi)
+    assert g.xi >= xi0 * (2.0 if mode == "printed" else 1.1), (mode, xi0, g.xi)
     ds = g.margin * g.sigma
     assert ds.max() / ds.min() <= 1.5
 
@@ -231,6 +232,14 @@ def test_bad_synthesis_input_is_a_clear_error(mirror, change, match):
     args = {"orientations": EXAMPLE_R_HM, "contacts": idx, "p_m0": example_p_m("example_3_initial")} | change
     with pytest.raises(ValueError, match=match):
         S.synthesize(HAND, obj, args["orientations"], args["contacts"], args["p_m0"], (0.0, 0.0), PAPER_SCOPE)
+
+
+@pytest.mark.parametrize(
+    "mode, match", [("paper", "renamed to 'hull'"), ("triples", "renamed to 'printed'"), ("x", "one of")]
+)
+def test_bad_mode_is_a_clear_error(mode, match):
+    with pytest.raises(ValueError, match=match):
+        S.SynthesisOptions(mode=mode)
 
 
 def test_grasp_record_has_the_design_fields(result):
