@@ -42,8 +42,7 @@ def main(argv=None) -> int:
 
     import jaxgrasp as jg
     from jaxgrasp import synthesis as S
-    from jaxgrasp.kinematics import EXAMPLE_R_HM, example_p_m
-    from pipeline.examples import example3_forces, mirror_point_set, paper_examples
+    from pipeline.examples import EXAMPLE_R_HM, example3_forces, example_p_m, mirror_point_set, paper_examples
 
     print(
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; {platform.platform()}; {_dt.datetime.now(_dt.UTC).isoformat(timespec='seconds')}"

@@ -43,12 +43,14 @@ def main() -> int:
     import jaxgrasp as jg
     from jaxgrasp import synthesis as S
     from jaxgrasp.equilibrium import equilibrium
-    from jaxgrasp.kinematics import EXAMPLE_R_HM, example_contacts_in_hand, example_p_m
     from pipeline.examples import (
+        EXAMPLE_R_HM,
         G_MS2,
         _constraints,
         evaluate_configuration,
         example3_contacts_m,
+        example_contacts_in_hand,
+        example_p_m,
         mirror_point_set,
         paper_examples,
     )

@@ -38,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from jaxgrasp import kinematics as K
 from jaxgrasp.hand import paper_hand
+from pipeline.examples import EXAMPLE_R_HM
 
 DEG = np.pi / 180
 # The values chosen from this search (written into jaxgrasp/data/paper_hand.yaml).
@@ -206,7 +207,7 @@ def main() -> None:
     X0s = np.arange(-0.06, 0.0601, 0.002)
     Z0s = np.arange(-0.20, 0.0001, 0.002)
     pmys = np.arange(0.26, 0.40, 0.002)
-    ours = Reading("ours", *R_OURS, dx23=-L2, dz1=+L1, R_hm=K.EXAMPLE_R_HM,
+    ours = Reading("ours", *R_OURS, dx23=-L2, dz1=+L1, R_hm=EXAMPLE_R_HM,
                    p_m_xz_mm={"example_1": (5, 35), "example_3": (10, 63)})  # fmt: skip
 
     if not args.final_only:
@@ -224,7 +225,7 @@ def coarse(ex, ours, h, X0s, Z0s, pmys):
         Reading("brief: fingers 3/2 at -X_h, L2 = L2max - q1, printed mapping (Z_m, Y_m, X_m)", *R_BRIEF,
                 dx23=-float(h.l2_max), dz1=-L1, R_hm=R_HM_PAPER,
                 p_m_xz_mm={"example_1": (5, -35), "example_3": (10, 63)}),
-        Reading("ours, Example 1 p_m,xz as printed (5, -35)", *R_OURS, dx23=-L2, dz1=+L1, R_hm=K.EXAMPLE_R_HM,
+        Reading("ours, Example 1 p_m,xz as printed (5, -35)", *R_OURS, dx23=-L2, dz1=+L1, R_hm=EXAMPLE_R_HM,
                 p_m_xz_mm={"example_1": (5, -35), "example_3": (10, 63)}),
     ]  # fmt: skip
     for r in alts:
@@ -268,7 +269,7 @@ def xi0_screen(ex) -> None:
 
     h = paper_hand()
     L1, L2 = float(h.l1), float(h.l2_min)
-    ours = Reading("ours", *R_OURS, dx23=-L2, dz1=+L1, R_hm=K.EXAMPLE_R_HM, p_m_xz_mm={"example_3": (10, 63)})
+    ours = Reading("ours", *R_OURS, dx23=-L2, dz1=+L1, R_hm=EXAMPLE_R_HM, p_m_xz_mm={"example_3": (10, 63)})
     e3 = ex["example_3"]
     mg = e3["derived_not_printed"]["mass_kg"] * G_MS2 * np.array([0.0, 1.0, 0.0])
     mu = ex["hand_sec_2_1"]["friction_mu_urethane_mirror"]

@@ -74,6 +74,9 @@ class Hand:
     """(4, 3) masses of links 3, 4, 5 [kg]."""
     link_com: jax.Array
     """(4, 3, 3) centres of mass of links 3, 4, 5 in their own link frames [m]."""
+    q_nominal: jax.Array
+    """(4, 5) nominal grasp posture (q1..q5): its pad points define the hand's working point
+    (:func:`jaxgrasp.kinematics.working_point`)."""
     l1: jax.Array
     """() L1 [m]: distance between fingers 0 and 1 (across Z_h)."""
     l2_min: jax.Array
@@ -108,6 +111,7 @@ _FINGER_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
     "base_origin": ("p_h_i0", (3,)),
     "link_mass": ("link_mass", (3,)),
     "link_com": ("link_com", (3, 3)),
+    "nominal_joints": ("q_nominal", (N_JOINTS,)),
 }
 _LAYOUT_FIELDS = {"L1": "l1", "L2_min": "l2_min", "L2_max": "l2_max"}
 _TOP_REQUIRED = {"name", "layout", "fingers"}
@@ -206,6 +210,9 @@ def _check_finger(source: str, where: str, v: dict[str, np.ndarray]) -> None:
     bad = np.nonzero(v["q_lower"] > v["q_upper"])[0]
     if bad.size:
         _fail(source, f"{where}.q_lower", f"q_lower[{bad[0]}] > q_upper[{bad[0]}]")
+    out = np.nonzero((v["nominal_joints"] < v["q_lower"]) | (v["nominal_joints"] > v["q_upper"]))[0]
+    if out.size:
+        _fail(source, f"{where}.nominal_joints", f"joint {out[0] + 1} is outside [q_lower, q_upper]")
     if not 0.0 < float(v["q34_max"]) <= math.pi / 2 + 1e-12:
         _fail(source, f"{where}.q34_max", f"must be in (0, pi/2], got {float(v['q34_max'])}")
     if not 0.0 < float(v["theta_bar"]) < math.pi / 2:

@@ -16,8 +16,8 @@ Public functions check concrete (non-traced) inputs for shape, NaN/inf and zero 
 raise ``ValueError``; the traced core has no Python checks and never produces NaN (a "safe
 where" guards every atan2/acos/sqrt/division, so gradients stay finite as well).
 
-Example data (Examples 1 and 3 of the paper): see :data:`EXAMPLE_R_HM`, :data:`EXAMPLE_P_M_XZ`,
-:data:`EXAMPLE_P_M_Y`, :func:`example_p_m` and :func:`example_contacts_in_hand`.
+The hand's working point, :func:`working_point`, is the centroid of the pad points at the
+hand's nominal grasp posture (``Hand.q_nominal``).
 """
 
 from __future__ import annotations
@@ -45,11 +45,7 @@ __all__ = [
     "point_hand_to_finger",
     "dir_finger_to_hand",
     "dir_hand_to_finger",
-    "EXAMPLE_R_HM",
-    "EXAMPLE_P_M_XZ",
-    "EXAMPLE_P_M_Y",
-    "example_p_m",
-    "example_contacts_in_hand",
+    "working_point",
     "IK_TOL",
 ]
 
@@ -417,56 +413,16 @@ def finger_ik_hand(hand: Hand, i: int, p_h, n_h, q1=0.0) -> IKSolution:
     return finger_ik(hand, i, point_hand_to_finger(hand, i, p_h), dir_hand_to_finger(hand, i, n_h), q1)
 
 
-# --------------------------------------------------------------------------- paper examples
-# The paper's Examples 1 and 3 place the door mirror in Σ_h; these constants give our reading of
-# them (the contacts/normals themselves are data: seed/examples.json, mirror frame Σ_m, mm).
-# Found and checked by bench/search_hand_layout.py; see also jaxgrasp/data/paper_hand.yaml.
-
-#: Rotation Σ_m -> Σ_h for Examples 1 and 3: (X_h, Y_h, Z_h) = (Z_m, Y_m, -X_m). The paper prints
-#: "(X_h, Y_h, Z_h) coincides with (Z_m, Y_m, X_m)", a reflection (det -1) that two right-handed
-#: frames cannot satisfy; negating Z keeps X_h, Y_h (gravity along +Y_h) and Example 3's p_m,xz
-#: as printed.
-EXAMPLE_R_HM = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
-
-#: Object position p_m,xz = (x, z) in Σ_h [m], all with q_s = (q11, q21) = 0 except "optimized".
-#: Example 3 as printed. Example 1's printed (5, -35) mm (a note on Fig. 9, whose axes are the
-#: mirror's) is used with z = +35 mm: with the printed sign no base layout reaches both examples
-#: (the best finger-0 axis for Example 1 alone would sit 75 mm from Example 3's in Z), with
-#: +35 mm the two examples' best layouts agree within 4 mm. At "example_3_optimized" (q_s = (36,
-#: 13) mm in the paper) only C and D are the printed contacts (the paper moved A and B); C is
-#: reachable there, D needs a 47.5 deg tilt (> theta_bar = 40 deg).
-EXAMPLE_P_M_XZ: dict[str, tuple[float, float]] = {
-    "example_1": (0.005, 0.035),
-    "example_3_initial": (0.010, 0.063),
-    "example_3_optimized": (-0.0028, 0.076),
-}
-
-#: p_m,y [m] (object centre of mass along Y_h from the base plane), not printed in the paper,
-#: chosen per example by bench/search_hand_layout.py to keep the pads inside the q5 range with the
-#: most margin ("the distance of the contact points from the hand in Y_h should be middle within
-#: the red area"). The optimized Example 3 pose keeps the initial height (the paper optimizes x, z only).
-EXAMPLE_P_M_Y: dict[str, float] = {
-    "example_1": 0.3195,
-    "example_3_initial": 0.3295,
-    "example_3_optimized": 0.3295,
-}
+# --------------------------------------------------------------------------- working point
 
 
-def example_p_m(key: str) -> np.ndarray:
-    """p_m (3,) [m] in Σ_h for ``key`` in :data:`EXAMPLE_P_M_XZ` (our reading of the paper's example)."""
-    if key not in EXAMPLE_P_M_XZ:
-        raise ValueError(f"key: unknown example {key!r} (known: {', '.join(EXAMPLE_P_M_XZ)})")
-    x, z = EXAMPLE_P_M_XZ[key]
-    return np.array([x, EXAMPLE_P_M_Y[key], z])
+def working_point(hand: Hand) -> np.ndarray:
+    """The hand's working point (3,) in Σ_h [m]: the centroid of the four pad points at the
+    hand's nominal grasp posture ``hand.q_nominal`` (FK, :func:`finger_fk_hand`).
 
-
-def example_contacts_in_hand(contacts_m, normals_m, p_m) -> tuple[np.ndarray, np.ndarray]:
-    """Map an example's contacts (4, 3) [m] and normals (4, 3) from Σ_m to Σ_h (eq. 23, R_m = EXAMPLE_R_HM).
-
-    p_m : (3,) object position in Σ_h [m], e.g. :func:`example_p_m`.
-    Returns (contacts_h (4, 3) [m], unit normals_h (4, 3)); normal i is touched by finger i.
-    """
-    c = np.asarray(contacts_m, dtype=np.float64)
-    nm = np.asarray(normals_m, dtype=np.float64)
-    nh = nm @ EXAMPLE_R_HM.T
-    return np.asarray(p_m, dtype=np.float64) + c @ EXAMPLE_R_HM.T, nh / np.linalg.norm(nh, axis=-1, keepdims=True)
+    It is a place all four fingers reach with margin; the batch centres its contact
+    candidates there (:mod:`pipeline.candidates`). For the paper's hand the posture is Example
+    3's initial grasp (see ``jaxgrasp/data/paper_hand.yaml``)."""
+    q = np.asarray(hand.q_nominal)
+    pads = np.stack([np.asarray(finger_fk_hand(hand, i, q[i])) for i in range(N_FINGERS)])
+    return pads.mean(axis=0)

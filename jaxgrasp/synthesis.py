@@ -180,10 +180,9 @@ class Grasp(NamedTuple):
 class SynthesisResult(NamedTuple):
     grasps: list  #: ranked :class:`Grasp` (best V first), over all orientations
     reason: str  #: "" or why nothing (or less than asked) came back
-    stats: (
-        dict  #: grasps evaluated (LPs solved), seconds per stage, best V after each stage per orientation ("history",
-    )
-    #: and "history_by_orientation" keyed by the orientation index)
+    #: grasps evaluated (LPs solved), seconds per stage, mode, K, and the best V after each
+    #: stage per orientation ("history", and "history_by_orientation" keyed by orientation)
+    stats: dict
 
 
 # ----------------------------------------------------------------------------------------
@@ -271,7 +270,8 @@ def _solve_rows(fc, pick, contacts_h, p_m, mg, branches=None, max_combos: int = 
 def evaluate(
     hand: Hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, mode=DEFAULT_MODE, branches=None, max_combos: int = 64
 ) -> _Eval:
-    """V* of C grasp configurations, each at its best IK-branch combination (one LP batch).
+    """V* of C grasp configurations, each at its best IK-branch combination (one LP batch;
+    :func:`jaxgrasp.grasp.branch_combinations` and :func:`jaxgrasp.grasp.best_combination`).
 
     contacts_h, normals_h (C, 4, 3), q_s (C, 2), p_m (C, 3), mg (3,) in Σ_h. ``branches``
     (C, 4) fixes the branches (-1 entries: free). Configurations with more than

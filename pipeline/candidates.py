@@ -1,6 +1,10 @@
 """Contact candidates: four-finger contact sets drawn from a part's surface points, for one
 orientation, evaluated as one engine batch; the synthesis starts from the best.
 
+Problem: the synthesis optimizes locally, so it needs starts where the hand can already hold
+the part; drawing contact sets at random and placing them anywhere would waste the batch on
+sets no finger reaches.
+
 Pre-filters (cheap, numpy) before the engine sees a candidate:
 
 * opposition: fingers 0 and 3 push along +Z_h and fingers 1 and 2 along -Z_h (the inferred
@@ -9,39 +13,25 @@ Pre-filters (cheap, numpy) before the engine sees a candidate:
 * geometry of the hand: fingers 0/1 sit at +X_h of fingers 3/2 (L2 = 48..158 mm between the
   pairs), each pair's two contacts at about the same X_h and Y_h.
 
-Each candidate is placed so that its contacts' centroid sits where Example 3's initial
-contacts have theirs in Σ_h (a pose the hand is known to reach), then evaluated exactly
-(IK of every branch, polyhedra, LP) in one batch by :func:`jaxgrasp.synthesis.evaluate`.
+Each candidate is placed so that its contacts' centroid sits at the hand's working point
+(:func:`jaxgrasp.kinematics.working_point`: the pads' centroid at the hand's nominal grasp
+posture, a pose it is known to reach), then evaluated exactly (IK of every branch,
+polyhedra, LP) in one batch by :func:`jaxgrasp.synthesis.evaluate`.
 """
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 
-from jaxgrasp import synthesis as S
+from jaxgrasp import synthesis
+from jaxgrasp.kinematics import working_point
+from jaxgrasp.polyhedron import DEFAULT_MODE
 
 #: Σ_h seen from a world frame with +Z up: the fingers point down (+Y_h = -Z_w), X_h = X_w.
 R_WH = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 R_HW = R_WH.T
 
 PUSH = np.array([[0, 0, 1.0], [0, 0, -1.0], [0, 0, -1.0], [0, 0, 1.0]])  #: push direction of finger i in Σ_h
-
-
-@functools.lru_cache(maxsize=1)
-def _sweet_spot() -> tuple:
-    from jaxgrasp.kinematics import example_contacts_in_hand, example_p_m
-    from pipeline.examples import example3_contacts_m
-
-    c_m, n_m = example3_contacts_m()
-    ch, _ = example_contacts_in_hand(c_m, n_m, example_p_m("example_3_initial"))
-    return tuple(ch.mean(axis=0))
-
-
-def sweet_spot() -> np.ndarray:
-    """Centroid (3,) in Σ_h [m] of Example 3's initial contacts (a reachable working point)."""
-    return np.array(_sweet_spot())
 
 
 def sample_candidates(points_m, normals_m, R_hm, n: int = 4000, seed: int = 0, cos_max: float = 0.5):
@@ -69,7 +59,14 @@ def sample_candidates(points_m, normals_m, R_hm, n: int = 4000, seed: int = 0, c
 
 
 def best_candidates(
-    hand, obj: S.ObjectModel, R_hm, n: int = 4000, keep: int = 3, seed: int = 0, K: int = 8, mode: str = "paper"
+    hand,
+    obj: synthesis.ObjectModel,
+    R_hm,
+    n: int = 4000,
+    keep: int = 3,
+    seed: int = 0,
+    K: int = 8,
+    mode: str = DEFAULT_MODE,
 ):
     """Evaluate sampled candidates in one batch; returns (starts, n_evaluated, evaluated) where
     starts is a list of (contact idx (4,), p_m (3,), V*) for the ``keep`` best with V* > -inf,
@@ -78,13 +75,13 @@ def best_candidates(
     if len(cand) == 0:
         return [], 0, {"contacts_part_m": np.zeros((0, 4, 3)), "margin_N": np.zeros(0)}
     R = np.asarray(R_hm)
-    target = sweet_spot()
+    target = working_point(hand)
     ch_rel = np.einsum("ij,ckj->cki", R, obj.points[cand])  # contact offsets from p_m in Σ_h
     p_m = target - ch_rel.mean(axis=1)
     ch = p_m[:, None, :] + ch_rel
     nh = np.einsum("ij,ckj->cki", R, obj.normals[cand])
-    mg = obj.mass_kg * S.G_MS2 * S.GRAVITY_H
-    ev = S.evaluate(hand, ch, nh, np.zeros((len(cand), 2)), p_m, mg, obj.mu, K=K, mode=mode)
+    mg = obj.mass_kg * synthesis.G_MS2 * synthesis.GRAVITY_H
+    ev = synthesis.evaluate(hand, ch, nh, np.zeros((len(cand), 2)), p_m, mg, obj.mu, K=K, mode=mode)
     order = np.argsort(-ev.margin)
     starts = [(cand[k], p_m[k], float(ev.margin[k])) for k in order[:keep] if np.isfinite(ev.margin[k])]
     return starts, len(cand), {"contacts_part_m": obj.points[cand], "margin_N": np.asarray(ev.margin, float)}

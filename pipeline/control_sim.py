@@ -25,8 +25,13 @@ def example3_grasp() -> dict:
     The forces come from the hull-cap polyhedron (mode "hull"), the one the catalog's stored
     grasps use, so the default run and a ``--db`` run are alike; Example 3 itself is reported
     with eq. (28) as printed ("printed"), whose initial forces are about half as large."""
-    from jaxgrasp.kinematics import example_contacts_in_hand, example_p_m
-    from pipeline.examples import example3_contacts_m, example3_forces, paper_examples
+    from pipeline.examples import (
+        example3_contacts_m,
+        example3_forces,
+        example_contacts_in_hand,
+        example_p_m,
+        paper_examples,
+    )
 
     ours = example3_forces(mode=DEFAULT_MODE)["ours"]
     c_m, n_m = example3_contacts_m()

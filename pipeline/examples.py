@@ -1,4 +1,9 @@
-"""The paper's worked examples, reproduced with the engine.
+"""The paper's worked examples, reproduced with the engine, and their data.
+
+Problem: the paper's figures can only be compared with ours once its examples are placed in
+our frames (the printed Σ_m -> Σ_h map is a reflection, p_m,y is not printed): this module holds
+that reading (:data:`EXAMPLE_R_HM`, :func:`example_p_m`, :func:`example_contacts_in_hand`) and
+runs the examples with it.
 
 :func:`example3_forces` is Example 3 *before* optimization: the paper's initial contacts A–D,
 q_s = 0 and p_m,xz = (10, 63) mm; the engine chooses every finger's IK branch (the
@@ -19,11 +24,65 @@ import numpy as np
 
 import jaxgrasp as jg
 from jaxgrasp.grasp import best_combination, branch_combinations, branch_problems, finger_constraints
-from jaxgrasp.kinematics import EXAMPLE_R_HM, example_contacts_in_hand, example_p_m
 from jaxgrasp.polyhedron import DEFAULT_MODE
 
 G_MS2 = 9.81
 LETTERS = "ABCD"
+
+# ----------------------------------------------------------------------------------------
+# Where the paper's examples put the object in Σ_h
+# The paper's Examples 1 and 3 place the door mirror in Σ_h; these constants give our reading of
+# them (the contacts/normals themselves are data: seed/examples.json, mirror frame Σ_m, mm).
+# Found and checked by bench/search_hand_layout.py; see also jaxgrasp/data/paper_hand.yaml.
+
+#: Rotation Σ_m -> Σ_h for Examples 1 and 3: (X_h, Y_h, Z_h) = (Z_m, Y_m, -X_m). The paper prints
+#: "(X_h, Y_h, Z_h) coincides with (Z_m, Y_m, X_m)", a reflection (det -1) that two right-handed
+#: frames cannot satisfy; negating Z keeps X_h, Y_h (gravity along +Y_h) and Example 3's p_m,xz
+#: as printed.
+EXAMPLE_R_HM = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+
+#: Object position p_m,xz = (x, z) in Σ_h [m], all with q_s = (q11, q21) = 0 except "optimized".
+#: Example 3 as printed. Example 1's printed (5, -35) mm (a note on Fig. 9, whose axes are the
+#: mirror's) is used with z = +35 mm: with the printed sign no base layout reaches both examples
+#: (the best finger-0 axis for Example 1 alone would sit 75 mm from Example 3's in Z), with
+#: +35 mm the two examples' best layouts agree within 4 mm. At "example_3_optimized" (q_s = (36,
+#: 13) mm in the paper) only C and D are the printed contacts (the paper moved A and B); C is
+#: reachable there, D needs a 47.5 deg tilt (> theta_bar = 40 deg).
+EXAMPLE_P_M_XZ: dict[str, tuple[float, float]] = {
+    "example_1": (0.005, 0.035),
+    "example_3_initial": (0.010, 0.063),
+    "example_3_optimized": (-0.0028, 0.076),
+}
+
+#: p_m,y [m] (object centre of mass along Y_h from the base plane), not printed in the paper,
+#: chosen per example by bench/search_hand_layout.py to keep the pads inside the q5 range with the
+#: most margin ("the distance of the contact points from the hand in Y_h should be middle within
+#: the red area"). The optimized Example 3 pose keeps the initial height (the paper optimizes x, z only).
+EXAMPLE_P_M_Y: dict[str, float] = {
+    "example_1": 0.3195,
+    "example_3_initial": 0.3295,
+    "example_3_optimized": 0.3295,
+}
+
+
+def example_p_m(key: str) -> np.ndarray:
+    """p_m (3,) [m] in Σ_h for ``key`` in :data:`EXAMPLE_P_M_XZ` (our reading of the paper's example)."""
+    if key not in EXAMPLE_P_M_XZ:
+        raise ValueError(f"key: unknown example {key!r} (known: {', '.join(EXAMPLE_P_M_XZ)})")
+    x, z = EXAMPLE_P_M_XZ[key]
+    return np.array([x, EXAMPLE_P_M_Y[key], z])
+
+
+def example_contacts_in_hand(contacts_m, normals_m, p_m) -> tuple[np.ndarray, np.ndarray]:
+    """Map an example's contacts (4, 3) [m] and normals (4, 3) from Σ_m to Σ_h (eq. 23, R_m = EXAMPLE_R_HM).
+
+    p_m : (3,) object position in Σ_h [m], e.g. :func:`example_p_m`.
+    Returns (contacts_h (4, 3) [m], unit normals_h (4, 3)); normal i is touched by finger i.
+    """
+    c = np.asarray(contacts_m, dtype=np.float64)
+    nm = np.asarray(normals_m, dtype=np.float64)
+    nh = nm @ EXAMPLE_R_HM.T
+    return np.asarray(p_m, dtype=np.float64) + c @ EXAMPLE_R_HM.T, nh / np.linalg.norm(nh, axis=-1, keepdims=True)
 
 
 @lru_cache(maxsize=1)
@@ -151,7 +210,7 @@ def example3_forces(K: int = 8, mode: str = EXAMPLE3_MODE, hand=None) -> dict:
             "gravity": "m·g along +Y_h (ERRATA: derived from the printed force sums)",
             "mu": mu,
             "p_m_y_m": float(p_m[1]),
-            "frame_map": "(X_h, Y_h, Z_h) = (Z_m, Y_m, -X_m) (the printed map is a reflection; see jaxgrasp/kinematics.py)",
+            "frame_map": "(X_h, Y_h, Z_h) = (Z_m, Y_m, -X_m) (the printed map is a reflection; see pipeline/examples.py)",
             "tau_max": "joints 2..5: {:g}, {:g}, {:g} N·m and {:g} N (see jaxgrasp/data/paper_hand.yaml)".format(
                 *np.asarray(hand.tau_max)[0]
             ),

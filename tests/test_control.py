@@ -347,9 +347,8 @@ def test_cli_control_sim_json_and_plot(tmp_path, capsys, sim):
 def test_cli_control_sim_stored_grasp_equals_example3(tmp_path, capsys, ex3, sim):
     """The Example 3 grasp stored as a DESIGN.md record gives the same simulation as the default."""
     from db.store import Store
-    from jaxgrasp.kinematics import EXAMPLE_R_HM
     from pipeline.cli import main
-    from pipeline.examples import example3_contacts_m
+    from pipeline.examples import EXAMPLE_R_HM, example3_contacts_m
 
     c_m, n_m = example3_contacts_m()
     rec = {"stable_pose": 0, "quality": {"margin_N": 1.0, "xi_N": 1.0, "sigma": [1.0, 1.0, 1.0], "resist_min_N": 1.0},

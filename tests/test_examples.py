@@ -205,3 +205,33 @@ def test_unreachable_contact_names_it(geometry):
     mg = MASS_KG * G * np.array([0.0, 1.0, 0.0])
     with pytest.raises(ValueError, match=r"contact\(s\) C "):
         evaluate_configuration(HAND, c, geometry["normals"], np.zeros(2), geometry["p_m"], mg, MU)
+
+
+def test_working_point_is_example3s_initial_contacts(geometry):
+    """The hand's working point (candidates are centred there) is the centroid of the pads at
+    the hand file's nominal posture, which is Example 3's initial grasp: every pad on its
+    contact (numpy-rebuilt from the paper's data), every joint in range, and the centroid the
+    contacts' centroid to rounding (so the batch's candidate placement is unchanged)."""
+    from jaxgrasp.kinematics import working_point
+
+    q = np.asarray(HAND.q_nominal)
+    pads = np.stack([np.asarray(finger_fk_hand(HAND, i, q[i])) for i in range(4)])
+    assert np.abs(pads - geometry["contacts"]).max() <= 1e-12
+    assert np.all(q >= np.asarray(HAND.q_lower)) and np.all(q <= np.asarray(HAND.q_upper))
+    np.testing.assert_allclose(working_point(HAND), geometry["contacts"].mean(axis=0), rtol=0, atol=1e-15)
+
+
+def test_explanation_is_formatted_from_the_run(monkeypatch):
+    """The text beside the optimized Example 3 prints this run's figures, not typed-in ones."""
+    from pipeline import examples
+
+    fake = {"xi_N": 12.345, "xi_gain": 1.5}
+    out = {
+        "paper_scope": fake,
+        "extended": dict(fake, xi_N=23.456, xi_gain=3.25),
+        "paper_scope_other_cap": dict(fake, mode="hull", xi_gain=1.125),
+    }
+    monkeypatch.setattr(examples, "example3_forces", lambda K, mode: {"ours": {"margin_N": 4.321}})
+    text = examples._why_gain(8, "printed", 7.777, 9.999, out)
+    for s in ("xi_0 = 7.78 N", "V* = 4.32 N", "12.35 N", "(1.50x)", "23.46 N", "(3.25x)", "xi_0 = 10.00 N", "1.12x"):
+        assert s in text, (s, text)

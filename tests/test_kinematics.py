@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 
 from jaxgrasp import kinematics as K
 from jaxgrasp.hand import paper_hand
+from pipeline.examples import EXAMPLE_P_M_XZ, example_contacts_in_hand, example_p_m
 from tests.conftest import examples_json_path
 
 HAND = paper_hand()
@@ -383,7 +384,7 @@ def _example_ik(examples, key, ex_key, hand=HAND, q_s=(0.0, 0.0)):
     e = examples[ex_key]
     c = np.array([e["contacts_m_mm"][k] for k in "ABCD"], float) / 1000.0
     n = np.array([e["normals_m"][k] for k in "ABCD"], float)
-    ch, nh = K.example_contacts_in_hand(c, n, K.example_p_m(key))
+    ch, nh = example_contacts_in_hand(c, n, example_p_m(key))
     q1 = (q_s[0], q_s[1], 0.0, 0.0)
     return [K.finger_ik_hand(hand, i, ch[i], nh[i], q1[i]) for i in range(4)]
 
@@ -397,7 +398,7 @@ def test_example_contacts_reachable(examples, key, ex_key):
         assert tuple(examples["example_1"]["q11_q21_mm"]) == (0, 0)
     else:
         assert tuple(examples["example_3"]["initial"]["q_s_mm"]) == (0, 0)
-        assert tuple(np.array(K.EXAMPLE_P_M_XZ[key]) * 1000) == tuple(examples["example_3"]["initial"]["p_m_xz_mm"])
+        assert tuple(np.array(EXAMPLE_P_M_XZ[key]) * 1000) == tuple(examples["example_3"]["initial"]["p_m_xz_mm"])
     sols = _example_ik(examples, key, ex_key)
     assert all(bool(np.asarray(s.valid).any()) for s in sols), [np.asarray(s.valid).tolist() for s in sols]
     # margin: still reachable with theta_bar 3 deg smaller and all ranges shrunk by 1 deg / 1 mm
@@ -419,7 +420,7 @@ def test_example_normals_face_the_pads(examples):
         e = examples[ex_key]
         c = np.array([e["contacts_m_mm"][k] for k in "ABCD"], float) / 1000.0
         n = np.array([e["normals_m"][k] for k in "ABCD"], float)
-        _, nh = K.example_contacts_in_hand(c, n, K.example_p_m(key))
+        _, nh = example_contacts_in_hand(c, n, example_p_m(key))
         for i in range(4):
             _, z5 = K.finger_frames(HAND, i, np.zeros(5))
             assert float(np.asarray(K.dir_finger_to_hand(HAND, i, z5)) @ nh[i]) > 0.4
@@ -444,7 +445,7 @@ def test_example_normals_face_the_pads(examples):
         (lambda: K.finger_ik_hand(HAND, 0, [0.0, 0.3, 0.0], [0.0, 0.0, 0.0]), "n_h: zero-length"),
         (lambda: K.f_max_along(HAND, 0, np.zeros(5), np.zeros(3)), "n_f: zero-length"),
         (lambda: K.finger_torques(HAND, 0, np.zeros(5), [1.0, np.inf, 0.0]), "f: contains NaN or inf"),
-        (lambda: K.example_p_m("example_2"), "unknown example"),
+        (lambda: example_p_m("example_2"), "unknown example"),
     ],
 )
 def test_bad_input_raises(call, match):

@@ -12,8 +12,8 @@ import pytest
 
 import jaxgrasp as jg
 from jaxgrasp import reach
-from jaxgrasp.kinematics import example_contacts_in_hand, example_p_m, finger_ik_hand
-from pipeline.examples import example3_contacts_m
+from jaxgrasp.kinematics import finger_ik_hand
+from pipeline.examples import example3_contacts_m, example_contacts_in_hand, example_p_m
 
 HAND = jg.paper_hand()
 

@@ -17,9 +17,16 @@ import pytest
 
 import jaxgrasp as jg
 from jaxgrasp import synthesis as S
-from jaxgrasp.kinematics import EXAMPLE_R_HM, example_p_m, finger_ik_hand
+from jaxgrasp.kinematics import finger_ik_hand
 from jaxgrasp.polyhedron import DEFAULT_MODE
-from pipeline.examples import EXAMPLE3_MODE, example3_forces, mirror_point_set, paper_examples
+from pipeline.examples import (
+    EXAMPLE3_MODE,
+    EXAMPLE_R_HM,
+    example3_forces,
+    example_p_m,
+    mirror_point_set,
+    paper_examples,
+)
 from tests.reference import highs_margin, np_equilibrium, np_hull_polyhedron, np_printed_polyhedron, pad_rows
 from tests.test_kinematics import finger_params, np_fk
 

@@ -30,7 +30,7 @@
 # - Example data (Sigma_m -> Sigma_h) use (X_h, Y_h, Z_h) = (Z_m, Y_m, -X_m): the paper's
 #   "(X_h, Y_h, Z_h) coincides with (Z_m, Y_m, X_m)" is a reflection (det -1), impossible for two
 #   right-handed frames; negating Z keeps X_h, Y_h and the printed Example 3 p_m,xz as printed.
-#   See jaxgrasp.kinematics.EXAMPLE_R_HM / EXAMPLE_P_M_XZ / EXAMPLE_P_M_Y.
+#   See pipeline.examples.EXAMPLE_R_HM / EXAMPLE_P_M_XZ / EXAMPLE_P_M_Y.
 name: paper-nakashima
 units: SI
 
@@ -77,6 +77,12 @@ drives:
 #   printed object positions put it.
 # link_com: centres of mass of links 3, 4, 5 in their own frames (paper: (X3c, Y3c),
 #   (X4c, Y4c), X5c; unprinted coordinates are 0). link_mass: m3, m4, m5.
+# nominal_joints: the hand's nominal grasp posture; the centroid of its four pad points (FK) is
+#   the hand's working point (jaxgrasp.kinematics.working_point), where the batch centres its
+#   contact candidates. These are the joints of the paper's Example 3 initial grasp (q_s = 0,
+#   contacts A-D; the IK branches its force LP picks), a posture the paper's hand is known to
+#   reach, every joint inside its range (tightest: finger 1 q5, 3.7 mm from -54 mm). Working
+#   point: (-1.0, 299.5, 61.75) mm in Sigma_h. tests/test_kinematics.py checks both.
 fingers:
   - # finger 0 (contact A)
     Z12: 0.062
@@ -95,6 +101,7 @@ fingers:
     base_origin: [0.018, 0.0, -0.050]
     link_mass: [0.408, 0.073, 0.081]
     link_com: [[0.022, 0.0105, 0.0], [0.0297, 0.0059, 0.0], [-0.124, 0.0, 0.0]]
+    nominal_joints: [0.0, -0.13365558427806112, -0.6587938017786812, 0.6788480439620488, -0.047268429837267756]
   - # finger 1 (contact B)
     Z12: 0.062
     X34: 0.0615
@@ -112,6 +119,7 @@ fingers:
     base_origin: [0.018, 0.0, 0.126]
     link_mass: [0.408, 0.073, 0.081]
     link_com: [[0.022, -0.0105, 0.0], [0.0297, -0.0059, 0.0], [-0.124, 0.0, 0.0]]
+    nominal_joints: [0.0, -0.40606412810426606, -0.07429542263114292, 0.008133747341273923, -0.050264253347695464]
   - # finger 2 (contact C)
     Z12: 0.062
     X34: 0.0615
@@ -129,6 +137,7 @@ fingers:
     base_origin: [-0.030, 0.0, 0.126]
     link_mass: [0.408, 0.073, 0.081]
     link_com: [[0.022, 0.0105, 0.0], [0.0297, 0.0059, 0.0], [-0.124, 0.0, 0.0]]
+    nominal_joints: [0.0, 0.6749213816542619, -0.37203884183933866, 0.49370650097073576, -0.04815955768727326]
   - # finger 3 (contact D)
     Z12: 0.062
     X34: 0.0615
@@ -146,3 +155,4 @@ fingers:
     base_origin: [-0.030, 0.0, -0.050]
     link_mass: [0.408, 0.073, 0.081]
     link_com: [[0.022, -0.0105, 0.0], [0.0297, -0.0059, 0.0], [-0.124, 0.0, 0.0]]
+    nominal_joints: [0.0, -0.08226672950493841, 0.9746114039448972, -0.9870842770813665, -0.031175877300070653]
