@@ -149,10 +149,14 @@ _DELETE = object()
         (("fingers", 1, "X99"), 0.1, r"fingers\[1\]\.X99: unknown field"),
         (("colour",), "red", r"colour: unknown field"),
         (("name",), _DELETE, r"name: missing required field"),
-        (("fingers", 0, "Z12"), float("nan"), r"fingers\[0\]\.Z12: values must be finite"),
-        (("fingers", 3, "tau_max"), [2.8, 11.2, float("inf"), 120.0], r"fingers\[3\]\.tau_max: values must be finite"),
+        (("fingers", 0, "Z12"), float("nan"), r"fingers\[0\]\.Z12: contains NaN or inf"),
+        (
+            ("fingers", 3, "tau_max"),
+            [2.8, 11.2, float("inf"), 120.0],
+            r"fingers\[3\]\.tau_max: contains NaN or inf \(first at index \[2\]: inf\)",
+        ),
         (("fingers", 0, "q_lower"), [0.0, 0.0, 0.0, 0.0], r"fingers\[0\]\.q_lower: expected shape \(5,\), got \(4,\)"),
-        (("fingers", 0, "base_origin"), "here", r"fingers\[0\]\.base_origin: expected numbers"),
+        (("fingers", 0, "base_origin"), "here", r"fingers\[0\]\.base_origin: expected a float array"),
         (
             ("fingers", 0, "base_rotation"),
             [[1, 0, 0], [0, 1, 0], [0, 0, -1]],
@@ -177,14 +181,22 @@ def test_load_hand_errors_name_file_and_field(tmp_path, paper_yaml, path, value,
 
 
 def test_load_hand_bad_files(tmp_path):
-    with pytest.raises(ValueError, match="cannot read hand file"):
+    with pytest.raises(ValueError, match=r"missing\.yaml: hand file not found"):
         load_hand(tmp_path / "missing.yaml")
+    with pytest.raises(ValueError, match="cannot read hand file"):
+        load_hand(tmp_path)  # a folder
     f = tmp_path / "broken.yaml"
     f.write_text("name: [unclosed\n")
-    with pytest.raises(ValueError, match=r"broken\.yaml: invalid YAML"):
+    with pytest.raises(ValueError, match=r"broken\.yaml: invalid YAML at line 2, column 1: expected ','"):
         load_hand(f)
     f.write_text("- just\n- a list\n")
-    with pytest.raises(ValueError, match=r"broken\.yaml: <top>: expected a mapping"):
+    with pytest.raises(ValueError, match=r"broken\.yaml: expected a mapping at the top level, got list"):
+        load_hand(f)
+    f.write_text("")
+    with pytest.raises(ValueError, match=r"broken\.yaml: expected a mapping at the top level, got an empty file"):
+        load_hand(f)
+    f.write_bytes(b"name: \xff\n")
+    with pytest.raises(ValueError, match=r"broken\.yaml: cannot read hand file \(not UTF-8 text"):
         load_hand(f)
 
 
