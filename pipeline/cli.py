@@ -101,6 +101,7 @@ def _print_example3(rep: dict) -> None:
         rep["ours"]["optimized_other_cap"],
     ]
     other = cols[3]["mode"]
+    lit = rep["sensitivity"]["motor torques as joint limits"]["tau_max_finger0"]
     mm = lambda v: _fmt_vec(np.array(v) * 1e3, nd=1)
     print()
     print("Example 3 optimized (Sec. 3.4: problems (44) and (45) by turns, from the initial values above)")
@@ -124,7 +125,7 @@ def _print_example3(rep: dict) -> None:
     row("exact resistance min [N]", "-", lambda c: f"{c['resist_min_N']:.2f}")
     row("grasps evaluated", "-", lambda c: f"{c['grasps_evaluated']:d}")
     print(
-        f"  (last two columns, paper scope, each gain from its own initial xi: the joint limits 1.4 N·m and f5 / 4; the cap {other!r} of eq. (28))"
+        f"  (last two columns, paper scope, each gain from its own initial xi: the joint limits {lit[0]:g} N·m and f5 = {lit[3]:g} N; the cap {other!r} of eq. (28))"
     )
     print(f"  why ours differs from the paper: {rep['choices']['why_gain']}")
 
