@@ -153,7 +153,7 @@ def test_V_never_decreases(result):
 
 def test_example3_raises_xi_and_balances_the_ellipsoid(result):
     """Issue 3's Example 3 bar: from the paper's initial values, ξ at least 2x with eq. (28) as
-    printed (measured 7.84 -> 15.96 N, 2.04x; the paper 7.1 -> 22 N), d_min·σ nearly equal.
+    printed (the paper 7.1 -> 22 N; our figures: bench/README.md), d_min·σ nearly equal.
     With the hull cap the initial pose is already strong (23.46 N) and the gain is 1.16x."""
     mode = _mode(result)
     xi0 = example3_forces(mode=mode)["ours"]["xi_N"]
