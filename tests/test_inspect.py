@@ -1,36 +1,31 @@
 """pipeline.inspection: the .rrd recordings, read back with rerun's own reader and checked.
 
-A one-part catalog (a box) is precomputed once; its recording is opened with
-``rerun.chunk.RrdReader`` (rerun-sdk 0.41: the file's chunks as Arrow record batches) and the
-logged values are compared with the stored records and with independent numpy: the force
-arrows are the stored forces at the contacts (c_h = p + R c_m) times the drawing scale, the
-ellipsoid's half-sizes are d_min·σ (σ also from numpy's SVD of G⁺A_e), each finger's links end
-at its contact (and start at its base), the polyhedra hold the force and lie in the friction
-cone, the object area holds the centre of mass, the history is the stored one. Also the CLI
-(inspect, errors, --spawn without a viewer, precompute --rrd) and the run recording.
+The one-pose box batch (tests/_shared_box.py, shared with tests/test_precompute.py) is
+precomputed once; its recording is opened with ``rerun.chunk.RrdReader`` (rerun-sdk 0.41: the
+file's chunks as Arrow record batches) and the logged values are compared with the stored
+records and with independent numpy: the force arrows are the stored forces at the contacts (c_h
+= p + R c_m) times the drawing scale, the ellipsoid's half-sizes are d_min·σ (σ also from
+numpy's SVD of G⁺A_e), each finger's links end at its contact (and start at its base), the
+polyhedra hold the force and lie in the friction cone, the object area holds the centre of
+mass, the history is the stored one. Also the CLI (inspect, errors, --spawn without a viewer,
+precompute --rrd) and the run recording.
 """
 
 from __future__ import annotations
 
-import io
 from collections import defaultdict
 
 import numpy as np
 import pytest
-import trimesh
 from rerun.chunk import RrdReader
 
 import jaxgrasp as jg
 from db.store import Store
 from pipeline import inspection as I
 from pipeline.cli import main
-from pipeline.precompute import PrecomputeOptions, precompute
+from tests._shared_box import MU, PART, box_batch
 
-BOX_MM = (100.0, 60.0, 150.0)
-MU = 1.0
-OPT = PrecomputeOptions(max_poses=1, yaws=(0.0,), n_candidates=800)
 SCALE = I.FORCE_SCALE_M_PER_N
-PART = "box-part"
 
 
 def read_rrd(path) -> dict:
@@ -53,12 +48,9 @@ def by_grasp(rrd: dict, entity: str, column: str) -> dict:
 
 @pytest.fixture(scope="module")
 def db(tmp_path_factory):
-    d = tmp_path_factory.mktemp("cat")
-    trimesh.creation.box(BOX_MM).export(d / "box.stl")
-    (d / "catalog.yaml").write_text(
-        f"hand: paper\nparts:\n  - {{id: {PART}, mesh: box.stl, unit: mm, mass_kg: 0.5, friction: {MU}}}\n"
-    )
-    precompute(d / "catalog.yaml", d / "g.db", OPT, out=io.StringIO())
+    """The box precomputed once per session (tests/_shared_box.py: also used by
+    tests/test_precompute.py); this module's own copy of the database."""
+    d, _, _ = box_batch(tmp_path_factory, "cat")
     return d / "g.db"
 
 
