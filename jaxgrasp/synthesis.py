@@ -230,7 +230,7 @@ def _solve_rows(fc, pick, contacts_h, p_m, mg, branches=None, max_combos: int = 
     ``pick[n, i]`` of ``fc`` (so per-finger results are shared between grasps), each at its
     best IK-branch combination; all combinations of all grasps are one LP batch.
 
-    pick (N, 4) int; contacts_h (N, 4, 3), p_m (N, 3), mg (3,) in Σ_h; branches (N, 4) fixes
+    pick (N, 4) int; contacts_h (N, 4, 3), p_m (N, 3), mg (3,) or (N, 3) in Σ_h; branches (N, 4) fixes
     branches (-1: free).
     """
     N = len(pick)
@@ -262,8 +262,8 @@ def _solve_rows(fc, pick, contacts_h, p_m, mg, branches=None, max_combos: int = 
     cfg = pick[owners]  # (L, 4)
     A_f = fc.A[cfg, fing, combos]  # (L, 4, R, 3)
     b_f = fc.b[cfg, fing, combos]
-    A_e, b_e = equilibrium_np(
-        np.asarray(contacts_h)[owners], np.asarray(p_m)[owners], np.broadcast_to(mg, (len(owners), 3))
+    A_e, b_e = equilibrium_np(  # mg: (3,) or per grasp (N, 3) (the robust samples)
+        np.asarray(contacts_h)[owners], np.asarray(p_m)[owners], np.broadcast_to(mg, (N, 3))[owners]
     )
     res = solve_margin(np.asarray(A_e), np.asarray(b_e), A_f, b_f)
     V = np.where(res.converged, res.margin, -np.inf)

@@ -1,0 +1,197 @@
+"""jaxgrasp.robust: the batched robust metric against a naive per-sample loop, the nominal
+model, a constructed edge-of-reach grasp, and bad input.
+
+The reference re-draws the samples with numpy from the documented draw layout, displaces the
+part with scipy's rotation vector, finds every finger's landing point by brute force over all
+compatible surface samples, and evaluates each sample alone through the public
+:func:`jaxgrasp.synthesis.evaluate` (branches fixed to the nominal ones) and
+:func:`jaxgrasp.disturbance_ellipsoid`.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+from scipy.ndimage import distance_transform_edt
+from scipy.spatial.transform import Rotation
+
+import jaxgrasp as jg
+from jaxgrasp import robust as RB
+from jaxgrasp import synthesis as S
+from jaxgrasp.kinematics import EXAMPLE_R_HM, example_p_m
+from pipeline.examples import mirror_point_set, paper_examples
+
+HAND = jg.paper_hand()
+R0 = np.asarray(EXAMPLE_R_HM)
+P0 = np.asarray(example_p_m("example_3_initial"))
+
+
+@pytest.fixture(scope="module")
+def mirror():
+    pts, nrm, idx = mirror_point_set()
+    ex = paper_examples()
+    mass = ex["example_3"]["derived_not_printed"]["mass_kg"]
+    mu = ex["hand_sec_2_1"]["friction_mu_urethane_mirror"]
+    return pts, nrm, idx, mass, mu
+
+
+def _pose(pts, nrm, idx, dp=(0.0, 0.0, 0.0), q_s=(0.0, 0.0)):
+    return RB.GraspPose(pts[idx], nrm[idx], R0, P0 + np.asarray(dp), np.asarray(q_s, float))
+
+
+def _nominal(pose, mass, mu):
+    ch = pose.p_m + pose.contacts_m @ pose.R_hm.T
+    nh = pose.normals_m @ pose.R_hm.T
+    ev = S.evaluate(HAND, ch[None], nh[None], pose.q_s[None], pose.p_m[None], mass * S.G_MS2 * S.GRAVITY_H, mu)
+    xi = float(jg.disturbance_ellipsoid(ch, pose.p_m, ev.margin[0]).xi) if np.isfinite(ev.margin[0]) else -np.inf
+    return float(ev.margin[0]), xi, ev.branches[0], ch
+
+
+def _reference(pose, pts, nrm, mass, mu, u, R_hw):
+    """Per sample (reachable, V*, ξ) by a numpy/scipy re-derivation and the public API."""
+    margin0, _, br0, _ = _nominal(pose, mass, mu)
+    z = np.random.default_rng(u.seed).standard_normal((u.samples, 23))
+    spacing = []
+    compatible = []
+    for i in range(4):
+        ok = np.flatnonzero(nrm @ pose.normals_m[i] >= 0.5)
+        compatible.append(ok)
+        near = ok[np.argsort(np.linalg.norm(pts[ok] - pose.contacts_m[i], axis=1), kind="stable")[:128]]
+        Q = np.unique(pts[near], axis=0)
+        D = np.linalg.norm(Q[:, None] - Q[None], axis=-1)
+        np.fill_diagonal(D, np.inf)
+        spacing.append(np.median(D.min(axis=1)))
+    out = []
+    for zs in z:
+        R = Rotation.from_rotvec(u.rotation_rad * zs[3:6]).as_matrix() @ pose.R_hm
+        p = pose.p_m + R_hw @ (u.position_m * zs[0:3])
+        ch, nh, on = np.zeros((4, 3)), np.zeros((4, 3)), True
+        for i in range(4):
+            t = pose.p_m + pose.R_hm @ pose.contacts_m[i] + u.contact_m * zs[6 + 3 * i : 9 + 3 * i]
+            x = R.T @ (t - p)
+            ok = compatible[i]
+            j = ok[np.argmin(np.linalg.norm(pts[ok] - x, axis=1))]
+            s, n = pts[j], nrm[j]
+            c = x - np.dot(x - s, n) * n
+            on &= np.linalg.norm(c - s) <= 2.0 * spacing[i]
+            ch[i], nh[i] = p + R @ c, R @ n
+        com = p + R @ (u.com_m * zs[20:23])
+        m_s = mass * max(1.0 + u.mass_rel * zs[19], 0.05)
+        mu_s = mu * max(1.0 + u.friction_rel * zs[18], 0.05)
+        if not (on and np.isfinite(margin0)):
+            out.append((False, -np.inf, -np.inf))
+            continue
+        mg = m_s * 9.81 * np.array([0.0, 1.0, 0.0])
+        ev = S.evaluate(HAND, ch[None], nh[None], pose.q_s[None], com[None], mg, mu_s, branches=br0[None])
+        V = float(ev.margin[0])
+        xi = float(jg.disturbance_ellipsoid(ch, com, V).xi) if np.isfinite(V) else -np.inf
+        out.append((bool(np.isfinite(V)), V, xi))
+    return out
+
+
+def test_batched_equals_a_naive_loop_over_the_samples(mirror):
+    pts, nrm, idx, mass, mu = mirror
+    u = RB.uncertainty(
+        position_m=[0.001, 0.0015, 0.0008], rotation_deg=1.0, friction_rel=0.3, mass_rel=0.1,
+        com_m=0.003, contact_m=0.0007, samples=24, seed=7,
+    )  # fmt: skip
+    R_hw = Rotation.from_rotvec([0.0, 0.3, 0.0]).as_matrix() @ RB.R_HW_CELL  # a yawed grasp
+    poses = [_pose(pts, nrm, idx), _pose(pts, nrm, idx, dp=(-0.002, 0.0, -0.001), q_s=(0.004, 0.0))]
+    res = RB.robust_evaluate(HAND, poses, pts, nrm, mass, mu, u, R_hw=R_hw)
+    for g, pose in enumerate(poses):
+        ref = _reference(pose, pts, nrm, mass, mu, u, R_hw)
+        reach = np.array([r[0] for r in ref])
+        np.testing.assert_array_equal(res.reachable[g], reach)
+        assert 0 < reach.sum() < u.samples  # the case exercises both outcomes
+        V = np.array([r[1] for r in ref])
+        xi = np.array([r[2] for r in ref])
+        np.testing.assert_allclose(res.margin[g][reach], V[reach], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(res.xi[g][reach], xi[reach], rtol=0, atol=1e-9)
+        holds = reach & (V > 0)
+        assert res.p_hold[g] == holds.mean()
+        assert res.p_hold_se[g] == pytest.approx(np.sqrt(holds.mean() * (1 - holds.mean()) / u.samples), abs=1e-15)
+        assert res.xi_q05[g] == pytest.approx(np.quantile(np.where(holds, xi, 0.0), 0.05), abs=1e-9)
+        margin0, xi0, _, _ = _nominal(pose, mass, mu)
+        assert res.nominal_margin[g] == pytest.approx(margin0, abs=1e-9)
+        assert res.nominal_xi[g] == pytest.approx(xi0, abs=1e-9)
+
+
+def test_zero_uncertainty_is_the_nominal_evaluation(mirror):
+    pts, nrm, idx, mass, mu = mirror
+    pose = _pose(pts, nrm, idx)
+    margin0, xi0, _, ch0 = _nominal(pose, mass, mu)
+    assert margin0 > 0
+    res = RB.robust_evaluate(HAND, [pose], pts, nrm, mass, mu, RB.uncertainty(samples=16))
+    np.testing.assert_allclose(res.contacts_h[0], np.broadcast_to(ch0, (16, 4, 3)), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.margin[0], margin0, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.xi[0], xi0, rtol=0, atol=1e-9)
+    assert res.p_hold[0] == 1.0 and res.p_hold_se[0] == 0.0
+    assert res.xi_q05[0] == pytest.approx(xi0, abs=1e-9)
+
+
+def test_edge_of_the_object_area_holds_less_often_than_its_centre(mirror):
+    """Example 3's contacts admit the object in a region of a few mm (the object area in
+    p_m,xz). Rastered at 0.25 mm, the cell deepest inside it (central) and a cell on its
+    boundary next to a corner (one step from losing reach in two directions): under 0.5 mm
+    position error the edge grasp holds measurably less often."""
+    pts, nrm, idx, mass, mu = mirror
+    g = np.arange(-0.006, 0.003, 0.00025)
+    X, Z = np.meshgrid(g, g, indexing="ij")
+    P = P0 + np.stack([X.ravel(), np.zeros(X.size), Z.ravel()], 1)
+    c, n = pts[idx] @ R0.T, nrm[idx] @ R0.T
+    ev = S.evaluate(HAND, P[:, None] + c, np.broadcast_to(n, (len(P), 4, 3)), np.zeros((len(P), 2)), P,
+                    mass * S.G_MS2 * S.GRAVITY_H, mu)  # fmt: skip
+    ok = (ev.margin > 0).reshape(X.shape)
+    assert 20 < ok.sum() < ok.size - 20
+    depth = distance_transform_edt(ok)
+    centre = np.unravel_index(np.argmax(depth), ok.shape)
+    # Edge: a holding cell with the most non-holding neighbours (a corner of the area).
+    pad = np.pad(ok, 1)
+    free = sum(
+        (~pad[1 + a : pad.shape[0] - 1 + a, 1 + b : pad.shape[1] - 1 + b]) for a in (-1, 0, 1) for b in (-1, 0, 1)
+    )
+    edge = np.unravel_index(np.argmax(np.where(ok, free, -1)), ok.shape)
+    poses = [_pose(pts, nrm, idx, dp=(X[k], 0.0, Z[k])) for k in (centre, edge)]
+    u = RB.uncertainty(position_m=[0.0005, 0.0005, 0.0005], samples=128, seed=3)
+    res = RB.robust_evaluate(HAND, poses, pts, nrm, mass, mu, u)
+    assert res.nominal_margin.min() > 0  # both hold at their nominal configuration
+    assert res.p_hold[1] + 3 * (res.p_hold_se[0] + res.p_hold_se[1]) < res.p_hold[0]
+    assert res.xi_q05[1] <= res.xi_q05[0]
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"position_m": [-0.001, 0.0, 0.0]}, "position_m[0]"),
+        ({"position_m": [0.0, float("nan"), 0.0]}, "position_m[1]"),
+        ({"position_m": [0.001, 0.001]}, "position_m"),
+        ({"position_m": 0.001}, "position_m"),
+        ({"rotation_deg": -1.0}, "rotation_deg"),
+        ({"friction_rel": float("inf")}, "friction_rel"),
+        ({"mass_rel": "0.1"}, "mass_rel"),
+        ({"com_m": -0.002}, "com_m"),
+        ({"contact_m": float("nan")}, "contact_m"),
+        ({"samples": 0}, "samples"),
+        ({"samples": 2.5}, "samples"),
+        ({"samples": True}, "samples"),
+    ],
+)
+def test_bad_uncertainty_is_a_clear_error_naming_the_field(kwargs, field):
+    with pytest.raises(ValueError, match="^part-x: uncertainty: " + re.escape(field) + ":"):
+        RB.uncertainty(where="part-x: uncertainty", **kwargs)
+
+
+def test_rotation_is_given_in_degrees_and_round_trips():
+    u = RB.uncertainty(position_m=[0.001, 0.002, 0.003], rotation_deg=2.0, friction_rel=0.2, samples=64)
+    assert u.rotation_rad == pytest.approx(np.radians(2.0))
+    v = RB.uncertainty(**RB.as_mapping(u))
+    np.testing.assert_array_equal(v.position_m, u.position_m)
+    assert v._replace(position_m=None) == pytest.approx(u._replace(position_m=None))
+    assert RB.as_mapping(u)["rotation_deg"] == pytest.approx(2.0)
+
+
+def test_robust_order_is_p_hold_then_xi_q05():
+    order = RB.robust_order([0.9, 0.95, 0.9, 0.5], [3.0, 1.0, 4.0, 9.0])
+    assert order.tolist() == [1, 2, 0, 3]
