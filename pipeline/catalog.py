@@ -7,6 +7,16 @@
         unit: mm           # m (default) | mm
         mass_kg: 2.32      # optional for meshes (then density_kg_m3 is required)
         friction: 2.86     # mu between the finger pads and this part
+        uncertainty: {com_m: 0.004}   # optional: overrides of the top-level model
+
+    uncertainty:           # optional, the defaults of every part (jaxgrasp.robust.DEFAULTS)
+      position_m: [0.001, 0.001, 0.001]   # σ of the part's position at pick time, world x y z
+      rotation_deg: 1.0    # σ of its orientation (each rotation-vector component)
+      friction_rel: 0.2    # relative σ of mu
+      mass_rel: 0.05       # relative σ of the mass
+      com_m: 0.002         # σ of the centre of mass (captures: 0.005 unless set)
+      contact_m: 0.0005    # σ of a fingertip's landing point
+      samples: 256         # N samples of the robust metric
 
 Every problem is a :class:`CatalogError` naming the catalog file, the part (index and id) and
 the field. :func:`load_catalog` collects the per-part problems instead of stopping at the
@@ -20,10 +30,11 @@ import math
 import re
 from pathlib import Path
 
+from jaxgrasp import robust
 from jaxgrasp._validate import load_yaml_mapping
 
-PART_KEYS = {"id", "mesh", "capture", "unit", "mass_kg", "density_kg_m3", "friction"}
-TOP_KEYS = {"hand", "parts"}
+PART_KEYS = {"id", "mesh", "capture", "unit", "mass_kg", "density_kg_m3", "friction", "uncertainty"}
+TOP_KEYS = {"hand", "parts", "uncertainty"}
 ID_RE = re.compile(r"[a-z0-9][a-z0-9-]*")
 
 
@@ -42,6 +53,7 @@ class PartSpec:
     friction: float
     mass_kg: float | None = None
     density_kg_m3: float | None = None
+    uncertainty: robust.Uncertainty | None = None  #: defaults ← catalog top level ← this part
 
     @property
     def scale(self) -> float:
@@ -62,7 +74,29 @@ def _positive(where: str, key: str, v) -> float:
     return float(v)
 
 
-def _part(where: str, entry, base: Path, seen: set) -> PartSpec:
+def _uncertainty_overrides(where: str, raw) -> dict:
+    """An ``uncertainty`` mapping's entries, keys checked (values by :func:`_uncertainty`)."""
+    if not isinstance(raw, dict):
+        raise CatalogError(
+            f"{where}: uncertainty: expected a mapping of {', '.join(robust.UNCERTAINTY_FIELDS)}, got {raw!r}"
+        )
+    unknown = sorted(str(k) for k in set(raw) - set(robust.UNCERTAINTY_FIELDS))
+    if unknown:
+        raise CatalogError(
+            f"{where}: uncertainty: unknown key(s) {', '.join(unknown)} (allowed: {', '.join(robust.UNCERTAINTY_FIELDS)})"
+        )
+    return dict(raw)
+
+
+def _uncertainty(where: str, source: str, top: dict, own: dict) -> robust.Uncertainty:
+    base = dict(robust.DEFAULTS, **({"com_m": robust.CAPTURE_COM_M} if source == "capture" else {}))
+    try:
+        return robust.uncertainty(**{**base, **top, **own}, where=f"{where}: uncertainty")
+    except ValueError as exc:
+        raise CatalogError(str(exc)) from None
+
+
+def _part(where: str, entry, base: Path, seen: set, top_uncertainty: dict | None = None) -> PartSpec:
     if not isinstance(entry, dict):
         raise CatalogError(f"{where}: expected a mapping with id, mesh|capture, friction, got {type(entry).__name__}")
     unknown = sorted(set(entry) - PART_KEYS)
@@ -96,7 +130,9 @@ def _part(where: str, entry, base: Path, seen: set) -> PartSpec:
     if mass is None and (source == "capture" or density is None):
         need = "mass_kg" if source == "capture" else "mass_kg or density_kg_m3"
         raise CatalogError(f"{where}: {need}: missing")
-    return PartSpec(pid, source, path, unit, friction, mass, density)
+    own = _uncertainty_overrides(where, entry["uncertainty"]) if "uncertainty" in entry else {}
+    unc = _uncertainty(where, source, top_uncertainty or {}, own)
+    return PartSpec(pid, source, path, unit, friction, mass, density, unc)
 
 
 def load_catalog(path) -> Catalog:
@@ -106,7 +142,10 @@ def load_catalog(path) -> Catalog:
     data = load_yaml_mapping(path, what="catalog file", error=CatalogError)
     unknown = sorted(set(data) - TOP_KEYS)
     if unknown:
-        raise CatalogError(f"{path}: unknown key(s) {', '.join(unknown)} (allowed: hand, parts)")
+        raise CatalogError(f"{path}: unknown key(s) {', '.join(unknown)} (allowed: hand, parts, uncertainty)")
+    top = _uncertainty_overrides(str(path), data["uncertainty"]) if "uncertainty" in data else {}
+    if top:  # the top level's own values, checked once for the file (not once per part)
+        _uncertainty(str(path), "mesh", top, {})
     hand = data.get("hand", "paper")
     if not isinstance(hand, str) or not hand:
         raise CatalogError(f"{path}: hand: expected 'paper' or a path to a hand YAML, got {hand!r}")
@@ -124,7 +163,7 @@ def load_catalog(path) -> Catalog:
             f" ({entry['id']})" if isinstance(entry, dict) and isinstance(entry.get("id"), str) else ""
         )
         try:
-            spec = _part(f"{path}: {label}", entry, path.parent, seen)
+            spec = _part(f"{path}: {label}", entry, path.parent, seen, top)
         except CatalogError as exc:
             errors.append((label, str(exc)))
             continue

@@ -195,3 +195,79 @@ def test_rotation_is_given_in_degrees_and_round_trips():
 def test_robust_order_is_p_hold_then_xi_q05():
     order = RB.robust_order([0.9, 0.95, 0.9, 0.5], [3.0, 1.0, 4.0, 9.0])
     assert order.tolist() == [1, 2, 0, 3]
+
+
+# ----------------------------------------------------------------------------------------
+# The catalog's uncertainty model
+
+
+def _catalog(tmp_path, top: str = "", part: str = "", capture_part: str = ""):
+    from pipeline.catalog import load_catalog
+
+    (tmp_path / "box.stl").write_text("solid x\nendsolid x\n")  # the catalog checks the file exists
+    (tmp_path / "scan").mkdir(exist_ok=True)
+    text = "hand: paper\n" + top + "parts:\n"
+    text += f"  - {{id: box-part, mesh: box.stl, mass_kg: 1.0, friction: 0.8{part}}}\n"
+    text += f"  - {{id: scan-part, capture: scan, mass_kg: 1.0, friction: 0.8{capture_part}}}\n"
+    (tmp_path / "catalog.yaml").write_text(text)
+    return load_catalog(tmp_path / "catalog.yaml")
+
+
+def test_catalog_defaults_top_level_and_part_overrides(tmp_path):
+    cat = _catalog(tmp_path)
+    assert not cat.errors
+    box, scan = cat.parts
+    got = RB.as_mapping(box.uncertainty)
+    assert got.pop("position_m") == RB.DEFAULTS["position_m"]
+    assert got == pytest.approx({k: v for k, v in RB.DEFAULTS.items() if k != "position_m"})
+    assert scan.uncertainty.com_m == RB.CAPTURE_COM_M > box.uncertainty.com_m  # captures: larger COM σ
+    cat = _catalog(
+        tmp_path,
+        top="uncertainty: {position_m: [0.002, 0.003, 0.004], rotation_deg: 2, samples: 64}\n",
+        part=", uncertainty: {friction_rel: 0.3, samples: 32}",
+    )
+    box, scan = cat.parts
+    np.testing.assert_array_equal(box.uncertainty.position_m, [0.002, 0.003, 0.004])
+    assert box.uncertainty.rotation_rad == pytest.approx(np.radians(2.0))
+    assert (box.uncertainty.friction_rel, box.uncertainty.samples) == (0.3, 32)
+    assert (scan.uncertainty.friction_rel, scan.uncertainty.samples) == (RB.DEFAULTS["friction_rel"], 64)
+    zero = (
+        "uncertainty: {position_m: [0, 0, 0], rotation_deg: 0, friction_rel: 0, mass_rel: 0, com_m: 0, contact_m: 0}\n"
+    )
+    for spec in _catalog(tmp_path, top=zero).parts:  # all zeros: the nominal model, captures too
+        u = spec.uncertainty
+        assert not u.position_m.any() and u.rotation_rad == u.friction_rel == u.mass_rel == u.com_m == u.contact_m == 0
+
+
+@pytest.mark.parametrize(
+    "part, match",
+    [
+        (", uncertainty: {com: 0.01}", r"parts\[0\] \(box-part\): uncertainty: unknown key\(s\) com "),
+        (", uncertainty: {mass_rel: -0.1}", r"parts\[0\] \(box-part\): uncertainty: mass_rel: .*>= 0"),
+        (", uncertainty: {contact_m: .nan}", r"parts\[0\] \(box-part\): uncertainty: contact_m: .*finite"),
+        (", uncertainty: {position_m: [0.001, .inf, 0]}", r"parts\[0\] \(box-part\): uncertainty: position_m\[1\]"),
+        (", uncertainty: {samples: 0}", r"parts\[0\] \(box-part\): uncertainty: samples: must be an integer >= 1"),
+        (", uncertainty: 0.001", r"parts\[0\] \(box-part\): uncertainty: expected a mapping"),
+    ],
+)
+def test_bad_part_uncertainty_names_the_part_and_the_field(tmp_path, part, match):
+    cat = _catalog(tmp_path, part=part)
+    assert [p.id for p in cat.parts] == ["scan-part"]  # the bad part is left out, the rest kept
+    ((label, msg),) = cat.errors
+    assert "catalog.yaml" in msg
+    assert re.search(match, msg), msg
+
+
+@pytest.mark.parametrize(
+    "top, match",
+    [
+        ("uncertainty: {seed: 3}\n", r"catalog.yaml: uncertainty: unknown key\(s\) seed"),
+        ("uncertainty: {rotation_deg: -2}\n", r"catalog.yaml: uncertainty: rotation_deg: "),
+        ("uncertainty: {samples: 2.5}\n", r"catalog.yaml: uncertainty: samples: "),
+    ],
+)
+def test_bad_top_level_uncertainty_is_a_file_error(tmp_path, top, match):
+    from pipeline.catalog import CatalogError
+
+    with pytest.raises(CatalogError, match=match):
+        _catalog(tmp_path, top=top)
