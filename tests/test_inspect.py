@@ -21,8 +21,8 @@ from rerun.chunk import RrdReader
 
 import jaxgrasp as jg
 from db.store import Store
+from graspdb.cli import main
 from pipeline import inspection as I
-from pipeline.cli import main
 from tests._shared_box import MU, PART, box_batch
 
 SCALE = I.FORCE_SCALE_M_PER_N

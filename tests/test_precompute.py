@@ -18,7 +18,7 @@ from reference import numpy_ellipsoid
 
 import jaxgrasp as jg
 from db.store import Store
-from pipeline.cli import main
+from graspdb.cli import main
 from pipeline.precompute import precompute
 from tests._shared_box import BOX_MM, box_batch
 from tests._shared_box import options as _box_options
