@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 #: Migration k brings user_version k-1 to k.
 MIGRATIONS: list[str] = [
@@ -111,7 +111,34 @@ MIGRATIONS: list[str] = [
     );
     ALTER TABLE grasps ADD COLUMN history TEXT;  -- JSON [[stage, V_N], ...] or NULL
     """,
+    # 3: the robust metric (jaxgrasp.robust) of each grasp, the default order of a pose's grasps.
+    """
+    ALTER TABLE grasps ADD COLUMN p_hold REAL CHECK (p_hold IS NULL OR (p_hold >= 0 AND p_hold <= 1));
+    ALTER TABLE grasps ADD COLUMN xi_q05_N REAL;
+    """,
 ]
+
+RANKINGS = ("robust", "nominal")  #: orders of a pose's grasps: P(hold) then ξ_q05, or ξ
+
+
+def _robust_of(part_id: str, k: int, g: dict):
+    """(p_hold, xi_q05_N) of a record's "robust" field, checked; None when it has none."""
+    r = g.get("robust")
+    if r is None:
+        return None
+    try:
+        p, x, n = float(r["p_hold"]), float(r["xi_q05_N"]), r["samples"]
+        se = float(r["p_hold_se"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise StoreError(f"{part_id}: grasp {k}: robust: missing or bad field {exc}") from None
+    if not (0.0 <= p <= 1.0) or not (se == se and se >= 0) or x != x or abs(x) == float("inf"):
+        raise StoreError(
+            f"{part_id}: grasp {k}: robust: p_hold in [0, 1], p_hold_se >= 0 and a finite xi_q05_N required"
+        )
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise StoreError(f"{part_id}: grasp {k}: robust: samples must be an integer >= 1, got {n!r}")
+    return p, x
+
 
 #: Arrays of a part's geometry blob, all in Σ_m [m]; faces is (0, 3) for a cloud.
 GEOMETRY_ARRAYS = ("vertices", "faces", "points", "normals")
@@ -248,13 +275,17 @@ class Store:
         return row is not None
 
     def replace_part(self, part_id: str, inputs_hash: str, hand_model: str, params: dict, poses: Sequence[dict],
-                     grasps: Iterable[dict], geometry: dict | None = None, candidates: dict | None = None) -> int:  # fmt: skip
+                     grasps: Iterable[dict], geometry: dict | None = None, candidates: dict | None = None,
+                     rank_by: str = "robust") -> int:  # fmt: skip
         """Store a part's new grasp set atomically; returns the new version id.
 
         poses      : [{"rotation": 3x3, "probability": p}] in pose order (index = stable_pose)
         grasps     : grasp records (docs/contracts.md) with "stable_pose", "quality": {"xi_N", "margin_N", …}
-                     and everything else; ranks are assigned here per pose, by ξ descending. An
-                     optional "history" ([[stage, V_N], …]) is stored beside the record, not in it.
+                     and everything else, optionally "robust": {"p_hold", "p_hold_se", "xi_q05_N",
+                     "samples"}; ranks are assigned here per pose (see rank_by). An optional
+                     "history" ([[stage, V_N], …]) is stored beside the record, not in it.
+        rank_by    : "robust" (p_hold descending, then xi_q05_N descending, then ξ; records
+                     without "robust" after those with it) or "nominal" (ξ descending)
         geometry   : optional {"kind": "mesh" | "cloud", "vertices" (V,3), "faces" (F,3) int,
                      "points" (P,3), "normals" (P,3)} in Σ_m [m] (inspection, localization)
         candidates : optional {pose: {"contacts_part_m" (C,4,3), "margin_N" (C,)}}, the
@@ -264,6 +295,8 @@ class Store:
         part's older versions are deleted. On any error nothing changes.
         """
         grasps = list(grasps)
+        if rank_by not in RANKINGS:
+            raise StoreError(f"{part_id}: rank_by: expected one of {', '.join(RANKINGS)}, got {rank_by!r}")
         geo_blob = None if geometry is None else _geometry_blob(part_id, geometry)
         cand_blobs = (
             {} if candidates is None else {int(k): _candidates_blob(part_id, int(k), v) for k, v in candidates.items()}
@@ -272,6 +305,7 @@ class Store:
             if not (0 <= k < len(poses)):
                 raise StoreError(f"{part_id}: candidates: stable_pose {k} not among the {len(poses)} poses")
         by_pose: dict[int, list[dict]] = {}
+        rob: dict[int, tuple | None] = {}
         for k, g in enumerate(grasps):
             try:
                 pose = int(g["stable_pose"])
@@ -282,6 +316,7 @@ class Store:
                 raise StoreError(f"{part_id}: grasp {k}: stable_pose {pose} not among the {len(poses)} poses")
             if not (xi == xi and margin == margin):
                 raise StoreError(f"{part_id}: grasp {k}: quality is NaN")
+            rob[id(g)] = _robust_of(part_id, k, g)
             by_pose.setdefault(pose, []).append(g)
         with self.transaction():
             if self.con.execute("SELECT 1 FROM parts WHERE id = ?", (part_id,)).fetchone() is None:
@@ -298,14 +333,19 @@ class Store:
                                  (vid, k, json.dumps(rot), float(p["probability"])))  # fmt: skip
             created = _now()
             for pose, gs in by_pose.items():
-                gs.sort(key=lambda g: -float(g["quality"]["xi_N"]))
+                if rank_by == "robust":
+                    gs.sort(key=lambda g: (rob[id(g)] is None, *(-v for v in rob[id(g)] or (0.0, 0.0)),
+                                           -float(g["quality"]["xi_N"])))  # fmt: skip
+                else:
+                    gs.sort(key=lambda g: -float(g["quality"]["xi_N"]))
                 for rank, g in enumerate(gs, start=1):
                     rec = dict(g, part_id=part_id, stable_pose=pose, rank=rank, hand_model=hand_model,
                                inputs_hash=inputs_hash, created_at=created)  # fmt: skip
                     rec.pop("grasp_id", None)
                     hist = rec.pop("history", None)
                     self.con.execute(
-                        "INSERT INTO grasps (version_id, pose, rank, xi_N, margin_N, record, history) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                        "INSERT INTO grasps (version_id, pose, rank, xi_N, margin_N, record, history, p_hold, xi_q05_N)"
+                        " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                         (
                             vid,
                             pose,
@@ -314,6 +354,7 @@ class Store:
                             float(g["quality"]["margin_N"]),
                             json.dumps(rec),
                             None if hist is None else json.dumps([[str(a), float(b)] for a, b in hist]),
+                            *(rob[id(g)] or (None, None)),
                         ),  # fmt: skip
                     )
             if geo_blob is not None:

@@ -45,6 +45,11 @@ class PrecomputeOptions:
     K: int = 8  #: friction-cone edges of the polyhedra (27)-(28)
     mode: str = "paper"  #: the polyhedron construction (jaxgrasp.polyhedron.MODES)
     extended: bool = False  #: also search p_m,y and ψ in the synthesis
+    rank: str = "robust"  #: order of a pose's grasps: "robust" (P(hold), then ξ_q05) or "nominal" (ξ)
+
+    def __post_init__(self):
+        if self.rank not in ("robust", "nominal"):
+            raise ValueError(f"rank: expected robust or nominal, got {self.rank!r}")
 
     def params(self) -> dict:
         return dataclasses.asdict(self)
@@ -61,6 +66,10 @@ def inputs_hash(spec, hand_name: str, opt: PrecomputeOptions) -> str:
             h.update(str(f.relative_to(spec.path)).encode() + b"\0" + f.read_bytes())
     meta = {"id": spec.id, "source": spec.source, "unit": spec.unit, "mass_kg": spec.mass_kg, "density": spec.density_kg_m3,
             "friction": spec.friction, "hand": hand_name, "params": opt.params(), "code": CODE_VERSION}  # fmt: skip
+    if getattr(spec, "uncertainty", None) is not None:
+        from jaxgrasp.robust import as_mapping
+
+        meta["uncertainty"] = as_mapping(spec.uncertainty)
     h.update(json.dumps(meta, sort_keys=True).encode())
     return h.hexdigest()[:32]
 
@@ -103,6 +112,20 @@ def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
     return LoadedPart(P, N, float(spec.mass_kg), [(cap.R_rest, 1.0)], geo, cap.part_in_world)
 
 
+def _add_robust(hand, spec, obj, optimized: list, records: list, opt: PrecomputeOptions) -> None:
+    """The robust metric (jaxgrasp.robust) of every optimized grasp of the part, all poses in
+    one batch, into each record's "robust" field. optimized: [(Grasp, R_hw (3, 3))]."""
+    from jaxgrasp import robust as RB
+
+    if not optimized:
+        return
+    u = spec.uncertainty if getattr(spec, "uncertainty", None) is not None else RB.uncertainty(**RB.DEFAULTS)
+    res = RB.robust_evaluate(hand, [g for g, _ in optimized], obj.points, obj.normals, obj.mass_kg, obj.mu, u,
+                             R_hw=np.stack([R for _, R in optimized]), K=opt.K, mode=opt.mode)  # fmt: skip
+    for k, rec in enumerate(records):
+        rec["robust"] = res.record(k)
+
+
 def _part_grasps(hand, spec, opt: PrecomputeOptions):
     """(the loaded part, poses for the store, grasp records, candidates evaluated, candidates)."""
     from jaxgrasp import synthesis as S
@@ -111,7 +134,7 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions):
     part = load_part(spec, opt)
     obj = S.ObjectModel(part.points, part.normals, part.mass_kg, spec.friction, name=spec.id)
     poses = part.poses
-    records, n_eval = [], 0
+    records, n_eval, optimized = [], 0, []
     sopt = S.SynthesisOptions(
         K=opt.K, mode=opt.mode, **({} if opt.extended else {"grid_y": (0.0,), "grid_psi": (0.0,)})
     )
@@ -138,6 +161,8 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions):
         hist = res.stats["history_by_orientation"]
         for g in res.grasps:
             records.append(dict(g.record(), stable_pose=k, history=hist.get(g.orientation)))
+            optimized.append((g, g.R_hm @ R_wm.T))
+    _add_robust(hand, spec, obj, optimized, records, opt)
     store_poses = [{"rotation": R.tolist(), "probability": p} for R, p in poses]
     return part, store_poses, records, n_eval, cands
 
@@ -195,7 +220,15 @@ def precompute(
                         f"{spec.id}: no grasp found in {len(poses)} stable poses ({n_eval} candidates evaluated)"
                     )
                 st.replace_part(
-                    spec.id, h, hand_name, opt.params(), poses, records, geometry=part.geometry, candidates=cands
+                    spec.id,
+                    h,
+                    hand_name,
+                    opt.params(),
+                    poses,
+                    records,
+                    geometry=part.geometry,
+                    candidates=cands,
+                    rank_by=opt.rank,
                 )
                 dt = time.perf_counter() - t0
                 best = max(r["quality"]["xi_N"] for r in records)
@@ -242,6 +275,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--candidates", type=int, default=3000, help="contact candidates per pose and yaw (default 3000)")
     p.add_argument("--rrd", default=None, help="also write a rerun recording of the run (FILE.rrd)")
     p.add_argument(
+        "--rank", choices=("robust", "nominal"), default="robust",
+        help="order of each pose's grasps: robust (P(hold), then xi_q05; default) or nominal (xi)",
+    )  # fmt: skip
+    p.add_argument(
         "--run-id", type=int, default=None, help="report progress in this existing run (the service creates it)"
     )
 
@@ -264,7 +301,7 @@ def print_summary(summary: dict, db_path) -> None:
 def run_command(args: argparse.Namespace) -> int:
     """``graspdb precompute``: the batch, its table, the optional recording; exit code 1 when a
     part failed. Bad input raises (ValueError, OSError) for the caller to report in one line."""
-    opt = PrecomputeOptions(max_poses=args.max_poses, n_candidates=args.candidates)
+    opt = PrecomputeOptions(max_poses=args.max_poses, n_candidates=args.candidates, rank=args.rank)
     summary = precompute(args.catalog, args.db, opt, run_id=args.run_id)
     print_summary(summary, args.db)
     if args.rrd:

@@ -100,6 +100,15 @@ class Finger(BaseModel):
     )
 
 
+class Robust(BaseModel):
+    """The robust metric (jaxgrasp.robust): the grasp under the part's uncertainty model."""
+
+    p_hold: Num = Field(ge=0, le=1, description="share of the samples that reach and hold (V* > 0)")
+    p_hold_se: Num = Field(ge=0, description="standard error of p_hold, sqrt(p(1-p)/samples)")
+    xi_q05_N: Num = Field(description="5th percentile of ξ over the samples (0 N for a sample that does not hold) [N]")
+    samples: int = Field(ge=1, description="samples drawn")
+
+
 class Grasp(BaseModel):
     """A grasp record, as stored and as served (docs/contracts.md, "The grasp record"), with its id in the database."""
 
@@ -109,6 +118,10 @@ class Grasp(BaseModel):
     stable_pose: int
     rank: int
     quality: Quality
+    robust: Robust | None = Field(
+        None,
+        description="the robust metric; a pose's grasps are ranked by p_hold, then xi_q05_N (absent in older stores)",
+    )
     object_in_hand: Pose = Field(description="maps Σ_m to Σ_h: x_h = rotation · x_m + position_m")
     gravity_hand_N: Vec3 = Field(description="m·g in Σ_h [N]")
     prismatic_m: Annotated[list[Num], Field(min_length=2, max_length=2)] = Field(description="q11 and q21 [m]")

@@ -271,3 +271,92 @@ def test_bad_top_level_uncertainty_is_a_file_error(tmp_path, top, match):
 
     with pytest.raises(CatalogError, match=match):
         _catalog(tmp_path, top=top)
+
+
+# ----------------------------------------------------------------------------------------
+# Stored and ranked
+
+EYE3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+
+
+def _rec(pose, xi, p_hold=None, xi_q05=0.0, tag=""):
+    r = {"stable_pose": pose, "quality": {"margin_N": xi / 2, "xi_N": xi}, "tag": tag,
+         "object_in_hand": {"position_m": [0.0, 0.3, 0.0], "rotation": EYE3}, "prismatic_m": [0.0, 0.0]}  # fmt: skip
+    if p_hold is not None:
+        r["robust"] = {"p_hold": p_hold, "p_hold_se": 0.01, "xi_q05_N": xi_q05, "samples": 256}
+    return r
+
+
+def _store_part(st, records, rank_by="robust", h="h1"):
+    st.upsert_part("p", "mesh", 1.0, 1.0)
+    poses = [{"rotation": EYE3, "probability": 0.6}, {"rotation": EYE3, "probability": 0.4}]
+    return st.replace_part("p", h, "paper", {}, poses, records, rank_by=rank_by)
+
+
+def test_store_ranks_by_p_hold_then_xi_q05_within_each_pose(tmp_path):
+    from db.store import Store
+
+    recs = [_rec(0, 30.0, 0.5, 0.0, "a"), _rec(0, 10.0, 0.9, 2.0, "b"), _rec(0, 20.0, 0.9, 3.0, "c"),
+            _rec(1, 5.0, 1.0, 1.0, "d"), _rec(1, 50.0, 0.2, 0.0, "e")]  # fmt: skip
+    with Store(tmp_path / "g.db") as st:
+        _store_part(st, recs)
+        gs = st.grasps("p")
+        assert [(g["stable_pose"], g["rank"], g["tag"]) for g in gs] == [
+            (0, 1, "c"), (0, 2, "b"), (0, 3, "a"), (1, 1, "d"), (1, 2, "e")]  # fmt: skip
+        assert gs[0]["robust"] == {"p_hold": 0.9, "p_hold_se": 0.01, "xi_q05_N": 3.0, "samples": 256}
+        page = st.grasp_page("p", stable_pose=1)
+        assert [r["tag"] for r in page["records"]] == ["d", "e"]
+        _store_part(st, recs, rank_by="nominal", h="h2")
+        assert [g["tag"] for g in st.grasps("p")] == ["a", "c", "b", "e", "d"]
+
+
+@pytest.mark.parametrize(
+    "robust, match",
+    [
+        ({"p_hold": 1.5, "p_hold_se": 0.0, "xi_q05_N": 1.0, "samples": 8}, "p: grasp 1: robust: p_hold in"),
+        ({"p_hold": 0.5, "p_hold_se": 0.1, "xi_q05_N": float("nan"), "samples": 8}, "p: grasp 1: robust: "),
+        ({"p_hold": 0.5, "p_hold_se": 0.1, "xi_q05_N": 1.0, "samples": 0}, "p: grasp 1: robust: samples"),
+        ({"p_hold": 0.5, "xi_q05_N": 1.0, "samples": 8}, "p: grasp 1: robust: missing or bad field 'p_hold_se'"),
+    ],
+)
+def test_bad_robust_fields_store_nothing(tmp_path, robust, match):
+    from db.store import Store, StoreError
+
+    with Store(tmp_path / "g.db") as st:
+        _store_part(st, [_rec(0, 1.0, 0.5, 0.5, "old")])
+        bad = [_rec(0, 2.0, 0.5, 0.5), dict(_rec(0, 3.0), robust=robust)]
+        with pytest.raises(StoreError, match=re.escape(match)):
+            _store_part(st, bad, h="h2")
+        assert [g["tag"] for g in st.grasps("p")] == ["old"]  # nothing half-stored
+        with pytest.raises(StoreError, match="rank_by"):
+            _store_part(st, bad[:1], rank_by="best", h="h3")
+
+
+def test_a_version_2_store_is_migrated_and_keeps_its_grasps(tmp_path):
+    import json
+    import sqlite3
+
+    from db.store import MIGRATIONS, SCHEMA_VERSION, Store
+
+    path = tmp_path / "old.db"
+    con = sqlite3.connect(path)
+    for script in MIGRATIONS[:2]:
+        con.executescript(script)
+    con.execute("PRAGMA user_version = 2")
+    con.execute("INSERT INTO parts (id, source, mass_kg, friction, updated_at) VALUES ('p', 'mesh', 1, 1, 'now')")
+    con.execute("INSERT INTO part_versions (part_id, inputs_hash, hand_model, params, created_at) VALUES ('p', 'h', 'hm', '{}', 'now')")  # fmt: skip
+    con.execute("INSERT INTO stable_poses VALUES (1, 0, ?, 1.0)", (json.dumps(EYE3),))
+    con.execute("INSERT INTO grasps (version_id, pose, rank, xi_N, margin_N, record) VALUES (1, 0, 1, 2.0, 1.0, ?)",
+                (json.dumps(_rec(0, 2.0, tag="old")),))  # fmt: skip
+    con.execute("UPDATE parts SET current_version = 1")
+    con.commit()
+    con.close()
+    with Store(path) as st:
+        assert SCHEMA_VERSION == 3 and st.con.execute("PRAGMA user_version").fetchone()[0] == 3
+        (g,) = st.grasps("p")
+        assert g["tag"] == "old" and "robust" not in g  # older records have no robust field
+        _store_part(st, [_rec(0, 1.0, 0.7, 0.4, "new"), _rec(0, 9.0)], h="h2")  # a record without it ranks last
+        assert [g["tag"] for g in st.grasps("p")] == ["new", ""]
+        row = st.con.execute("SELECT p_hold, xi_q05_N FROM grasps ORDER BY rank").fetchall()
+        assert [tuple(r) for r in row] == [(0.7, 0.4), (None, None)]
+        assert st.integrity_check() == "ok"
