@@ -220,8 +220,11 @@ def cmd_grasps(args) -> int:
         print(json.dumps(gs, indent=2))
     else:
         for g in gs:
-            q = g["quality"]
-            print(f"pose {g['stable_pose']} rank {g['rank']:3d}  xi {q['xi_N']:7.2f} N  V* {q['margin_N']:7.2f} N  "
+            q, rb = g["quality"], g.get("robust")
+            robust = (
+                f"P(hold) {rb['p_hold']:.3f} ± {rb['p_hold_se']:.3f}  xi_q05 {rb['xi_q05_N']:6.2f} N  " if rb else ""
+            )
+            print(f"pose {g['stable_pose']} rank {g['rank']:3d}  {robust}xi {q['xi_N']:7.2f} N  V* {q['margin_N']:7.2f} N  "
                   f"resist {q['resist_min_N']:7.1f} N  q_s {[round(x * 1e3, 1) for x in g['prismatic_m']]} mm  (id {g['grasp_id']})")  # fmt: skip
         if not gs:
             print(f"{args.part_id}: no grasps stored")
