@@ -100,8 +100,10 @@ def test_stored_grasps_hold_independently(batch):
         sigma, _, xi = numpy_ellipsoid(c_h, p, q["margin_N"])
         np.testing.assert_allclose(q["sigma"], sigma, rtol=1e-9)
         assert q["xi_N"] == pytest.approx(xi, rel=1e-9)
-    xi = [g["quality"]["xi_N"] for g in gs]
-    assert xi == sorted(xi, reverse=True) and [g["rank"] for g in gs] == list(range(1, len(gs) + 1))
+    # The robust order (issue 17): P(hold) descending, then xi_q05 descending, then ξ.
+    key = [(-g["robust"]["p_hold"], -g["robust"]["xi_q05_N"], -g["quality"]["xi_N"]) for g in gs]
+    assert key == sorted(key) and [g["rank"] for g in gs] == list(range(1, len(gs) + 1))
+    assert all(0 <= g["robust"]["p_hold"] <= 1 and g["robust"]["samples"] >= 1 for g in gs)
 
 
 def test_unchanged_parts_are_skipped_and_cli_reads(batch, capsys):
