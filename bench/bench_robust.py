@@ -40,8 +40,7 @@ def main(argv=None) -> int:
     import jaxgrasp as jg
     from jaxgrasp import robust as RB
     from jaxgrasp import synthesis as S
-    from jaxgrasp.kinematics import EXAMPLE_R_HM, example_p_m
-    from pipeline.examples import mirror_point_set, paper_examples
+    from pipeline.examples import EXAMPLE_R_HM, example_p_m, mirror_point_set, paper_examples
 
     pts, nrm, idx = mirror_point_set()
     ex = paper_examples()

@@ -20,8 +20,7 @@ from scipy.spatial.transform import Rotation
 import jaxgrasp as jg
 from jaxgrasp import robust as RB
 from jaxgrasp import synthesis as S
-from jaxgrasp.kinematics import EXAMPLE_R_HM, example_p_m
-from pipeline.examples import mirror_point_set, paper_examples
+from pipeline.examples import EXAMPLE_R_HM, example_p_m, mirror_point_set, paper_examples
 
 HAND = jg.paper_hand()
 R0 = np.asarray(EXAMPLE_R_HM)
