@@ -43,12 +43,14 @@ def main() -> int:
     import jaxgrasp as jg
     from jaxgrasp import synthesis as S
     from jaxgrasp.equilibrium import equilibrium
-    from jaxgrasp.kinematics import EXAMPLE_R_HM, example_contacts_in_hand, example_p_m
     from pipeline.examples import (
+        EXAMPLE_R_HM,
         G_MS2,
         _constraints,
         evaluate_configuration,
         example3_contacts_m,
+        example_contacts_in_hand,
+        example_p_m,
         mirror_point_set,
         paper_examples,
     )
@@ -88,7 +90,7 @@ def main() -> int:
         ch, nh = example_contacts_in_hand(c_m, n_m, p)  # optimized: A, B moved in the paper (unknown), C, D as printed
         A_e, b_e = equilibrium(ch, p, mg)
         res = np.asarray(A_e) @ Fh.reshape(-1) - np.asarray(b_e)
-        fc = _constraints(h, ch, nh, np.asarray(qs), np.float64(mu), K=8, mode="paper")
+        fc = _constraints(h, ch, nh, np.asarray(qs), np.float64(mu), K=8, mode="hull")
         print(
             f"  {key}: equilibrium residual |force| {np.abs(res[:3]).max():.2f} N, |moment| {np.abs(res[3:]).max():.3f} N·m"
         )

@@ -3,7 +3,7 @@
 :func:`example3_grasp` and :func:`stored_grasp` give the controller's inputs (joints at first
 contact, the optimal forces as references, the contact normals, the pad friction);
 :func:`run` simulates many random plants in one batch (:func:`jaxgrasp.control.simulate`) and
-summarizes them in DESIGN.md's JSON form; :func:`plot` draws force against time for one trial
+summarizes them in the JSON form of docs/contracts.md (Command line, control-sim); :func:`plot` draws force against time for one trial
 (matplotlib, imported lazily, Agg backend).
 """
 
@@ -15,19 +15,25 @@ from pathlib import Path
 import numpy as np
 
 from jaxgrasp import control
+from jaxgrasp.polyhedron import DEFAULT_MODE
 
 
 def example3_grasp() -> dict:
     """Example 3 at the paper's initial configuration (pipeline.examples.example3_forces): the
     engine's optimal forces are the references. Returns the controller inputs (SI, Σ_h).
 
-    The forces come from the hull-cap polyhedron (mode "paper"), the one the catalog's stored
+    The forces come from the hull-cap polyhedron (mode "hull"), the one the catalog's stored
     grasps use, so the default run and a ``--db`` run are alike; Example 3 itself is reported
-    with eq. (28) as printed ("triples"), whose initial forces are about half as large."""
-    from jaxgrasp.kinematics import example_contacts_in_hand, example_p_m
-    from pipeline.examples import example3_contacts_m, example3_forces, paper_examples
+    with eq. (28) as printed ("printed"), whose initial forces are about half as large."""
+    from pipeline.examples import (
+        example3_contacts_m,
+        example3_forces,
+        example_contacts_in_hand,
+        example_p_m,
+        paper_examples,
+    )
 
-    ours = example3_forces(mode="paper")["ours"]
+    ours = example3_forces(mode=DEFAULT_MODE)["ours"]
     c_m, n_m = example3_contacts_m()
     _, n_h = example_contacts_in_hand(c_m, n_m, example_p_m("example_3_initial"))
     mu = float(paper_examples()["hand_sec_2_1"]["friction_mu_urethane_mirror"])
@@ -63,7 +69,7 @@ def stored_grasp(db: str, part_id: str, stable_pose: int | None = None) -> dict:
 
 def run(grasp: dict, trials: int = 128, duration_s: float = 10.0, friction_share: float = 0.2, seed: int = 0,
         gains: control.ControlGains | None = None, mode: str = "paper", dither: control.Dither | None = None) -> tuple[dict, control.SimResult]:  # fmt: skip
-    """Simulate ``trials`` random plants on ``grasp`` and summarize (DESIGN.md's control-sim JSON).
+    """Simulate ``trials`` random plants on ``grasp`` and summarize (docs/contracts.md, Command line: control-sim's JSON).
 
     Keys: ``mode`` ("paper": the paper's controller; "dither": with the torque dither);
     ``controlled_force`` (what ``settle_s`` and ``final_error_rel`` refer to); ``trials``;

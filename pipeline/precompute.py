@@ -24,6 +24,7 @@ in progress: finished parts are committed, and a rerun skips them.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import hashlib
 import json
@@ -33,26 +34,37 @@ from pathlib import Path
 
 import numpy as np
 
-CODE_VERSION = "0.2.0"  #: 0.2: collision-free grasps (a rerun recomputes the unchecked sets)
+from jaxgrasp.polyhedron import DEFAULT_MODE
+
+CODE_VERSION = "0.2.0"  #: part of the inputs hash: a new version recomputes every part (0.2: collision-free grasps)
 KEEP_CANDIDATES = 1000  #: evaluated candidates stored per pose for inspection (best first)
 
 
 @dataclasses.dataclass(frozen=True)
 class PrecomputeOptions:
+    """The batch's parameters; all of them go into the inputs hash and the stored ``params``."""
+
     n_points: int = 4000  #: surface samples per part
     max_poses: int = 4  #: stable poses kept per part (most likely first)
     yaws: tuple = (0.0, 1.5707963267948966)  #: rotations of the resting part about the vertical [rad]
     n_candidates: int = 3000  #: contact candidates per pose and yaw
-    K: int = 8
-    mode: str = "paper"
+    K: int = 8  #: friction-cone edges of the polyhedra (27)-(28)
+    mode: str = DEFAULT_MODE  #: polyhedron (jaxgrasp.polyhedron.MODES); stored with the run's parameters
     extended: bool = False  #: also search p_m,y and ψ in the synthesis
     clearance_margin_m: float | None = 0.003  #: smallest hand-part and hand-floor clearance [m]; None: no check
+    rank: str = "robust"  #: order of a pose's grasps: "robust" (P(hold), then ξ_q05) or "nominal" (ξ)
+
+    def __post_init__(self):
+        if self.rank not in ("robust", "nominal"):
+            raise ValueError(f"rank: expected robust or nominal, got {self.rank!r}")
 
     def params(self) -> dict:
         return dataclasses.asdict(self)
 
 
 def inputs_hash(spec, hand_name: str, opt: PrecomputeOptions) -> str:
+    """What a part's grasps depend on, hashed (32 hex digits): the mesh's bytes or every file of
+    the capture folder, the catalog entry, the hand's name, the options and CODE_VERSION."""
     h = hashlib.sha256()
     if spec.source == "mesh":
         h.update(Path(spec.path).read_bytes())
@@ -61,6 +73,10 @@ def inputs_hash(spec, hand_name: str, opt: PrecomputeOptions) -> str:
             h.update(str(f.relative_to(spec.path)).encode() + b"\0" + f.read_bytes())
     meta = {"id": spec.id, "source": spec.source, "unit": spec.unit, "mass_kg": spec.mass_kg, "density": spec.density_kg_m3,
             "friction": spec.friction, "hand": hand_name, "params": opt.params(), "code": CODE_VERSION}  # fmt: skip
+    if getattr(spec, "uncertainty", None) is not None:
+        from jaxgrasp.robust import as_mapping
+
+        meta["uncertainty"] = as_mapping(spec.uncertainty)
     h.update(json.dumps(meta, sort_keys=True).encode())
     return h.hexdigest()[:32]
 
@@ -111,6 +127,20 @@ def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
     return LoadedPart(P, N, float(spec.mass_kg), [(cap.R_rest, 1.0)], geo, cap.part_in_world, floors)
 
 
+def _add_robust(hand, spec, obj, optimized: list, records: list, opt: PrecomputeOptions) -> None:
+    """The robust metric (jaxgrasp.robust) of every optimized grasp of the part, all poses in
+    one batch, into each record's "robust" field. optimized: [(Grasp, R_hw (3, 3))]."""
+    from jaxgrasp import robust as RB
+
+    if not optimized:
+        return
+    u = spec.uncertainty if getattr(spec, "uncertainty", None) is not None else RB.uncertainty(**RB.DEFAULTS)
+    res = RB.robust_evaluate(hand, [g for g, _ in optimized], obj.points, obj.normals, obj.mass_kg, obj.mu, u,
+                             R_hw=np.stack([R for _, R in optimized]), K=opt.K, mode=opt.mode)  # fmt: skip
+    for k, rec in enumerate(records):
+        rec["robust"] = res.record(k)
+
+
 def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
     """(the loaded part, poses for the store, grasp records, candidates evaluated, candidates).
 
@@ -129,7 +159,7 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
         stats.append({"sdf_s": time.perf_counter() - t_sdf})
     obj = S.ObjectModel(part.points, part.normals, part.mass_kg, spec.friction, name=spec.id)
     poses = part.poses
-    records, n_eval = [], 0
+    records, n_eval, optimized = [], 0, []
     sopt = S.SynthesisOptions(
         K=opt.K, mode=opt.mode, **({} if opt.extended else {"grid_y": (0.0,), "grid_psi": (0.0,)})
     )
@@ -153,21 +183,26 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
         m = np.concatenate([e["margin_N"] for e in evs])
         keep = np.argsort(-np.where(np.isfinite(m), m, -np.inf), kind="stable")[:KEEP_CANDIDATES]
         cands[k] = {"contacts_part_m": X[keep], "margin_N": m[keep]}
-        pose_recs = []
+        pose_recs, pose_opt = [], []
         if Rs:
             res = S.synthesize(hand, obj, np.stack(Rs), np.stack(idx), np.stack(p0), (0.0, 0.0), sopt, collision=coll)
             n_eval += res.stats["grasps_evaluated"]
             hist = res.stats["history_by_orientation"]
             pose_recs = [dict(g.record(), stable_pose=k, history=hist.get(g.orientation)) for g in res.grasps]
+            pose_opt = [(g, g.R_hm @ R_wm.T) for g in res.grasps]
         n_found = len(pose_recs)
         if coll is not None and pose_recs:  # every grasp re-checked before it is stored
             cl = CLR.record_clearance(hand, pose_recs, coll.scene)
-            pose_recs = [dict(r, clearance_m=float(c)) for r, c in zip(pose_recs, cl) if c >= coll.margin]
+            keep = [j for j, c in enumerate(cl) if c >= coll.margin]
+            pose_recs = [dict(pose_recs[j], clearance_m=float(cl[j])) for j in keep]
+            pose_opt = [pose_opt[j] for j in keep]
         records += pose_recs
+        optimized += pose_opt
         if stats is not None:
             xi = [r["quality"]["xi_N"] for r in pose_recs]
             stats.append({"pose": k, "seconds": time.perf_counter() - t_pose, **cstats, "grasps": len(pose_recs),
                           "removed_at_store": n_found - len(pose_recs), "best_xi_N": max(xi) if xi else None})  # fmt: skip
+    _add_robust(hand, spec, obj, optimized, records, opt)
     store_poses = [{"rotation": R.tolist(), "probability": p} for R, p in poses]
     return part, store_poses, records, n_eval, cands
 
@@ -180,7 +215,13 @@ def precompute(
     run_id: int | None = None,
     stats: dict | None = None,
 ) -> dict:
-    """Run the batch; returns a summary {"parts": [...], "failed": n, "skipped": n, "seconds": s}.
+    """Run the batch over the catalog at ``catalog_path`` into the store at ``db_path``.
+
+    Progress goes to ``out`` (one line per part, a bar, an ETA). Returns the summary
+    {"parts": [one row per part: {"part", "status"} and, by status, "ok": "poses", "grasps",
+    "best_xi_N", "evaluated", "seconds"; "skipped (unchanged)": "grasps"; "failed": "message"],
+    "failed": number of failed parts, including catalog entries that did not validate,
+    "seconds": wall time}.
 
     run_id: report progress in this existing ``runs`` row (the service creates it) instead of a new one.
     stats: if given, stats[part_id] gets the per-pose figures of :func:`_part_grasps`."""
@@ -227,7 +268,15 @@ def precompute(
                         f"{spec.id}: no grasp found in {len(poses)} stable poses ({n_eval} candidates evaluated)"
                     )
                 st.replace_part(
-                    spec.id, h, hand_name, opt.params(), poses, records, geometry=part.geometry, candidates=cands
+                    spec.id,
+                    h,
+                    hand_name,
+                    opt.params(),
+                    poses,
+                    records,
+                    geometry=part.geometry,
+                    candidates=cands,
+                    rank_by=opt.rank,
                 )
                 dt = time.perf_counter() - t0
                 best = max(r["quality"]["xi_N"] for r in records)
@@ -261,3 +310,79 @@ def precompute(
             )
         st.update_run(run, done, failed, status="failed" if failed else "done")
     return {"parts": rows, "failed": failed, "seconds": time.perf_counter() - t_all}
+
+
+# ---------------------------------------------------------------------- the command
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments of ``graspdb precompute`` (and of ``python -m pipeline.precompute``)."""
+    p.add_argument("catalog", help="catalog YAML (docs/contracts.md, Catalog)")
+    p.add_argument("--db", required=True, help="SQLite file (created if missing)")
+    p.add_argument("--max-poses", type=int, default=4, help="stable poses per part (default 4)")
+    p.add_argument("--candidates", type=int, default=3000, help="contact candidates per pose and yaw (default 3000)")
+    p.add_argument("--rrd", default=None, help="also write a rerun recording of the run (FILE.rrd)")
+    p.add_argument(
+        "--rank", choices=("robust", "nominal"), default="robust",
+        help="order of each pose's grasps: robust (P(hold), then xi_q05; default) or nominal (xi)",
+    )  # fmt: skip
+    p.add_argument(
+        "--run-id", type=int, default=None, help="report progress in this existing run (the service creates it)"
+    )
+
+
+def print_summary(summary: dict, db_path) -> None:
+    """The table the command prints after the batch: one line per part, then the totals."""
+    print()
+    print(f"{'part':24s} {'status':22s} {'poses':>5s} {'grasps':>6s} {'best xi [N]':>11s} {'evaluated':>10s} {'s':>6s}")
+    for r in summary["parts"]:
+        xi = f"{r['best_xi_N']:.1f}" if "best_xi_N" in r else ""
+        secs = f"{r['seconds']:.1f}" if "seconds" in r else ""
+        print(
+            f"{r['part'][:24]:24s} {r['status'][:22]:22s} {r.get('poses', ''):>5} {r.get('grasps', ''):>6} {xi:>11s} {r.get('evaluated', ''):>10} {secs:>6s}"
+        )
+        if r.get("message"):
+            print(f"    {r['message']}")
+    print(f"{len(summary['parts'])} parts, {summary['failed']} failed, {summary['seconds']:.1f} s; database {db_path}")
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """``graspdb precompute``: the batch, its table, the optional recording; exit code 1 when a
+    part failed. Bad input raises (ValueError, OSError) for the caller to report in one line."""
+    opt = PrecomputeOptions(max_poses=args.max_poses, n_candidates=args.candidates, rank=args.rank)
+    summary = precompute(args.catalog, args.db, opt, run_id=args.run_id)
+    print_summary(summary, args.db)
+    if args.rrd:
+        from pipeline.inspection import write_run_recording
+
+        r = write_run_recording(args.db, args.rrd, part_ids=[p["part"] for p in summary["parts"]])
+        print(
+            f"recording of the run: {r['path']} ({r['bytes'] / 1e6:.2f} MB, {r['parts']} parts, {r['grasps']} grasps, {r['seconds']:.1f} s)"
+        )
+    return 1 if summary["failed"] else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m pipeline.precompute CATALOG --db PATH ...``: the same command without the
+    ``graspdb`` front end, so that the REST service's runs start the batch without depending
+    on the command line above it. Same arguments, output, errors and exit codes."""
+    ap = argparse.ArgumentParser(
+        prog="graspdb precompute", description="run the batch over a catalog into a grasp database"
+    )
+    add_arguments(ap)
+    args = ap.parse_args(argv)
+    try:
+        import jaxgrasp
+
+        jaxgrasp.enable_compilation_cache()
+        return run_command(args)
+    except (ValueError, OSError) as exc:  # CatalogError, StoreError, missing files: one line, no traceback
+        print(f"graspdb: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("graspdb: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

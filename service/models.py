@@ -50,7 +50,7 @@ class Ready(BaseModel):
 
 
 class Part(BaseModel):
-    """One part type (DESIGN.md ``graspdb parts``)."""
+    """One part type, as ``graspdb parts`` lists it (docs/contracts.md, Command line)."""
 
     model_config = ConfigDict(extra="allow")
     id: str
@@ -94,12 +94,23 @@ class Finger(BaseModel):
     contact_part_m: Vec3 = Field(description="contact point in Σ_m [m]")
     normal_part: Vec3 = Field(description="inward surface normal at the contact, in Σ_m")
     force_hand_N: Vec3 = Field(description="contact force in Σ_h [N]")
-    joints: Vec5 = Field(description="q1..q5 (q1 prismatic [m], the others [rad])")
-    torques_Nm: Annotated[list[Num], Field(min_length=4, max_length=4)]
+    joints: Vec5 = Field(description="q1..q5 [m, rad, rad, rad, m] (q1 and q5 prismatic)")
+    torques_Nm: Annotated[list[Num], Field(min_length=4, max_length=4)] = Field(
+        description="Jᵀf: torques of joints 2..4 [N·m], then the force of joint 5 [N]"
+    )
+
+
+class Robust(BaseModel):
+    """The robust metric (jaxgrasp.robust): the grasp under the part's uncertainty model."""
+
+    p_hold: Num = Field(ge=0, le=1, description="share of the samples that reach and hold (V* > 0)")
+    p_hold_se: Num = Field(ge=0, description="standard error of p_hold, sqrt(p(1-p)/samples)")
+    xi_q05_N: Num = Field(description="5th percentile of ξ over the samples (0 N for a sample that does not hold) [N]")
+    samples: int = Field(ge=1, description="samples drawn")
 
 
 class Grasp(BaseModel):
-    """A grasp, as stored and as served (DESIGN.md), with its id in the database."""
+    """A grasp record, as stored and as served (docs/contracts.md, "The grasp record"), with its id in the database."""
 
     model_config = ConfigDict(extra="allow")
     grasp_id: int
@@ -107,6 +118,10 @@ class Grasp(BaseModel):
     stable_pose: int
     rank: int
     quality: Quality
+    robust: Robust | None = Field(
+        None,
+        description="the robust metric; a pose's grasps are ranked by p_hold, then xi_q05_N (absent in older stores)",
+    )
     object_in_hand: Pose = Field(description="maps Σ_m to Σ_h: x_h = rotation · x_m + position_m")
     gravity_hand_N: Vec3 = Field(description="m·g in Σ_h [N]")
     prismatic_m: Annotated[list[Num], Field(min_length=2, max_length=2)] = Field(description="q11 and q21 [m]")
@@ -134,7 +149,7 @@ class InputPose(BaseModel):
 
 
 class CaptureRef(BaseModel):
-    """A stereo capture folder (DESIGN.md), relative to the server's --capture-root."""
+    """A stereo capture folder (docs/contracts.md, "Stereo capture folder"), relative to the server's --capture-root."""
 
     model_config = ConfigDict(extra="forbid")
     folder: str = Field(min_length=1, max_length=4096)

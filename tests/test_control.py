@@ -307,7 +307,7 @@ def test_dither_rejects_bad_input(ex3):
 
 
 def test_cli_control_sim_dither_json(capsys, sim_dither):
-    from pipeline.cli import main
+    from graspdb.cli import main
 
     n0 = control._sim_jit._cache_size()
     assert main(["control-sim", "--json", "--trials", str(T_SIM), "--mode", "dither"]) == 0
@@ -335,7 +335,7 @@ def test_cli_control_sim_dither_json(capsys, sim_dither):
 
 
 def test_cli_control_sim_json_and_plot(tmp_path, capsys, sim):
-    from pipeline.cli import main
+    from graspdb.cli import main
 
     png = tmp_path / "f.png"
     rc = main(["control-sim", "--json", "--trials", str(T_SIM), "--plot", str(png)])
@@ -351,11 +351,10 @@ def test_cli_control_sim_json_and_plot(tmp_path, capsys, sim):
 
 
 def test_cli_control_sim_stored_grasp_equals_example3(tmp_path, capsys, ex3, sim):
-    """The Example 3 grasp stored as a DESIGN.md record gives the same simulation as the default."""
+    """The Example 3 grasp stored as a grasp record (docs/contracts.md) gives the same simulation as the default."""
     from db.store import Store
-    from jaxgrasp.kinematics import EXAMPLE_R_HM
-    from pipeline.cli import main
-    from pipeline.examples import example3_contacts_m
+    from graspdb.cli import main
+    from pipeline.examples import EXAMPLE_R_HM, example3_contacts_m
 
     c_m, n_m = example3_contacts_m()
     rec = {"stable_pose": 0, "quality": {"margin_N": 1.0, "xi_N": 1.0, "sigma": [1.0, 1.0, 1.0], "resist_min_N": 1.0},
@@ -382,7 +381,7 @@ def test_cli_control_sim_stored_grasp_equals_example3(tmp_path, capsys, ex3, sim
 
 
 def test_cli_control_sim_errors(tmp_path, capsys):
-    from pipeline.cli import main
+    from graspdb.cli import main
 
     assert main(["control-sim", "--db", str(tmp_path / "none.db"), "part"]) == 2
     err = capsys.readouterr().err

@@ -18,25 +18,19 @@ from reference import numpy_ellipsoid
 
 import jaxgrasp as jg
 from db.store import Store
-from pipeline.cli import main
-from pipeline.precompute import PrecomputeOptions, precompute
+from graspdb.cli import main
+from pipeline.precompute import precompute
+from tests._shared_box import BOX_MM, box_batch
+from tests._shared_box import options as _box_options
 
-BOX_MM = (100.0, 60.0, 150.0)
-OPT = PrecomputeOptions(max_poses=1, yaws=(0.0,), n_candidates=800)
+OPT = _box_options()  # max_poses=1, yaws=(0.0,), n_candidates=800: the shared batch's options
 
 
 @pytest.fixture(scope="module")
 def batch(tmp_path_factory):
-    d = tmp_path_factory.mktemp("cat")
-    trimesh.creation.box(BOX_MM).export(d / "box.stl")
-    (d / "catalog.yaml").write_text(
-        "hand: paper\nparts:\n"
-        "  - {id: box-part, mesh: box.stl, unit: mm, mass_kg: 0.5, friction: 1.0}\n"
-        "  - {id: broken, mesh: missing.stl, mass_kg: 1, friction: 1}\n"
-    )
-    out = io.StringIO()
-    summary = precompute(d / "catalog.yaml", d / "g.db", OPT, out=out)
-    return d, summary, out.getvalue()
+    """The box and a part with a missing mesh, precomputed once per session (tests/_shared_box.py);
+    this module's own copy of the folder, since a test here reruns the batch on it."""
+    return box_batch(tmp_path_factory, "cat")
 
 
 def test_bad_part_reported_rest_kept(batch):
@@ -106,8 +100,10 @@ def test_stored_grasps_hold_independently(batch):
         sigma, _, xi = numpy_ellipsoid(c_h, p, q["margin_N"])
         np.testing.assert_allclose(q["sigma"], sigma, rtol=1e-9)
         assert q["xi_N"] == pytest.approx(xi, rel=1e-9)
-    xi = [g["quality"]["xi_N"] for g in gs]
-    assert xi == sorted(xi, reverse=True) and [g["rank"] for g in gs] == list(range(1, len(gs) + 1))
+    # The robust order (issue 17): P(hold) descending, then xi_q05 descending, then ξ.
+    key = [(-g["robust"]["p_hold"], -g["robust"]["xi_q05_N"], -g["quality"]["xi_N"]) for g in gs]
+    assert key == sorted(key) and [g["rank"] for g in gs] == list(range(1, len(gs) + 1))
+    assert all(0 <= g["robust"]["p_hold"] <= 1 and g["robust"]["samples"] >= 1 for g in gs)
 
 
 def test_unchanged_parts_are_skipped_and_cli_reads(batch, capsys):

@@ -1,14 +1,24 @@
-"""The ``graspdb`` command line.
+"""The ``graspdb`` command line: one console script in front of the batch, the store, the service
+and the paper's examples.
 
-    graspdb demo              the main job: the bundled sample catalog into SQLite, then Example 3
-    graspdb precompute CATALOG --db PATH [--rrd FILE.rrd]   the batch over a catalog (meshes and stereo captures)
+It sits above every other package (``jaxgrasp`` <- ``db`` <- ``pipeline`` <- ``service`` <- here),
+so it may import all of them and none of them imports it. Each subcommand imports what it needs
+when it runs, so ``graspdb --help`` and the light commands start without JAX or open3d.
+
+    graspdb demo [--out DIR]      the main job: the bundled sample catalog into SQLite, a recording, then Example 3
+    graspdb precompute CATALOG --db PATH [--max-poses 4] [--candidates 3000] [--rrd FILE.rrd] [--run-id N]
+                                  the batch over a catalog (meshes and stereo captures); :mod:`pipeline.precompute`
     graspdb parts --db PATH [--json]        the part types stored
     graspdb grasps --db PATH PART_ID [--stable-pose K] [--top N] [--json]
     graspdb inspect --db PATH PART_ID [--stable-pose K] [--top N] --out FILE.rrd [--spawn]
-    graspdb serve --db PATH [--host 127.0.0.1] [--port 8000]   the REST service (service/)
-    graspdb example3 [--json] the paper's Example 3 beside the paper's numbers
-    graspdb control-sim [--json] [--db PATH PART_ID] [--mode paper|dither] [--plot FILE.png]   the Sec. 4 force controller, simulated
+    graspdb serve --db PATH [--host 127.0.0.1] [--port 8000] [--token-file F] [--capture-root DIR] ...
+                                  the REST service (:mod:`service.app`)
+    graspdb example3 [--json] [--K 8] [--mode triples|paper|exact] [--no-optimize]
+                                  the paper's Example 3 beside the paper's numbers
+    graspdb control-sim [--json] [--db PATH PART_ID] [--mode paper|dither] [--plot FILE.png]
+                                  the Sec. 4 force controller, simulated
 
+The commands, flags and JSON forms are contracts: docs/contracts.md, "Command line".
 Errors in the input end the command with a one-line message (exit code 2), never a traceback.
 """
 
@@ -21,12 +31,16 @@ import time
 
 import numpy as np
 
+from pipeline.precompute import add_arguments as precompute_arguments
+
 
 def _fmt_vec(v, unit="", nd=2):
     return "(" + ", ".join(f"{x:+.{nd}f}" for x in v) + ")" + (f" {unit}" if unit else "")
 
 
 def _example3_report(K: int, mode: str, optimize: bool = True) -> dict:
+    """The ``example3 --json`` report (docs/contracts.md, Command line): the paper's numbers, ours
+    at the initial configuration and, with ``optimize``, after the synthesis."""
     from pipeline.examples import example3_forces, example3_optimized_summary, example3_sensitivity, paper_examples
 
     r = example3_forces(K=K, mode=mode)
@@ -101,6 +115,7 @@ def _print_example3(rep: dict) -> None:
         rep["ours"]["optimized_other_cap"],
     ]
     other = cols[3]["mode"]
+    lit = rep["sensitivity"]["motor torques as joint limits"]["tau_max_finger0"]
     mm = lambda v: _fmt_vec(np.array(v) * 1e3, nd=1)
     print()
     print("Example 3 optimized (Sec. 3.4: problems (44) and (45) by turns, from the initial values above)")
@@ -124,7 +139,7 @@ def _print_example3(rep: dict) -> None:
     row("exact resistance min [N]", "-", lambda c: f"{c['resist_min_N']:.2f}")
     row("grasps evaluated", "-", lambda c: f"{c['grasps_evaluated']:d}")
     print(
-        f"  (last two columns, paper scope, each gain from its own initial xi: the joint limits 1.4 N·m and f5 / 4; the cap {other!r} of eq. (28))"
+        f"  (last two columns, paper scope, each gain from its own initial xi: the joint limits {lit[0]:g} N·m and f5 = {lit[3]:g} N; the cap {other!r} of eq. (28))"
     )
     print(f"  why ours differs from the paper: {rep['choices']['why_gain']}")
 
@@ -162,7 +177,9 @@ def cmd_demo(args) -> int:
                       f"exact resistance {q['resist_min_N']:.1f} N")  # fmt: skip
     print()
     print("and the paper's Example 3 beside the paper:")
-    rep = _example3_report(8, "paper")
+    from jaxgrasp.polyhedron import DEFAULT_MODE
+
+    rep = _example3_report(8, DEFAULT_MODE)  # the catalog's polyhedron, as for the grasps above
     _print_example3(rep)
     from pipeline.inspection import write_run_recording
 
@@ -177,29 +194,9 @@ def cmd_demo(args) -> int:
 
 
 def cmd_precompute(args) -> int:
-    from pipeline.precompute import PrecomputeOptions, precompute
+    from pipeline.precompute import run_command
 
-    opt = PrecomputeOptions(max_poses=args.max_poses, n_candidates=args.candidates)
-    summary = precompute(args.catalog, args.db, opt, run_id=args.run_id)
-    print()
-    print(f"{'part':24s} {'status':22s} {'poses':>5s} {'grasps':>6s} {'best xi [N]':>11s} {'evaluated':>10s} {'s':>6s}")
-    for r in summary["parts"]:
-        xi = f"{r['best_xi_N']:.1f}" if "best_xi_N" in r else ""
-        secs = f"{r['seconds']:.1f}" if "seconds" in r else ""
-        print(
-            f"{r['part'][:24]:24s} {r['status'][:22]:22s} {r.get('poses', ''):>5} {r.get('grasps', ''):>6} {xi:>11s} {r.get('evaluated', ''):>10} {secs:>6s}"
-        )
-        if r.get("message"):
-            print(f"    {r['message']}")
-    print(f"{len(summary['parts'])} parts, {summary['failed']} failed, {summary['seconds']:.1f} s; database {args.db}")
-    if args.rrd:
-        from pipeline.inspection import write_run_recording
-
-        r = write_run_recording(args.db, args.rrd, part_ids=[p["part"] for p in summary["parts"]])
-        print(
-            f"recording of the run: {r['path']} ({r['bytes'] / 1e6:.2f} MB, {r['parts']} parts, {r['grasps']} grasps, {r['seconds']:.1f} s)"
-        )
-    return 1 if summary["failed"] else 0
+    return run_command(args)
 
 
 def cmd_parts(args) -> int:
@@ -226,8 +223,11 @@ def cmd_grasps(args) -> int:
         print(json.dumps(gs, indent=2))
     else:
         for g in gs:
-            q = g["quality"]
-            print(f"pose {g['stable_pose']} rank {g['rank']:3d}  xi {q['xi_N']:7.2f} N  V* {q['margin_N']:7.2f} N  "
+            q, rb = g["quality"], g.get("robust")
+            robust = (
+                f"P(hold) {rb['p_hold']:.3f} ± {rb['p_hold_se']:.3f}  xi_q05 {rb['xi_q05_N']:6.2f} N  " if rb else ""
+            )
+            print(f"pose {g['stable_pose']} rank {g['rank']:3d}  {robust}xi {q['xi_N']:7.2f} N  V* {q['margin_N']:7.2f} N  "
                   f"resist {q['resist_min_N']:7.1f} N  q_s {[round(x * 1e3, 1) for x in g['prismatic_m']]} mm  (id {g['grasp_id']})")  # fmt: skip
         if not gs:
             print(f"{args.part_id}: no grasps stored")
@@ -344,25 +344,21 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("example3", help="reproduce the paper's Example 3 beside the paper's numbers")
     e.add_argument("--json", action="store_true", help="print JSON")
     e.add_argument("--K", type=int, default=8, help="friction-cone edges (default 8)")
+    from jaxgrasp.polyhedron import MODES
+    from pipeline.examples import EXAMPLE3_MODE
+
     e.add_argument(
         "--mode",
-        choices=("triples", "paper", "exact"),
-        default="triples",
-        help="constraint polyhedron: eq. (28) as printed (triples, default), its hull cap (paper), or exact",
+        choices=MODES,
+        default=EXAMPLE3_MODE,
+        help=f"constraint polyhedron: eq. (28) as printed (printed), its hull cap (hull) or exact (default {EXAMPLE3_MODE}: it reproduces the paper)",
     )
     e.add_argument(
         "--no-optimize", dest="optimize", action="store_false", help="forces at the initial configuration only"
     )
     e.set_defaults(func=cmd_example3)
     p = sub.add_parser("precompute", help="run the batch over a catalog into a grasp database")
-    p.add_argument("catalog", help="catalog YAML (DESIGN.md)")
-    p.add_argument("--db", required=True, help="SQLite file (created if missing)")
-    p.add_argument("--max-poses", type=int, default=4, help="stable poses per part (default 4)")
-    p.add_argument("--candidates", type=int, default=3000, help="contact candidates per pose and yaw (default 3000)")
-    p.add_argument("--rrd", default=None, help="also write a rerun recording of the run (FILE.rrd)")
-    p.add_argument(
-        "--run-id", type=int, default=None, help="report progress in this existing run (the service creates it)"
-    )
+    precompute_arguments(p)
     p.set_defaults(func=cmd_precompute)
     q = sub.add_parser("parts", help="list the part types in a grasp database")
     q.add_argument("--db", required=True)
@@ -426,6 +422,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one ``graspdb`` command (``argv`` default: the process's); returns its exit code:
+    0, 1 (the command ran but a part failed), 2 (bad input, one line on stderr), 130 (Ctrl-C)."""
     args = build_parser().parse_args(argv)
     try:
         import jaxgrasp
