@@ -197,8 +197,13 @@ def test_zero_length_pad_holder(paper_yaml):
 def test_example3_initial_on_the_mirror_point_set():
     """Example 3's initial grasp against the mirror point set (a free surface: signed by its
     normals, no floor): what the collision check changes there."""
-    from jaxgrasp.kinematics import EXAMPLE_R_HM, example_contacts_in_hand, example_p_m
-    from pipeline.examples import example3_contacts_m, mirror_point_set
+    from pipeline.examples import (
+        EXAMPLE_R_HM,
+        example3_contacts_m,
+        example_contacts_in_hand,
+        example_p_m,
+        mirror_point_set,
+    )
 
     pts, nrm, _ = mirror_point_set()
     scene = CLR.part_scene(
