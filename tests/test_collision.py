@@ -311,7 +311,8 @@ def test_plan_skips_grasps_that_hit_the_scene(sample_batch):
     scene = np.concatenate([floor, part_a])  # the part's own points are left out by the check
     g, plan, chk = first_free(HAND, gs, p_am, R_wm, scene, part_a)
     assert g["grasp_id"] == gs[0]["grasp_id"] and not chk["skipped"] and chk["clearance_m"] >= chk["margin_m"]
-    assert chk["points"] == len(floor)
+    # the part's own points are left out, with the floor right under it (within 4 mm of the part)
+    assert 0.9 * len(floor) < chk["points"] < len(floor)
     # an obstacle on rank 1's finger 2 (its links 4-5, in the arm frame): rank 1 skipped
     hp = plan_grasp(gs[0], p_am, R_wm)["hand_pose"]
     L = np.asarray(jg.finger_links(HAND, 2, np.asarray(gs[0]["fingers"][2]["joints"])))
