@@ -15,6 +15,7 @@ to four IK branches (Theorem 2), and the margin V* depends on which branch every
 
 from __future__ import annotations
 
+import functools
 import itertools
 from typing import NamedTuple
 
@@ -76,24 +77,28 @@ def finger_constraints(
     return FingerConstraints(*(jnp.stack(x) for x in zip(*parts)))
 
 
-#: Every tuple of branch indices, one per finger, in lexicographic order: (4**4, 4).
-_ALL_COMBOS = np.array(list(itertools.product(range(N_BRANCHES), repeat=4)), int)
+@functools.cache
+def _all_combos(B: int) -> np.ndarray:
+    """Every tuple of branch indices, one per finger, in lexicographic order: (B**4, 4)."""
+    return np.array(list(itertools.product(range(B), repeat=4)), int).reshape(-1, 4)
 
 
 def branch_combinations(valid: np.ndarray, max_combos: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The combinations of valid IK branches, one per finger, of N configurations.
 
-    valid : (N, 4, 4) bool (configuration, finger, branch).
+    valid : (N, 4, B) bool (configuration, finger, branch); B is 4 for the full IK, fewer
+    where a caller keeps only some branches (the robust evaluation keeps the nominal one).
     Returns owners (L,) int, the configuration of each combination, and combos (L, 4) int,
     configuration by configuration, each in lexicographic order of the branch indices; at
     most ``max_combos`` per configuration (the first ones in that order). A configuration in
     which some finger has no valid branch has none."""
     valid = np.asarray(valid, bool)
-    ok = valid[:, np.arange(4), _ALL_COMBOS].all(axis=-1)  # (N, 4**4)
+    combos = _all_combos(valid.shape[2])
+    ok = valid[:, np.arange(4), combos].all(axis=-1)  # (N, B**4)
     if max_combos is not None:
         ok &= np.cumsum(ok, axis=1) <= max_combos
     owners, j = np.nonzero(ok)  # row-major: by configuration, then lexicographic
-    return owners, _ALL_COMBOS[j]
+    return owners, combos[j]
 
 
 def best_combination(V: np.ndarray, owners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -138,8 +138,9 @@ def _naive_combinations(valid, max_combos=None):
 
 
 @pytest.mark.parametrize("max_combos", [None, 1, 5, 64])
-def test_branch_combinations_batched_order_and_truncation(max_combos):
-    valid = np.random.default_rng(3).uniform(size=(40, 4, 4)) < 0.7
+@pytest.mark.parametrize("B", [4, 2, 1])  # fewer branches: callers that keep some (jaxgrasp.robust)
+def test_branch_combinations_batched_order_and_truncation(max_combos, B):
+    valid = np.random.default_rng(3).uniform(size=(40, 4, B)) < 0.7
     valid[5, 2] = False  # one configuration with an unreachable finger
     valid[6] = True  # one with all 256 combinations
     owners, combos = branch_combinations(valid, max_combos)
