@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 #: Migration k brings user_version k-1 to k.
 MIGRATIONS: list[str] = [
@@ -79,7 +79,7 @@ MIGRATIONS: list[str] = [
     CREATE TABLE runs (
         id INTEGER PRIMARY KEY,
         catalog TEXT NOT NULL,
-        status TEXT NOT NULL DEFAULT 'running',   -- running | done | failed
+        status TEXT NOT NULL DEFAULT 'running',   -- running | done | failed (| cancelled: RUN_STATUSES)
         parts_total INTEGER NOT NULL DEFAULT 0,
         parts_done INTEGER NOT NULL DEFAULT 0,
         parts_failed INTEGER NOT NULL DEFAULT 0,
@@ -104,7 +104,15 @@ MIGRATIONS: list[str] = [
     );
     ALTER TABLE grasps ADD COLUMN history TEXT;  -- JSON [[stage, V_N], ...] or NULL
     """,
+    # 3: where the mass properties come from: 'solid' (a closed mesh), 'estimated' (an open mesh
+    # or a capture: the centre of mass of the convex hull or the catalog's com_m); NULL: unknown.
+    """
+    ALTER TABLE parts ADD COLUMN mass_properties TEXT CHECK (mass_properties IN ('solid', 'estimated'));
+    """,
 ]
+
+#: A run's states; 'cancelled': stopped through the service (DELETE/cancel), its last part not stored.
+RUN_STATUSES = ("running", "done", "failed", "cancelled")
 
 #: Arrays of a part's geometry blob, all in Σ_m [m]; faces is (0, 3) for a cloud.
 GEOMETRY_ARRAYS = ("vertices", "faces", "points", "normals")
@@ -209,16 +217,23 @@ class Store:
 
     # ------------------------------------------------------------------ writes
 
-    def upsert_part(self, part_id: str, source: str, mass_kg: float, friction: float, part_in_world=None) -> None:
-        """Create or update a part type's catalog data (its grasps are left alone)."""
+    def upsert_part(self, part_id: str, source: str, mass_kg: float, friction: float, part_in_world=None,
+                    mass_properties: str | None = None) -> None:  # fmt: skip
+        """Create or update a part type's catalog data (its grasps are left alone).
+
+        mass_properties : "solid" | "estimated" (see migration 3) or None (unknown)."""
         _check_part(part_id, source, mass_kg, friction, part_in_world)
+        if mass_properties not in (None, "solid", "estimated"):
+            raise StoreError(f"{part_id}: mass_properties: expected solid | estimated, got {mass_properties!r}")
         piw = None if part_in_world is None else json.dumps(_matrix(part_in_world, (4, 4), f"{part_id}: part_in_world"))
         with self.transaction():
             self.con.execute(
-                """INSERT INTO parts (id, source, mass_kg, friction, part_in_world, updated_at) VALUES (?, ?, ?, ?, ?, ?)
+                """INSERT INTO parts (id, source, mass_kg, friction, part_in_world, mass_properties, updated_at)
+                   VALUES (?, ?, ?, ?, ?, ?, ?)
                    ON CONFLICT(id) DO UPDATE SET source = excluded.source, mass_kg = excluded.mass_kg,
-                   friction = excluded.friction, part_in_world = excluded.part_in_world, updated_at = excluded.updated_at""",
-                (part_id, source, float(mass_kg), float(friction), piw, _now()),
+                   friction = excluded.friction, part_in_world = excluded.part_in_world,
+                   mass_properties = excluded.mass_properties, updated_at = excluded.updated_at""",
+                (part_id, source, float(mass_kg), float(friction), piw, mass_properties, _now()),
             )
 
     def set_status(self, part_id: str, status: str, message: str = "") -> None:
@@ -331,14 +346,14 @@ class Store:
 
     def update_run(self, run_id: int, parts_done: int, parts_failed: int, status: str | None = None,
                    parts_total: int | None = None) -> None:  # fmt: skip
-        if status is not None and status not in ("running", "done", "failed"):
-            raise StoreError(f"run {run_id}: status: expected running | done | failed, got {status!r}")
+        if status is not None and status not in RUN_STATUSES:
+            raise StoreError(f"run {run_id}: status: expected {' | '.join(RUN_STATUSES)}, got {status!r}")
         with self.transaction():
             if parts_total is not None:
                 self.con.execute("UPDATE runs SET parts_total = ? WHERE id = ?", (int(parts_total), run_id))
             self.con.execute(
                 "UPDATE runs SET parts_done = ?, parts_failed = ?, status = COALESCE(?, status), "
-                "finished_at = CASE WHEN ? IN ('done', 'failed') THEN ? ELSE finished_at END WHERE id = ?",
+                "finished_at = CASE WHEN ? IN ('done', 'failed', 'cancelled') THEN ? ELSE finished_at END WHERE id = ?",
                 (parts_done, parts_failed, status, status, _now(), run_id),
             )
 
@@ -370,6 +385,8 @@ class Store:
             out["message"] = r["message"]
         if r["part_in_world"] is not None:
             out["part_in_world"] = json.loads(r["part_in_world"])
+        if r["mass_properties"] is not None:
+            out["mass_properties"] = r["mass_properties"]
         return out
 
     def grasps(
@@ -489,6 +506,11 @@ class Store:
     def run(self, run_id: int) -> dict | None:
         r = self.con.execute("SELECT * FROM runs WHERE id = ?", (int(run_id),)).fetchone()
         return None if r is None else dict(r)
+
+    def runs(self, limit: int = 50, offset: int = 0) -> tuple[list[dict], int]:
+        """(the runs, newest first, paged; how many there are)."""
+        rows = self.con.execute("SELECT * FROM runs ORDER BY id DESC LIMIT ? OFFSET ?", (int(limit), int(offset)))
+        return [dict(r) for r in rows], self.con.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
 
 
 # ---------------------------------------------------------------------- helpers

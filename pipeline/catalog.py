@@ -7,6 +7,7 @@
         unit: mm           # m (default) | mm
         mass_kg: 2.32      # optional for meshes (then density_kg_m3 is required)
         friction: 2.86     # mu between the finger pads and this part
+        com_m: [0, 0, 0.01]  # optional, meshes: centre of mass in the file's axes [m] (open meshes)
 
 Every problem is a :class:`CatalogError` naming the catalog file, the part (index and id) and
 the field. :func:`load_catalog` collects the per-part problems instead of stopping at the
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import yaml
 
-PART_KEYS = {"id", "mesh", "capture", "unit", "mass_kg", "density_kg_m3", "friction"}
+PART_KEYS = {"id", "mesh", "capture", "unit", "mass_kg", "density_kg_m3", "friction", "com_m"}
 TOP_KEYS = {"hand", "parts"}
 ID_RE = re.compile(r"[a-z0-9][a-z0-9-]*")
 
@@ -42,6 +43,7 @@ class PartSpec:
     friction: float
     mass_kg: float | None = None
     density_kg_m3: float | None = None
+    com_m: tuple | None = None  #: (3,) centre of mass in the mesh file's axes [m], meshes only
 
     @property
     def scale(self) -> float:
@@ -96,7 +98,16 @@ def _part(where: str, entry, base: Path, seen: set) -> PartSpec:
     if mass is None and (source == "capture" or density is None):
         need = "mass_kg" if source == "capture" else "mass_kg or density_kg_m3"
         raise CatalogError(f"{where}: {need}: missing")
-    return PartSpec(pid, source, path, unit, friction, mass, density)
+    com = None
+    if "com_m" in entry:
+        v = entry["com_m"]
+        if source != "mesh":
+            raise CatalogError(f"{where}: com_m: only for meshes (a capture's centre of mass is estimated)")
+        if not (isinstance(v, list) and len(v) == 3 and all(
+                not isinstance(x, bool) and isinstance(x, (int, float)) and math.isfinite(x) for x in v)):  # fmt: skip
+            raise CatalogError(f"{where}: com_m: expected [x, y, z] in metres (3 finite numbers), got {v!r}")
+        com = tuple(float(x) for x in v)
+    return PartSpec(pid, source, path, unit, friction, mass, density, com)
 
 
 def load_catalog(path) -> Catalog:

@@ -180,7 +180,7 @@ def cmd_precompute(args) -> int:
     from pipeline.precompute import PrecomputeOptions, precompute
 
     opt = PrecomputeOptions(max_poses=args.max_poses, n_candidates=args.candidates)
-    summary = precompute(args.catalog, args.db, opt, run_id=args.run_id)
+    summary = precompute(args.catalog, args.db, opt, run_id=args.run_id, executor=args.executor, address=args.address)
     print()
     print(f"{'part':24s} {'status':22s} {'poses':>5s} {'grasps':>6s} {'best xi [N]':>11s} {'evaluated':>10s} {'s':>6s}")
     for r in summary["parts"]:
@@ -263,12 +263,16 @@ def cmd_serve(args) -> int:
             raise ValueError(f"--token-file {args.token_file}: empty")
     if args.capture_root and not Path(args.capture_root).is_dir():
         raise ValueError(f"--capture-root {args.capture_root}: no such folder")
+    if args.catalog_root and not Path(args.catalog_root).is_dir():
+        raise ValueError(f"--catalog-root {args.catalog_root}: no such folder")
     app = create_app(
         args.db,
         token=token,
         capture_root=args.capture_root,
         max_body_bytes=args.max_body_bytes,
         min_fitness=args.min_fitness,
+        catalog_root=args.catalog_root,
+        ray_address=args.ray_address,
     )
     print(f"graspdb serve: {args.db} on http://{args.host}:{args.port} (mutations {'need the token' if token else 'disabled: no token'})",
           file=sys.stderr, flush=True)  # fmt: skip
@@ -363,6 +367,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--run-id", type=int, default=None, help="report progress in this existing run (the service creates it)"
     )
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="where parts are computed: this process (local, default) or a Ray cluster (ray)")  # fmt: skip
+    p.add_argument("--address", default=None,
+                   help="--executor ray: the cluster's address (e.g. 10.0.0.5:6379; default: start a local Ray)")  # fmt: skip
     p.set_defaults(func=cmd_precompute)
     q = sub.add_parser("parts", help="list the part types in a grasp database")
     q.add_argument("--db", required=True)
@@ -391,6 +399,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--port", type=int, default=8000)
     v.add_argument("--token-file", default=None, help="file holding the token for mutations (default: $GRASPDB_TOKEN)")
     v.add_argument("--capture-root", default=None, help="folder under which plan requests may name stereo captures")
+    v.add_argument("--catalog-root", default=None,
+                   help="folder that run requests' catalogs must lie in (default: any file the server can read)")  # fmt: skip
+    v.add_argument("--ray-address", default=None, help="Ray cluster for runs with executor ray (default: a local Ray)")
     v.add_argument("--max-body-bytes", type=int, default=64 * 1024, help="request body limit (default 64 KiB)")
     v.add_argument(
         "--min-fitness",

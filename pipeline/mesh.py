@@ -2,12 +2,20 @@
 
 * Loading through trimesh (STL, OBJ, PLY, GLB, …); a scene is merged into one mesh.
 * Rejected with a clear error: a file trimesh cannot read as a mesh, an empty mesh, NaN/inf
-  vertices, a mesh that is still not watertight after the safe repairs (merging duplicate
-  vertices, dropping degenerate and duplicate faces, fixing winding and normals, filling
-  small holes), or one with ~zero volume. The centre of mass of a uniform solid needs a
-  closed surface, so open meshes are not guessed at.
+  vertices, a mesh whose faces are all degenerate, or one without volume (its convex hull
+  flat: no solid to rest or be grasped).
+* Safe repairs first: merging duplicate vertices, dropping degenerate and duplicate faces,
+  filling small holes, fixing winding and normals.
+* **Open meshes** (still not watertight after the repairs: many CAD exports and scans, e.g. a
+  brick open underneath) are accepted: the grasps need only the surface, the stable poses
+  only the convex hull and the centre of mass. The centre of mass is the catalog's ``com_m``
+  when given, else the centroid of the convex hull as a uniform solid (as the capture path
+  does for clouds); the mass is the catalog's ``mass_kg``, else density_kg_m3 × the hull's
+  volume. ``MeshPart.open_surface`` says so, and the part's record then reads
+  ``mass_properties: estimated``. Each connected piece of an open surface is oriented with
+  its normals away from the centre of mass (no inside is defined otherwise).
 * Units: the catalog's ``unit`` scales the vertices to metres.
-* Σ_m: origin at the centre of mass (uniform density), axes of the mesh file (DESIGN.md).
+* Σ_m: origin at the centre of mass (uniform density, or as above), axes of the mesh file (DESIGN.md).
 * Mass: the catalog's mass_kg, else density_kg_m3 × volume.
 * Surface points: area-weighted samples with the faces' *inward* normals (the finger pushes
   along +n), deterministic for a given seed.
@@ -36,10 +44,12 @@ class MeshPart:
     normals: np.ndarray  #: (P, 3) inward unit normals
     com_in_file: np.ndarray  #: (3,) the centre of mass in the file's frame [m]
     repaired: tuple  #: what the safe repairs changed (messages)
+    open_surface: bool = False  #: not watertight: centre of mass and mass estimated (see the module)
 
 
 def load_mesh_part(part_id: str, path, scale: float = 1.0, mass_kg=None, density_kg_m3=None, n_points: int = 4000,
-                   seed: int = 0) -> MeshPart:  # fmt: skip
+                   seed: int = 0, com_m=None) -> MeshPart:  # fmt: skip
+    """com_m : (3,) the centre of mass in the file's axes, in metres (open meshes; None: the hull's)."""
     import trimesh
 
     path = Path(path)
@@ -72,22 +82,64 @@ def load_mesh_part(part_id: str, path, scale: float = 1.0, mass_kg=None, density
         trimesh.repair.fill_holes(m)
         if m.is_watertight:
             repaired.append("filled holes")
-    if not m.is_watertight:
-        raise MeshError(
-            f"{where}: not watertight after repair (open surface): the centre of mass and the stable poses need a closed solid"
+    open_surface = not m.is_watertight
+    if not open_surface:
+        trimesh.repair.fix_winding(m)
+        trimesh.repair.fix_normals(m)
+    if open_surface or com_m is not None:
+        try:
+            with np.errstate(all="ignore"):  # a flat hull's centroid divides by its zero volume
+                hull = m.convex_hull
+                flat = not hull.is_volume or not hull.volume > 1e-12
+        except Exception:  # qhull fails on flat or collinear input
+            flat = True
+        if flat:
+            raise MeshError(f"{where}: degenerate: the convex hull has no volume (a flat or line-like surface)")
+    if open_surface:
+        com = np.asarray(com_m, float) if com_m is not None else np.asarray(hull.center_mass, float)
+        _orient_open(m, com)
+        volume = float(hull.volume)
+        repaired.append(
+            "open surface: centre of mass "
+            + ("from the catalog (com_m)" if com_m is not None else "from the convex hull")
         )
-    trimesh.repair.fix_winding(m)
-    trimesh.repair.fix_normals(m)
-    if m.volume <= 1e-12:
-        raise MeshError(f"{where}: zero volume")
-    com = np.asarray(m.center_mass, float)
+    else:
+        if m.volume <= 1e-12:
+            raise MeshError(f"{where}: zero volume")
+        com = np.asarray(com_m, float) if com_m is not None else np.asarray(m.center_mass, float)
+        volume = float(m.volume)
+    if com_m is not None and not _inside_hull(hull, com):
+        raise MeshError(f"{where}: com_m: {list(map(float, com_m))} m lies outside the part's convex hull")
     m.apply_translation(-com)
-    mass = float(mass_kg) if mass_kg is not None else float(density_kg_m3) * float(m.volume)
+    mass = float(mass_kg) if mass_kg is not None else float(density_kg_m3) * volume
     if not (mass > 0 and np.isfinite(mass)):
         raise MeshError(f"{where}: mass: must be > 0 (mass_kg or density_kg_m3 x volume), got {mass}")
     pts, face = trimesh.sample.sample_surface(m, n_points, seed=seed)
     normals = -np.asarray(m.face_normals[face], float)
-    return MeshPart(m, mass, np.asarray(pts, float), normals, com, tuple(repaired))
+    return MeshPart(m, mass, np.asarray(pts, float), normals, com, tuple(repaired), open_surface)
+
+
+def _orient_open(m, com: np.ndarray) -> None:
+    """Orient an open surface in place: consistent winding within each connected piece, each
+    piece flipped so that its area-weighted normals point away from ``com`` (3,)."""
+    import trimesh
+
+    trimesh.repair.fix_winding(m)
+    flip = np.zeros(len(m.faces), bool)
+    w = m.area_faces * np.einsum("ij,ij->i", m.face_normals, m.triangles_center - com)
+    for piece in trimesh.graph.connected_components(m.face_adjacency, nodes=np.arange(len(m.faces))):
+        piece = np.asarray(piece, int)
+        flip[piece] = w[piece].sum() < 0
+    if flip.any():
+        f = m.faces.copy()
+        f[flip] = f[flip][:, ::-1]
+        m.faces = f
+
+
+def _inside_hull(hull, p: np.ndarray) -> bool:
+    """p (3,) inside (or on) the convex hull: every facet's plane has it on the inner side."""
+    d = np.einsum("ij,j->i", hull.face_normals, p) - np.einsum("ij,ij->i", hull.face_normals, hull.triangles_center)
+    return bool(np.all(d <= 1e-9 * max(1.0, float(np.abs(hull.vertices).max()))))
 
 
 def stable_poses(part: MeshPart, max_poses: int = 4, min_probability: float = 0.02):

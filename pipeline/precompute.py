@@ -13,6 +13,10 @@ For each part of the catalog:
 4. :func:`jaxgrasp.synthesize` over the pose's yaws (ranked grasps);
 5. :meth:`db.store.Store.replace_part`: the part's new grasp set in one transaction.
 
+Steps 2-4 are :func:`compute_part`, which an executor (:mod:`pipeline.executors`: this
+process, or Ray tasks on a cluster) runs; steps 1 and 5 stay in this process, the store's
+only writer.
+
 A part that fails is reported (one line naming the part and the file or field), marked
 failed in the store, and the batch goes on. Interrupting the batch loses at most the part
 in progress: finished parts are committed, and a rerun skips them.
@@ -56,6 +60,8 @@ def inputs_hash(spec, hand_name: str, opt: PrecomputeOptions) -> str:
             h.update(str(f.relative_to(spec.path)).encode() + b"\0" + f.read_bytes())
     meta = {"id": spec.id, "source": spec.source, "unit": spec.unit, "mass_kg": spec.mass_kg, "density": spec.density_kg_m3,
             "friction": spec.friction, "hand": hand_name, "params": opt.params(), "code": CODE_VERSION}  # fmt: skip
+    if getattr(spec, "com_m", None) is not None:  # only when given, so the other parts' hashes stay as they were
+        meta["com_m"] = list(spec.com_m)
     h.update(json.dumps(meta, sort_keys=True).encode())
     return h.hexdigest()[:32]
 
@@ -70,6 +76,7 @@ class LoadedPart:
     poses: list  #: [(R_wm (3, 3), probability)]: resting poses, world +Z up
     geometry: dict  #: for the store (kind mesh | cloud)
     part_in_world: np.ndarray | None  #: (4, 4) captures only
+    mass_properties: str = "solid"  #: "solid" (a closed mesh) | "estimated" (open mesh, capture: from the hull)
 
 
 def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
@@ -78,7 +85,8 @@ def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
     if spec.source == "mesh":
         from pipeline.mesh import load_mesh_part, stable_poses
 
-        part = load_mesh_part(spec.id, spec.path, spec.scale, spec.mass_kg, spec.density_kg_m3, opt.n_points)
+        part = load_mesh_part(spec.id, spec.path, spec.scale, spec.mass_kg, spec.density_kg_m3, opt.n_points,
+                              com_m=getattr(spec, "com_m", None))  # fmt: skip
         geo = {
             "kind": "mesh",
             "vertices": part.mesh.vertices,
@@ -86,7 +94,8 @@ def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
             "points": part.points,
             "normals": part.normals,
         }
-        return LoadedPart(part.points, part.normals, part.mass_kg, stable_poses(part, opt.max_poses), geo, None)
+        return LoadedPart(part.points, part.normals, part.mass_kg, stable_poses(part, opt.max_poses), geo, None,
+                          "estimated" if part.open_surface else "solid")  # fmt: skip
     from pipeline.capture import load_capture
 
     cap = load_capture(spec.path, spec.unit, spec.id)
@@ -95,7 +104,7 @@ def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
         keep = np.sort(np.random.default_rng(0).choice(len(P), opt.n_points, replace=False))
         P, N = P[keep], N[keep]
     geo = {"kind": "cloud", "vertices": cap.points_part, "faces": np.zeros((0, 3), int), "points": P, "normals": N}
-    return LoadedPart(P, N, float(spec.mass_kg), [(cap.R_rest, 1.0)], geo, cap.part_in_world)
+    return LoadedPart(P, N, float(spec.mass_kg), [(cap.R_rest, 1.0)], geo, cap.part_in_world, "estimated")
 
 
 def _part_grasps(hand, spec, opt: PrecomputeOptions):
@@ -137,15 +146,41 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions):
     return part, store_poses, records, n_eval, cands
 
 
-def precompute(
-    catalog_path, db_path, opt: PrecomputeOptions | None = None, out=sys.stdout, run_id: int | None = None
-) -> dict:
+@dataclasses.dataclass(frozen=True)
+class PartResult:
+    """What a part's computation hands the driver to store (all picklable: a Ray worker sends it)."""
+
+    mass_kg: float
+    mass_properties: str  #: "solid" (a closed mesh) | "estimated" (an open mesh or a capture)
+    part_in_world: np.ndarray | None
+    geometry: dict
+    poses: list  #: [{"rotation", "probability"}] for the store
+    records: list  #: grasp records
+    n_eval: int  #: grasps evaluated
+    candidates: dict
+    seconds: float  #: wall time of the computation [s]
+
+
+def compute_part(hand, spec, opt: PrecomputeOptions) -> PartResult:
+    """One part's whole computation (load, stable poses, candidates, synthesis), no store access:
+    the unit of work of every executor (:mod:`pipeline.executors`)."""
+    t0 = time.perf_counter()
+    part, poses, records, n_eval, cands = _part_grasps(hand, spec, opt)
+    return PartResult(part.mass_kg, part.mass_properties, part.part_in_world, part.geometry, poses, records, n_eval,
+                      cands, time.perf_counter() - t0)  # fmt: skip
+
+
+def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=sys.stdout, run_id: int | None = None,
+               executor: str = "local", address: str | None = None) -> dict:  # fmt: skip
     """Run the batch; returns a summary {"parts": [...], "failed": n, "skipped": n, "seconds": s}.
 
-    run_id: report progress in this existing ``runs`` row (the service creates it) instead of a new one."""
+    run_id: report progress in this existing ``runs`` row (the service creates it) instead of a new one.
+    executor: "local" (this process) or "ray" (a Ray cluster at ``address``; None: a local one);
+    either way this process is the store's only writer (:mod:`pipeline.executors`)."""
     import jaxgrasp as jg
     from db.store import Store
     from pipeline.catalog import load_catalog
+    from pipeline.executors import ExecutorError, run_parts
 
     opt = opt or PrecomputeOptions()
     t_all = time.perf_counter()
@@ -163,58 +198,78 @@ def precompute(
         else:
             run = int(run_id)
             st.update_run(run, 0, 0, parts_total=total + len(cat.errors))
-        failed, done = len(cat.errors), 0
-        n_eval_all = 0
-        for n, spec in enumerate(cat.parts, start=1):
-            t0 = time.perf_counter()
-            print(f"  -> {spec.id} ({spec.source}: {Path(spec.path).name})", file=out, flush=True)
-            try:
-                h = inputs_hash(spec, hand_name, opt)
-                if st.has_version(spec.id, h):
-                    rows.append(
-                        {"part": spec.id, "status": "skipped (unchanged)", "grasps": st.part(spec.id)["grasps"]}
-                    )
-                    print(f"[{n}/{total}] {spec.id}: unchanged, skipped", file=out, flush=True)
-                    done += 1
-                    continue
-                part, poses, records, n_eval, cands = _part_grasps(hand, spec, opt)
-                st.upsert_part(spec.id, spec.source, part.mass_kg, spec.friction, part.part_in_world)
-                if not records:
-                    raise ValueError(
-                        f"{spec.id}: no grasp found in {len(poses)} stable poses ({n_eval} candidates evaluated)"
-                    )
-                st.replace_part(
-                    spec.id, h, hand_name, opt.params(), poses, records, geometry=part.geometry, candidates=cands
-                )
-                dt = time.perf_counter() - t0
-                best = max(r["quality"]["xi_N"] for r in records)
-                rows.append({"part": spec.id, "status": "ok", "poses": len(poses), "grasps": len(records), "best_xi_N": best,
-                             "evaluated": n_eval, "seconds": dt})  # fmt: skip
-                print(f"[{n}/{total}] {spec.id}: {len(poses)} poses, {len(records)} grasps (best xi {best:.1f} N), "
-                      f"{n_eval:,} grasps evaluated in {dt:.1f} s ({n_eval / dt:,.0f}/s)", file=out, flush=True)  # fmt: skip
-                done += 1
-                n_eval_all += n_eval
-            except Exception as exc:
-                failed += 1
-                msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-                if not isinstance(exc, (ValueError, OSError)):  # a bug, not bad input: say so
-                    msg = f"{spec.id}: internal error ({type(exc).__name__}: {msg}); please report it"
-                print(f"[{n}/{total}] FAILED {msg}", file=out, flush=True)
-                rows.append({"part": spec.id, "status": "failed", "message": msg})
-                try:
-                    if st.part(spec.id) is not None:
-                        st.set_status(spec.id, "failed", msg)
-                except ValueError:
-                    pass
-            st.update_run(run, done, failed)
-            el = time.perf_counter() - t_all
+        c = {"finished": 0, "done": 0, "failed": len(cat.errors), "n_eval": 0}
+
+        def progress():
+            st.update_run(run, c["done"], c["failed"])
+            n, el = c["finished"], time.perf_counter() - t_all
             eta = el / n * (total - n)
             bar = "#" * round(20 * n / total) + "-" * (20 - round(20 * n / total))
             print(
-                f"    [{bar}] {n}/{total} parts, {n_eval_all / el:,.0f} grasps evaluated/s, "
+                f"    [{bar}] {n}/{total} parts, {c['n_eval'] / el:,.0f} grasps evaluated/s, "
                 + (f"ETA {int(eta // 60)}m{int(eta % 60):02d}s" if n < total else f"done in {el:.1f} s"),
                 file=out,
                 flush=True,
             )
-        st.update_run(run, done, failed, status="failed" if failed else "done")
-    return {"parts": rows, "failed": failed, "seconds": time.perf_counter() - t_all}
+
+        def failed(spec, exc):
+            c["failed"] += 1
+            c["finished"] += 1
+            msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            if not isinstance(exc, (ValueError, OSError, ExecutorError)):  # a bug, not bad input: say so
+                msg = f"{spec.id}: internal error ({type(exc).__name__}: {msg}); please report it"
+            print(f"[{c['finished']}/{total}] FAILED {msg}", file=out, flush=True)
+            rows.append({"part": spec.id, "status": "failed", "message": msg})
+            try:
+                if st.part(spec.id) is not None:
+                    st.set_status(spec.id, "failed", msg)
+            except ValueError:
+                pass
+            progress()
+
+        def jobs():  # consumed lazily: the local executor hashes a part just before computing it
+            for spec in cat.parts:
+                print(f"  -> {spec.id} ({spec.source}: {Path(spec.path).name})", file=out, flush=True)
+                try:
+                    h = inputs_hash(spec, hand_name, opt)
+                    if st.has_version(spec.id, h):
+                        rows.append(
+                            {"part": spec.id, "status": "skipped (unchanged)", "grasps": st.part(spec.id)["grasps"]}
+                        )
+                        c["finished"] += 1
+                        c["done"] += 1
+                        print(f"[{c['finished']}/{total}] {spec.id}: unchanged, skipped", file=out, flush=True)
+                        progress()
+                        continue
+                except Exception as exc:
+                    failed(spec, exc)
+                    continue
+                yield spec, h
+
+        for (spec, h), res in run_parts(executor, jobs(), hand, opt, address):
+            try:
+                if isinstance(res, BaseException):
+                    raise res
+                st.upsert_part(spec.id, spec.source, res.mass_kg, spec.friction, res.part_in_world,
+                               mass_properties=res.mass_properties)  # fmt: skip
+                if not res.records:
+                    raise ValueError(
+                        f"{spec.id}: no grasp found in {len(res.poses)} stable poses ({res.n_eval} candidates evaluated)"
+                    )
+                st.replace_part(spec.id, h, hand_name, opt.params(), res.poses, res.records, geometry=res.geometry,
+                                candidates=res.candidates)  # fmt: skip
+            except Exception as exc:
+                failed(spec, exc)
+                continue
+            dt, n_eval = res.seconds, res.n_eval
+            best = max(r["quality"]["xi_N"] for r in res.records)
+            rows.append({"part": spec.id, "status": "ok", "poses": len(res.poses), "grasps": len(res.records),
+                         "best_xi_N": best, "evaluated": n_eval, "seconds": dt})  # fmt: skip
+            c["finished"] += 1
+            c["done"] += 1
+            c["n_eval"] += n_eval
+            print(f"[{c['finished']}/{total}] {spec.id}: {len(res.poses)} poses, {len(res.records)} grasps (best xi {best:.1f} N), "
+                  f"{n_eval:,} grasps evaluated in {dt:.1f} s ({n_eval / dt:,.0f}/s)", file=out, flush=True)  # fmt: skip
+            progress()
+        st.update_run(run, c["done"], c["failed"], status="failed" if c["failed"] else "done")
+    return {"parts": rows, "failed": c["failed"], "seconds": time.perf_counter() - t_all}

@@ -6,7 +6,8 @@ Build the app with :func:`create_app` and run it with uvicorn (``graspdb serve -
   database, so a precompute writing the same file never blocks them; every request reads in
   **one** read transaction (:meth:`db.store.Store.snapshot`), so a response is one consistent
   state of the database: a part's whole old grasp set or its whole new one.
-- **Mutations** (``POST /v1/runs``) need ``Authorization: Bearer <token>``; the token comes
+- **Mutations** (``POST /v1/runs``, ``POST /v1/runs/{id}/cancel`` or ``DELETE /v1/runs/{id}``)
+  need ``Authorization: Bearer <token>``; the token comes
   from ``$GRASPDB_TOKEN`` or a token file. 401 without a token, 403 with a wrong one (or when
   the server has none configured: mutations are then disabled).
 - Request bodies are limited (``max_body_bytes``, 413 beyond).
@@ -18,7 +19,8 @@ Build the app with :func:`create_app` and run it with uvicorn (``graspdb serve -
   published schema, is the FastAPI route's).
 - Errors are ``{"detail": "<field>: <what is wrong>", "field": "<field>"}`` with 401/403,
   404 (unknown id), 409 (the part has no grasps yet), 413, 422 (invalid input) or 503 (the
-  database cannot be read); never a traceback.
+  database cannot be read); never a traceback. A run request's catalog must lie inside the
+  server's ``--catalog-root`` (422 otherwise).
 
 Frames of a plan: see :mod:`service.plan` (eq. (51); the arm base's +Z is taken as up).
 """
@@ -200,13 +202,16 @@ def _etag_matches(header: str | None, etag: str) -> bool:
 
 
 def create_app(db_path, *, token: str | None = None, capture_root=None, max_body_bytes: int = MAX_BODY_BYTES,
-               tilt_tol_deg: float = TILT_TOL_DEG, min_fitness: float = MIN_FITNESS) -> FastAPI:  # fmt: skip
+               tilt_tol_deg: float = TILT_TOL_DEG, min_fitness: float = MIN_FITNESS, catalog_root=None,
+               ray_address: str | None = None) -> FastAPI:  # fmt: skip
     """The FastAPI app over the grasp database ``db_path`` (which must exist: StoreError otherwise).
 
     token : the bearer token for mutations (None: mutations are refused with 403)
     capture_root : folder under which plan requests may name stereo capture folders (None: off)
     max_body_bytes : request body limit; tilt_tol_deg : stable-pose match tolerance [deg];
     min_fitness : the smallest localization fitness accepted for a capture plan.
+    catalog_root : folder that run requests' catalogs must lie in (None: any file the server can read)
+    ray_address : the Ray cluster of runs with ``executor: ray`` (None: a local Ray instance per run)
     """
     db_path = Path(db_path)
     with Store(db_path, readonly=True) as st:  # fails clearly for a missing or foreign file
@@ -223,6 +228,7 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
                 f"{db_path}: cannot switch the database to WAL mode ({exc}); readers would wait on writers"
             ) from None
     root = None if capture_root is None else Path(capture_root).resolve()
+    cat_root = None if catalog_root is None else Path(catalog_root).resolve()
     local = threading.local()
 
     def store() -> Store:
@@ -486,10 +492,14 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         tags=["runs"],
     )
     def start_run(req: M.RunRequest):
-        """Start a precompute of a catalog (a file on the server) in a subprocess; follow it with
-        GET /v1/runs/{id}."""
+        """Start a precompute of a catalog (a file on the server, inside its --catalog-root) in a
+        subprocess; follow it with GET /v1/runs/{id}, stop it with POST /v1/runs/{id}/cancel."""
         cat = Path(req.catalog)
         try:
+            if cat_root is not None:
+                cat = (cat_root / cat).resolve()  # relative to the root; an absolute path stays itself
+                if not cat.is_relative_to(cat_root):
+                    raise ApiError(422, "catalog: outside the server's --catalog-root", "catalog")
             ok = cat.is_file()
         except (OSError, ValueError):
             ok = False
@@ -502,16 +512,28 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         log_path = db_path.with_name(f"{db_path.name}.run-{run_id}.log")
         cmd = [sys.executable, "-m", "pipeline.cli", "precompute", str(cat), "--db", str(db_path.resolve()),
                "--run-id", str(run_id), "--max-poses", str(req.max_poses), "--candidates", str(req.candidates)]  # fmt: skip
+        if req.executor == "ray":
+            cmd += ["--executor", "ray"] + (["--address", ray_address] if ray_address else [])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")])))
         with open(log_path, "wb") as fh:
-            proc = subprocess.Popen(
-                cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=REPO_ROOT, env=env
-            )
+            # its own process group: a cancel stops it and whatever it started (a local Ray instance)
+            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=REPO_ROOT,
+                                    env=env, start_new_session=True)  # fmt: skip
         app.state.runs[run_id] = proc
-        threading.Thread(target=_reap, args=(db_path, run_id, proc), daemon=True).start()
+        threading.Thread(target=_reap, args=(db_path, run_id, proc, app.state.cancelled), daemon=True).start()
         return row
 
     app.state.runs = {}
+    app.state.cancelled = set()
+
+    @app.get("/v1/runs", response_model=list[M.Run], responses={422: _ERR, 503: _ERR}, tags=["runs"])
+    def list_runs(response: Response, limit: int = Query(LIMIT_DEFAULT, ge=1, le=LIMIT_MAX),
+                  offset: int = Query(0, ge=0, le=OFFSET_MAX)):  # fmt: skip
+        """The precompute runs, newest first (paged: limit, offset; X-Total-Count)."""
+        with store().snapshot() as st:
+            rows, total = st.runs(limit, offset)
+        response.headers["X-Total-Count"] = str(total)
+        return rows
 
     @app.get("/v1/runs/{run_id}", response_model=M.Run, responses={404: _ERR, 422: _ERR, 503: _ERR}, tags=["runs"])
     def get_run(run_id: int = PathParam(ge=1, le=MAX_ID)):
@@ -522,16 +544,79 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
             raise ApiError(404, f"run_id: no run {run_id}", "run_id")
         return r
 
+    def cancel(run_id: int):
+        with store().snapshot() as st:
+            r = st.run(run_id)
+        if r is None:
+            raise ApiError(404, f"run_id: no run {run_id}", "run_id")
+        proc = app.state.runs.get(run_id)
+        if r["status"] != "running" or proc is None or proc.poll() is not None:
+            what = r["status"] if r["status"] != "running" else "not started by this server process"
+            raise ApiError(409, f"run_id: run {run_id} is not running here ({what})", "run_id")
+        app.state.cancelled.add(run_id)
+        _stop(proc)
+        with Store(db_path) as wst:  # the run is over: its last counts stay, the status says why
+            r = wst.run(run_id)
+            if r["status"] == "running":  # else it finished on its own meanwhile: keep its own end
+                wst.update_run(run_id, r["parts_done"], r["parts_failed"], status="cancelled")
+            return wst.run(run_id)
+
+    cancel_doc = dict(
+        response_model=M.Run,
+        responses={401: _ERR, 403: _ERR, 404: _ERR, 409: _ERR, 422: _ERR, 503: _ERR},
+        dependencies=[Depends(require_token)],
+        tags=["runs"],
+    )
+
+    @app.post("/v1/runs/{run_id}/cancel", **cancel_doc)
+    def cancel_run(run_id: int = PathParam(ge=1, le=MAX_ID)):
+        """Stop a running precompute (its process and the Ray job it drives): the part in flight
+        is not stored, the parts already stored stay; the status becomes cancelled. 409 when the
+        run is not running in this server."""
+        return cancel(run_id)
+
+    @app.delete("/v1/runs/{run_id}", **cancel_doc)
+    def delete_run(run_id: int = PathParam(ge=1, le=MAX_ID)):
+        """The same as POST /v1/runs/{run_id}/cancel (the run's record stays)."""
+        return cancel(run_id)
+
     return app
 
 
-def _reap(db_path: Path, run_id: int, proc: subprocess.Popen) -> None:
-    """Wait for a run's subprocess; a run it left 'running' (it died early) is marked failed."""
+#: Seconds a cancelled run's process gets to end on SIGTERM before SIGKILL.
+CANCEL_GRACE_S = 10.0
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """End a run's process group: SIGTERM, then SIGKILL after CANCEL_GRACE_S. A part being
+    stored is one SQLite transaction, so it is committed whole or not at all."""
+    import signal
+
+    for sig, wait in ((signal.SIGTERM, CANCEL_GRACE_S), (signal.SIGKILL, 30.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            pass
+        try:
+            proc.wait(timeout=wait)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    try:  # what else the run started in its group (a local Ray instance's processes)
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _reap(db_path: Path, run_id: int, proc: subprocess.Popen, cancelled: set = frozenset()) -> None:
+    """Wait for a run's subprocess; a run it left 'running' is marked failed (it died early) or
+    cancelled (it was stopped through the service)."""
     proc.wait()
     try:
         with Store(db_path) as st:
             r = st.run(run_id)
             if r is not None and r["status"] == "running":
-                st.update_run(run_id, r["parts_done"], r["parts_failed"], status="failed")
+                status = "cancelled" if run_id in cancelled else "failed"
+                st.update_run(run_id, r["parts_done"], r["parts_failed"], status=status)
     except (StoreError, sqlite3.Error) as exc:
         log.warning("run %s: could not record its end: %s", run_id, exc)

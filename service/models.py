@@ -62,6 +62,11 @@ class Part(BaseModel):
     status: str = Field(description="pending | ok | failed")
     message: str | None = None
     part_in_world: Mat4 | None = Field(None, description="captures only: world from Σ_m, 4×4")
+    mass_properties: Literal["solid", "estimated"] | None = Field(
+        None,
+        description="solid: centre of mass of the closed mesh as a uniform solid; estimated: an open mesh or a capture "
+        "(the convex hull's centroid or the catalog's com_m)",
+    )
 
 
 class StablePose(BaseModel):
@@ -180,15 +185,20 @@ class Plan(BaseModel):
 
 class RunRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    catalog: str = Field(min_length=1, max_length=4096, description="path of a catalog YAML on the server")
+    catalog: str = Field(
+        min_length=1, max_length=4096, description="path of a catalog YAML on the server, inside its --catalog-root"
+    )
     max_poses: int = Field(4, ge=1, le=64)
     candidates: int = Field(3000, ge=10, le=1_000_000)
+    executor: Literal["local", "ray"] = Field(
+        "local", description="local: the server's machine; ray: the server's --ray-address cluster"
+    )
 
 
 class Run(BaseModel):
     id: int
     catalog: str
-    status: Literal["running", "done", "failed"]
+    status: Literal["running", "done", "failed", "cancelled"]
     parts_total: int
     parts_done: int
     parts_failed: int

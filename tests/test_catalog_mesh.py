@@ -149,6 +149,15 @@ def test_bad_meshes_are_named_errors(files):
     c = trimesh.creation.cylinder(radius=0.03, height=0.1, sections=32)
     trimesh.Trimesh(c.vertices, c.faces[np.abs(c.face_normals[:, 2]) < 0.5]).export(
         files / "open.stl"
-    )  # a tube, no caps
-    with pytest.raises(MeshError, match="not watertight"):
-        load_mesh_part("open-part", files / "open.stl", mass_kg=1.0)
+    )  # a tube, no caps: an open surface is used (issue 15), its centre of mass from the hull
+    tube = load_mesh_part("open-part", files / "open.stl", mass_kg=1.0, n_points=500)
+    assert tube.open_surface and "open surface" in tube.repaired[-1]
+    np.testing.assert_allclose(tube.com_in_file, c.convex_hull.center_mass, atol=1e-12)
+    r_xy = tube.points[:, :2]
+    assert np.all(np.einsum("ij,ij->i", tube.normals[:, :2], r_xy) < 0)  # inward: toward the axis
+    assert np.abs(tube.normals[:, 2]).max() < 0.5
+    trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], [[0, 1, 2], [1, 3, 2]]).export(files / "flat.stl")
+    with pytest.raises(MeshError, match="flat-part: .*flat.stl: degenerate"):
+        load_mesh_part("flat-part", files / "flat.stl", mass_kg=1.0)
+    with pytest.raises(MeshError, match="com_m: .* outside the part's convex hull"):
+        load_mesh_part("open-part", files / "open.stl", mass_kg=1.0, com_m=(0.0, 0.0, 0.2))
