@@ -246,30 +246,37 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
                     continue
                 yield spec, h
 
-        for (spec, h), res in run_parts(executor, jobs(), hand, opt, address):
-            try:
-                if isinstance(res, BaseException):
-                    raise res
-                st.upsert_part(spec.id, spec.source, res.mass_kg, spec.friction, res.part_in_world,
-                               mass_properties=res.mass_properties)  # fmt: skip
-                if not res.records:
-                    raise ValueError(
-                        f"{spec.id}: no grasp found in {len(res.poses)} stable poses ({res.n_eval} candidates evaluated)"
-                    )
-                st.replace_part(spec.id, h, hand_name, opt.params(), res.poses, res.records, geometry=res.geometry,
-                                candidates=res.candidates)  # fmt: skip
-            except Exception as exc:
-                failed(spec, exc)
-                continue
-            dt, n_eval = res.seconds, res.n_eval
-            best = max(r["quality"]["xi_N"] for r in res.records)
-            rows.append({"part": spec.id, "status": "ok", "poses": len(res.poses), "grasps": len(res.records),
-                         "best_xi_N": best, "evaluated": n_eval, "seconds": dt})  # fmt: skip
-            c["finished"] += 1
-            c["done"] += 1
-            c["n_eval"] += n_eval
-            print(f"[{c['finished']}/{total}] {spec.id}: {len(res.poses)} poses, {len(res.records)} grasps (best xi {best:.1f} N), "
-                  f"{n_eval:,} grasps evaluated in {dt:.1f} s ({n_eval / dt:,.0f}/s)", file=out, flush=True)  # fmt: skip
-            progress()
+        def _drive(results):
+            for (spec, h), res in results:
+                try:
+                    if isinstance(res, BaseException):
+                        raise res
+                    st.upsert_part(spec.id, spec.source, res.mass_kg, spec.friction, res.part_in_world,
+                                   mass_properties=res.mass_properties)  # fmt: skip
+                    if not res.records:
+                        raise ValueError(
+                            f"{spec.id}: no grasp found in {len(res.poses)} stable poses ({res.n_eval} candidates evaluated)"
+                        )
+                    st.replace_part(spec.id, h, hand_name, opt.params(), res.poses, res.records, geometry=res.geometry,
+                                    candidates=res.candidates)  # fmt: skip
+                except Exception as exc:
+                    failed(spec, exc)
+                    continue
+                dt, n_eval = res.seconds, res.n_eval
+                best = max(r["quality"]["xi_N"] for r in res.records)
+                rows.append({"part": spec.id, "status": "ok", "poses": len(res.poses), "grasps": len(res.records),
+                             "best_xi_N": best, "evaluated": n_eval, "seconds": dt})  # fmt: skip
+                c["finished"] += 1
+                c["done"] += 1
+                c["n_eval"] += n_eval
+                print(f"[{c['finished']}/{total}] {spec.id}: {len(res.poses)} poses, {len(res.records)} grasps (best xi {best:.1f} N), "
+                      f"{n_eval:,} grasps evaluated in {dt:.1f} s ({n_eval / dt:,.0f}/s)", file=out, flush=True)  # fmt: skip
+                progress()
+
+        try:
+            _drive(run_parts(executor, jobs(), hand, opt, address))
+        except BaseException:  # the executor failed (e.g. the Ray cluster went away) or we were stopped
+            st.update_run(run, c["done"], c["failed"], status="failed")
+            raise
         st.update_run(run, c["done"], c["failed"], status="failed" if c["failed"] else "done")
     return {"parts": rows, "failed": c["failed"], "seconds": time.perf_counter() - t_all}

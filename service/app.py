@@ -557,7 +557,8 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         _stop(proc)
         with Store(db_path) as wst:  # the run is over: its last counts stay, the status says why
             r = wst.run(run_id)
-            if r["status"] == "running":  # else it finished on its own meanwhile: keep its own end
+            # 'failed': what the driver writes when it is stopped; 'done': it finished on its own meanwhile
+            if r["status"] in ("running", "failed"):
                 wst.update_run(run_id, r["parts_done"], r["parts_failed"], status="cancelled")
             return wst.run(run_id)
 
@@ -615,8 +616,9 @@ def _reap(db_path: Path, run_id: int, proc: subprocess.Popen, cancelled: set = f
     try:
         with Store(db_path) as st:
             r = st.run(run_id)
-            if r is not None and r["status"] == "running":
-                status = "cancelled" if run_id in cancelled else "failed"
-                st.update_run(run_id, r["parts_done"], r["parts_failed"], status=status)
+            if r is not None and run_id in cancelled and r["status"] in ("running", "failed"):
+                st.update_run(run_id, r["parts_done"], r["parts_failed"], status="cancelled")
+            elif r is not None and r["status"] == "running":
+                st.update_run(run_id, r["parts_done"], r["parts_failed"], status="failed")
     except (StoreError, sqlite3.Error) as exc:
         log.warning("run %s: could not record its end: %s", run_id, exc)
