@@ -245,3 +245,34 @@ def test_a_killed_worker_is_retried_and_a_rerun_skips_everything(cluster, catalo
     assert [r["status"] for r in summary["parts"]] == ["skipped (unchanged)"] * len(PARTS)
     assert all(f"{p}: unchanged, skipped" in out.getvalue() for p in PARTS)
     assert _stored(catalog / "kill.db") == got
+
+
+def test_cancelling_a_ray_run_ends_its_ray_job(cluster, catalog, tmp_path):
+    """What POST /v1/runs/{id}/cancel does to a run with executor ray (service.app._stop on the
+    driver's process group): the driver ends, and with it the Ray job: the workers computing its
+    parts stop; nothing is stored."""
+    from service.app import _stop as stop_run
+
+    db = tmp_path / "g.db"
+    cmd = [sys.executable, "-m", "pipeline.cli", "precompute", str(catalog / "catalog.yaml"), "--db", str(db),
+           "--max-poses", "1", "--candidates", "800", "--executor", "ray", "--address", cluster["address"]]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        t0 = time.monotonic()
+        while not _task_workers(cluster["procs"]):
+            assert proc.poll() is None and time.monotonic() - t0 < 300
+            time.sleep(0.2)
+        stop_run(proc)
+        assert proc.poll() is not None
+        t0 = time.monotonic()
+        while _task_workers(cluster["procs"]):  # Ray ends the job's workers once its driver is gone
+            assert time.monotonic() - t0 < 60, "the Ray job's tasks outlived its driver"
+            time.sleep(0.5)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    with Store(db) as st:
+        assert st.integrity_check() == "ok"
+        assert st.con.execute("SELECT COUNT(*) FROM part_versions").fetchone()[0] == 0
