@@ -46,13 +46,16 @@ def run_parts(executor: str, jobs: Iterable, hand, opt, address: str | None = No
     jobs : iterable of (PartSpec, inputs_hash) (consumed lazily by the local executor)
     executor : "local" | "ray"; address : the Ray cluster (ray only; None: a new local one)
     """
-    if executor == "local":
-        if address is not None:
-            raise ValueError("--address: only with --executor ray")
-        return _local(jobs, hand, opt)
-    if executor == "ray":
-        return _ray(jobs, hand, opt, address)
-    raise ValueError(f"--executor: expected one of {', '.join(EXECUTORS)}, got {executor!r}")
+    check_executor(executor, address)
+    return _local(jobs, hand, opt) if executor == "local" else _ray(jobs, hand, opt, address)
+
+
+def check_executor(executor: str, address: str | None) -> None:
+    """ValueError naming the option for an unknown executor or an address without Ray."""
+    if executor not in EXECUTORS:
+        raise ValueError(f"--executor: expected one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if executor == "local" and address is not None:
+        raise ValueError("--address: only with --executor ray")
 
 
 def _local(jobs, hand, opt):

@@ -180,8 +180,9 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
     import jaxgrasp as jg
     from db.store import Store
     from pipeline.catalog import load_catalog
-    from pipeline.executors import ExecutorError, run_parts
+    from pipeline.executors import ExecutorError, check_executor, run_parts
 
+    check_executor(executor, address)
     opt = opt or PrecomputeOptions()
     t_all = time.perf_counter()
     cat = load_catalog(catalog_path)

@@ -1,11 +1,12 @@
 """Open meshes (issue 15): a LEGO-like part, a box shell without its bottom face, gets stored grasps.
 
-The mesh is subdivided before the bottom face is removed, so the hole's rim has more vertices
+The box's largest faces are ±y (100 × 150 mm): it rests on one of them, and -y is left open
+(the brick's underside). The mesh is subdivided before that face is removed, so the hole's rim has more vertices
 than the safe repair fills: the part stays open. Its mass comes from the catalog, its centre
 of mass from the convex hull (the box's centre). The stored grasps are checked as a closed
 part's are (tests/test_precompute.py), with numpy and the box's geometry only: forces balance
 the stored gravity, friction cones, joint torques, contacts on the present faces with their
-inward normals (none on the missing bottom), ξ = d_min·min σ recomputed, ranks by ξ. The
+inward normals (none on the missing face), ξ = d_min·min σ recomputed, ranks by ξ. The
 part's record says its mass properties are estimated. Also: the catalog's ``com_m``.
 """
 
@@ -30,7 +31,7 @@ MASS, MU = 0.3, 1.0
 
 def open_box(path):
     b = trimesh.creation.box(BOX_MM).subdivide()
-    keep = ~np.isclose(b.triangles_center[:, 2], -BOX_MM[2] / 2)  # the bottom face goes
+    keep = ~np.isclose(b.triangles_center[:, 1], -BOX_MM[1] / 2)  # the underside (-y) goes
     m = trimesh.Trimesh(b.vertices, b.faces[keep], process=False)
     assert not m.is_watertight
     m.export(path)
@@ -90,7 +91,7 @@ def test_open_box_grasps_hold_independently(batch):
         r = np.arange(4)
         assert np.allclose(np.abs(c_m[r, k]), half[k], atol=1e-9)  # on a face of the box ...
         assert np.allclose(np.abs(n_m[r, k]), 1.0, atol=1e-9) and np.all(n_m[r, k] * c_m[r, k] < 0)  # ... pushing in
-        assert not np.any((k == 2) & (c_m[:, 2] < 0))  # ... and never on the missing bottom
+        assert not np.any((k == 1) & (c_m[:, 1] < 0))  # ... and never on the missing underside
         q = g["quality"]
         sigma, _, xi = numpy_ellipsoid(c_h, p, q["margin_N"])
         np.testing.assert_allclose(q["sigma"], sigma, rtol=1e-9)

@@ -105,3 +105,13 @@ def test_catalog_outside_the_root_is_422(setup):
         assert c.post("/v1/runs", json={"catalog": "link.yaml"}, headers=AUTH).status_code == 422
         assert c.post("/v1/runs", json={"catalog": "nope.yaml"}, headers=AUTH).status_code == 422
         assert c.get("/v1/runs").json() == []  # nothing was started
+
+
+def test_precompute_refuses_an_address_without_ray(setup, capsys):
+    from pipeline.cli import main
+
+    root, db, _ = setup
+    assert main(["precompute", str(root / "cat.yaml"), "--db", str(db), "--address", "10.0.0.1:6379"]) == 2
+    assert capsys.readouterr().err.strip() == "graspdb: error: --address: only with --executor ray"
+    with Store(db) as st:
+        assert st.runs() == ([], 0)  # refused before a run was recorded
