@@ -115,3 +115,13 @@ def test_precompute_refuses_an_address_without_ray(setup, capsys):
     assert capsys.readouterr().err.strip() == "graspdb: error: --address: only with --executor ray"
     with Store(db) as st:
         assert st.runs() == ([], 0)  # refused before a run was recorded
+
+
+def test_runs_endpoints_are_published(setup):
+    _, db, _ = setup
+    with TestClient(create_app(db, token=TOKEN)) as c:
+        paths = c.get("/openapi.json").json()["paths"]
+    assert {"get", "post"} <= set(paths["/v1/runs"]) and {"get", "delete"} <= set(paths["/v1/runs/{run_id}"])
+    for op in (paths["/v1/runs/{run_id}/cancel"]["post"], paths["/v1/runs/{run_id}"]["delete"]):
+        assert op["security"] == [{"HTTPBearer": []}] and {"403", "404", "409"} <= set(op["responses"])
+    assert "cancelled" in str(c.app.openapi()["components"]["schemas"]["Run"]["properties"]["status"])

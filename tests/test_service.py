@@ -475,7 +475,7 @@ def test_fuzz_schema(data, tmp_path):
         check()
         ran[f"{op.method.upper()} {op.path}"] = sorted(set(seen))
     print("fuzzed (statuses seen):", ran)
-    assert len(ran) == 9 and all(ran.values())
+    assert len(ran) == 12 and all(ran.values())  # 9, and the runs list and its two cancels
 
 
 # ---------------------------------------------------------------------- the store helpers the service uses
