@@ -15,7 +15,7 @@
   ``mass_properties: estimated``. Each connected piece of an open surface is oriented with
   its normals away from the centre of mass (no inside is defined otherwise).
 * Units: the catalog's ``unit`` scales the vertices to metres.
-* Σ_m: origin at the centre of mass (uniform density, or as above), axes of the mesh file (DESIGN.md).
+* Σ_m: origin at the centre of mass (uniform density, or as above), axes of the mesh file (docs/contracts.md, Frames).
 * Mass: the catalog's mass_kg, else density_kg_m3 × volume.
 * Surface points: area-weighted samples with the faces' *inward* normals (the finger pushes
   along +n), deterministic for a given seed.
@@ -49,7 +49,13 @@ class MeshPart:
 
 def load_mesh_part(part_id: str, path, scale: float = 1.0, mass_kg=None, density_kg_m3=None, n_points: int = 4000,
                    seed: int = 0, com_m=None) -> MeshPart:  # fmt: skip
-    """com_m : (3,) the centre of mass in the file's axes, in metres (open meshes; None: the hull's)."""
+    """Load, check and repair the mesh at ``path`` and put it in Σ_m (see the module docstring).
+
+    scale : metres per file unit; mass_kg, or else density_kg_m3 × volume, gives the mass;
+    n_points surface samples (seeded by ``seed``); com_m : (3,) the centre of mass in the
+    file's axes [m] (None: the solid's, or for an open mesh its convex hull's). Raises
+    MeshError naming the part and the file.
+    """
     import trimesh
 
     path = Path(path)

@@ -24,6 +24,7 @@ in progress: finished parts are committed, and a rerun skips them.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import hashlib
 import json
@@ -33,18 +34,20 @@ from pathlib import Path
 
 import numpy as np
 
-CODE_VERSION = "0.1.0"
+CODE_VERSION = "0.1.0"  #: part of the inputs hash: a new version recomputes every part
 KEEP_CANDIDATES = 1000  #: evaluated candidates stored per pose for inspection (best first)
 
 
 @dataclasses.dataclass(frozen=True)
 class PrecomputeOptions:
+    """The batch's parameters; all of them go into the inputs hash and the stored ``params``."""
+
     n_points: int = 4000  #: surface samples per part
     max_poses: int = 4  #: stable poses kept per part (most likely first)
     yaws: tuple = (0.0, 1.5707963267948966)  #: rotations of the resting part about the vertical [rad]
     n_candidates: int = 3000  #: contact candidates per pose and yaw
-    K: int = 8
-    mode: str = "paper"
+    K: int = 8  #: friction-cone edges of the polyhedra (27)-(28)
+    mode: str = "paper"  #: the polyhedron construction (jaxgrasp.polyhedron.MODES)
     extended: bool = False  #: also search p_m,y and ψ in the synthesis
 
     def params(self) -> dict:
@@ -52,6 +55,9 @@ class PrecomputeOptions:
 
 
 def inputs_hash(spec, hand_name: str, opt: PrecomputeOptions) -> str:
+    """What a part's grasps depend on, hashed (32 hex digits): the mesh's bytes or every file of
+    the capture folder, the catalog entry (``com_m`` only where given), the hand's name, the
+    options and CODE_VERSION."""
     h = hashlib.sha256()
     if spec.source == "mesh":
         h.update(Path(spec.path).read_bytes())
@@ -172,7 +178,13 @@ def compute_part(hand, spec, opt: PrecomputeOptions) -> PartResult:
 
 def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=sys.stdout, run_id: int | None = None,
                executor: str = "local", address: str | None = None) -> dict:  # fmt: skip
-    """Run the batch; returns a summary {"parts": [...], "failed": n, "skipped": n, "seconds": s}.
+    """Run the batch over the catalog at ``catalog_path`` into the store at ``db_path``.
+
+    Progress goes to ``out`` (one line per part as it finishes, a bar, an ETA). Returns the summary
+    {"parts": [one row per part: {"part", "status"} and, by status, "ok": "poses", "grasps",
+    "best_xi_N", "evaluated", "seconds"; "skipped (unchanged)": "grasps"; "failed": "message"],
+    "failed": number of failed parts, including catalog entries that did not validate,
+    "seconds": wall time}.
 
     run_id: report progress in this existing ``runs`` row (the service creates it) instead of a new one.
     executor: "local" (this process) or "ray" (a Ray cluster at ``address``; None: a local one);
@@ -281,3 +293,79 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
             raise
         st.update_run(run, c["done"], c["failed"], status="failed" if c["failed"] else "done")
     return {"parts": rows, "failed": c["failed"], "seconds": time.perf_counter() - t_all}
+
+
+# ---------------------------------------------------------------------- the command
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments of ``graspdb precompute`` (and of ``python -m pipeline.precompute``)."""
+    p.add_argument("catalog", help="catalog YAML (docs/contracts.md, Catalog)")
+    p.add_argument("--db", required=True, help="SQLite file (created if missing)")
+    p.add_argument("--max-poses", type=int, default=4, help="stable poses per part (default 4)")
+    p.add_argument("--candidates", type=int, default=3000, help="contact candidates per pose and yaw (default 3000)")
+    p.add_argument("--rrd", default=None, help="also write a rerun recording of the run (FILE.rrd)")
+    p.add_argument(
+        "--run-id", type=int, default=None, help="report progress in this existing run (the service creates it)"
+    )
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="where parts are computed: this process (local, default) or a Ray cluster (ray)")  # fmt: skip
+    p.add_argument("--address", default=None,
+                   help="--executor ray: the cluster's address (e.g. 10.0.0.5:6379; default: start a local Ray)")  # fmt: skip
+
+
+def print_summary(summary: dict, db_path) -> None:
+    """The table the command prints after the batch: one line per part, then the totals."""
+    print()
+    print(f"{'part':24s} {'status':22s} {'poses':>5s} {'grasps':>6s} {'best xi [N]':>11s} {'evaluated':>10s} {'s':>6s}")
+    for r in summary["parts"]:
+        xi = f"{r['best_xi_N']:.1f}" if "best_xi_N" in r else ""
+        secs = f"{r['seconds']:.1f}" if "seconds" in r else ""
+        print(
+            f"{r['part'][:24]:24s} {r['status'][:22]:22s} {r.get('poses', ''):>5} {r.get('grasps', ''):>6} {xi:>11s} {r.get('evaluated', ''):>10} {secs:>6s}"
+        )
+        if r.get("message"):
+            print(f"    {r['message']}")
+    print(f"{len(summary['parts'])} parts, {summary['failed']} failed, {summary['seconds']:.1f} s; database {db_path}")
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """``graspdb precompute``: the batch, its table, the optional recording; exit code 1 when a
+    part failed. Bad input raises (ValueError, OSError) for the caller to report in one line."""
+    opt = PrecomputeOptions(max_poses=args.max_poses, n_candidates=args.candidates)
+    summary = precompute(args.catalog, args.db, opt, run_id=args.run_id, executor=args.executor, address=args.address)
+    print_summary(summary, args.db)
+    if args.rrd:
+        from pipeline.inspection import write_run_recording
+
+        r = write_run_recording(args.db, args.rrd, part_ids=[p["part"] for p in summary["parts"]])
+        print(
+            f"recording of the run: {r['path']} ({r['bytes'] / 1e6:.2f} MB, {r['parts']} parts, {r['grasps']} grasps, {r['seconds']:.1f} s)"
+        )
+    return 1 if summary["failed"] else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m pipeline.precompute CATALOG --db PATH ...``: the same command without the
+    ``graspdb`` front end, so that the REST service's runs start the batch without depending
+    on the command line above it. Same arguments, output, errors and exit codes."""
+    ap = argparse.ArgumentParser(
+        prog="graspdb precompute", description="run the batch over a catalog into a grasp database"
+    )
+    add_arguments(ap)
+    args = ap.parse_args(argv)
+    try:
+        import jaxgrasp
+
+        jaxgrasp.enable_compilation_cache()
+        return run_command(args)
+    except (ValueError, OSError) as exc:  # CatalogError, StoreError, missing files: one line, no traceback
+        print(f"graspdb: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("graspdb: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

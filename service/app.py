@@ -1,6 +1,9 @@
 """The REST service (v1) for the cell: parts, ranked grasps, pick plans and precompute runs.
 
+The cell needs, per part it picks, a grasp it can trust while the nightly batch may be
+rewriting the same database; this app serves the store's current state consistently and fast.
 Build the app with :func:`create_app` and run it with uvicorn (``graspdb serve --db PATH``).
+The endpoints and formats are the contract of docs/contracts.md, "REST API (v1)".
 
 - **Reads** go through read-only SQLite connections (one per worker thread) on a WAL
   database, so a precompute writing the same file never blocks them; every request reads in
@@ -11,6 +14,12 @@ Build the app with :func:`create_app` and run it with uvicorn (``graspdb serve -
   from ``$GRASPDB_TOKEN`` or a token file. 401 without a token, 403 with a wrong one (or when
   the server has none configured: mutations are then disabled).
 - Request bodies are limited (``max_body_bytes``, 413 beyond).
+- A run (``POST /v1/runs``) is the batch in a subprocess, ``python -m pipeline.precompute
+  CATALOG --db PATH --run-id N``, whose output goes to ``<db>.run-<N>.log`` beside the
+  database; it reports its progress into the ``runs`` row, and a run that dies before it
+  finishes is marked failed when the subprocess ends. ``GET /v1/runs`` lists the runs; a
+  cancel ends the subprocess's process group (and so the Ray job of an ``executor: ray`` run)
+  and marks the run cancelled.
 - Grasp lists are paged (``limit``, ``offset``; ``X-Total-Count``, ``Link: rel="next"``) and
   carry an ``ETag`` (a hash of the body) with ``Cache-Control: no-cache``; a matching
   ``If-None-Match`` gets 304.
@@ -18,7 +27,7 @@ Build the app with :func:`create_app` and run it with uvicorn (``graspdb serve -
   :class:`FastGraspsRoute` ahead of FastAPI's router (same responses; everything else, and the
   published schema, is the FastAPI route's).
 - Errors are ``{"detail": "<field>: <what is wrong>", "field": "<field>"}`` with 401/403,
-  404 (unknown id), 409 (the part has no grasps yet), 413, 422 (invalid input) or 503 (the
+  404 (unknown id), 409 (the part has no grasps yet, or the run to cancel is not running), 413, 422 (invalid input) or 503 (the
   database cannot be read); never a traceback. A run request's catalog must lie inside the
   server's ``--catalog-root`` (422 otherwise).
 
@@ -46,13 +55,16 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import BaseRoute, Match, NoMatchFound, compile_path, get_route_path
 
+import pipeline
 from db.store import SCHEMA_VERSION, Store, StoreError
-from service import models as M
+from service import models
 from service.plan import TILT_TOL_DEG, PlanError, check_rotation, match_stable_pose, plan_grasp
 
 log = logging.getLogger("graspdb.service")
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+#: The folder holding the ``pipeline`` package this server imports: a run's subprocess starts
+#: there with it first on PYTHONPATH, so that it runs the same code as the server (installed or not).
+REPO_ROOT = Path(pipeline.__file__).resolve().parent.parent
 #: Default request body limit [bytes]: a plan or run request is well under 1 KiB.
 MAX_BODY_BYTES = 64 * 1024
 #: Default smallest ICP fitness accepted for a capture's localization.
@@ -68,7 +80,7 @@ LIMIT_DEFAULT, LIMIT_MAX = 20, 500
 OFFSET_MAX = 1_000_000_000
 _GRASPS_QUERY_BOUNDS = {b"stable_pose": (0, POSE_MAX), b"limit": (1, LIMIT_MAX), b"offset": (0, OFFSET_MAX)}
 
-_ERR = {"model": M.Error}
+_ERR = {"model": models.Error}
 
 
 class ApiError(Exception):
@@ -160,8 +172,8 @@ class FastGraspsRoute(BaseRoute):
     """``GET /v1/parts/{part_id}/grasps`` for plain, valid queries, ahead of FastAPI's routes.
 
     Why it bypasses FastAPI: this is the cell's hot path, and FastAPI's per-request routing,
-    dependency and parameter handling cost about a third of a request's server time
-    (bench/README.md, "The REST service"). This route takes only the requests that
+    dependency and parameter handling are a large share of a request's server time (measured
+    in bench/README.md, "The REST service"). This route takes only the requests that
     :func:`fast_grasps_args` accepts and answers them with ``respond`` (the same function the
     FastAPI route calls); every other request (HEAD, a parameter out of bounds, malformed or
     unknown) falls through to the FastAPI route declared for the same path, which validates it
@@ -300,12 +312,12 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     # ------------------------------------------------------------------ health
 
-    @app.get("/healthz", response_model=M.Health, tags=["health"])
+    @app.get("/healthz", response_model=models.Health, tags=["health"])
     def healthz():
         """The process is up."""
         return {"status": "ok"}
 
-    @app.get("/readyz", response_model=M.Ready, responses={503: _ERR}, tags=["health"])
+    @app.get("/readyz", response_model=models.Ready, responses={503: _ERR}, tags=["health"])
     def readyz():
         """The database can be read."""
         with store().snapshot() as st:
@@ -314,13 +326,13 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     # ------------------------------------------------------------------ parts and grasps
 
-    @app.get("/v1/parts", response_model=list[M.Part], responses={503: _ERR}, tags=["parts"])
+    @app.get("/v1/parts", response_model=list[models.Part], responses={503: _ERR}, tags=["parts"])
     def parts():
         """Every part type, by id."""
         with store().snapshot() as st:
             return st.parts()
 
-    @app.get("/v1/parts/{part_id}", response_model=M.PartDetail, responses={404: _ERR, 503: _ERR}, tags=["parts"])
+    @app.get("/v1/parts/{part_id}", response_model=models.PartDetail, responses={404: _ERR, 503: _ERR}, tags=["parts"])
     def part(part_id: str = PathParam(max_length=200)):
         """One part type with its stable poses."""
         with store().snapshot() as st:
@@ -362,7 +374,7 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     @app.get(
         "/v1/parts/{part_id}/grasps",
-        response_model=list[M.Grasp],
+        response_model=list[models.Grasp],
         responses={
             200: {"headers": list_headers},
             304: {"description": "not modified (If-None-Match matched the ETag)"},
@@ -391,7 +403,10 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
     app.router.routes.insert(0, FastGraspsRoute("/v1/parts/{part_id}/grasps", grasps_response))
 
     @app.get(
-        "/v1/grasps/{grasp_id}", response_model=M.Grasp, responses={404: _ERR, 422: _ERR, 503: _ERR}, tags=["grasps"]
+        "/v1/grasps/{grasp_id}",
+        response_model=models.Grasp,
+        responses={404: _ERR, 422: _ERR, 503: _ERR},
+        tags=["grasps"],
     )
     def grasp(grasp_id: int = PathParam(ge=1, le=MAX_ID)):
         """One grasp of a current grasp set."""
@@ -427,11 +442,11 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     @app.post(
         "/v1/plan",
-        response_model=M.Plan,
+        response_model=models.Plan,
         responses={404: _ERR, 409: _ERR, 413: _ERR, 422: _ERR, 501: _ERR, 503: _ERR},
         tags=["plans"],
     )
-    def plan(req: M.PlanRequest):
+    def plan(req: models.PlanRequest):
         """A pick plan: the best stored grasp of the matching stable pose, placed at the observed
         object pose (or at the pose localized in a stereo capture) by eq. (51)."""
         if (req.object_pose is None) == (req.capture is None):
@@ -485,13 +500,13 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     @app.post(
         "/v1/runs",
-        response_model=M.Run,
+        response_model=models.Run,
         status_code=202,
         responses={401: _ERR, 403: _ERR, 413: _ERR, 422: _ERR, 503: _ERR},
         dependencies=[Depends(require_token)],
         tags=["runs"],
     )
-    def start_run(req: M.RunRequest):
+    def start_run(req: models.RunRequest):
         """Start a precompute of a catalog (a file on the server, inside its --catalog-root) in a
         subprocess; follow it with GET /v1/runs/{id}, stop it with POST /v1/runs/{id}/cancel."""
         cat = Path(req.catalog)
@@ -510,7 +525,7 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
             run_id = wst.start_run(str(cat), 0)
             row = wst.run(run_id)
         log_path = db_path.with_name(f"{db_path.name}.run-{run_id}.log")
-        cmd = [sys.executable, "-m", "pipeline.cli", "precompute", str(cat), "--db", str(db_path.resolve()),
+        cmd = [sys.executable, "-m", "pipeline.precompute", str(cat), "--db", str(db_path.resolve()),
                "--run-id", str(run_id), "--max-poses", str(req.max_poses), "--candidates", str(req.candidates)]  # fmt: skip
         if req.executor == "ray":
             cmd += ["--executor", "ray"] + (["--address", ray_address] if ray_address else [])
@@ -526,7 +541,7 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
     app.state.runs = {}
     app.state.cancelled = set()
 
-    @app.get("/v1/runs", response_model=list[M.Run], responses={422: _ERR, 503: _ERR}, tags=["runs"])
+    @app.get("/v1/runs", response_model=list[models.Run], responses={422: _ERR, 503: _ERR}, tags=["runs"])
     def list_runs(response: Response, limit: int = Query(LIMIT_DEFAULT, ge=1, le=LIMIT_MAX),
                   offset: int = Query(0, ge=0, le=OFFSET_MAX)):  # fmt: skip
         """The precompute runs, newest first (paged: limit, offset; X-Total-Count)."""
@@ -535,7 +550,7 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         response.headers["X-Total-Count"] = str(total)
         return rows
 
-    @app.get("/v1/runs/{run_id}", response_model=M.Run, responses={404: _ERR, 422: _ERR, 503: _ERR}, tags=["runs"])
+    @app.get("/v1/runs/{run_id}", response_model=models.Run, responses={404: _ERR, 422: _ERR, 503: _ERR}, tags=["runs"])
     def get_run(run_id: int = PathParam(ge=1, le=MAX_ID)):
         """A precompute run's progress."""
         with store().snapshot() as st:
@@ -563,7 +578,7 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
             return wst.run(run_id)
 
     cancel_doc = dict(
-        response_model=M.Run,
+        response_model=models.Run,
         responses={401: _ERR, 403: _ERR, 404: _ERR, 409: _ERR, 422: _ERR, 503: _ERR},
         dependencies=[Depends(require_token)],
         tags=["runs"],

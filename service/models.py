@@ -50,7 +50,7 @@ class Ready(BaseModel):
 
 
 class Part(BaseModel):
-    """One part type (DESIGN.md ``graspdb parts``)."""
+    """One part type, as ``graspdb parts`` lists it (docs/contracts.md, Command line)."""
 
     model_config = ConfigDict(extra="allow")
     id: str
@@ -99,12 +99,14 @@ class Finger(BaseModel):
     contact_part_m: Vec3 = Field(description="contact point in Σ_m [m]")
     normal_part: Vec3 = Field(description="inward surface normal at the contact, in Σ_m")
     force_hand_N: Vec3 = Field(description="contact force in Σ_h [N]")
-    joints: Vec5 = Field(description="q1..q5 (q1 prismatic [m], the others [rad])")
-    torques_Nm: Annotated[list[Num], Field(min_length=4, max_length=4)]
+    joints: Vec5 = Field(description="q1..q5 [m, rad, rad, rad, m] (q1 and q5 prismatic)")
+    torques_Nm: Annotated[list[Num], Field(min_length=4, max_length=4)] = Field(
+        description="Jᵀf: torques of joints 2..4 [N·m], then the force of joint 5 [N]"
+    )
 
 
 class Grasp(BaseModel):
-    """A grasp, as stored and as served (DESIGN.md), with its id in the database."""
+    """A grasp record, as stored and as served (docs/contracts.md, "The grasp record"), with its id in the database."""
 
     model_config = ConfigDict(extra="allow")
     grasp_id: int
@@ -135,7 +137,7 @@ class InputPose(BaseModel):
 
 
 class CaptureRef(BaseModel):
-    """A stereo capture folder (DESIGN.md), relative to the server's --capture-root."""
+    """A stereo capture folder (docs/contracts.md, "Stereo capture folder"), relative to the server's --capture-root."""
 
     model_config = ConfigDict(extra="forbid")
     folder: str = Field(min_length=1, max_length=4096)

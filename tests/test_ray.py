@@ -254,7 +254,7 @@ def test_cancelling_a_ray_run_ends_its_ray_job(cluster, catalog, tmp_path):
     from service.app import _stop as stop_run
 
     db = tmp_path / "g.db"
-    cmd = [sys.executable, "-m", "pipeline.cli", "precompute", str(catalog / "catalog.yaml"), "--db", str(db),
+    cmd = [sys.executable, "-m", "pipeline.precompute", str(catalog / "catalog.yaml"), "--db", str(db),
            "--max-poses", "1", "--candidates", "800", "--executor", "ray", "--address", cluster["address"]]  # fmt: skip
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, start_new_session=True, stdout=subprocess.DEVNULL,

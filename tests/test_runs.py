@@ -108,7 +108,7 @@ def test_catalog_outside_the_root_is_422(setup):
 
 
 def test_precompute_refuses_an_address_without_ray(setup, capsys):
-    from pipeline.cli import main
+    from graspdb.cli import main
 
     root, db, _ = setup
     assert main(["precompute", str(root / "cat.yaml"), "--db", str(db), "--address", "10.0.0.1:6379"]) == 2
