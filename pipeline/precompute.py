@@ -66,7 +66,7 @@ def inputs_hash(spec, hand_name: str, opt: PrecomputeOptions) -> str:
             h.update(str(f.relative_to(spec.path)).encode() + b"\0" + f.read_bytes())
     meta = {"id": spec.id, "source": spec.source, "unit": spec.unit, "mass_kg": spec.mass_kg, "density": spec.density_kg_m3,
             "friction": spec.friction, "hand": hand_name, "params": opt.params(), "code": CODE_VERSION}  # fmt: skip
-    if getattr(spec, "com_m", None) is not None:  # only when given, so the other parts' hashes stay as they were
+    if spec.com_m is not None:  # only when given, so the other parts' hashes stay as they were
         meta["com_m"] = list(spec.com_m)
     h.update(json.dumps(meta, sort_keys=True).encode())
     return h.hexdigest()[:32]
@@ -92,7 +92,7 @@ def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
         from pipeline.mesh import load_mesh_part, stable_poses
 
         part = load_mesh_part(spec.id, spec.path, spec.scale, spec.mass_kg, spec.density_kg_m3, opt.n_points,
-                              com_m=getattr(spec, "com_m", None))  # fmt: skip
+                              com_m=spec.com_m)  # fmt: skip
         geo = {
             "kind": "mesh",
             "vertices": part.mesh.vertices,
