@@ -115,6 +115,7 @@ def _print_example3(rep: dict) -> None:
         rep["ours"]["optimized_other_cap"],
     ]
     other = cols[3]["mode"]
+    lit = rep["sensitivity"]["motor torques as joint limits"]["tau_max_finger0"]
     mm = lambda v: _fmt_vec(np.array(v) * 1e3, nd=1)
     print()
     print("Example 3 optimized (Sec. 3.4: problems (44) and (45) by turns, from the initial values above)")
@@ -138,7 +139,7 @@ def _print_example3(rep: dict) -> None:
     row("exact resistance min [N]", "-", lambda c: f"{c['resist_min_N']:.2f}")
     row("grasps evaluated", "-", lambda c: f"{c['grasps_evaluated']:d}")
     print(
-        f"  (last two columns, paper scope, each gain from its own initial xi: the joint limits 1.4 N·m and f5 / 4; the cap {other!r} of eq. (28))"
+        f"  (last two columns, paper scope, each gain from its own initial xi: the joint limits {lit[0]:g} N·m and f5 = {lit[3]:g} N; the cap {other!r} of eq. (28))"
     )
     print(f"  why ours differs from the paper: {rep['choices']['why_gain']}")
 
@@ -176,7 +177,9 @@ def cmd_demo(args) -> int:
                       f"exact resistance {q['resist_min_N']:.1f} N")  # fmt: skip
     print()
     print("and the paper's Example 3 beside the paper:")
-    rep = _example3_report(8, "paper")
+    from jaxgrasp.polyhedron import DEFAULT_MODE
+
+    rep = _example3_report(8, DEFAULT_MODE)  # the catalog's polyhedron, as for the grasps above
     _print_example3(rep)
     from pipeline.inspection import write_run_recording
 
@@ -220,8 +223,11 @@ def cmd_grasps(args) -> int:
         print(json.dumps(gs, indent=2))
     else:
         for g in gs:
-            q = g["quality"]
-            print(f"pose {g['stable_pose']} rank {g['rank']:3d}  xi {q['xi_N']:7.2f} N  V* {q['margin_N']:7.2f} N  "
+            q, rb = g["quality"], g.get("robust")
+            robust = (
+                f"P(hold) {rb['p_hold']:.3f} ± {rb['p_hold_se']:.3f}  xi_q05 {rb['xi_q05_N']:6.2f} N  " if rb else ""
+            )
+            print(f"pose {g['stable_pose']} rank {g['rank']:3d}  {robust}xi {q['xi_N']:7.2f} N  V* {q['margin_N']:7.2f} N  "
                   f"resist {q['resist_min_N']:7.1f} N  q_s {[round(x * 1e3, 1) for x in g['prismatic_m']]} mm  (id {g['grasp_id']})")  # fmt: skip
         if not gs:
             print(f"{args.part_id}: no grasps stored")
@@ -342,11 +348,14 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("example3", help="reproduce the paper's Example 3 beside the paper's numbers")
     e.add_argument("--json", action="store_true", help="print JSON")
     e.add_argument("--K", type=int, default=8, help="friction-cone edges (default 8)")
+    from jaxgrasp.polyhedron import MODES
+    from pipeline.examples import EXAMPLE3_MODE
+
     e.add_argument(
         "--mode",
-        choices=("triples", "paper", "exact"),
-        default="triples",
-        help="constraint polyhedron: eq. (28) as printed (triples, default), its hull cap (paper), or exact",
+        choices=MODES,
+        default=EXAMPLE3_MODE,
+        help=f"constraint polyhedron: eq. (28) as printed (printed), its hull cap (hull) or exact (default {EXAMPLE3_MODE}: it reproduces the paper)",
     )
     e.add_argument(
         "--no-optimize", dest="optimize", action="store_false", help="forces at the initial configuration only"
