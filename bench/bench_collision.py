@@ -3,8 +3,9 @@
 Builds a catalog of the sample parts (``pipeline.samples``) plus every mesh of ``--meshes`` that
 loads as a closed solid (each scaled so that its largest extent is ``--extent-mm``, 0.5 kg,
 μ = 1), then, per part and in one process, interleaved: the part's grasps WITHOUT the check
-(``clearance_margin_m=None``, through ``pipeline.precompute._part_grasps``) and WITH it
-(``pipeline.precompute.precompute`` into a database). Reports per part and stable pose: the
+(``clearance_margin_m=None``) and WITH it (the default), both through
+``pipeline.precompute._part_grasps`` (the part's computation of ``precompute``, the records it
+stores). Reports per part and stable pose: the
 best ξ before and after, the share of feasible candidates and of optimized (stored-before)
 grasps that the check removes, and the time per pose before and after; then runs the
 independent check (``pipeline.clearance.independent_check``: trimesh's signed distance of the
@@ -20,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import io
 import json
 import os
 import sys
@@ -142,7 +142,6 @@ def main(argv=None) -> int:
     import trimesh
 
     import jaxgrasp as jg
-    from db.store import Store
     from pipeline import clearance as CLR
     from pipeline import precompute as P
     from pipeline.catalog import load_catalog
@@ -166,7 +165,6 @@ def main(argv=None) -> int:
     for s in skipped:
         print(f"  skipped {s}", flush=True)
     rows, checks, load = [], [], []
-    db = tmp / "g.db"
     for n, spec in enumerate(specs):
         load.append(os.getloadavg()[0])
         before = []
@@ -177,16 +175,10 @@ def main(argv=None) -> int:
             print(f"[{spec.id}] skipped: {exc}", flush=True)
             continue
         t_off = time.perf_counter() - t0
-        one = tmp / f"cat-{spec.id}.yaml"
-        entry = [ln for ln in (tmp / "catalog.yaml").read_text().splitlines() if f"id: {spec.id}," in ln]
-        one.write_text("hand: paper\nparts:\n" + "\n".join(entry) + "\n")
-        after: dict = {}
+        after: list = []
         t0 = time.perf_counter()
-        P.precompute(one, db, on, out=io.StringIO(), stats=after)
+        _, _, rec_on, _, _ = P._part_grasps(hand, spec, on, after)  # what precompute stores
         t_on = time.perf_counter() - t0
-        after = after.get(spec.id, [])
-        with Store(db) as st:
-            rec_on = st.grasps(spec.id) if st.part(spec.id) else []
         # the optimized grasps found without the check that it would have removed
         scene0 = CLR.part_scene(part.geometry)
         removed = {}

@@ -7,6 +7,7 @@
         unit: mm           # m (default) | mm
         mass_kg: 2.32      # optional for meshes (then density_kg_m3 is required)
         friction: 2.86     # mu between the finger pads and this part
+        com_m: [0, 0, 0.01]  # optional, meshes: centre of mass in the file's axes [m] (open meshes)
         uncertainty: {com_m: 0.004}   # optional: overrides of the top-level model
 
     uncertainty:           # optional, the defaults of every part (jaxgrasp.robust.DEFAULTS)
@@ -33,7 +34,7 @@ from pathlib import Path
 from jaxgrasp import robust
 from jaxgrasp._validate import load_yaml_mapping
 
-PART_KEYS = {"id", "mesh", "capture", "unit", "mass_kg", "density_kg_m3", "friction", "uncertainty"}
+PART_KEYS = {"id", "mesh", "capture", "unit", "mass_kg", "density_kg_m3", "friction", "uncertainty", "com_m"}
 TOP_KEYS = {"hand", "parts", "uncertainty"}
 ID_RE = re.compile(r"[a-z0-9][a-z0-9-]*")
 
@@ -54,6 +55,7 @@ class PartSpec:
     mass_kg: float | None = None
     density_kg_m3: float | None = None
     uncertainty: robust.Uncertainty | None = None  #: defaults ← catalog top level ← this part
+    com_m: tuple | None = None  #: (3,) centre of mass in the mesh file's axes [m], meshes only
 
     @property
     def scale(self) -> float:
@@ -130,9 +132,18 @@ def _part(where: str, entry, base: Path, seen: set, top_uncertainty: dict | None
     if mass is None and (source == "capture" or density is None):
         need = "mass_kg" if source == "capture" else "mass_kg or density_kg_m3"
         raise CatalogError(f"{where}: {need}: missing")
+    com = None
+    if "com_m" in entry:
+        v = entry["com_m"]
+        if source != "mesh":
+            raise CatalogError(f"{where}: com_m: only for meshes (a capture's centre of mass is estimated)")
+        if not (isinstance(v, list) and len(v) == 3 and all(
+                not isinstance(x, bool) and isinstance(x, (int, float)) and math.isfinite(x) for x in v)):  # fmt: skip
+            raise CatalogError(f"{where}: com_m: expected [x, y, z] in metres (3 finite numbers), got {v!r}")
+        com = tuple(float(x) for x in v)
     own = _uncertainty_overrides(where, entry["uncertainty"]) if "uncertainty" in entry else {}
     unc = _uncertainty(where, source, top_uncertainty or {}, own)
-    return PartSpec(pid, source, path, unit, friction, mass, density, unc)
+    return PartSpec(pid, source, path, unit, friction, mass, density, unc, com)
 
 
 def load_catalog(path) -> Catalog:
