@@ -274,3 +274,12 @@ def numpy_ellipsoid(contacts: np.ndarray, p_m: np.ndarray, margin: float) -> tup
     M = np.linalg.pinv(np_grasp_map(p_m)) @ A_e
     U, s, _ = np.linalg.svd(M)
     return s, U, float(margin) * float(s[-1])
+
+
+def robust_order_key(g: dict) -> tuple:
+    """The served order of grasp records within a stable pose (docs/contracts.md): P(hold)
+    descending, then ξ_q05 descending, then ξ descending; records without a robust field last."""
+    r = g.get("robust")
+    if r is None:
+        return (1, 0.0, 0.0, -g["quality"]["xi_N"])
+    return (0, -r["p_hold"], -r["xi_q05_N"], -g["quality"]["xi_N"])

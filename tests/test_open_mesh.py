@@ -23,6 +23,7 @@ import jaxgrasp as jg
 from db.store import Store
 from pipeline.catalog import load_catalog
 from pipeline.precompute import PrecomputeOptions, precompute
+from tests.reference import robust_order_key
 
 BOX_MM = (100.0, 60.0, 150.0)
 OPT = PrecomputeOptions(max_poses=1, yaws=(0.0,), n_candidates=800)  # the shapes of test_precompute
@@ -96,8 +97,8 @@ def test_open_box_grasps_hold_independently(batch):
         sigma, _, xi = numpy_ellipsoid(c_h, p, q["margin_N"])
         np.testing.assert_allclose(q["sigma"], sigma, rtol=1e-9)
         assert q["xi_N"] == pytest.approx(xi, rel=1e-9)
-    xi = [g["quality"]["xi_N"] for g in gs]
-    assert xi == sorted(xi, reverse=True) and [g["rank"] for g in gs] == list(range(1, len(gs) + 1))
+    keys = [robust_order_key(g) for g in gs]  # the served order (docs/contracts.md)
+    assert keys == sorted(keys) and [g["rank"] for g in gs] == list(range(1, len(gs) + 1))
 
 
 def test_com_m_in_the_catalog(tmp_path):

@@ -351,7 +351,7 @@ def test_a_version_2_store_is_migrated_and_keeps_its_grasps(tmp_path):
     con.commit()
     con.close()
     with Store(path) as st:
-        assert SCHEMA_VERSION == 3 and st.con.execute("PRAGMA user_version").fetchone()[0] == 3
+        assert SCHEMA_VERSION >= 3 and st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
         (g,) = st.grasps("p")
         assert g["tag"] == "old" and "robust" not in g  # older records have no robust field
         _store_part(st, [_rec(0, 1.0, 0.7, 0.4, "new"), _rec(0, 9.0)], h="h2")  # a record without it ranks last

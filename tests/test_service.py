@@ -32,6 +32,7 @@ from scipy.spatial.transform import Rotation
 from db.store import Store
 from service import models as M
 from service.app import FastGraspsRoute, create_app, fast_grasps_args
+from tests.reference import robust_order_key
 from tests.service_data import EMPTY, PART, box_mesh_m, db_copy, service_db
 
 TOKEN = "test-token-0123456789"
@@ -94,7 +95,8 @@ def test_grasp_pages_match_the_store(client, data):
         gk = client.get(f"/v1/parts/{PART}/grasps", params={"stable_pose": k, "limit": 500}).json()
         assert gk == [g for g in ref if g["stable_pose"] == k]
         assert [g["rank"] for g in gk] == list(range(1, len(gk) + 1))
-        assert all(np.diff([g["quality"]["xi_N"] for g in gk]) <= 0)
+        keys = [robust_order_key(g) for g in gk]
+        assert keys == sorted(keys)  # the robust order (docs/contracts.md)
     assert client.get(f"/v1/parts/{PART}/grasps", params={"stable_pose": 7}).json() == []
     one = client.get(f"/v1/grasps/{full[0]['grasp_id']}")
     assert one.status_code == 200 and one.json() == full[0]

@@ -26,6 +26,7 @@ import pytest
 
 from db.store import Store
 from graspdb.cli import build_parser
+from tests.reference import robust_order_key
 from tests.service_data import PART, db_copy, service_db
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -95,10 +96,10 @@ def _signature(recs):
 
 
 def _expected(name, recs):
-    """The served form of a set as written: by pose, then ξ descending (the store's ranking)."""
+    """The served form of a set as written: by pose, then the robust order (the store's ranking)."""
     out = []
     for pose in sorted({g["stable_pose"] for g in recs}):
-        gs = sorted((g for g in recs if g["stable_pose"] == pose), key=lambda g: -g["quality"]["xi_N"])
+        gs = sorted((g for g in recs if g["stable_pose"] == pose), key=robust_order_key)
         out += [(pose, r, round(g["quality"]["xi_N"], 9), name) for r, g in enumerate(gs, start=1)]
     return out
 
