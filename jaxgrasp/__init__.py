@@ -4,7 +4,8 @@ The paper's grasp mathematics (Nakashima et al., *Synthesis of Stable Grasp by F
 Robot Hand for Pick-and-Place of Assembling Parts*), batched in JAX:
 
 * hand model and kinematics (§2): :func:`paper_hand`, :func:`finger_fk`, :func:`finger_ik`,
-  :func:`finger_jacobian`;
+  :func:`finger_jacobian`; the hand's body and its clearance to the part and the floor
+  (issue 18): :func:`finger_links`, :func:`finger_capsules` (:mod:`jaxgrasp.collision`);
 * equilibrium (25)-(26): :func:`equilibrium`;
 * constraint polyhedra (27)-(28): :func:`friction_cone`, :func:`hull_polyhedron`,
   :func:`printed_polyhedron`, :func:`exact_polyhedron`;
@@ -21,6 +22,7 @@ Importing the package turns on float64 in JAX (see :mod:`jaxgrasp._jax`).
 
 from jaxgrasp import _jax  # noqa: F401  (float64 before anything else)
 from jaxgrasp._jax import enable_compilation_cache
+from jaxgrasp.collision import finger_capsules, finger_links
 from jaxgrasp.control import (
     ControlGains,
     estimate_error_bound,
@@ -90,9 +92,11 @@ __all__ = [
     "estimate_error_bound",
     "estimate_force",
     "exact_polyhedron",
+    "finger_capsules",
     "finger_fk",
     "finger_ik",
     "finger_jacobian",
+    "finger_links",
     "friction_cone",
     "grasp_map",
     "hull_polyhedron",

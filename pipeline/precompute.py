@@ -10,7 +10,11 @@ For each part of the catalog:
    estimated centre of mass, the observed resting pose, ``part_in_world``);
 3. per stable pose, per yaw of the part about the vertical: sampled contact candidates
    evaluated in one engine batch (:mod:`pipeline.candidates`), the best as the start;
-4. :func:`jaxgrasp.synthesize` over the pose's yaws (ranked grasps);
+4. :func:`jaxgrasp.synthesize` over the pose's yaws (ranked grasps); candidates, starts,
+   rasters and contact moves whose hand would come closer than ``clearance_margin_m`` to the
+   part or to the pose's floor are invalid (:mod:`jaxgrasp.collision`, the part's distance
+   field from :mod:`pipeline.clearance`), and every grasp is re-checked before it is stored,
+   with its smallest clearance as ``clearance_m``;
 5. :meth:`db.store.Store.replace_part`: the part's new grasp set in one transaction.
 
 Steps 2-4 are :func:`compute_part`, which an executor (:mod:`pipeline.executors`: this
@@ -36,7 +40,7 @@ import numpy as np
 
 from jaxgrasp.polyhedron import DEFAULT_MODE
 
-CODE_VERSION = "0.1.0"  #: part of the inputs hash: a new version recomputes every part
+CODE_VERSION = "0.2.0"  #: part of the inputs hash: a new version recomputes every part (0.2: collision-free grasps)
 KEEP_CANDIDATES = 1000  #: evaluated candidates stored per pose for inspection (best first)
 
 
@@ -51,6 +55,7 @@ class PrecomputeOptions:
     K: int = 8  #: friction-cone edges of the polyhedra (27)-(28)
     mode: str = DEFAULT_MODE  #: polyhedron (jaxgrasp.polyhedron.MODES); stored with the run's parameters
     extended: bool = False  #: also search p_m,y and ψ in the synthesis
+    clearance_margin_m: float | None = 0.003  #: smallest hand-part and hand-floor clearance [m]; None: no check
     rank: str = "robust"  #: order of a pose's grasps: "robust" (P(hold), then ξ_q05) or "nominal" (ξ)
 
     def __post_init__(self):
@@ -94,6 +99,7 @@ class LoadedPart:
     geometry: dict  #: for the store (kind mesh | cloud)
     part_in_world: np.ndarray | None  #: (4, 4) captures only
     mass_properties: str = "solid"  #: "solid" (a closed mesh) | "estimated" (open mesh, capture: from the hull)
+    floors: list | None = None  #: per pose, the floor in Σ_m: (up normal (3,), h), height = n·x - h
 
 
 def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
@@ -111,8 +117,12 @@ def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
             "points": part.points,
             "normals": part.normals,
         }
-        return LoadedPart(part.points, part.normals, part.mass_kg, stable_poses(part, opt.max_poses), geo, None,
-                          "estimated" if part.open_surface else "solid")  # fmt: skip
+        from pipeline.clearance import mesh_floor
+
+        poses = stable_poses(part, opt.max_poses)
+        floors = [mesh_floor(R, part.mesh.vertices) for R, _ in poses]
+        return LoadedPart(part.points, part.normals, part.mass_kg, poses, geo, None,
+                          "estimated" if part.open_surface else "solid", floors)  # fmt: skip
     from pipeline.capture import load_capture
 
     cap = load_capture(spec.path, spec.unit, spec.id)
@@ -121,7 +131,10 @@ def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
         keep = np.sort(np.random.default_rng(0).choice(len(P), opt.n_points, replace=False))
         P, N = P[keep], N[keep]
     geo = {"kind": "cloud", "vertices": cap.points_part, "faces": np.zeros((0, 3), int), "points": P, "normals": N}
-    return LoadedPart(P, N, float(spec.mass_kg), [(cap.R_rest, 1.0)], geo, cap.part_in_world, "estimated")
+    from pipeline.clearance import plane_floor
+
+    floors = [plane_floor(cap.floor, cap.com_world)]  # the bucket floor found by RANSAC
+    return LoadedPart(P, N, float(spec.mass_kg), [(cap.R_rest, 1.0)], geo, cap.part_in_world, "estimated", floors)
 
 
 def _add_robust(hand, spec, obj, optimized: list, records: list, opt: PrecomputeOptions) -> None:
@@ -138,12 +151,22 @@ def _add_robust(hand, spec, obj, optimized: list, records: list, opt: Precompute
         rec["robust"] = res.record(k)
 
 
-def _part_grasps(hand, spec, opt: PrecomputeOptions):
-    """(the loaded part, poses for the store, grasp records, candidates evaluated, candidates)."""
+def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
+    """(the loaded part, poses for the store, grasp records, candidates evaluated, candidates).
+
+    stats : if given, one dict per stable pose is appended (seconds, candidate counts, grasps
+    found and removed by the final check, best ξ) and one {"sdf_s"} for the part's field."""
     from jaxgrasp import synthesis as S
+    from jaxgrasp.collision import Collision
     from pipeline import candidates as C
+    from pipeline import clearance as CLR
 
     part = load_part(spec, opt)
+    margin = opt.clearance_margin_m
+    t_sdf = time.perf_counter()
+    scene0 = None if margin is None else CLR.part_scene(part.geometry)
+    if stats is not None:
+        stats.append({"sdf_s": time.perf_counter() - t_sdf})
     obj = S.ObjectModel(part.points, part.normals, part.mass_kg, spec.friction, name=spec.id)
     poses = part.poses
     records, n_eval, optimized = [], 0, []
@@ -152,10 +175,14 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions):
     )
     cands = {}
     for k, (R_wm, _prob) in enumerate(poses):
+        t_pose = time.perf_counter()
+        coll = None if scene0 is None else Collision(CLR.with_floor(scene0, part.floors[k]), float(margin))
+        cstats: dict = {}
         Rs, idx, p0, evs = [], [], [], []
         for yaw in opt.yaws:
             R_hm = S.rot_y(yaw) @ C.R_HW @ R_wm
-            starts, ne, ev = C.best_candidates(hand, obj, R_hm, opt.n_candidates, keep=1, K=opt.K, mode=opt.mode)
+            starts, ne, ev = C.best_candidates(hand, obj, R_hm, opt.n_candidates, keep=1, K=opt.K, mode=opt.mode,
+                                               collision=coll, stats=cstats)  # fmt: skip
             n_eval += ne
             evs.append(ev)
             if starts:
@@ -166,14 +193,25 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions):
         m = np.concatenate([e["margin_N"] for e in evs])
         keep = np.argsort(-np.where(np.isfinite(m), m, -np.inf), kind="stable")[:KEEP_CANDIDATES]
         cands[k] = {"contacts_part_m": X[keep], "margin_N": m[keep]}
-        if not Rs:
-            continue
-        res = S.synthesize(hand, obj, np.stack(Rs), np.stack(idx), np.stack(p0), (0.0, 0.0), sopt)
-        n_eval += res.stats["grasps_evaluated"]
-        hist = res.stats["history_by_orientation"]
-        for g in res.grasps:
-            records.append(dict(g.record(), stable_pose=k, history=hist.get(g.orientation)))
-            optimized.append((g, g.R_hm @ R_wm.T))
+        pose_recs, pose_opt = [], []
+        if Rs:
+            res = S.synthesize(hand, obj, np.stack(Rs), np.stack(idx), np.stack(p0), (0.0, 0.0), sopt, collision=coll)
+            n_eval += res.stats["grasps_evaluated"]
+            hist = res.stats["history_by_orientation"]
+            pose_recs = [dict(g.record(), stable_pose=k, history=hist.get(g.orientation)) for g in res.grasps]
+            pose_opt = [(g, g.R_hm @ R_wm.T) for g in res.grasps]
+        n_found = len(pose_recs)
+        if coll is not None and pose_recs:  # every grasp re-checked before it is stored
+            cl = CLR.record_clearance(hand, pose_recs, coll.scene)
+            keep = [j for j, c in enumerate(cl) if c >= coll.margin]
+            pose_recs = [dict(pose_recs[j], clearance_m=float(cl[j])) for j in keep]
+            pose_opt = [pose_opt[j] for j in keep]
+        records += pose_recs
+        optimized += pose_opt
+        if stats is not None:
+            xi = [r["quality"]["xi_N"] for r in pose_recs]
+            stats.append({"pose": k, "seconds": time.perf_counter() - t_pose, **cstats, "grasps": len(pose_recs),
+                          "removed_at_store": n_found - len(pose_recs), "best_xi_N": max(xi) if xi else None})  # fmt: skip
     _add_robust(hand, spec, obj, optimized, records, opt)
     store_poses = [{"rotation": R.tolist(), "probability": p} for R, p in poses]
     return part, store_poses, records, n_eval, cands

@@ -77,6 +77,28 @@ drives:
 #   printed object positions put it.
 # link_com: centres of mass of links 3, 4, 5 in their own frames (paper: (X3c, Y3c),
 #   (X4c, Y4c), X5c; unprinted coordinates are 0). link_mass: m3, m4, m5.
+# Collision geometry (issue 18). NOT IN THE PAPER: the paper gives the link lengths, masses and
+# centres of mass, never a width. INFERRED, chosen as realistic for links of this length and
+# these motors (RSF-5A/RSF-3A geared motors are 16-20 mm across; the joint-5 rack a few mm):
+#   link_radius: capsule radii [m] of the four segments of jaxgrasp.finger_links, in order
+#     link 2 (the q1 slide to the joint-3 axis, Z12 long): 12 mm (houses the joint-2/3 drives),
+#     link 3 (joint 3 to joint 4, X34/Y34): 10 mm,
+#     links 4-5 (joint 4 to the end of the extending link 5, q5bar = X45 + q5): 8 mm,
+#     pad holder (end of link 5 to the pad, the Y45/Z45 offsets): 5 mm.
+#   pad_radius: the pad, a disc of this radius [m] at the contact facing Z5 (10 mm, urethane).
+#     The pad touches the part: the hand within pad_patch of the contact is its contact patch and
+#     is exempt from the part clearance (not from the floor's).
+#   pad_patch: 15 mm, the distance from the contact within which the hand may touch the part:
+#     the pad disc (10 mm) and the end of the pad holder that carries it. The holder leaves the
+#     pad at 60 deg to the pad plane (Y45 = 24 mm along Z5, Z45 = 13.9 mm across), so on a flat
+#     face it is 15 sin 60 - 5 = 8 mm clear at the patch boundary; at the largest pad tilt
+#     (theta_bar = 40 deg, toward the holder) 15 sin 20 - 5 = 0.1 mm: such grasps are dropped.
+#   base_box: the finger's base (the joint-2 housing on the q1 carriage) as a box in Sigma_i0 at
+#     q1 = 0, [centre, half sizes] [m]; it moves with q1 along z_b. 40 x 30 x 40 mm about the base.
+# palm: the palm as a box in Sigma_h, [centre, half sizes] [m]: 230 x 50 x 250 mm above the base
+#   plane (Y_h from -60 to -10 mm), covering the four bases and the q1 travel of fingers 0 and 1.
+palm: [[0.049, -0.035, 0.038], [0.115, 0.025, 0.125]]
+
 # nominal_joints: the hand's nominal grasp posture; the centroid of its four pad points (FK) is
 #   the hand's working point (jaxgrasp.kinematics.working_point), where the batch centres its
 #   contact candidates. These are the joints of the paper's Example 3 initial grasp (q_s = 0,
@@ -101,6 +123,10 @@ fingers:
     base_origin: [0.018, 0.0, -0.050]
     link_mass: [0.408, 0.073, 0.081]
     link_com: [[0.022, 0.0105, 0.0], [0.0297, 0.0059, 0.0], [-0.124, 0.0, 0.0]]
+    link_radius: [0.012, 0.010, 0.008, 0.005]
+    pad_radius: 0.010
+    pad_patch: 0.015
+    base_box: [[0.0, 0.0, 0.0], [0.020, 0.015, 0.020]]
     nominal_joints: [0.0, -0.13365558427806112, -0.6587938017786812, 0.6788480439620488, -0.047268429837267756]
   - # finger 1 (contact B)
     Z12: 0.062
@@ -119,6 +145,10 @@ fingers:
     base_origin: [0.018, 0.0, 0.126]
     link_mass: [0.408, 0.073, 0.081]
     link_com: [[0.022, -0.0105, 0.0], [0.0297, -0.0059, 0.0], [-0.124, 0.0, 0.0]]
+    link_radius: [0.012, 0.010, 0.008, 0.005]
+    pad_radius: 0.010
+    pad_patch: 0.015
+    base_box: [[0.0, 0.0, 0.0], [0.020, 0.015, 0.020]]
     nominal_joints: [0.0, -0.40606412810426606, -0.07429542263114292, 0.008133747341273923, -0.050264253347695464]
   - # finger 2 (contact C)
     Z12: 0.062
@@ -137,6 +167,10 @@ fingers:
     base_origin: [-0.030, 0.0, 0.126]
     link_mass: [0.408, 0.073, 0.081]
     link_com: [[0.022, 0.0105, 0.0], [0.0297, 0.0059, 0.0], [-0.124, 0.0, 0.0]]
+    link_radius: [0.012, 0.010, 0.008, 0.005]
+    pad_radius: 0.010
+    pad_patch: 0.015
+    base_box: [[0.0, 0.0, 0.0], [0.020, 0.015, 0.020]]
     nominal_joints: [0.0, 0.6749213816542619, -0.37203884183933866, 0.49370650097073576, -0.04815955768727326]
   - # finger 3 (contact D)
     Z12: 0.062
@@ -155,4 +189,8 @@ fingers:
     base_origin: [-0.030, 0.0, -0.050]
     link_mass: [0.408, 0.073, 0.081]
     link_com: [[0.022, -0.0105, 0.0], [0.0297, -0.0059, 0.0], [-0.124, 0.0, 0.0]]
+    link_radius: [0.012, 0.010, 0.008, 0.005]
+    pad_radius: 0.010
+    pad_patch: 0.015
+    base_box: [[0.0, 0.0, 0.0], [0.020, 0.015, 0.020]]
     nominal_joints: [0.0, -0.08226672950493841, 0.9746114039448972, -0.9870842770813665, -0.031175877300070653]
