@@ -46,6 +46,7 @@ __all__ = [
     "capsule_samples",
     "grasp_clearance",
     "branch_clearance",
+    "raster_valid",
 ]
 
 #: Sample points along the four capsule segments (link 2, link 3, links 4-5, pad holder),
@@ -327,6 +328,117 @@ def finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene) -> tupl
     p_m = np.broadcast_to(np.asarray(p_m, float), (N, 3))
     part, floor = _run(_fingers_kernel, hand, (np.full(N, i, np.int32), q, R_hm, p_m), scene)
     return part, floor
+
+
+# --------------------------------------------------------------------------- reachable-area rasters
+#
+# A raster check (every IK-valid cell and branch of a reachable area, the finger's capsules
+# against the part placed at the cell) is exact and costs a full distance lookup (8 grid
+# values) at every sample point of every pair. Most pairs are far from any collision, and a
+# pair's sample points are close to those of the same branch at a nearby cell. The lookup is
+# Lipschitz (trilinear interpolation of a 1-Lipschitz grid: |∂/∂x_k| <= 1 per axis, sqrt(3)
+# inside the grid; outside it adds the distance to the grid, and the projection onto the grid
+# box is firmly nonexpansive: 2 overall), so from one representative pair per block of
+# RASTER_BLOCK² cells, lookup(x) >= lookup(x_rep) - 2·|x - x_rep| proves a pair clear with no
+# lookup of its own; only the pairs this bound does not prove are checked exactly. The result
+# is the exact check's, cell for cell (tests/test_collision.py compares them).
+
+#: Cells per side of a raster block with one representative pair per branch (its centre).
+RASTER_BLOCK = 4
+#: Lipschitz constant of :func:`sdf_lookup` (2, see above) with room for the float32 grid.
+SDF_LIPSCHITZ = 2.0 * (1.0 + 1e-6)
+#: A bound proves a pair clear only with this much to spare [m] (the exact kernel rounds differently).
+BOUND_TOL_M = 1e-9
+
+
+def _points_m(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
+    x_h, r, near_pad, _ = _samples(hand, i, q)
+    x_m = (x_h - p_m) @ R_hm
+    return x_m, r, near_pad, jnp.min(x_m @ scene.floor_n - scene.floor_h - r)
+
+
+def _rep_lookup(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
+    """A representative pair's sample points (S, 3) in Σ_m and their distance lookups (S,)."""
+    x_m, _, _, _ = _points_m(hand, i, q, R_hm, p_m, scene)
+    return x_m, sdf_lookup(scene, x_m)
+
+
+def _bounded(hand: Hand, i: int, q, R_hm, p_m, x_rep, v_rep, scene: PartScene):
+    """A lower bound of a pair's part clearance from its representative's lookups, and its
+    exact floor clearance (linear in the points: no lookup) [m]."""
+    x_m, r, near_pad, floor = _points_m(hand, i, q, R_hm, p_m, scene)
+    lb = v_rep - SDF_LIPSCHITZ * jnp.sqrt(jnp.sum((x_m - x_rep) ** 2, axis=-1)) - r
+    return jnp.min(jnp.where(near_pad, jnp.inf, lb)), floor
+
+
+_rep_kernel = jax.jit(jax.vmap(_rep_lookup, in_axes=(None, 0, 0, 0, 0, None)))
+_bound_kernel = jax.jit(jax.vmap(_bounded, in_axes=(None, 0, 0, 0, 0, 0, 0, None)))
+
+
+def raster_valid(hand: Hand, i: int, X, Z, y_h, n_h, R_hm, c_m, collision: Collision, stats: dict | None = None):
+    """The reachable-area raster of finger i with the collision check: (nx, nz) bool.
+
+    X (nx,), Z (nz,) the raster in Σ_h [m] (multiples of :data:`RASTER_BLOCK` cells), y_h its
+    height, n_h (3,) the inward normal in Σ_h; the part (orientation R_hm) is placed so that its
+    point c_m (3,) of Σ_m is at the cell. A cell is valid when some IK branch reaches it (q1 =
+    0) and clears the part and the floor by ``collision.margin``: the same mask as checking
+    every IK-valid (cell, branch) with :func:`finger_clearance`, computed with the bound
+    above. stats: if given, "pairs", "bounded" (proved clear by the bound), "floor" (proved to
+    collide by the exact floor clearance) and "exact" (checked exactly) are added."""
+    from jaxgrasp.reach import _ik_raster_jit
+
+    X, Z = np.asarray(X, float), np.asarray(Z, float)
+    q, ok = (
+        np.asarray(a)
+        for a in _ik_raster_jit(hand, i, jnp.asarray(X), jnp.asarray(Z), jnp.asarray(y_h), jnp.asarray(n_h))
+    )
+    nx, nz, _ = ok.shape
+    R = np.asarray(R_hm, float)
+    off = R @ np.asarray(c_m, float)
+    m, scene = float(collision.margin), collision.scene
+    valid = np.zeros((nx, nz), bool)
+    ix, iz, br = np.nonzero(ok)
+
+    def where(a, b):  # the part's position p_m when its point c_m is at cells (a, b)
+        return np.stack([X[a] - off[0], np.full(len(a), y_h - off[1]), Z[b] - off[2]], axis=1)
+
+    k = RASTER_BLOCK
+    rx, rz = np.minimum((ix // k) * k + k // 2, nx - 1), np.minimum((iz // k) * k + k // 2, nz - 1)
+    has_rep = ok[rx, rz, br]
+    decided = np.zeros(len(ix), bool)
+    bounded = np.zeros(len(ix), bool)
+    if len(ix):
+        B = ok.shape[2]
+        key = np.where(has_rep, (rx * nz + rz) * B + br, -1)
+        reps, inv = np.unique(key[has_rep], return_inverse=True)
+        a, rest = np.divmod(reps, nz * B)
+        b, c = np.divmod(rest, B)
+        S = len(_SEG)
+        x_rep, v_rep = np.zeros((len(ix), S, 3)), np.full((len(ix), S), -np.inf)  # no representative: no bound
+        if len(reps):
+            xr, vr = _run(_rep_kernel, hand, (np.full(len(reps), i, np.int32), q[a, b, c],
+                                              np.broadcast_to(R, (len(reps), 3, 3)), where(a, b)), scene)  # fmt: skip
+            x_rep[has_rep], v_rep[has_rep] = xr[inv], vr[inv]
+        part_lb, floor = _run(_bound_kernel, hand, (np.full(len(ix), i, np.int32), q[ix, iz, br],
+                                                    np.broadcast_to(R, (len(ix), 3, 3)), where(ix, iz), x_rep, v_rep), scene)  # fmt: skip
+        bounded = (part_lb >= m + BOUND_TOL_M) & (floor >= m + BOUND_TOL_M)
+        # the floor clearance is exact here: a pair below the margin collides whatever the part
+        decided = bounded | (floor < m - BOUND_TOL_M)
+        valid[ix[bounded], iz[bounded]] = True
+    n_exact = 0
+    for b_ in range(ok.shape[2]):  # the rest exactly, only for cells no pair has cleared yet
+        j = np.flatnonzero((br == b_) & ~decided)
+        j = j[~valid[ix[j], iz[j]]]
+        if len(j):
+            part, floor = finger_clearance(hand, i, q[ix[j], iz[j], b_], R, where(ix[j], iz[j]), scene)
+            valid[ix[j], iz[j]] |= (part >= m) & (floor >= m)
+            n_exact += len(j)
+    if stats is not None:
+        counts = (("pairs", len(ix)), ("bounded", int(bounded.sum())), ("floor", int((decided & ~bounded).sum())),
+                  ("exact", n_exact))  # fmt: skip
+        for name, v in counts:
+            stats[name] = stats.get(name, 0) + v
+    return valid
 
 
 def grasp_clearance(hand: Hand, joints, R_hm, p_m, scene: PartScene) -> dict:

@@ -110,6 +110,7 @@ def finger_area(
     step: float = 0.001,
     q1: float = 0.0,
     cell_clear=None,
+    raster=None,
 ) -> ReachArea:
     """Finger i's reachable area (29) around a contact, for the contact's normal and height.
 
@@ -124,6 +125,9 @@ def finger_area(
     collide with the part placed at that cell) is invalid, so no rectangle covers a cell
     reachable only through a collision. (At q_i1 > 0 the links past the slide and the part
     move together by q_i1 along z_b, so the q1 = 0 check holds for the shifted area.)
+    raster : optional ``f(X (nx,), Z (nz,), y_h, n_h) -> (nx, nz) bool``, the whole raster's
+    validity at once in place of the IK mask and ``cell_clear`` (the synthesis passes
+    :func:`jaxgrasp.collision.raster_valid`, the same mask as ``cell_clear`` computed faster).
     """
     check_index("i", i, N_FINGERS)
     c = as_float_array("contact_h", contact_h, (3,), batch=False)
@@ -142,7 +146,9 @@ def finger_area(
     nx, nz = -(-nx // 32) * 32, -(-nz // 32) * 32
     X = lo[0] + step * np.arange(nx)
     Z = lo[1] + step * np.arange(nz)
-    if cell_clear is None:
+    if raster is not None:
+        valid = np.asarray(raster(X, Z, float(c[1]), n), bool)
+    elif cell_clear is None:
         valid = np.asarray(
             _valid_raster_jit(hand, i, jnp.asarray(X), jnp.asarray(Z), jnp.asarray(c[1]), jnp.asarray(n))
         )

@@ -377,6 +377,7 @@ class _Problem:
         self.n_evals = 0
         self.times: dict[str, float] = {}
         self.area_cache: dict = {}
+        self.raster_stats: dict = {}
 
     def place(self, idx, R, p_y, x):
         """Contacts/normals in Σ_h, q_s, p_m for batches: idx (C,4), R (C,3,3), p_y (C,), x (C,4)."""
@@ -407,6 +408,11 @@ class _Problem:
         m = self.collision.margin
         return (part >= m) & (floor >= m)
 
+    def raster(self, i: int, R, c_m, X, Z, y_h, n_h) -> np.ndarray:
+        """A reachable-area raster with the collision check (:func:`jaxgrasp.collision.raster_valid`:
+        the same cells as :meth:`cell_clear` on every IK-valid cell and branch)."""
+        return CL.raster_valid(self.hand, i, X, Z, y_h, n_h, R, c_m, self.collision, self.raster_stats)
+
     def tick(self, stage: str, t0: float) -> float:
         t = time.perf_counter()
         self.times[stage] = self.times.get(stage, 0.0) + t - t0
@@ -428,9 +434,9 @@ def _areas(pb: _Problem, s: _Start) -> list:
         key = (i, int(s.idx[i]), s.R.tobytes(), float(s.p_y))
         area = pb.area_cache.get(key)
         if area is None or reach.containing(area, i, s.x, off[i]).size == 0:
-            clear = None if pb.collision is None else functools.partial(pb.cell_clear, i, s.R, pb.obj.points[s.idx[i]])
+            raster = None if pb.collision is None else functools.partial(pb.raster, i, s.R, pb.obj.points[s.idx[i]])
             area = reach.finger_area(pb.hand, i, ch[0, i], nh[0, i], pb.opt.reach_half_width, pb.opt.reach_step, q1[i],
-                                     cell_clear=clear)  # fmt: skip
+                                     raster=raster)  # fmt: skip
             pb.area_cache[key] = area
         out.append(area)
     return out

@@ -149,6 +149,47 @@ def test_branch_clearance_masks_and_body(sleeve):
     assert out["body_part"][2] <= ref_palm + 1e-12
 
 
+@pytest.mark.parametrize(
+    "finger, height, hits", [(0, 0.09, "part"), (1, 0.115, "part"), (2, 0.004, "floor"), (3, 0.03, "")]
+)
+def test_raster_bound_matches_the_exact_cell_check(sleeve, finger, height, hits):
+    """The reachable-area raster with the Lipschitz bound (collision.raster_valid) is the
+    exact per-(cell, branch) check, cell for cell, and the bound decides most pairs."""
+    from functools import partial
+
+    from jaxgrasp import reach
+    from jaxgrasp.kinematics import finger_fk_hand
+    from pipeline.candidates import PUSH, R_HW
+
+    m, floor, scene = sleeve
+    geo = _geometry(m, 3000)
+    N = geo["normals"] @ R_HW.T  # Σ_m -> Σ_h orientation (R_wm = I)
+    h = geo["points"] @ floor[0] - floor[1]  # height above the floor
+    # a contact facing the finger's push direction at about the given height
+    j = int(np.argmin(np.where(N @ PUSH[finger] > 0.9, np.abs(h - height), np.inf)))
+    coll = CL.Collision(scene, 0.003)
+    pad = np.asarray(finger_fk_hand(HAND, finger, np.asarray(HAND.q_nominal)[finger]))
+
+    def naive(cells_h, q):
+        part, fl = CL.finger_clearance(HAND, finger, q, R_HW, cells_h - R_HW @ geo["points"][j], scene)
+        return (part >= coll.margin) & (fl >= coll.margin)
+
+    stats: dict = {}
+    fast = partial(CL.raster_valid, HAND, finger, R_hm=R_HW, c_m=geo["points"][j], collision=coll, stats=stats)
+    a_ref = reach.finger_area(HAND, finger, pad, N[j], cell_clear=naive)
+    a_new = reach.finger_area(HAND, finger, pad, N[j], raster=fast)
+    a_ik = reach.finger_area(HAND, finger, pad, N[j])
+    v_ref, v_new, v_ik = a_ref.grid[2], a_new.grid[2], a_ik.grid[2]
+    np.testing.assert_array_equal(v_new, v_ref)
+    np.testing.assert_array_equal(a_new.boxes, a_ref.boxes)
+    assert not (v_ref & ~v_ik).any()
+    assert (v_ik & ~v_ref).any() == bool(hits)  # cells that only a collision makes invalid
+    if hits == "floor":  # a contact 4 mm above the floor: the link ends hit it everywhere
+        assert v_ref.sum() == 0 and stats["floor"] == stats["pairs"]
+    else:
+        assert v_ref.sum() > 0 and stats["bounded"] > 0.8 * stats["pairs"]
+
+
 # --------------------------------------------------------------------------- bad hand files
 
 
