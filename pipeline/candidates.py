@@ -17,14 +17,23 @@ Each candidate is placed so that its contacts' centroid sits at the hand's worki
 (:func:`jaxgrasp.kinematics.working_point`: the pads' centroid at the hand's nominal grasp
 posture, a pose it is known to reach), then evaluated exactly (IK of every branch,
 polyhedra, LP) in one batch by :func:`jaxgrasp.synthesis.evaluate`.
+
+With a collision check (issue 18) the candidates are screened before the LP batch, and drawn
+until the batch is filled: most drawn sets are not reachable by every finger at all, and of
+the reachable ones on a part near its floor or with a flange most collide, so a fixed draw
+would leave the LP batch (and the synthesis's choice of start) nearly empty. The screen is
+the exact IK (every branch) and, for the sets every finger reaches, the clearance of the
+reached branches (:func:`jaxgrasp.collision.branch_clearance`); the LP batch then gets as
+many reachable, collision-free sets as a draw without the check has reachable ones.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from jaxgrasp import collision as CL
 from jaxgrasp import synthesis
-from jaxgrasp.kinematics import working_point
+from jaxgrasp.kinematics import finger_ik_hand, working_point
 from jaxgrasp.polyhedron import DEFAULT_MODE
 
 #: Σ_h seen from a world frame with +Z up: the fingers point down (+Y_h = -Z_w), X_h = X_w.
@@ -32,6 +41,11 @@ R_WH = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 R_HW = R_WH.T
 
 PUSH = np.array([[0, 0, 1.0], [0, 0, -1.0], [0, 0, -1.0], [0, 0, 1.0]])  #: push direction of finger i in Σ_h
+#: With a collision check: at most this many draws of ``n`` candidates to fill the LP batch.
+MAX_DRAWS = 8
+#: ... and none after this many draws when none has passed the screen yet (a pose the hand
+#: cannot take without a collision, such as a thin plate lying on its floor).
+GIVE_UP_DRAWS = 3
 
 
 def sample_candidates(points_m, normals_m, R_hm, n: int = 4000, seed: int = 0, cos_max: float = 0.5):
@@ -58,6 +72,57 @@ def sample_candidates(points_m, normals_m, R_hm, n: int = 4000, seed: int = 0, c
     return cand[:n]
 
 
+def _place(hand, obj, R, cand):
+    """Contacts (C, 4, 3), inward normals (C, 4, 3) and p_m (C, 3) in Σ_h, centroid at the working point."""
+    ch_rel = np.einsum("ij,ckj->cki", R, obj.points[cand])  # contact offsets from p_m in Σ_h
+    p_m = working_point(hand) - ch_rel.mean(axis=1)
+    return p_m[:, None, :] + ch_rel, np.einsum("ij,ckj->cki", R, obj.normals[cand]), p_m
+
+
+def screen(hand, ch, nh, R, p_m, collision) -> tuple[np.ndarray, np.ndarray]:
+    """(reachable (C,), clear (C,)): every finger has a valid IK branch at q_s = 0; and one
+    that clears the part and its floor by the margin, the palm and bases too (the same
+    :func:`jaxgrasp.collision.clear_mask` as the LP batch's). Clearances are computed for the
+    reachable sets only."""
+    sols = [finger_ik_hand(hand, i, ch[:, i], nh[:, i]) for i in range(4)]
+    q = np.stack([np.asarray(s.q) for s in sols], axis=1)  # (C, 4, B, 5)
+    valid = np.stack([np.asarray(s.valid) for s in sols], axis=1)  # (C, 4, B)
+    reach = valid.any(axis=2).all(axis=1)
+    clear = np.zeros(len(ch), bool)
+    r = np.flatnonzero(reach)
+    if len(r):
+        cl = CL.branch_clearance(hand, q[r], R, p_m[r], collision.scene, valid[r])
+        clear[r] = (valid[r] & CL.clear_mask(cl, collision.margin)).any(axis=2).all(axis=1)
+    return reach, clear
+
+
+def _screened_candidates(hand, obj, R, n: int, seed: int, collision, stats):
+    """Contact sets (C, 4) that every finger reaches without a collision: draws of ``n``
+    (seeds seed, seed + 1, …) until there are as many as the first draw has reachable sets
+    (the LP batch a draw without the check would have), at most :data:`MAX_DRAWS` draws
+    (:data:`GIVE_UP_DRAWS` while none passes)."""
+    keep, seen, target, drawn = [], set(), None, 0
+    for d in range(MAX_DRAWS):
+        cand = sample_candidates(obj.points, obj.normals, R, n, seed + d)
+        cand = np.array([c for c in cand if tuple(c) not in seen], int).reshape(-1, 4)
+        if not len(cand):
+            break
+        seen.update(map(tuple, cand))
+        drawn += len(cand)
+        ch, nh, p_m = _place(hand, obj, R, cand)
+        reach, clear = screen(hand, ch, nh, R, p_m, collision)
+        if target is None:
+            target = max(1, int(reach.sum()))
+        keep.append(cand[clear])
+        got = sum(len(k) for k in keep)
+        if got >= target or (got == 0 and d + 1 >= GIVE_UP_DRAWS):
+            break
+    if stats is not None:
+        stats["drawn"] = stats.get("drawn", 0) + drawn
+    out = np.concatenate(keep) if keep else np.zeros((0, 4), int)
+    return out[: target or 0], drawn
+
+
 def best_candidates(
     hand,
     obj: synthesis.ObjectModel,
@@ -74,18 +139,21 @@ def best_candidates(
     starts is a list of (contact idx (4,), p_m (3,), V*) for the ``keep`` best with V* > -inf,
     and evaluated is {"contacts_part_m" (C,4,3) in Σ_m, "margin_N" (C,)} for every candidate.
 
-    collision : a :class:`jaxgrasp.collision.Collision`: a candidate whose hand would collide
-    with the part or its floor is dropped before the LP batch (its margin is -inf).
-    stats : if given, the counts "sampled" and "feasible" (V* > -inf) are added to it."""
-    cand = sample_candidates(obj.points, obj.normals, R_hm, n, seed)
-    if len(cand) == 0:
-        return [], 0, {"contacts_part_m": np.zeros((0, 4, 3)), "margin_N": np.zeros(0)}
+    collision : a :class:`jaxgrasp.collision.Collision`: candidates are screened (reachable and
+    collision-free, :func:`screen`) and drawn until the LP batch is filled (see the module
+    docstring); a branch that collides is invalid in the LP batch too. n_evaluated counts the
+    candidates drawn, "evaluated" holds the screened ones.
+    stats : if given, the counts "sampled" (candidates in the LP batch), "feasible" (V* > -inf)
+    and, with a collision check, "drawn" are added to it."""
     R = np.asarray(R_hm)
-    target = working_point(hand)
-    ch_rel = np.einsum("ij,ckj->cki", R, obj.points[cand])  # contact offsets from p_m in Σ_h
-    p_m = target - ch_rel.mean(axis=1)
-    ch = p_m[:, None, :] + ch_rel
-    nh = np.einsum("ij,ckj->cki", R, obj.normals[cand])
+    if collision is None:
+        cand = sample_candidates(obj.points, obj.normals, R_hm, n, seed)
+        n_drawn = len(cand)
+    else:
+        cand, n_drawn = _screened_candidates(hand, obj, R, n, seed, collision, stats)
+    if len(cand) == 0:
+        return [], n_drawn, {"contacts_part_m": np.zeros((0, 4, 3)), "margin_N": np.zeros(0)}
+    ch, nh, p_m = _place(hand, obj, R, cand)
     mg = obj.mass_kg * synthesis.G_MS2 * synthesis.GRAVITY_H
     ev = synthesis.evaluate(
         hand, ch, nh, np.zeros((len(cand), 2)), p_m, mg, obj.mu, K=K, mode=mode, collision=collision, R_hm=R
@@ -95,4 +163,4 @@ def best_candidates(
         stats["feasible"] = stats.get("feasible", 0) + int(np.isfinite(ev.margin).sum())
     order = np.argsort(-ev.margin)
     starts = [(cand[k], p_m[k], float(ev.margin[k])) for k in order[:keep] if np.isfinite(ev.margin[k])]
-    return starts, len(cand), {"contacts_part_m": obj.points[cand], "margin_N": np.asarray(ev.margin, float)}
+    return starts, n_drawn, {"contacts_part_m": obj.points[cand], "margin_N": np.asarray(ev.margin, float)}
