@@ -182,7 +182,8 @@ class SynthesisResult(NamedTuple):
     grasps: list  #: ranked :class:`Grasp` (best V first), over all orientations
     reason: str  #: "" or why nothing (or less than asked) came back
     #: grasps evaluated (LPs solved), seconds per stage, mode, K, and the best V after each
-    #: stage per orientation ("history", and "history_by_orientation" keyed by orientation)
+    #: stage per orientation ("history", and "history_by_orientation" keyed by orientation), and with a
+    #: collision check how the reachable-area raster pairs were decided ("raster_pairs")
     stats: dict
 
 
@@ -400,17 +401,10 @@ class _Problem:
         fc = _constraints(self.hand, ch, nh, qs, self.obj.mu, self.opt.K, self.opt.mode)
         return fc if self.collision is None else _collision_free(self.hand, fc, R, pm, self.collision)
 
-    def cell_clear(self, i: int, R, c_m, cells_h, q) -> np.ndarray:
-        """Reachable-area raster cells (N, 3) in Σ_h with finger i's joints there (N, 5): does the
-        finger clear the part (contact point c_m of Σ_m at the cell, orientation R) and its floor?"""
-        p = cells_h - np.asarray(R) @ np.asarray(c_m)
-        part, floor = CL.finger_clearance(self.hand, i, q, R, p, self.collision.scene)
-        m = self.collision.margin
-        return (part >= m) & (floor >= m)
-
     def raster(self, i: int, R, c_m, X, Z, y_h, n_h) -> np.ndarray:
-        """A reachable-area raster with the collision check (:func:`jaxgrasp.collision.raster_valid`:
-        the same cells as :meth:`cell_clear` on every IK-valid cell and branch)."""
+        """A reachable-area raster (X (nx,), Z (nz,) at height y_h, normal n_h in Σ_h) of finger i
+        whose cells are valid when the finger also clears the part (its point c_m at the cell,
+        orientation R) and the floor (:func:`jaxgrasp.collision.raster_valid`)."""
         return CL.raster_valid(self.hand, i, X, Z, y_h, n_h, R, c_m, self.collision, self.raster_stats)
 
     def tick(self, stage: str, t0: float) -> float:
@@ -733,5 +727,6 @@ def synthesize(
         by_orientation[o] = history
     grasps.sort(key=lambda g: -g.margin)
     stats = {"grasps_evaluated": pb.n_evals, "seconds": dict(pb.times), "total_s": time.perf_counter() - t_all,
-             "mode": opt.mode, "K": opt.K, "history": histories, "history_by_orientation": by_orientation}  # fmt: skip
+             "mode": opt.mode, "K": opt.K, "history": histories, "history_by_orientation": by_orientation,
+             "raster_pairs": dict(pb.raster_stats)}  # fmt: skip
     return SynthesisResult(grasps, "; ".join(reasons), stats)
