@@ -338,53 +338,60 @@ def finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene) -> tupl
 # pair's sample points are close to those of the same branch at a nearby cell. The lookup is
 # Lipschitz (trilinear interpolation of a 1-Lipschitz grid: |∂/∂x_k| <= 1 per axis, sqrt(3)
 # inside the grid; outside it adds the distance to the grid, and the projection onto the grid
-# box is firmly nonexpansive: 2 overall), so from one representative pair per block of
-# RASTER_BLOCK² cells, lookup(x) >= lookup(x_rep) - 2·|x - x_rep| proves a pair clear with no
-# lookup of its own; only the pairs this bound does not prove are checked exactly. The result
-# is the exact check's, cell for cell (tests/test_collision.py compares them).
+# box is firmly nonexpansive: 2 overall). So one representative pair per block of
+# RASTER_BLOCK² cells (its centre, same branch) gives, per capsule k, a bound for every pair
+# of the block: min_j (lookup(x_j) - r_j) >= min_j (lookup(x_rep,j) - r_j) - 2·max_j |x_j - x_rep,j|
+# over the capsule's samples j. It needs the pair's points (FK, no lookup) and four numbers of
+# the representative; where it proves the pair clear, no lookup of its own is made, and the
+# floor clearance (linear in the points) is exact anyway. Only the pairs neither decides are
+# checked exactly, so the result is the exact check's, cell for cell (tests/test_collision.py).
 
 #: Cells per side of a raster block with one representative pair per branch (its centre).
 RASTER_BLOCK = 4
 #: Lipschitz constant of :func:`sdf_lookup` (2, see above) with room for the float32 grid.
 SDF_LIPSCHITZ = 2.0 * (1.0 + 1e-6)
-#: A bound proves a pair clear only with this much to spare [m] (the exact kernel rounds differently).
+#: A bound decides a pair only with this much to spare [m] (the exact kernel rounds differently).
 BOUND_TOL_M = 1e-9
+_SEG_SLICES = tuple(slice(int(a), int(b)) for a, b in zip(np.cumsum((0,) + SAMPLES[:-1]), np.cumsum(SAMPLES)))
 
 
-def _points_m(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
-    x_h, r, near_pad, _ = _samples(hand, i, q)
-    x_m = (x_h - p_m) @ R_hm
-    return x_m, r, near_pad, jnp.min(x_m @ scene.floor_n - scene.floor_h - r)
+def _points_m(hand: Hand, i: int, q, R_hm, p_m):
+    x_h, r, _, _ = _samples(hand, i, q)
+    return (x_h - p_m) @ R_hm, r
 
 
-def _rep_lookup(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
-    """A representative pair's sample points (S, 3) in Σ_m and their distance lookups (S,)."""
-    x_m, _, _, _ = _points_m(hand, i, q, R_hm, p_m, scene)
-    return x_m, sdf_lookup(scene, x_m)
+def _rep_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
+    """A representative pair's part clearance per capsule (4,) [m], over all its samples (the
+    pad patch included: a lower bound of the patch-exempt value)."""
+    x_m, r = _points_m(hand, i, q, R_hm, p_m)
+    c = sdf_lookup(scene, x_m) - r
+    return jnp.stack([jnp.min(c[sl]) for sl in _SEG_SLICES])
 
 
-def _bounded(hand: Hand, i: int, q, R_hm, p_m, x_rep, v_rep, scene: PartScene):
-    """A lower bound of a pair's part clearance from its representative's lookups, and its
-    exact floor clearance (linear in the points: no lookup) [m]."""
-    x_m, r, near_pad, floor = _points_m(hand, i, q, R_hm, p_m, scene)
-    lb = v_rep - SDF_LIPSCHITZ * jnp.sqrt(jnp.sum((x_m - x_rep) ** 2, axis=-1)) - r
-    return jnp.min(jnp.where(near_pad, jnp.inf, lb)), floor
+def _bounded(hand: Hand, i: int, q, p_m, q_rep, p_rep, c_rep, R_hm, scene: PartScene):
+    """A lower bound of a pair's part clearance from its representative's (q_rep, p_rep, c_rep
+    (4,)), and the pair's exact floor clearance [m]: no distance lookup."""
+    x_m, r = _points_m(hand, i, q, R_hm, p_m)
+    x_r, _ = _points_m(hand, i, q_rep, R_hm, p_rep)
+    d = jnp.sqrt(jnp.sum((x_m - x_r) ** 2, axis=-1))
+    lb = jnp.min(jnp.stack([c_rep[k] - SDF_LIPSCHITZ * jnp.max(d[sl]) for k, sl in enumerate(_SEG_SLICES)]))
+    return lb, jnp.min(x_m @ scene.floor_n - scene.floor_h - r)
 
 
-_rep_kernel = jax.jit(jax.vmap(_rep_lookup, in_axes=(None, 0, 0, 0, 0, None)))
-_bound_kernel = jax.jit(jax.vmap(_bounded, in_axes=(None, 0, 0, 0, 0, 0, 0, None)))
+_rep_kernel = jax.jit(jax.vmap(_rep_clearance, in_axes=(None, 0, 0, 0, 0, None)))
+_bound_kernel = jax.jit(jax.vmap(_bounded, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, None)))
 
 
 def raster_valid(hand: Hand, i: int, X, Z, y_h, n_h, R_hm, c_m, collision: Collision, stats: dict | None = None):
     """The reachable-area raster of finger i with the collision check: (nx, nz) bool.
 
-    X (nx,), Z (nz,) the raster in Σ_h [m] (multiples of :data:`RASTER_BLOCK` cells), y_h its
-    height, n_h (3,) the inward normal in Σ_h; the part (orientation R_hm) is placed so that its
-    point c_m (3,) of Σ_m is at the cell. A cell is valid when some IK branch reaches it (q1 =
-    0) and clears the part and the floor by ``collision.margin``: the same mask as checking
-    every IK-valid (cell, branch) with :func:`finger_clearance`, computed with the bound
-    above. stats: if given, "pairs", "bounded" (proved clear by the bound), "floor" (proved to
-    collide by the exact floor clearance) and "exact" (checked exactly) are added."""
+    X (nx,), Z (nz,) the raster in Σ_h [m], y_h its height, n_h (3,) the inward normal in Σ_h;
+    the part (orientation R_hm) is placed so that its point c_m (3,) of Σ_m is at the cell. A
+    cell is valid when some IK branch reaches it (q1 = 0) and clears the part and the floor by
+    ``collision.margin``: the same mask as checking every IK-valid (cell, branch) with
+    :func:`finger_clearance`, computed with the bound above, branch by branch for the cells no
+    branch has cleared yet. stats: if given, "pairs", "bounded" (proved clear by the bound),
+    "floor" (proved to collide by the exact floor clearance) and "exact" are added."""
     from jaxgrasp.reach import _ik_raster_jit
 
     X, Z = np.asarray(X, float), np.asarray(Z, float)
@@ -392,51 +399,50 @@ def raster_valid(hand: Hand, i: int, X, Z, y_h, n_h, R_hm, c_m, collision: Colli
         np.asarray(a)
         for a in _ik_raster_jit(hand, i, jnp.asarray(X), jnp.asarray(Z), jnp.asarray(y_h), jnp.asarray(n_h))
     )
-    nx, nz, _ = ok.shape
+    nx, nz, B = ok.shape
     R = np.asarray(R_hm, float)
     off = R @ np.asarray(c_m, float)
     m, scene = float(collision.margin), collision.scene
     valid = np.zeros((nx, nz), bool)
-    ix, iz, br = np.nonzero(ok)
+    k = RASTER_BLOCK
+    count = {"pairs": 0, "bounded": 0, "floor": 0, "exact": 0}
 
     def where(a, b):  # the part's position p_m when its point c_m is at cells (a, b)
         return np.stack([X[a] - off[0], np.full(len(a), y_h - off[1]), Z[b] - off[2]], axis=1)
 
-    k = RASTER_BLOCK
-    rx, rz = np.minimum((ix // k) * k + k // 2, nx - 1), np.minimum((iz // k) * k + k // 2, nz - 1)
-    has_rep = ok[rx, rz, br]
-    decided = np.zeros(len(ix), bool)
-    bounded = np.zeros(len(ix), bool)
-    if len(ix):
-        B = ok.shape[2]
-        key = np.where(has_rep, (rx * nz + rz) * B + br, -1)
-        reps, inv = np.unique(key[has_rep], return_inverse=True)
-        a, rest = np.divmod(reps, nz * B)
-        b, c = np.divmod(rest, B)
-        S = len(_SEG)
-        x_rep, v_rep = np.zeros((len(ix), S, 3)), np.full((len(ix), S), -np.inf)  # no representative: no bound
-        if len(reps):
-            xr, vr = _run(_rep_kernel, hand, (np.full(len(reps), i, np.int32), q[a, b, c],
-                                              np.broadcast_to(R, (len(reps), 3, 3)), where(a, b)), scene)  # fmt: skip
-            x_rep[has_rep], v_rep[has_rep] = xr[inv], vr[inv]
-        part_lb, floor = _run(_bound_kernel, hand, (np.full(len(ix), i, np.int32), q[ix, iz, br],
-                                                    np.broadcast_to(R, (len(ix), 3, 3)), where(ix, iz), x_rep, v_rep), scene)  # fmt: skip
-        bounded = (part_lb >= m + BOUND_TOL_M) & (floor >= m + BOUND_TOL_M)
-        # the floor clearance is exact here: a pair below the margin collides whatever the part
-        decided = bounded | (floor < m - BOUND_TOL_M)
-        valid[ix[bounded], iz[bounded]] = True
-    n_exact = 0
-    for b_ in range(ok.shape[2]):  # the rest exactly, only for cells no pair has cleared yet
-        j = np.flatnonzero((br == b_) & ~decided)
-        j = j[~valid[ix[j], iz[j]]]
+    def rows(n):
+        return np.full(n, i, np.int32), np.broadcast_to(R, (n, 3, 3))
+
+    for br in range(B):
+        ix, iz = np.nonzero(ok[:, :, br] & ~valid)
+        if not len(ix):
+            continue
+        count["pairs"] += len(ix)
+        rx, rz = np.minimum((ix // k) * k + k // 2, nx - 1), np.minimum((iz // k) * k + k // 2, nz - 1)
+        has = ok[rx, rz, br]
+        keys, inv = np.unique((rx * nz + rz)[has], return_inverse=True)
+        a, b = np.divmod(keys, nz)
+        c_rep = np.full((len(ix), 4), -np.inf)  # no representative: no bound
+        if len(keys):
+            fi, Rs = rows(len(keys))
+            (c,) = _run(_rep_kernel, hand, (fi, q[a, b, br], Rs, where(a, b)), scene)
+            c_rep[has] = c[inv]
+        q_rep, p_rep = q[ix, iz, br].copy(), where(ix, iz)
+        q_rep[has], p_rep[has] = q[rx[has], rz[has], br], where(rx[has], rz[has])
+        fi, Rs = rows(len(ix))
+        lb, floor = _run(_bound_kernel, hand, (fi, q[ix, iz, br], where(ix, iz), q_rep, p_rep, c_rep, Rs), scene)
+        good = (lb >= m + BOUND_TOL_M) & (floor >= m + BOUND_TOL_M)
+        bad = floor < m - BOUND_TOL_M  # exact: a pair below the floor margin collides whatever the part
+        valid[ix[good], iz[good]] = True
+        j = np.flatnonzero(~good & ~bad)
         if len(j):
-            part, floor = finger_clearance(hand, i, q[ix[j], iz[j], b_], R, where(ix[j], iz[j]), scene)
-            valid[ix[j], iz[j]] |= (part >= m) & (floor >= m)
-            n_exact += len(j)
+            part, fl = finger_clearance(hand, i, q[ix[j], iz[j], br], R, where(ix[j], iz[j]), scene)
+            valid[ix[j], iz[j]] |= (part >= m) & (fl >= m)
+        count["bounded"] += int(good.sum())
+        count["floor"] += int(bad.sum())
+        count["exact"] += len(j)
     if stats is not None:
-        counts = (("pairs", len(ix)), ("bounded", int(bounded.sum())), ("floor", int((decided & ~bounded).sum())),
-                  ("exact", n_exact))  # fmt: skip
-        for name, v in counts:
+        for name, v in count.items():
             stats[name] = stats.get(name, 0) + v
     return valid
 

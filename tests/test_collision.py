@@ -187,7 +187,7 @@ def test_raster_bound_matches_the_exact_cell_check(sleeve, finger, height, hits)
     if hits == "floor":  # a contact 4 mm above the floor: the link ends hit it everywhere
         assert v_ref.sum() == 0 and stats["floor"] == stats["pairs"]
     else:
-        assert v_ref.sum() > 0 and stats["bounded"] > 0.8 * stats["pairs"]
+        assert v_ref.sum() > 0 and stats["bounded"] > 0.6 * stats["pairs"]
 
 
 # --------------------------------------------------------------------------- bad hand files
