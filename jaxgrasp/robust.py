@@ -270,64 +270,145 @@ def _sample_one(pose: GraspPose, patch_p, patch_n, spacing, R_hw, mass_mg, mu, s
     return ch, nh, on, com_h, mass_mg * f_m * jnp.array([0.0, 1.0, 0.0]), mu * f_mu
 
 
-@functools.cache
-def _sample_batch():
-    one = jax.vmap(_sample_one, in_axes=(None, None, None, None, None, None, None, None, 0))  # samples
-    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, None, None, None, None)))  # grasps
-
-
 def surface_patches(points_m, normals_m, contacts_m, normals_plan):
     """Per planned contact, the PATCH nearest surface samples with a compatible normal.
 
     points_m, normals_m (P, 3): the part's surface samples in Σ_m; contacts_m, normals_plan
     (G, 4, 3). Returns patch points, normals (G, 4, PATCH, 3) (padded by repeating the
-    nearest) and the sample spacing (G, 4) [m]: the median nearest-neighbour distance in the
-    patch."""
+    nearest) and the sample spacing (G, 4) [m]: the median nearest-neighbour distance among
+    the patch's distinct points (0 when it has one).
+
+    All contacts at once (numpy): a (C, P) distance matrix with the incompatible samples at
+    +inf, the PATCH smallest by a partition and a stable sort (ties by sample index), and
+    each patch's (PATCH, PATCH) distances. Repeated (contact, normal) pairs, e.g. one contact
+    set at many placements, are searched once."""
     P = as_float_array("points_m", points_m, (3,))
     N = as_float_array("normals_m", normals_m, (3,))
-    c = as_float_array("contacts_m", contacts_m, (4, 3)).reshape(-1, 3)
-    nc = as_float_array("normals_plan", normals_plan, (4, 3)).reshape(-1, 3)
-    out_p = np.zeros((len(c), PATCH, 3))
-    out_n = np.zeros((len(c), PATCH, 3))
-    spacing = np.zeros(len(c))
-    for j in range(len(c)):
-        cand = np.flatnonzero(N @ nc[j] >= COS_COMPATIBLE)
-        if cand.size == 0:
-            cand = np.array([int(np.argmin(np.linalg.norm(P - c[j], axis=1)))])
-        d = np.linalg.norm(P[cand] - c[j], axis=1)
-        keep = cand[np.argsort(d, kind="stable")[:PATCH]]
-        keep = np.concatenate([keep, np.full(PATCH - len(keep), keep[0])])
-        out_p[j], out_n[j] = P[keep], N[keep]
-        uniq = np.unique(P[keep], axis=0)
-        if len(uniq) > 1:
-            D = np.linalg.norm(uniq[:, None] - uniq[None], axis=-1)
-            np.fill_diagonal(D, np.inf)
-            spacing[j] = float(np.median(D.min(axis=1)))
+    c_all = as_float_array("contacts_m", contacts_m, (4, 3)).reshape(-1, 3)
+    nc_all = as_float_array("normals_plan", normals_plan, (4, 3)).reshape(-1, 3)
+    key, inv = np.unique(np.concatenate([c_all, nc_all], axis=1), axis=0, return_inverse=True)
+    c, nc = key[:, :3], key[:, 3:]
+    C, npts = len(c), len(P)
+    compat = (nc @ N.T) >= COS_COMPATIBLE  # (C, P)
+    d = np.linalg.norm(P[None, :, :] - c[:, None, :], axis=-1)
+    # A contact without a compatible sample keeps the nearest sample of any normal.
+    none = ~compat.any(axis=1)
+    compat[np.flatnonzero(none), np.argmin(d[none], axis=1)] = True
+    n_compat = compat.sum(axis=1)
+    d = np.where(compat, d, np.inf)
+    k = min(PATCH, npts)
+    # The k nearest, ties by sample index (as a stable sort of all would take them): every
+    # sample nearer than the k-th distance, then the lowest-indexed of those at it.
+    kth = np.partition(d, k - 1, axis=1)[:, k - 1 : k]
+    below = d < kth
+    at = (d == kth) & (np.cumsum(d == kth, axis=1) <= k - below.sum(axis=1, keepdims=True))
+    part = np.nonzero(below | at)[1].reshape(C, k)
+    keep = np.take_along_axis(part, np.argsort(np.take_along_axis(d, part, axis=1), axis=1, kind="stable"), axis=1)
+    # Fewer than PATCH compatible samples: pad by repeating the nearest.
+    slot = np.arange(PATCH)[None, :]
+    keep = np.concatenate([keep, np.zeros((C, PATCH - k), keep.dtype)], axis=1)
+    keep = np.where(slot < n_compat[:, None], keep, keep[:, :1])
+    out_p, out_n = P[keep], N[keep]  # (C, PATCH, 3)
+    D = np.linalg.norm(out_p[:, :, None, :] - out_p[:, None, :, :], axis=-1)  # (C, PATCH, PATCH)
+    same = D == 0.0
+    first = ~np.any(np.tril(same, -1), axis=2)  # the first occurrence of each distinct point
+    D = np.where(same, np.inf, D)
+    nn = np.where(first, D.min(axis=2), np.nan)
+    n_distinct = first.sum(axis=1)
+    spacing = np.zeros(C)
+    many = n_distinct > 1
+    if many.any():
+        spacing[many] = np.nanmedian(nn[many], axis=1)
     lead = np.shape(contacts_m)[:-2]
-    return out_p.reshape(lead + (4, PATCH, 3)), out_n.reshape(lead + (4, PATCH, 3)), spacing.reshape(lead + (4,))
+    return (
+        out_p[inv].reshape(lead + (4, PATCH, 3)),
+        out_n[inv].reshape(lead + (4, PATCH, 3)),
+        spacing[inv].reshape(lead + (4,)),
+    )
+
+
+def _row(hand, stack, patch_p, patch_n, spacing, R_hw, branches, mass_mg, mu, sig, z, g, s, K: int, mode: str):
+    """Sample s of grasp g (traceable): its configuration (:func:`_sample_one`) and the
+    finger constraints at the grasp's nominal IK branches (:func:`_branch_constraints`)."""
+    pose = jax.tree_util.tree_map(lambda a: a[g], stack)
+    cfg = _sample_one(pose, patch_p[g], patch_n[g], spacing[g], R_hw[g], mass_mg, mu, sig, z[s])
+    ch, nh, _, _, _, mu_s = cfg
+    return cfg, _branch_constraints(hand, ch, nh, pose.q_s, mu_s, branches[g], K, mode)
+
+
+@functools.cache
+def _rows_batch(K: int, mode: str, parallel: bool):
+    """:func:`_row` over rows (g, s), one program: the sampled configurations never leave the
+    device before their polyhedra are built. ``parallel``: pmapped over the local CPU
+    devices (row indices (devices, rows/devices); the per-grasp arrays are replicated)."""
+    f = jax.vmap(
+        lambda *a: _row(*a, K, mode), in_axes=(None,) * 11 + (0, 0)
+    )  # hand, stack, patches, normals, spacing, R_hw, branches, m·g, μ, σ, z: shared; g, s: per row
+    if parallel:
+        return jax.pmap(f, in_axes=(None,) * 11 + (0, 0))
+    return jax.jit(f)
+
+
+def _pad_lead(x: np.ndarray, n: int) -> np.ndarray:
+    """x padded along axis 0 to n by repeating its first element (a valid problem)."""
+    return np.concatenate([x, np.broadcast_to(x[:1], (n - len(x),) + x.shape[1:])]) if n > len(x) else x
+
+
+def _sampled_rows(hand, stack: GraspPose, points_m, normals_m, branches, mass_kg, mu, u: Uncertainty, R_hw, K, mode):
+    """Every sample of G grasps as one device batch: (configurations, finger constraints), as
+    numpy with leading axis G·N (row g·N + s), the constraints' branch axis of length 1.
+
+    Shapes are bucketed (grasps and samples to :func:`bucket_size`, the rows too) so parts
+    with other grasp counts reuse the compiled program; padding repeats the first element."""
+    from jaxgrasp.synthesis import G_MS2
+
+    G, N = len(stack.p_m), u.samples
+    patch_p, patch_n, spacing = surface_patches(points_m, normals_m, stack.contacts_m, stack.normals_m)
+    R_hw = np.broadcast_to(np.asarray(R_HW_CELL if R_hw is None else R_hw, float), (G, 3, 3))
+    gb, sb = bucket_size(G, minimum=8), bucket_size(N, minimum=8)
+    shared = (
+        jax.tree_util.tree_map(lambda a: _pad_lead(np.asarray(a, float), gb), stack),
+        *(_pad_lead(np.asarray(a), gb) for a in (patch_p, patch_n, spacing, R_hw, np.asarray(branches, np.int64))),
+        np.float64(mass_kg * G_MS2),
+        np.float64(mu),
+        tuple(
+            np.asarray(v, np.float64)
+            for v in (u.position_m, u.rotation_rad, u.friction_rel, u.mass_rel, u.com_m, u.contact_m)
+        ),
+        _pad_lead(draws(u), sb),
+    )
+    M = G * N
+    mb = bucket_size(M, minimum=8)
+    g_idx = _pad_lead(np.repeat(np.arange(G), N), mb)
+    s_idx = _pad_lead(np.tile(np.arange(N), G), mb)
+    devs = jax.local_devices()
+    nd = len(devs)
+    if nd > 1 and devs[0].platform == "cpu" and mb % nd == 0 and mb >= 256:
+        out = _rows_batch(K, mode, True)(hand, *shared, g_idx.reshape(nd, -1), s_idx.reshape(nd, -1))
+        out = jax.tree_util.tree_map(lambda a: np.asarray(a).reshape((mb,) + a.shape[2:])[:M], out)
+    else:
+        out = jax.tree_util.tree_map(
+            lambda a: np.asarray(a)[:M], _rows_batch(K, mode, False)(hand, *shared, g_idx, s_idx)
+        )
+    return out
 
 
 def sample_configurations(poses, points_m, normals_m, mass_kg, mu, u: Uncertainty, R_hw=None) -> dict:
     """The sampled configurations of G grasps (one batch), as numpy:
     contacts_h, normals_h (G, N, 4, 3), on_surface (G, N, 4), com_h (G, N, 3), mg_h (G, N, 3),
     mu (G, N). ``poses``: a list of :class:`GraspPose` (or grasps/records, see :func:`pose_of`);
-    R_hw (3, 3) or (G, 3, 3) world → hand per grasp (default :data:`R_HW_CELL`)."""
-    from jaxgrasp.synthesis import G_MS2
+    R_hw (3, 3) or (G, 3, 3) world → hand per grasp (default :data:`R_HW_CELL`). (Computed
+    with the polyhedra of the paper hand's branch 0, which are dropped.)"""
+    import jaxgrasp as jg
 
     ps = [p if isinstance(p, GraspPose) else pose_of(p) for p in poses]
-    G = len(ps)
+    G, N = len(ps), u.samples
     stack = GraspPose(*(np.stack([np.asarray(getattr(p, f), float) for p in ps]) for f in GraspPose._fields))
-    patch_p, patch_n, spacing = surface_patches(points_m, normals_m, stack.contacts_m, stack.normals_m)
-    R_hw = np.broadcast_to(np.asarray(R_HW_CELL if R_hw is None else R_hw, float), (G, 3, 3))
-    sig = tuple(
-        jnp.asarray(v, jnp.float64)
-        for v in (u.position_m, u.rotation_rad, u.friction_rel, u.mass_rel, u.com_m, u.contact_m)
-    )
-    out = _sample_batch()(
-        stack, patch_p, patch_n, spacing, R_hw, jnp.float64(mass_kg * G_MS2), jnp.float64(mu), sig, draws(u)
+    cfg, _ = _sampled_rows(
+        jg.paper_hand(), stack, points_m, normals_m, np.zeros((G, 4), int), mass_kg, mu, u, R_hw, 8, "exact"
     )
     keys = ("contacts_h", "normals_h", "on_surface", "com_h", "mg_h", "mu")
-    return {k: np.asarray(v) for k, v in zip(keys, out)}
+    return {k: v.reshape((G, N) + v.shape[1:]) for k, v in zip(keys, cfg)}
 
 
 # ----------------------------------------------------------------------------------------
@@ -362,14 +443,19 @@ def _branch_constraints(hand: Hand, contacts_h, normals_h, q_s, mu, branches, K:
     return FingerConstraints(*(jnp.stack(x) for x in zip(*parts)))
 
 
-@functools.cache
-def _fc_batch_branch(K: int, mode: str):
-    return jax.jit(
-        jax.vmap(
-            lambda hand, c, n, qs, mu, br: _branch_constraints(hand, c, n, qs, mu, br, K, mode),
-            in_axes=(None, 0, 0, 0, 0, 0),
-        )
-    )
+def _finish_rows(fc, contacts_h, com_h, mg_h, branches=None):
+    """V* (one LP batch over the reachable rows) and ξ of M configurations whose constraints
+    ``fc`` are built. Returns (reachable, margin, xi, branches) as :func:`evaluate_rows`."""
+    from jaxgrasp.synthesis import _solve_rows
+
+    M = len(contacts_h)
+    ev = _solve_rows(fc, np.repeat(np.arange(M)[:, None], 4, axis=1), contacts_h, com_h, np.asarray(mg_h, float))
+    br = ev.branches if branches is None else np.asarray(branches)
+    xi = np.full(M, -np.inf)
+    ok = np.isfinite(ev.margin)
+    if ok.any():
+        xi[ok] = np.asarray(disturbance_ellipsoid(contacts_h[ok], com_h[ok], ev.margin[ok]).xi)
+    return ev.reachable, ev.margin, xi, br
 
 
 def evaluate_rows(
@@ -381,7 +467,7 @@ def evaluate_rows(
     branches (M, 4) int fixes every finger's IK branch (None: the best combination of all).
     Returns (reachable (M,) bool, margin (M,) [N], xi (M,) [N], branches (M, 4)); margin and
     xi are -inf where some finger has no valid IK branch (or not the fixed one)."""
-    from jaxgrasp.synthesis import SynthesisOptions, _pad_rows, _solve_rows
+    from jaxgrasp.synthesis import SynthesisOptions, _pad_rows
 
     mode = check_mode(SynthesisOptions.mode if mode is None else mode)
     M = len(contacts_h)
@@ -392,13 +478,17 @@ def evaluate_rows(
     else:
         fc = _fc_batch_branch(K, mode)(hand, *args, _pad_rows(np.asarray(branches, np.int64), nb))
     fc = jax.tree_util.tree_map(lambda a: np.asarray(a)[:M], fc)
-    ev = _solve_rows(fc, np.repeat(np.arange(M)[:, None], 4, axis=1), contacts_h, com_h, np.asarray(mg_h, float))
-    br = ev.branches if branches is None else np.asarray(branches)
-    xi = np.full(M, -np.inf)
-    ok = np.isfinite(ev.margin)
-    if ok.any():
-        xi[ok] = np.asarray(disturbance_ellipsoid(contacts_h[ok], com_h[ok], ev.margin[ok]).xi)
-    return ev.reachable, ev.margin, xi, br
+    return _finish_rows(fc, np.asarray(contacts_h, float), np.asarray(com_h, float), mg_h, branches)
+
+
+@functools.cache
+def _fc_batch_branch(K: int, mode: str):
+    return jax.jit(
+        jax.vmap(
+            lambda hand, c, n, qs, mu, br: _branch_constraints(hand, c, n, qs, mu, br, K, mode),
+            in_axes=(None, 0, 0, 0, 0, 0),
+        )
+    )
 
 
 def robust_evaluate(
@@ -413,15 +503,15 @@ def robust_evaluate(
     K: int = 8,
     mode: str | None = None,
 ) -> RobustResult:
-    """The robust metric of G grasps of one part: every sample of every grasp and the G
-    nominal configurations in one engine batch (see the module docstring for the model).
+    """The robust metric of G grasps of one part: the G nominal configurations in one engine
+    batch, then every sample of every grasp in one (see the module docstring for the model).
 
     poses : G grasps (:class:`GraspPose`, :class:`jaxgrasp.Grasp` or stored records);
     points_m, normals_m (P, 3) the part's surface samples in Σ_m (inward normals);
     mass_kg, mu : the nominal mass and friction;  u : the model (:func:`uncertainty`);
     R_hw : (3, 3) or (G, 3, 3) world → hand rotation of each grasp (default :data:`R_HW_CELL`).
     """
-    from jaxgrasp.synthesis import G_MS2, GRAVITY_H
+    from jaxgrasp.synthesis import G_MS2, GRAVITY_H, SynthesisOptions
 
     if not isinstance(u, Uncertainty):
         raise ValueError(
@@ -430,6 +520,7 @@ def robust_evaluate(
     for name, v in (("mass_kg", mass_kg), ("mu", mu)):
         if not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
+    mode = check_mode(SynthesisOptions.mode if mode is None else mode)
     ps = [p if isinstance(p, GraspPose) else pose_of(p) for p in poses]
     G, N = len(ps), u.samples
     if G == 0:
@@ -437,27 +528,24 @@ def robust_evaluate(
         e = np.zeros((0, N))
         return RobustResult(z, z, z, z, z, np.zeros((0, 4), int), e.astype(bool), e.astype(bool), e, e,
                             np.zeros((0, N, 4, 3)), np.zeros((0, N, 4, 3)), np.zeros((0, N, 3)), np.zeros((0, N, 3)), e, N)  # fmt: skip
-    sc = sample_configurations(ps, points_m, normals_m, mass_kg, mu, u, R_hw)
+    stack = GraspPose(*(np.stack([np.asarray(getattr(p, f), float) for p in ps]) for f in GraspPose._fields))
     # The nominal configurations, placed exactly as the synthesis does, at the best IK-branch
     # combination; the samples keep those branches: the hand closes with its planned arm
     # configuration, it does not re-plan elbows for an error it does not know.
     nom_c = np.stack([p.p_m + p.contacts_m @ p.R_hm.T for p in ps])
     nom_n = np.stack([p.normals_m @ p.R_hm.T for p in ps])
-    nom_pm = np.stack([p.p_m for p in ps])
-    qs = np.stack([p.q_s for p in ps])
     mg0 = np.broadcast_to(mass_kg * G_MS2 * GRAVITY_H, (G, 3))
-    _, nom_margin, nom_xi, nom_br = evaluate_rows(hand, nom_c, nom_n, qs, nom_pm, mg0, np.full(G, float(mu)), K, mode)
-    rows = (
-        sc["contacts_h"].reshape(-1, 4, 3),
-        sc["normals_h"].reshape(-1, 4, 3),
-        np.repeat(qs, N, axis=0),
-        sc["com_h"].reshape(-1, 3),
-        sc["mg_h"].reshape(-1, 3),
-        sc["mu"].reshape(-1),
+    _, nom_margin, nom_xi, nom_br = evaluate_rows(
+        hand, nom_c, nom_n, stack.q_s, stack.p_m, mg0, np.full(G, float(mu)), K, mode
     )
-    reach, margin, xi, _ = evaluate_rows(hand, *rows, K=K, mode=mode, branches=np.repeat(nom_br, N, axis=0))
-    on = sc["on_surface"].all(axis=-1) & np.isfinite(nom_margin)[:, None]
-    r = reach.reshape(G, N) & on
+    cfg, fc = _sampled_rows(hand, stack, points_m, normals_m, nom_br, mass_kg, mu, u, R_hw, K, mode)
+    ch, nh, on_f, com_h, mg_h, mu_s = cfg
+    # A sample off the surface, or of a grasp that does not reach at its nominal
+    # configuration, holds nowhere: no LP for it.
+    on = on_f.all(axis=-1) & np.repeat(np.isfinite(nom_margin), N)
+    fc = fc._replace(valid=fc.valid & on[:, None, None])
+    reach, margin, xi, _ = _finish_rows(fc, ch, com_h, mg_h, branches=np.zeros((G * N, 4), int))
+    r = reach.reshape(G, N)
     m = np.where(r, margin.reshape(G, N), -np.inf)
     x = np.where(r, xi.reshape(G, N), -np.inf)
     holds = r & (m > 0)
@@ -474,11 +562,11 @@ def robust_evaluate(
         reachable=r,
         margin=m,
         xi=x,
-        contacts_h=sc["contacts_h"],
-        normals_h=sc["normals_h"],
-        com_h=sc["com_h"],
-        mg_h=sc["mg_h"],
-        mu=sc["mu"],
+        contacts_h=ch.reshape(G, N, 4, 3),
+        normals_h=nh.reshape(G, N, 4, 3),
+        com_h=com_h.reshape(G, N, 3),
+        mg_h=mg_h.reshape(G, N, 3),
+        mu=mu_s.reshape(G, N),
         samples=N,
     )
 
