@@ -58,7 +58,18 @@ from jaxgrasp.ellipsoid import disturbance_ellipsoid
 from jaxgrasp.equilibrium import skew
 from jaxgrasp.grasp import FingerConstraints, finger_constraints
 from jaxgrasp.hand import Hand
-from jaxgrasp.kinematics import _finger, _ik, _jacobian
+from jaxgrasp.kinematics import (
+    IK_TOL,
+    _finger,
+    _fk,
+    _frames,
+    _jacobian,
+    _safe_acos,
+    _safe_atan2,
+    _safe_norm,
+    _unit,
+    _wrap,
+)
 from jaxgrasp.lp import bucket_size
 from jaxgrasp.polyhedron import ONE_FINGER, check_mode
 
@@ -426,6 +437,49 @@ def _fc_batch_mu(K: int, mode: str):
     )
 
 
+def _ik_branch(F, p, n, q1, k):
+    """:func:`jaxgrasp.kinematics._ik` of one branch k (traced int): (q (5,), valid ()).
+
+    The same closed form and checks, evaluated for branch k = 2·b2 + b4 only (the samples
+    keep their grasp's branch, and the four branches' checks were a third of the batch)."""
+    n = _unit(n)
+    px, py, pz = p[0], p[1], p[2]
+    nx, ny, nz = n[0], n[1], n[2]
+    s2_sign = jnp.where(k // 2 == 0, 1.0, -1.0)
+    s4_sign = jnp.where(k % 2 == 0, 1.0, -1.0)
+    dz = pz - q1
+    r = _safe_norm(jnp.stack([px, dz]))
+    arg2 = F.z45 / jnp.where(r > 0, r, 1.0)
+    ok2 = (r > 0) & (jnp.abs(arg2) <= 1.0)
+    q2 = _wrap(_safe_atan2(px, -dz) + s2_sign * _safe_acos(arg2))
+    c2, s2 = jnp.cos(q2), jnp.sin(q2)
+    w = nx * c2 + nz * s2
+    q34 = _safe_atan2(-F.s * ny, F.s * w)
+    c34, s34 = jnp.cos(q34), jnp.sin(q34)
+    a = c2 * px + s2 * dz
+    yy = py - F.z12
+    arg4 = (a * c34 - yy * s34 - F.y45) / jnp.hypot(F.x34, F.y34)
+    ok4 = jnp.abs(arg4) <= 1.0
+    q4 = _wrap(-jnp.arctan2(F.x34, F.y34) + s4_sign * _safe_acos(arg4))
+    q3 = _wrap(q34 - q4)
+    q5 = a * s34 + yy * c34 - F.x34 * jnp.cos(q4) - F.y34 * jnp.sin(q4) - F.x45
+    q = jnp.stack([q1, q2, q3, q4, q5])
+    x5, z5 = _frames(F, q)
+    tol = IK_TOL
+    valid = (
+        ok2
+        & ok4
+        & jnp.all((q >= F.lo - tol) & (q <= F.hi + tol))
+        & (jnp.abs(q[2] + q[3]) <= F.q34_max + tol)
+        & (jnp.abs(jnp.sum(x5 * n)) <= tol)
+        & (jnp.sum(z5 * n) >= F.cos_tb - 1e-12)
+        & (_safe_norm(_fk(F, q) - p) <= tol)
+        & jnp.all(jnp.isfinite(q))
+        & (_safe_norm(n) > 0)
+    )
+    return jnp.where(valid, q, 0.5 * (F.lo + F.hi)), valid
+
+
 def _branch_constraints(hand: Hand, contacts_h, normals_h, q_s, mu, branches, K: int, mode: str) -> FingerConstraints:
     """:func:`finger_constraints` of one configuration at one IK branch per finger (branches
     (4,) int, traced): the IK of all branches (cheap), the Jacobian and the polyhedron of the
@@ -435,8 +489,7 @@ def _branch_constraints(hand: Hand, contacts_h, normals_h, q_s, mu, branches, K:
         F = _finger(hand, i)
         R, o = hand.R_h_i0[i], hand.p_h_i0[i]
         q1 = q_s[i] if i < 2 else jnp.zeros((), contacts_h.dtype)
-        sol = _ik(F, (contacts_h[i] - o) @ R, normals_h[i] @ R, q1)
-        q, valid = sol.q[branches[i]], sol.valid[branches[i]]
+        q, valid = _ik_branch(F, (contacts_h[i] - o) @ R, normals_h[i] @ R, q1, branches[i])
         JT = _jacobian(F, q)[:, 1:].T @ R.T  # (4, 3): τ from f in Σ_h
         A, b = ONE_FINGER[mode](normals_h[i], mu, JT, F.tau_max, K)
         parts.append((q[None], valid[None], JT[None], A[None], b[None]))
