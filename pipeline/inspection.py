@@ -34,9 +34,22 @@ each part ``P = /parts/<part_id>`` (timeline ``grasp``: the k-th best grasp list
     P/hand/object_area          LineStrips3D: outline of the object area (eq. 32) in the plane
                                 Y_h = p_m,y: the centre-of-mass positions (X_h, Z_h) at which every
                                 finger reaches its contact (same orientation, q_s, normals)
+    P/hand/robust/holding       Points3D: the contacts of the grasp's robust samples
+                                (jaxgrasp.robust) that hold, in green; the sampled part is
+                                displaced, so they scatter around the planned contacts
+    P/hand/robust/failing       Points3D: those of the samples that do not hold, in red
+    P/robust/xi_N               BarChart on ``grasp``: histogram of the samples' ξ [N] (a sample
+                                that does not hold counts as 0 N), bins in P/grasp's text
     P/grasp                     TextDocument (markdown): the grasp's record in short
     P/xi_N                      Scalars on ``grasp``: ξ of the k-th grasp (the part's ξ distribution)
     P/history/V_N/grasp-<k>     Scalars on ``iteration``: the stored V per synthesis stage
+
+The 3-D view opens framed on the part of the best grasp, with the polyhedra and the ellipsoid
+hidden (at FORCE_SCALE_M_PER_N they are larger than the part), and the candidates and the link
+capsules too (:data:`HIDDEN_AT_FIRST`; a click on their eye in the viewer's blueprint panel
+shows them): the part, contacts, forces, fingers and robust samples come first.
+The robust samples use the uncertainty model stored with the part's run (its catalog's; the
+defaults of jaxgrasp.robust for stores written before it was stored).
 
 The scene entities carry both timelines (grasp = k, iteration = 0, logged worst first), so on
 the ``iteration`` timeline the 3-D view shows the best grasp beside the history curves.
@@ -300,10 +313,13 @@ def _rr():
     return rr, rrb
 
 
-def blueprint(part_ids: list[str], run: bool):
-    """The layout: one tab per part (3-D grasp view | V history over the stages, ξ per grasp
-    and the grasp's summary) and, for a run, a first tab with the bar chart of the best ξ per
-    part beside every part's ξ distribution."""
+def blueprint(part_ids: list[str], run: bool, frames: dict | None = None):
+    """The layout: one tab per part (3-D grasp view | V history over the stages, ξ per grasp,
+    the ξ distribution of the grasp's robust samples and the grasp's summary) and, for a run, a
+    first tab with the bar chart of the best ξ per part beside every part's ξ distribution.
+
+    frames: {part_id: (look_target (3,), eye position (3,))} in Σ_h [m] (:func:`part_frame`):
+    the 3-D view's initial eye. The entities of :data:`HIDDEN_AT_FIRST` start hidden."""
     _, rrb = _rr()
     tabs = []
     if run:
@@ -312,13 +328,76 @@ def blueprint(part_ids: list[str], run: bool):
                                                 rrb.TextDocumentView(origin="/run/parts", name="parts")), name="run"))  # fmt: skip
     for pid in part_ids:
         P = f"/parts/{pid}"
+        eye = None
+        if frames and pid in frames:
+            target, position = frames[pid]
+            eye = rrb.EyeControls3D(
+                position=[float(v) for v in position], look_target=[float(v) for v in target], eye_up=[0.0, -1.0, 0.0]
+            )  # fmt: skip  (Y_h points down)
+        hidden = {f"{P}/hand/{e}": rrb.EntityBehavior(visible=False) for e in HIDDEN_AT_FIRST}
         tabs.append(rrb.Horizontal(
-            rrb.Spatial3DView(origin=f"{P}/hand", name=f"{pid}: grasp in Σ_h"),
+            rrb.Spatial3DView(origin=f"{P}/hand", name=f"{pid}: grasp in Σ_h", eye_controls=eye, overrides=hidden),
             rrb.Vertical(rrb.TimeSeriesView(origin=f"{P}/history", name="V per synthesis stage [N]"),
                          rrb.TimeSeriesView(origin=f"{P}/xi_N", name="ξ by grasp [N]"),
-                         rrb.TextDocumentView(origin=f"{P}/grasp", name="grasp"), row_shares=[2, 1, 2]),
+                         rrb.BarChartView(origin=f"{P}/robust/xi_N", name="robust samples: ξ histogram"),
+                         rrb.TextDocumentView(origin=f"{P}/grasp", name="grasp"), row_shares=[2, 1, 1, 2]),
             column_shares=[3, 2], name=pid))  # fmt: skip
-    return rrb.Blueprint(rrb.Tabs(*tabs))
+    # The selection and time panels start collapsed (the time panel's bar still steps the
+    # grasps), so the views get the window; the blueprint panel stays: its eyes show what is hidden.
+    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(state="collapsed"))
+
+
+#: Entities of a part's 3-D view (under P/hand) hidden when the recording opens: the polyhedra
+#: and the ellipsoid are drawn in force units and are larger than the part, the candidates and
+#: the link capsules crowd the contacts and the robust samples.
+HIDDEN_AT_FIRST = ("polyhedra", "ellipsoid", "part/candidates", "capsules")
+
+
+def part_frame(st, part_id: str, grasp: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """(look target, eye position) in Σ_h [m] that frame the part as placed by ``grasp``: the
+    centre of its bounding box, seen from above and aside at 2.5 times its half-diagonal (the
+    fingers reach far above the part; framing on them made the part a speck). None without
+    geometry."""
+    geo = st.geometry(part_id)
+    if geo is None:
+        return None
+    V = geo["vertices"] if len(geo["vertices"]) else geo["points"]
+    if not len(V):
+        return None
+    R = np.asarray(grasp["object_in_hand"]["rotation"], float)
+    p = np.asarray(grasp["object_in_hand"]["position_m"], float)
+    Vh = p + np.asarray(V, float) @ R.T
+    lo, hi = Vh.min(axis=0), Vh.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    radius = max(0.5 * float(np.linalg.norm(hi - lo)), 0.02)
+    view = np.array([0.6, -0.55, 0.6])  # from +X, above (-Y_h) and +Z
+    return centre, centre + 2.5 * radius * view / np.linalg.norm(view)
+
+
+def robust_samples(st, part_id: str, grasps: list[dict], hand, K: int, mode: str):
+    """The robust metric (:func:`jaxgrasp.robust.robust_evaluate`) of ``grasps`` recomputed with
+    the part's stored uncertainty model and geometry, or None (no geometry, or records without
+    a robust field)."""
+    from jaxgrasp import robust as RB
+
+    geo = st.geometry(part_id)
+    if geo is None or not len(geo["points"]) or any("robust" not in g for g in grasps):
+        return None
+    info = st.part(part_id)
+    model = (st.params(part_id) or {}).get("uncertainty")
+    if model is None:  # a store from before the model was stored: the defaults
+        model = dict(RB.DEFAULTS, **({"com_m": RB.CAPTURE_COM_M} if info["source"] == "capture" else {}))
+    u = RB.uncertainty(**dict(model, samples=int(grasps[0]["robust"]["samples"])), where=f"{part_id}: uncertainty")
+    poses = {int(sp["stable_pose"]): np.asarray(sp["rotation"], float) for sp in st.stable_poses(part_id)}
+    R_hw = np.stack(
+        [np.asarray(g["object_in_hand"]["rotation"], float) @ poses[int(g["stable_pose"])].T for g in grasps]
+    )
+    return RB.robust_evaluate(hand, grasps, geo["points"], geo["normals"], info["mass_kg"], info["friction"], u,
+                              R_hw=R_hw, K=K, mode=mode)  # fmt: skip
+
+
+#: Bins of the ξ histogram of a grasp's robust samples [N].
+XI_BINS_N = 20
 
 
 def _part_params(st, part_id: str) -> dict:
@@ -377,6 +456,10 @@ def log_part(rec, st, part_id: str, hand=None, stable_pose: int | None = None, t
         }
     scenes = grasp_scenes(hand, chosen, info["friction"], prm["K"], prm["mode"], object_area, geo, floors)
     margin = (st.params(part_id) or {}).get("clearance_margin_m") or 0.003
+    rob = robust_samples(st, part_id, chosen, hand, prm["K"], prm["mode"])
+    if rob is not None:  # one set of bins for the part's grasps, so their histograms compare
+        xi_hold = np.where(rob.holds, rob.xi, 0.0)
+        edges = np.linspace(0.0, max(float(xi_hold.max()), 1e-9), XI_BINS_N + 1)
     P = f"parts/{part_id}"
     s = FORCE_SCALE_M_PER_N
     f32 = lambda a: np.asarray(a, np.float32)
@@ -384,8 +467,9 @@ def log_part(rec, st, part_id: str, hand=None, stable_pose: int | None = None, t
     rec.log(f"{P}/hand", rr.ViewCoordinates.RIGHT_HAND_Y_DOWN, static=True)
     if geo is not None and geo["kind"] == "mesh" and len(geo["faces"]):
         V, F = decimate_mesh(geo["vertices"], geo["faces"], max_faces)
+        # Translucent: the contacts, forces and samples on the far side show through the part.
         rec.log(f"{P}/hand/part/mesh", rr.Mesh3D(vertex_positions=f32(V), triangle_indices=np.asarray(F, np.uint32),
-                                                 albedo_factor=[170, 170, 180, 255]), static=True)  # fmt: skip
+                                                 albedo_factor=[170, 170, 180, 130]), static=True)  # fmt: skip
     elif geo is not None and len(geo["points"]):
         pts = geo["points"]
         if len(pts) > max_points:
@@ -446,10 +530,25 @@ def log_part(rec, st, part_id: str, hand=None, stable_pose: int | None = None, t
             rec.log(f"{P}/hand/object_area", rr.LineStrips3D(f32(sc.area_segments), colors=[255, 200, 0], radii=0.0005))
         else:
             rec.log(f"{P}/hand/object_area", rr.Clear(recursive=False))
+        robust_text = ""
+        if rob is not None:
+            j = k - 1
+            held = rob.holds[j]
+            for name, sel, color in (("holding", held, [40, 200, 80]), ("failing", ~held, [230, 40, 40])):
+                rec.log(f"{P}/hand/robust/{name}", rr.Points3D(f32(rob.contacts_h[j][sel].reshape(-1, 3)), radii=0.0015,
+                                                                colors=color))  # fmt: skip
+            counts, _ = np.histogram(xi_hold[j], bins=edges)
+            rec.log(f"{P}/robust/xi_N", rr.BarChart(counts.astype(np.float64), abscissa=0.5 * (edges[1:] + edges[:-1])))
+            robust_text = (
+                f"Recomputed here: P(hold) {rob.p_hold[j]:.3f}, ξ_q05 {rob.xi_q05[j]:.2f} N; the histogram's "
+                f"{XI_BINS_N} bins span 0 to {edges[-1]:.2f} N (green points: samples that hold, red: those that do not)."
+            )
         q = g["quality"]
         rec.log(f"{P}/xi_N", rr.Scalars(q["xi_N"]))
         hist = st.history(g["grasp_id"]) or []
-        rec.log(f"{P}/grasp", rr.TextDocument(_summary(part_id, k, g, hist), media_type=rr.MediaType.MARKDOWN))
+        rec.log(
+            f"{P}/grasp", rr.TextDocument(_summary(part_id, k, g, hist, robust_text), media_type=rr.MediaType.MARKDOWN)
+        )
         ent = f"{P}/history/V_N/grasp-{k}"
         for it, (_stage, v) in enumerate(hist):
             rec.set_time("iteration", sequence=it)
@@ -491,8 +590,15 @@ def _set_grasp_time(rec, k: int) -> None:
     rec.set_time("iteration", sequence=0)
 
 
-def _summary(part_id: str, k: int, g: dict, hist: list) -> str:
+def _summary(part_id: str, k: int, g: dict, hist: list, robust_text: str = "") -> str:
     q = g["quality"]
+    rb = g.get("robust")
+    robust = (
+        f"Robust (stored, {rb['samples']} samples): **P(hold) {rb['p_hold']:.3f}** ± {rb['p_hold_se']:.3f}, "
+        f"ξ_q05 **{rb['xi_q05_N']:.2f} N**. {robust_text}\n\n"
+        if rb
+        else ""
+    )
     rows = "\n".join(
         f"| {i} | {_v(f['contact_part_m'], 1e3)} | {_v(f['force_hand_N'])} | {_v(f['joints'])} |"
         for i, f in enumerate(g["fingers"])
@@ -501,10 +607,13 @@ def _summary(part_id: str, k: int, g: dict, hist: list) -> str:
         f"## {part_id}: grasp {k} (stable pose {g['stable_pose']}, rank {g['rank']}, id {g['grasp_id']})\n\n"
         f"ξ = **{q['xi_N']:.2f} N**, V* = d_min = {q['margin_N']:.2f} N, σ = {_v(q['sigma'], nd=3)}, "
         f"exact resistance {q['resist_min_N']:.1f} N\n\n"
+        f"{robust}"
         f"p_m = {_v(g['object_in_hand']['position_m'], 1e3, 1)} mm in Σ_h, q_s = {_v(g['prismatic_m'], 1e3, 1)} mm\n\n"
         f"history (V per stage, stored): {' → '.join(f'{st} {v:.2f} N' for st, v in hist) or 'not stored'}\n\n"
         f"| finger | contact in Σ_m [mm] | force in Σ_h [N] | joints q1..q5 |\n|---|---|---|---|\n{rows}\n\n"
-        f"Drawn at {FORCE_SCALE_M_PER_N * 1e3:g} mm per N (forces, polyhedra, ellipsoid, m·g)."
+        f"Drawn at {FORCE_SCALE_M_PER_N * 1e3:g} mm per N (forces, polyhedra, ellipsoid, m·g); the polyhedra "
+        f"and the ellipsoid, the candidates and the link capsules are hidden at first (the eye beside them in the "
+        f"blueprint panel shows them)."
     )
 
 
@@ -512,7 +621,7 @@ def _v(x, scale=1.0, nd=2) -> str:
     return "(" + ", ".join(f"{v * scale:.{nd}f}" for v in x) + ")"
 
 
-def _open(out, part_ids: list[str], run: bool):
+def _open(out, part_ids: list[str], run: bool, frames: dict | None = None):
     rr, _ = _rr()
     out = Path(out)
     if out.suffix != ".rrd":
@@ -521,8 +630,14 @@ def _open(out, part_ids: list[str], run: bool):
     import uuid
 
     rec = rr.RecordingStream(APP_ID, recording_id=uuid.uuid4(), send_properties=False)
-    rec.save(str(out), default_blueprint=blueprint(part_ids, run))  # file sink only: no viewer, no network
+    rec.save(str(out), default_blueprint=blueprint(part_ids, run, frames))  # file sink only: no viewer, no network
     return rec
+
+
+def _frames(st, first: dict) -> dict:
+    """{part_id: part_frame} of each part's first grasp drawn (parts without geometry left out)."""
+    out = {pid: part_frame(st, pid, g) for pid, g in first.items()}
+    return {pid: f for pid, f in out.items() if f is not None}
 
 
 def write_part_recording(
@@ -539,8 +654,8 @@ def write_part_recording(
     if not Path(db).exists():
         raise ValueError(f"--db: {db}: no such database")
     with Store(db, readonly=True) as st:
-        select_grasps(st, part_id, stable_pose, top)  # errors before a file is made
-        rec = _open(out, [part_id], run=False)
+        first = select_grasps(st, part_id, stable_pose, top)[0]  # errors before a file is made
+        rec = _open(out, [part_id], run=False, frames=_frames(st, {part_id: first}))
         try:
             r = log_part(rec, st, part_id, hand, stable_pose, top, **kw)
         finally:
@@ -568,7 +683,9 @@ def write_run_recording(db, out, part_ids: list[str] | None = None, top: int | N
             else [st.part(p) or {"id": p, "grasps": 0, "status": "unknown"} for p in part_ids]
         )
         with_grasps = [p["id"] for p in parts if p["grasps"] > 0]
-        rec = _open(out, with_grasps, run=True)
+        rec = _open(
+            out, with_grasps, run=True, frames=_frames(st, {p: select_grasps(st, p, None, 1)[0] for p in with_grasps})
+        )
         n, best, lines = 0, [], []
         try:
             for p in parts:

@@ -137,6 +137,15 @@ def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
     return LoadedPart(P, N, float(spec.mass_kg), [(cap.R_rest, 1.0)], geo, cap.part_in_world, "estimated", floors)
 
 
+def _stored_params(spec, opt: PrecomputeOptions) -> dict:
+    """The run parameters stored with a part's version, with the part's uncertainty model (the
+    recording redraws the robust samples with it)."""
+    from jaxgrasp import robust as RB
+
+    u = spec.uncertainty if getattr(spec, "uncertainty", None) is not None else RB.uncertainty(**RB.DEFAULTS)
+    return dict(opt.params(), uncertainty=RB.as_mapping(u))
+
+
 def _add_robust(hand, spec, obj, optimized: list, records: list, opt: PrecomputeOptions) -> None:
     """The robust metric (jaxgrasp.robust) of every optimized grasp of the part, all poses in
     one batch, into each record's "robust" field. optimized: [(Grasp, R_hw (3, 3))]."""
@@ -335,8 +344,8 @@ def precompute(catalog_path, db_path, opt: PrecomputeOptions | None = None, out=
                         raise ValueError(
                             f"{spec.id}: no grasp found in {len(res.poses)} stable poses ({res.n_eval} candidates evaluated)"
                         )
-                    st.replace_part(spec.id, h, hand_name, opt.params(), res.poses, res.records, geometry=res.geometry,
-                                    candidates=res.candidates, rank_by=opt.rank)  # fmt: skip
+                    st.replace_part(spec.id, h, hand_name, _stored_params(spec, opt), res.poses, res.records,
+                                    geometry=res.geometry, candidates=res.candidates, rank_by=opt.rank)  # fmt: skip
                 except Exception as exc:
                     failed(spec, exc)
                     continue

@@ -63,7 +63,7 @@ def rec(db, tmp_path_factory):
         gs = I.select_grasps(st, PART, None, 3)
         hist = {g["grasp_id"]: st.history(g["grasp_id"]) for g in gs}
         cand = st.candidates(PART, gs[0]["stable_pose"])
-    return {"info": r, "rrd": read_rrd(out), "path": out, "grasps": gs, "history": hist, "candidates": cand}
+    return {"info": r, "rrd": read_rrd(out), "path": out, "grasps": gs, "history": hist, "candidates": cand, "db": db}
 
 
 def _pose(g):
@@ -99,8 +99,54 @@ def test_entities_blueprint_and_size(rec):
         f"{P}/hand": "3D",
         f"{P}/history": "TimeSeries",
         f"{P}/xi_N": "TimeSeries",
+        f"{P}/robust/xi_N": "BarChart",
         f"{P}/grasp": "TextDocument",
     }
+
+
+def test_view_opens_on_the_part_with_polyhedra_and_ellipsoid_hidden(rec):
+    """The 3-D view's blueprint: polyhedra and ellipsoid hidden (EntityBehavior visible=False),
+    the eye looking at the centre of the part's bounding box (as placed by the best grasp) from
+    outside it, at most a few part sizes away."""
+    reader = RrdReader(rec["path"])
+    (bp,) = reader.blueprints()
+    hidden, eye = set(), {}
+    for c in reader.stream(store=bp).to_chunks():
+        rb = c.to_record_batch()
+        if "EntityBehavior:visible" in rb.schema.names and rb.column("EntityBehavior:visible").to_pylist()[0] == [
+            False
+        ]:
+            hidden.add(c.entity_path.split("/overrides", 1)[1].rsplit("/visualizers", 1)[0])
+        if "EyeControls3D:look_target" in rb.schema.names:
+            eye = {k: np.array(rb.column(f"EyeControls3D:{k}").to_pylist()[0][0]) for k in ("look_target", "position")}
+    assert hidden == {f"{P}/hand/{e}" for e in ("polyhedra", "ellipsoid", "part/candidates", "capsules")}
+    with Store(rec["db"], readonly=True) as st:
+        V = st.geometry(PART)["vertices"]
+    R, p, _, _ = _pose(rec["grasps"][0])
+    Vh = p + V @ R.T
+    lo, hi = Vh.min(axis=0), Vh.max(axis=0)
+    np.testing.assert_allclose(eye["look_target"], 0.5 * (lo + hi), atol=1e-6)
+    d = np.linalg.norm(eye["position"] - eye["look_target"])
+    size = np.linalg.norm(hi - lo)
+    assert 0.5 * size < d < 3 * size
+    assert eye["position"][1] < eye["look_target"][1]  # from above (Y_h points down)
+
+
+def test_robust_samples_are_the_stored_metric(rec):
+    """Per grasp: the holding and failing sample contacts (4 per sample) add up to the samples,
+    the holding share is the stored P(hold), and the ξ histogram counts every sample once."""
+    rrd = rec["rrd"]
+    hold = by_grasp(rrd, f"{P}/hand/robust/holding", "Points3D:positions")
+    fail = by_grasp(rrd, f"{P}/hand/robust/failing", "Points3D:positions")
+    hist = by_grasp(rrd, f"{P}/robust/xi_N", "BarChart:values")
+    for k, g in enumerate(rec["grasps"], start=1):
+        rb = g["robust"]
+        n_hold, n_fail = len(hold[k] or []), len(fail[k] or [])
+        assert n_hold % 4 == 0 and n_fail % 4 == 0 and (n_hold + n_fail) // 4 == rb["samples"]
+        assert n_hold / 4 / rb["samples"] == pytest.approx(rb["p_hold"], abs=1e-12)
+        counts = np.asarray(hist[k][0]["buffer"])  # a tensor: {"shape", "names", "buffer"}
+        assert len(counts) == I.XI_BINS_N and counts.sum() == rb["samples"]
+        assert counts[0] >= n_fail // 4  # a sample that does not hold counts as 0 N
 
 
 def test_arrows_are_the_stored_forces_at_the_contacts(rec):
