@@ -9,6 +9,14 @@ Python glue (sampling, bookkeeping, the QP projection, SQLite). Issue 4 asks for
 in the engine.
 
     python bench/bench_batch.py [--max-poses 2] [--candidates 1500]
+
+With ``--catalog CAT --against DIR`` it instead times fresh ``graspdb precompute`` processes
+(issue 15's warm setting: a warm compilation cache, the command's own options) of this
+checkout and of another one (DIR, e.g. ``git worktree add /tmp/base COMMIT``), interleaved
+(before, after, before, after, …) after one untimed run of each that warms the cache, and
+compares the best ξ per part and stable pose:
+
+    python bench/bench_batch.py --catalog CAT --against /tmp/base --max-poses 2 --candidates 3000 --repeat 2
 """
 
 from __future__ import annotations
@@ -27,11 +35,83 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
+def _stored(db: Path) -> dict:
+    """{(part, pose): best stored ξ [N]} and the stable poses stored, from a database."""
+    from db.store import Store
+
+    best, poses = {}, 0
+    with Store(db, readonly=True) as st:
+        for p in st.parts():
+            poses += p["stable_poses"]
+            for g in st.grasps(p["id"]):
+                k = (p["id"], g["stable_pose"])
+                best[k] = max(best.get(k, -float("inf")), g["quality"]["xi_N"])
+    return {"best": best, "poses": poses}
+
+
+def compare(args) -> int:
+    """Fresh precompute processes of DIR ("before") and of this checkout ("after"), interleaved."""
+    import subprocess
+
+    cache = Path(args.cache or tempfile.mkdtemp(prefix="graspdb-warm-cache-"))
+    roots = {"before": Path(args.against).resolve(), "after": ROOT}
+    tmp = Path(tempfile.mkdtemp(prefix="graspdb-warm-"))
+    opts = ["--max-poses", str(args.max_poses), "--candidates", str(args.candidates)]
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; {platform.platform()}; "
+          f"{_dt.datetime.now(_dt.UTC).isoformat(timespec='seconds')}; catalog {args.catalog} {' '.join(opts)}; "
+          f"before = {roots['before']}, after = {ROOT}; cache {cache}", flush=True)  # fmt: skip
+    times: dict = {"before": [], "after": []}
+    stored: dict = {}
+    for r in range(-1, args.repeat):  # r = -1: the untimed runs that warm the cache
+        for label, root in roots.items():
+            db = tmp / f"{label}{r}.db"
+            env = dict(os.environ, PYTHONPATH=str(root), GRASPDB_JAX_CACHE=str(cache))
+            cmd = [sys.executable, "-m", "pipeline.precompute", str(args.catalog), "--db", str(db), *opts]
+            load = os.getloadavg()[0]
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True)
+            wall = time.perf_counter() - t0
+            if proc.returncode not in (0, 1):
+                print(proc.stdout[-2000:], proc.stderr[-2000:])
+                raise SystemExit(f"{label}: precompute exited {proc.returncode}")
+            st = _stored(db)
+            stored[label] = st
+            per = wall / max(st["poses"], 1)
+            if r >= 0:
+                times[label].append(per)
+            print(f"{'warm-up' if r < 0 else f'run {r}'} {label:6s}: {wall:6.1f} s, {st['poses']} stable poses stored, "
+                  f"{per:5.2f} s/pose (load average {load:.1f})", flush=True)  # fmt: skip
+    b, a = stored["before"]["best"], stored["after"]["best"]
+    print(f"\n{'part':24s} {'pose':>4s} {'best xi before':>14s} {'after':>8s} {'change':>8s}")
+    worst = 0.0
+    for k in sorted(set(b) | set(a)):
+        xb, xa = b.get(k), a.get(k)
+        ch = (xa - xb) / xb if xb and xa is not None else None
+        if xb is not None:
+            worst = min(worst, ch if ch is not None else -1.0)
+        fmt = lambda x: f"{x:.2f}" if x is not None else "-"
+        print(
+            f"{k[0][:24]:24s} {k[1]:4d} {fmt(xb):>14s} {fmt(xa):>8s} {f'{100 * ch:+.2f} %' if ch is not None else '':>8s}"
+        )
+    mb, ma = min(times["before"]), min(times["after"])
+    print(f"\nSUMMARY warm precompute: {mb:.2f} -> {ma:.2f} s per stored stable pose (best of {args.repeat}; "
+          f"{mb / ma:.2f}x, bar 5x); worst best-xi change {100 * worst:+.2f} % (bar -1 %)")  # fmt: skip
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--max-poses", type=int, default=2)
     ap.add_argument("--candidates", type=int, default=1500)
+    ap.add_argument("--catalog", type=Path, help="with --against: the catalog of the warm comparison")
+    ap.add_argument("--against", help="another checkout to time against (fresh precompute processes)")
+    ap.add_argument("--repeat", type=int, default=2, help="timed runs of each (--against)")
+    ap.add_argument("--cache", help="compilation cache of the comparison (default: a new one, warmed first)")
     args = ap.parse_args(argv)
+    if args.against:
+        if not args.catalog:
+            ap.error("--against needs --catalog")
+        return compare(args)
 
     from jaxgrasp._jax import enable_compilation_cache
 

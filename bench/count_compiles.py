@@ -5,12 +5,16 @@ unless --cache names one: "cold"; run it twice with the same --cache for "warm")
 through `jax.monitoring` and JAX's compile log:
 
 - backend compilations (XLA compiles a program: the cold-start cost),
-- persistent-cache hits (a program loaded from the cache instead),
-- the compile seconds, and the programs by name (the top ones with --top).
+- persistent-cache hits (a program loaded from the cache instead; JAX's backend-compile
+  event also fires for these, so the XLA compilations proper are the difference),
+- the compile seconds, and the programs by name (the top ones with --top), each with how
+  many distinct argument signatures (shapes, dtypes) it was compiled for: a function with
+  many signatures is one whose callers do not share shape buckets.
 
     python bench/count_compiles.py                # cold: a fresh empty cache
     python bench/count_compiles.py --cache DIR    # DIR's cache (warm on the second run)
     python bench/count_compiles.py --json         # the counts as JSON
+    python bench/count_compiles.py --shapes NAME  # also list the signatures of programs named NAME*
 
 The demo's own output goes to a log file beside the counts (--log), so the counts stay readable.
 """
@@ -48,6 +52,7 @@ def main(argv=None) -> int:
     ap.add_argument("--log", default=None, help="file for the demo's own output (default: beside --out)")
     ap.add_argument("--top", type=int, default=15, help="programs to list by compile time")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--shapes", default=None, help="list the argument signatures of the programs whose name starts so")
     args = ap.parse_args(argv)
 
     tmp = Path(tempfile.mkdtemp(prefix="graspdb-compiles-"))
@@ -82,10 +87,14 @@ def main(argv=None) -> int:
 
     by_name: collections.Counter = collections.Counter()
     time_by_name: collections.Counter = collections.Counter()
+    signatures: collections.defaultdict = collections.defaultdict(collections.Counter)
     pat = re.compile(r"Finished XLA compilation of (.+?) in ([0-9.eE+-]+) sec")
 
     class _Names(logging.Handler):
         def emit(self, record):
+            if record.msg.startswith("Compiling %s with global shapes"):  # lowering: name, avals
+                signatures[str(record.args[0])][str(record.args[1])] += 1
+                return
             m = pat.search(record.getMessage())
             if m:
                 by_name[m.group(1)] += 1
@@ -103,9 +112,15 @@ def main(argv=None) -> int:
         rc = _graspdb_main()(["demo", "--out", str(out)])
     wall = time.perf_counter() - t0
 
+    def sigs(name: str) -> int:  # the log names programs "jit(f)", the lowering "jit_f"
+        key = re.sub(r"^(\w+)\((.*)\)$", r"\1_\2", name)
+        return len(signatures.get(key, ())) or len(signatures.get(name, ()))
+
     rep = {
         "demo_rc": rc,
         "demo_wall_s": round(wall, 1),
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "xla_compiles": counts["backend_compiles"] - counts["cache_hits"],
         "backend_compiles": counts["backend_compiles"],
         "backend_compile_s": round(seconds["backend_compile_s"], 1),
         "cache_hits": counts["cache_hits"],
@@ -114,19 +129,30 @@ def main(argv=None) -> int:
         "cache": str(cache),
         "log": str(log_path),
         "programs": [
-            {"name": n, "compiles": by_name[n], "seconds": round(time_by_name[n], 2)}
+            {"name": n, "compiles": by_name[n], "signatures": sigs(n), "seconds": round(time_by_name[n], 2)}
             for n, _ in time_by_name.most_common(args.top)
         ],
+        "programs_by_count": [{"name": n, "compiles": c} for n, c in by_name.most_common(args.top)],
     }
+    if args.shapes:
+        rep["shapes"] = {n: sorted(v) for n, v in signatures.items() if n.startswith(args.shapes)}
     if args.json:
         print(json.dumps(rep, indent=2))
     else:
-        print(f"demo: rc {rc}, {wall:.1f} s (output in {log_path})")
-        print(f"backend compilations: {rep['backend_compiles']} ({rep['backend_compile_s']} s)")
-        print(f"persistent-cache hits: {rep['cache_hits']}; traces: {rep['traces']} ({rep['trace_s']} s)")
-        print(f"top {args.top} programs by compile time:")
+        print(f"demo: rc {rc}, {wall:.1f} s (output in {log_path}); load average {rep['load_average']}")
+        print(f"XLA compilations: {rep['xla_compiles']} (backend-compile events {rep['backend_compiles']}, "
+              f"{rep['backend_compile_s']} s, of which persistent-cache hits {rep['cache_hits']})")  # fmt: skip
+        print(f"traces: {rep['traces']} ({rep['trace_s']} s)")
+        print(f"top {args.top} programs by compile time (seconds, compiles, distinct signatures):")
         for p in rep["programs"]:
-            print(f"  {p['seconds']:7.2f} s  x{p['compiles']:<3d} {p['name']}")
+            print(f"  {p['seconds']:7.2f} s  x{p['compiles']:<3d} sig {p['signatures']:<3d} {p['name']}")
+        print(f"top {args.top} programs by compiles:")
+        for p in rep["programs_by_count"]:
+            print(f"  x{p['compiles']:<3d} {p['name']}")
+        for n, v in rep.get("shapes", {}).items():
+            print(f"{n}: {len(v)} signatures")
+            for sig in v:
+                print(f"    {sig[:300]}")
     return 0 if rc == 0 else 1
 
 
