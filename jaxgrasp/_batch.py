@@ -20,8 +20,10 @@ import numpy as np
 
 from jaxgrasp import simplex
 
-#: Largest batch solved in one go (a bucket size); larger ones are sliced.
-MAX_SLICE = 16384
+#: Largest LP batch solved in one go (a bucket size); larger ones are sliced, so that batch
+#: sizes above it compile nothing new (issue 15: every bucket is a program per kernel, and
+#: the multiples of 2048 above 4096 were seven more; a slice of 4096 already fills the cores).
+MAX_SLICE = 4096
 #: Subsets (IPM stragglers, resumed passes) are padded to multiples of this.
 STRAGGLER_BUCKET = 128
 
@@ -34,6 +36,34 @@ def bucket_size(n: int, minimum: int = 256) -> int:
     if n <= 4096:
         return 1 << (n - 1).bit_length()
     return -(-n // 2048) * 2048
+
+
+def ladder_bucket(n: int, minimum: int, maximum: int, growth: int = 4) -> int:
+    """The bucket of a batch of n <= maximum for the kernels called in slices of ``maximum``
+    (:func:`sliced`): ``minimum · growth^k``, at most ``maximum``. A coarser ladder than
+    :func:`bucket_size` (growth 4: three or four programs per kernel instead of ten) for the
+    kernels whose cost is small next to the LPs they feed (IK and polyhedra, clearances)."""
+    nb = minimum
+    while nb < n and nb < maximum:
+        nb *= growth
+    return min(nb, maximum)
+
+
+def sliced(kernel, arrays, minimum: int, maximum: int, growth: int = 4):
+    """kernel(*padded) over a host batch (n, …) in slices of ``maximum``, each padded to
+    :func:`ladder_bucket` by repeating its first element; the outputs (a pytree of arrays
+    with leading axis) as numpy, cut to n and concatenated. So a kernel compiles for the few
+    sizes of the ladder, whatever n is."""
+    n = len(arrays[0])
+    outs = []
+    for lo in range(0, max(n, 1), maximum):
+        sl = [np.asarray(a)[lo : lo + maximum] for a in arrays]
+        k = len(sl[0])
+        out = kernel(*pad_batch(sl, k, ladder_bucket(k, minimum, maximum, growth), device=False))
+        outs.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:k], out))
+    if len(outs) == 1:
+        return outs[0]
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, 0), *outs)
 
 
 def pad_batch(arrays, n, nb, order=None, device: bool = True):

@@ -52,6 +52,8 @@ def simplex_rows(lp: LP):
 def simplex_pass_core(lp: LP, start: simplex.Resume, max_pivots: int):
     """One simplex pass over a batch (lp leaves (B, …), start (B, …)), unjitted.
 
+    ``max_pivots`` may be traced (an int32 scalar): the passes of every budget then share one
+    program per batch size.
     Returns ((y (B, 6), t (B,), z (B, 4, R), certified (B,), pivots (B,)), active (B,),
     resume): ``active`` marks the LPs still pivoting when the budget ran out, ``resume``
     (:class:`simplex.Resume`) is where to continue them."""
@@ -63,8 +65,13 @@ def simplex_pass_core(lp: LP, start: simplex.Resume, max_pivots: int):
     return out, res.active, res.resume
 
 
-#: :func:`simplex_pass_core`, jitted (max_pivots static).
-simplex_pass = jax.jit(simplex_pass_core, static_argnums=2)
+_simplex_pass = jax.jit(simplex_pass_core)
+
+
+def simplex_pass(lp: LP, start: simplex.Resume, max_pivots: int):
+    """:func:`simplex_pass_core`, jitted; the budget is an argument, not a static one, so
+    that passes with different budgets do not compile programs of their own."""
+    return _simplex_pass(lp, start, np.int32(max_pivots))
 
 
 def simplex_passes(run, n: int):
@@ -113,7 +120,7 @@ def solve(run, n: int, ipm):
     out, certified = simplex_passes(run, n)
     left = np.flatnonzero(~certified)
     if left.size:
-        out = _batch.merge(out, ipm(_batch.bucket_idx(left)), left)
+        out = _batch.merge(out, ipm(_batch.bucket_idx(left, pow2=True)), left)
     return out
 
 

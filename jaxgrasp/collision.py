@@ -32,7 +32,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp import (
+    _batch,
+    _jax,  # noqa: F401  (float64)
+)
 from jaxgrasp._validate import as_jax_float_array
 from jaxgrasp.hand import N_FINGERS, Hand
 from jaxgrasp.kinematics import _check_index, _finger
@@ -260,27 +263,15 @@ _body_exact_kernel = jax.jit(jax.vmap(_body_exact, in_axes=(None, 0, 0, 0, None)
 BODY_EXACT_BELOW_M = 0.05
 
 
-#: Largest batch of one kernel call; larger ones are split (so the compiled shapes are the
-#: powers of two from 64 to this: the raster checks come in every size).
-MAX_CHUNK = 16384
-
-
-def _bucket(n: int) -> int:
-    return max(64, 1 << (max(n, 1) - 1).bit_length())
-
-
-def _pad(x: np.ndarray, nb: int) -> np.ndarray:
-    return np.concatenate([x, np.broadcast_to(x[:1], (nb - len(x),) + x.shape[1:])]) if nb > len(x) else x
+#: Largest batch of one kernel call; larger ones are split, and each call is padded to 64,
+#: 256 or 1024 (:func:`jaxgrasp._batch.sliced`): the raster checks come in every size, and
+#: each size would be a program of each kernel.
+MAX_CHUNK = 1024
 
 
 def _run(kernel, hand, arrays, scene) -> list:
-    N = len(arrays[0])
-    if N > MAX_CHUNK:
-        parts = [_run(kernel, hand, [a[k : k + MAX_CHUNK] for a in arrays], scene) for k in range(0, N, MAX_CHUNK)]
-        return [np.concatenate(x) for x in zip(*parts)]
-    nb = _bucket(N)
-    out = kernel(hand, *[_pad(np.asarray(a), nb) for a in arrays], scene)
-    return [np.asarray(o)[:N] for o in (out if isinstance(out, tuple) else (out,))]
+    out = _batch.sliced(lambda *a: kernel(hand, *a, scene), arrays, 64, MAX_CHUNK)
+    return list(out) if isinstance(out, tuple) else [out]
 
 
 def branch_clearance(hand: Hand, q, R_hm, p_m, scene: PartScene, valid=None) -> dict:

@@ -149,36 +149,45 @@ def _margin_setup(A_e, b_e, A_f, b_f):
     return built, bad
 
 
-def _margin_pass(built, bad, start, max_pivots: int):
+def _margin_pass(built, bad, start, max_pivots):
     """Simplex pass and result for a batch built by :func:`_margin_setup`.
 
-    start: None (a fresh start at f = f0) or a previous pass's :class:`simplex.Resume`.
+    start: a :class:`simplex.Resume` (the set-up's fresh start, or a previous pass's);
+    max_pivots: the budget, an int32 scalar (traced: one program serves every pass).
     Returns (MarginResult (B, …), certified (B,), active (B,), resume), the run of
     :func:`_fallback.simplex_passes`."""
     lp, N, f0, rank_ok, scale = built
-    if start is None:
-        start = simplex.fresh(_margin_start.__wrapped__(lp))
     (y, t, z, certified, steps), active, resume = _fallback.simplex_pass_core(lp, start, max_pivots)
     res = _margin_result.__wrapped__(lp, N, f0, rank_ok, scale, y, t, z, certified, jnp.zeros_like(certified), steps)
     res = res._replace(status=jnp.where(bad, _BAD_PADDING, res.status))
     return res, certified, active, resume
 
 
+def _margin_setup_start(A_e, b_e, A_f, b_f):
+    """:func:`_margin_setup` and the fresh simplex start of every LP (f = f0)."""
+    built, bad = _margin_setup(A_e, b_e, A_f, b_f)
+    return built, bad, simplex.fresh(_margin_start.__wrapped__(built[0]))
+
+
 @functools.cache
-def _margin_fast(max_pivots: int, parallel: bool, resume: bool):
+def _margin_fast(parallel: bool, resume: bool):
     """Set-up, then a simplex pass: two programs (jitted, or pmapped across CPU devices), the
     set-up's outputs staying on the devices. Two, not one fused program: XLA:CPU schedules
-    the fused one worse. ``resume``: the pass takes a start (a :class:`simplex.Resume`)."""
-    wrap = jax.pmap if parallel else jax.jit
-    setup = _margin_setup_fns[parallel]
+    the fused one worse. The first pass runs the resume pass's program from the set-up's
+    fresh start, and the budget is an argument: a batch size compiles one pass program for
+    the first pass and every resumed one. ``resume``: the call takes (A_e, b_e, A_f, b_f,
+    start) and sets the batch up again (:func:`_margin_setup`); else the set-up's start."""
+    pas = _margin_pass_fns[parallel]
     if resume:
-        pas = wrap(functools.partial(_margin_pass, max_pivots=max_pivots))
-        return lambda A_e, b_e, A_f, b_f, start: pas(*setup(A_e, b_e, A_f, b_f), start)
-    pas = wrap(lambda built, bad: _margin_pass(built, bad, None, max_pivots))
-    return lambda A_e, b_e, A_f, b_f: pas(*setup(A_e, b_e, A_f, b_f))
+        setup = _margin_setup_fns[parallel]
+        return lambda budget: lambda A_e, b_e, A_f, b_f, start: pas(*setup(A_e, b_e, A_f, b_f), start, np.int32(budget))
+    setup = _margin_setup_start_fns[parallel]
+    return lambda budget: lambda A_e, b_e, A_f, b_f: pas(*setup(A_e, b_e, A_f, b_f), np.int32(budget))
 
 
 _margin_setup_fns = {False: jax.jit(_margin_setup), True: jax.pmap(_margin_setup)}
+_margin_setup_start_fns = {False: jax.jit(_margin_setup_start), True: jax.pmap(_margin_setup_start)}
+_margin_pass_fns = {False: jax.jit(_margin_pass), True: jax.pmap(_margin_pass, in_axes=(0, 0, 0, None))}
 
 
 def _solve_margin_flat(A_e, b_e, A_f, b_f) -> MarginResult:
@@ -188,12 +197,12 @@ def _solve_margin_flat(A_e, b_e, A_f, b_f) -> MarginResult:
 
     def run(idx, start, budget):
         if idx is None:
-            res, certified, active, resume = _batch.on_devices(lambda par: _margin_fast(budget, par, False), inputs, B)
+            res, certified, active, resume = _batch.on_devices(lambda par: _margin_fast(par, False)(budget), inputs, B)
             if (res.status == _BAD_PADDING).any():  # the first pass sees every grasp
                 raise _PaddingError
             return res, certified, active, resume
         sub = [np.asarray(a)[idx] for a in inputs]
-        return _batch.on_devices(lambda par: _margin_fast(budget, par, True), (*sub, start), idx.size)
+        return _batch.on_devices(lambda par: _margin_fast(par, True)(budget), (*sub, start), idx.size)
 
     def ipm(idx):
         # Built again with the general null space, on the default device: few LPs get here.

@@ -59,7 +59,9 @@ def _valid_raster(hand: Hand, i: int, X, Z, y_h, n_h):
     return jnp.any(_ik(F, p, n, jnp.zeros((), P.dtype)).valid, axis=-1)
 
 
-_valid_raster_jit = jax.jit(_valid_raster, static_argnums=1)
+# The finger index is traced (the hand's arrays are indexed by it), so the four fingers share
+# one program per raster shape.
+_valid_raster_jit = jax.jit(_valid_raster)
 
 
 def _ik_raster(hand: Hand, i: int, X, Z, y_h, n_h):
@@ -71,7 +73,7 @@ def _ik_raster(hand: Hand, i: int, X, Z, y_h, n_h):
     return sol.q, sol.valid
 
 
-_ik_raster_jit = jax.jit(_ik_raster, static_argnums=1)
+_ik_raster_jit = jax.jit(_ik_raster)
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -144,12 +146,14 @@ def finger_area(
     Z = lo[1] + step * np.arange(nz)
     if cell_clear is None:
         valid = np.asarray(
-            _valid_raster_jit(hand, i, jnp.asarray(X), jnp.asarray(Z), jnp.asarray(c[1]), jnp.asarray(n))
+            _valid_raster_jit(hand, np.int32(i), jnp.asarray(X), jnp.asarray(Z), jnp.asarray(c[1]), jnp.asarray(n))
         )
     else:
         q, ok = (
             np.asarray(a)
-            for a in _ik_raster_jit(hand, i, jnp.asarray(X), jnp.asarray(Z), jnp.asarray(c[1]), jnp.asarray(n))
+            for a in _ik_raster_jit(
+                hand, np.int32(i), jnp.asarray(X), jnp.asarray(Z), jnp.asarray(c[1]), jnp.asarray(n)
+            )
         )
         # branch by branch, only for the cells no earlier branch has cleared: a cell needs one
         valid = np.zeros(ok.shape[:2], bool)

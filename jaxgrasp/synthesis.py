@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import (
+    _batch,
     _jax,  # noqa: F401  (float64)
     reach,
 )
@@ -216,12 +217,16 @@ def _pad_rows(x: np.ndarray, nb: int) -> np.ndarray:
     return np.concatenate([x, np.broadcast_to(x[:1], (nb - len(x),) + x.shape[1:])]) if nb > len(x) else x
 
 
+#: finger_constraints batches: slices of FC_SLICE, padded to 8, 32, 128 or 512 configurations
+#: (four programs per (K, mode); 3,000 candidates are six slices instead of one 4,096 batch).
+FC_SLICE = 512
+
+
 def _constraints(hand: Hand, contacts_h, normals_h, q_s, mu, K: int, mode: str):
-    """finger_constraints of C configurations as numpy (the batch bucketed, so shapes repeat)."""
-    C = len(contacts_h)
-    nb = bucket_size(C, minimum=8)
-    args = [_pad_rows(np.asarray(a, float), nb) for a in (contacts_h, normals_h, q_s)]
-    return jax.tree_util.tree_map(lambda a: np.asarray(a)[:C], _fc_batch(K, mode)(hand, *args, jnp.float64(mu)))
+    """finger_constraints of C configurations as numpy (sliced and bucketed, so shapes repeat)."""
+    args = [np.asarray(a, float) for a in (contacts_h, normals_h, q_s)]
+    kernel = functools.partial(_fc_batch(K, mode), hand)
+    return _batch.sliced(lambda c, n, qs: kernel(c, n, qs, np.float64(mu)), args, 8, FC_SLICE)
 
 
 def _collision_free(hand: Hand, fc, R_hm, p_m, collision):
