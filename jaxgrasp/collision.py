@@ -115,7 +115,7 @@ def _links_h(hand: Hand, i: int, q):
     return hand.p_h_i0[i] + _links_i0(_finger(hand, i), q) @ hand.R_h_i0[i].T
 
 
-_links_h_jit = jax.jit(_links_h, static_argnums=1)
+_links_h_jit = jax.jit(_links_h)  # the finger index traced: one program for the four fingers
 
 
 def finger_links(hand: Hand, i: int, q) -> jax.Array:
@@ -127,7 +127,7 @@ def finger_links(hand: Hand, i: int, q) -> jax.Array:
     pad offsets Y45 (in the bending plane) and Z45 (across it). The last point is FK(q).
     """
     _check_index(hand, i)
-    return _links_h_jit(hand, i, as_jax_float_array("q", q, (5,)))
+    return _links_h_jit(hand, np.int32(i), as_jax_float_array("q", q, (5,)))
 
 
 def finger_capsules(hand: Hand, i: int, q) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -202,7 +202,7 @@ def capsule_samples(hand: Hand, i: int, q) -> tuple[np.ndarray, np.ndarray, np.n
     """Where finger i's capsules are checked at joints q (…, 5): points (…, S, 3) in Σ_h [m],
     their capsule radii (S,) [m], and (…, S) True inside the pad patch (exempt from the part)."""
     _check_index(hand, i)
-    x, r, patch, _ = _samples_jit(hand, i, as_jax_float_array("q", q, (5,)))
+    x, r, patch, _ = _samples_jit(hand, np.int32(i), as_jax_float_array("q", q, (5,)))
     return np.asarray(x), np.asarray(r), np.asarray(patch)
 
 
@@ -216,7 +216,7 @@ def _finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
     return part, floor
 
 
-_samples_jit = jax.jit(_samples, static_argnums=1)
+_samples_jit = jax.jit(_samples)
 
 
 def _boxes(hand: Hand, q1s):

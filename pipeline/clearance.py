@@ -68,14 +68,15 @@ def part_scene(
     import jax.numpy as jnp
 
     from jaxgrasp.collision import NO_FLOOR_M, PartScene
-    from jaxgrasp.lp import bucket_size
 
     pts, nrm = np.asarray(geometry["points"], float), np.asarray(geometry["normals"], float)
     mesh = geometry["kind"] == "mesh" and len(geometry["faces"])
     V = np.asarray(geometry["vertices"], float) if mesh else pts
     lo, dims, G = _grid(V.min(axis=0), V.max(axis=0), spacing, pad)
     vals = mesh_sdf(V, geometry["faces"], G) if mesh else cloud_sdf(pts, nrm, G)
-    L = bucket_size(len(vals), minimum=1 << 16)
+    # A power of two: bucket_size's multiples of 2048 above 4096 gave every part a length of its
+    # own, and each length is a program of every clearance kernel (issue 15).
+    L = max(1 << 16, 1 << (len(vals) - 1).bit_length())
     vals = np.concatenate([vals, np.full(L - len(vals), pad)])
     sub = pts if len(pts) <= box_points else pts[np.random.default_rng(0).choice(len(pts), box_points, replace=False)]
     sub = np.concatenate([sub, np.broadcast_to(sub[:1], (box_points - len(sub), 3))]) if len(sub) < box_points else sub
