@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 
 #: Migration k brings user_version k-1 to k.
 MIGRATIONS: list[str] = [
@@ -120,6 +120,11 @@ MIGRATIONS: list[str] = [
     # or a capture: the centre of mass of the convex hull or the catalog's com_m); NULL: unknown.
     """
     ALTER TABLE parts ADD COLUMN mass_properties TEXT CHECK (mass_properties IN ('solid', 'estimated'));
+    """,
+    # 5: the rotations of Σ_m under which a stored stable pose's symmetric twins (merged into it,
+    # their probability added) look the same: JSON [3x3, ...]; NULL: none.
+    """
+    ALTER TABLE stable_poses ADD COLUMN symmetries TEXT;
     """,
 ]
 
@@ -344,8 +349,10 @@ class Store:
             vid = cur.lastrowid
             for k, p in enumerate(poses):
                 rot = _matrix(p["rotation"], (3, 3), f"{part_id}: stable pose {k}: rotation")
-                self.con.execute("INSERT INTO stable_poses (version_id, pose, rotation, probability) VALUES (?, ?, ?, ?)",
-                                 (vid, k, json.dumps(rot), float(p["probability"])))  # fmt: skip
+                sym = [_matrix(S, (3, 3), f"{part_id}: stable pose {k}: symmetries") for S in p.get("symmetries") or []]
+                self.con.execute("INSERT INTO stable_poses (version_id, pose, rotation, probability, symmetries) "
+                                 "VALUES (?, ?, ?, ?, ?)", (vid, k, json.dumps(rot), float(p["probability"]),
+                                                            json.dumps(sym) if sym else None))  # fmt: skip
             created = _now()
             for pose, gs in by_pose.items():
                 if rank_by == "robust":
@@ -411,6 +418,7 @@ class Store:
         """One record per part type (the form of ``graspdb parts``, docs/contracts.md), ordered by id."""
         rows = self.con.execute(
             """SELECT p.*, (SELECT COUNT(*) FROM stable_poses s WHERE s.version_id = p.current_version) AS n_poses,
+                      (SELECT SUM(s.probability) FROM stable_poses s WHERE s.version_id = p.current_version) AS covered,
                       (SELECT COUNT(*) FROM grasps g WHERE g.version_id = p.current_version) AS n_grasps
                FROM parts p ORDER BY p.id"""
         ).fetchall()
@@ -419,6 +427,7 @@ class Store:
     def part(self, part_id: str) -> dict | None:
         r = self.con.execute(
             """SELECT p.*, (SELECT COUNT(*) FROM stable_poses s WHERE s.version_id = p.current_version) AS n_poses,
+                      (SELECT SUM(s.probability) FROM stable_poses s WHERE s.version_id = p.current_version) AS covered,
                       (SELECT COUNT(*) FROM grasps g WHERE g.version_id = p.current_version) AS n_grasps
                FROM parts p WHERE p.id = ?""",
             (part_id,),
@@ -435,6 +444,8 @@ class Store:
             out["part_in_world"] = json.loads(r["part_in_world"])
         if r["mass_properties"] is not None:
             out["mass_properties"] = r["mass_properties"]
+        if r["covered"] is not None:  # the share of the ways the part lands that the stored poses cover
+            out["covered_probability"] = min(1.0, float(r["covered"]))
         return out
 
     def grasps(
@@ -503,12 +514,17 @@ class Store:
 
     def stable_poses(self, part_id: str) -> list[dict]:
         rows = self.con.execute(
-            "SELECT s.pose, s.rotation, s.probability FROM stable_poses s JOIN parts p ON s.version_id = p.current_version "
-            "WHERE p.id = ? ORDER BY s.pose",
+            "SELECT s.pose, s.rotation, s.probability, s.symmetries FROM stable_poses s "
+            "JOIN parts p ON s.version_id = p.current_version WHERE p.id = ? ORDER BY s.pose",
             (part_id,),
         ).fetchall()
         return [
-            {"stable_pose": r["pose"], "rotation": json.loads(r["rotation"]), "probability": r["probability"]}
+            {
+                "stable_pose": r["pose"],
+                "rotation": json.loads(r["rotation"]),
+                "probability": r["probability"],
+                "symmetries": json.loads(r["symmetries"]) if r["symmetries"] else [],
+            }  # fmt: skip
             for r in rows
         ]
 

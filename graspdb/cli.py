@@ -153,6 +153,10 @@ def cmd_example3(args) -> int:
     return 0
 
 
+#: The demo's cap on stable poses per part: above what its parts have at >= 1 % (5, the L-bracket's).
+DEMO_MAX_POSES = 8
+
+
 def cmd_demo(args) -> int:
     from pathlib import Path
 
@@ -165,12 +169,16 @@ def cmd_demo(args) -> int:
     cat = write_sample_catalog(out)
     db = out / "grasps.db"
     print(f"graspdb demo: the bundled sample catalog ({cat}) into {db}")
-    summary = precompute(cat, db, PrecomputeOptions(max_poses=2, yaws=(0.0,), n_candidates=1500))
+    # every stable pose of every part (symmetric twins merged), so that a part can be picked however it lands
+    summary = precompute(cat, db, PrecomputeOptions(max_poses=DEMO_MAX_POSES, yaws=(0.0,), n_candidates=1500))
     print()
     with Store(db, readonly=True) as st:
         for p in st.parts():
             top = st.grasps(p["id"], limit=3)
-            print(f"{p['id']}: {p['stable_poses']} stable poses, {p['grasps']} grasps, status {p['status']}")
+            cov = p.get("covered_probability", 0.0)
+            print(
+                f"{p['id']}: {p['stable_poses']} stable poses ({cov:.0%} of landings), {p['grasps']} grasps, status {p['status']}"
+            )
             for g in top:
                 q = g["quality"]
                 print(f"   pose {g['stable_pose']} rank {g['rank']}: xi {q['xi_N']:.2f} N, V* {q['margin_N']:.2f} N, "
@@ -208,8 +216,9 @@ def cmd_parts(args) -> int:
         print(json.dumps(parts, indent=2))
     else:
         for p in parts:
+            cov = f" ({p['covered_probability']:.0%} of landings)" if "covered_probability" in p else ""
             print(
-                f"{p['id']:24s} {p['source']:8s} {p['mass_kg']:8.3f} kg  mu {p['friction']:.2f}  {p['stable_poses']} poses  {p['grasps']} grasps  {p['status']}"
+                f"{p['id']:24s} {p['source']:8s} {p['mass_kg']:8.3f} kg  mu {p['friction']:.2f}  {p['stable_poses']} poses{cov}  {p['grasps']} grasps  {p['status']}"
             )
     return 0
 
@@ -273,6 +282,7 @@ def cmd_serve(args) -> int:
         min_fitness=args.min_fitness,
         catalog_root=args.catalog_root,
         ray_address=args.ray_address,
+        warm=True,  # /readyz says ready once the plan path is compiled and loaded
     )
     print(f"graspdb serve: {args.db} on http://{args.host}:{args.port} (mutations {'need the token' if token else 'disabled: no token'})",
           file=sys.stderr, flush=True)  # fmt: skip

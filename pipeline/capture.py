@@ -50,6 +50,18 @@ class CaptureOptions:
     cluster_eps_m: float = 0.005
     cluster_min_points: int = 10
     min_part_points: int = 500
+    #: narrow each view's disparity search to the depths a low-resolution pass finds (disparity_range)
+    auto_disparity: bool = False
+    #: match the rectified images at this scale (0.5: a quarter of the pixels; the pick-time service's choice)
+    match_scale: float = 1.0
+    #: per-view normals (the batch's contact normals need them; a pick-time registration does not)
+    view_normals: bool = True
+    #: find the floor on a subsample of the raw views and drop it before the voxel grid and the
+    #: outlier removal (the floor is most of the points: the pick-time service's choice)
+    floor_first: bool = False
+    scene_voxel_m: float = 0.003  #: floor_first: voxel of the scene cloud kept for the hand's check
+    #: views matched at the same time (OpenCV releases the GIL); 1: one after another
+    workers: int = 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,27 +194,80 @@ def load_views(folder, unit: str = "m", label: str | None = None) -> list[View]:
 # ---------------------------------------------------------------------- stereo
 
 
+_MAPS: dict = {}  # rectification maps by calibration (a rig's calibration rarely changes)
+
+
+def _rectification(v: View):
+    """(R1, P1, Q, maps of the left and right images) of a view's calibration, computed once."""
+    import cv2
+
+    h, w = v.left.shape
+    key = (w, h) + tuple(np.concatenate([a.ravel() for a in (v.K1, v.D1, v.K2, v.D2, v.R, v.T)]).tolist())
+    if key not in _MAPS:
+        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
+            v.K1, v.D1, v.K2, v.D2, (w, h), v.R, v.T.reshape(3, 1), alpha=0, flags=cv2.CALIB_ZERO_DISPARITY
+        )
+        m1 = cv2.initUndistortRectifyMap(v.K1, v.D1, R1, P1, (w, h), cv2.CV_32FC1)
+        m2 = cv2.initUndistortRectifyMap(v.K2, v.D2, R2, P2, (w, h), cv2.CV_32FC1)
+        if len(_MAPS) > 32:
+            _MAPS.clear()
+        _MAPS[key] = (R1, P1, Q, m1, m2)
+    return _MAPS[key]
+
+
+def _sgbm(L, Rt, d_min: int, n_disp: int, bs: int):
+    import cv2
+
+    sgbm = cv2.StereoSGBM_create(minDisparity=d_min, numDisparities=n_disp, blockSize=bs, P1=8 * bs * bs, P2=32 * bs * bs,
+                                 disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)  # fmt: skip
+    return sgbm.compute(L, Rt).astype(np.float32) / 16.0
+
+
+def disparity_range(L, Rt, d_min: int, n_disp: int, bs: int, scale: int = 4) -> tuple[int, int]:
+    """The disparities the scene occupies, from a matching pass at 1/scale resolution over the
+    whole working range: (minDisparity, numDisparities) for the full-resolution pass, with a
+    margin of 2·scale px, inside the working range. The full pass then searches only the
+    depths where something is (a bucket's floor and the parts in it: ~1/3 of the range)."""
+    import cv2
+
+    h, w = L.shape
+    small = [cv2.resize(x, (w // scale, h // scale), interpolation=cv2.INTER_AREA) for x in (L, Rt)]
+    lo = d_min // scale
+    n = int(np.ceil((n_disp / scale + 1) / 16.0)) * 16
+    d = _sgbm(*small, lo, n, max(3, bs // 2 * 2 - 1))
+    d = d[d > lo] * scale
+    if len(d) < 100:  # nothing matched at low resolution: search it all
+        return d_min, n_disp
+    a, b = np.quantile(d, [0.002, 0.998])
+    a = max(d_min, int(np.floor(a)) - 2 * scale)
+    b = min(d_min + n_disp, int(np.ceil(b)) + 2 * scale)
+    return a, max(16, int(np.ceil((b - a) / 16.0)) * 16)
+
+
 def view_points(v: View, opt: CaptureOptions = CaptureOptions()) -> np.ndarray:
     """(N, 3) points of one view in the world [m]: rectify, match, reproject."""
     import cv2
 
-    h, w = v.left.shape
-    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
-        v.K1, v.D1, v.K2, v.D2, (w, h), v.R, v.T.reshape(3, 1), alpha=0, flags=cv2.CALIB_ZERO_DISPARITY
-    )
-    m1 = cv2.initUndistortRectifyMap(v.K1, v.D1, R1, P1, (w, h), cv2.CV_32FC1)
-    m2 = cv2.initUndistortRectifyMap(v.K2, v.D2, R2, P2, (w, h), cv2.CV_32FC1)
+    R1, P1, Q, m1, m2 = _rectification(v)
     L = cv2.remap(v.left, *m1, cv2.INTER_LINEAR)
     Rt = cv2.remap(v.right, *m2, cv2.INTER_LINEAR)
+    s = float(opt.match_scale)
+    if s != 1.0:  # the same rays at fewer pixels: Q's pixel terms scale with the image
+        h, w = L.shape
+        size = (max(16, round(w * s)), max(16, round(h * s)))
+        L, Rt = (cv2.resize(x, size, interpolation=cv2.INTER_AREA) for x in (L, Rt))
+        Q = Q.copy()
+        Q[:, 3] *= s
+        Q[:2, 3] += 0.5 * (1.0 - s)  # pixel centres: u_full = (u_small + 0.5) / s - 0.5
+        P1 = P1 * s
     fB = P1[0, 0] * np.linalg.norm(v.T)
     z0, z1 = opt.depth_range_m
     d_min = int(np.floor(fB / z1))
     n_disp = int(np.ceil((fB / z0 - d_min) / 16.0)) * 16
-    bs = opt.block_size
-    sgbm = cv2.StereoSGBM_create(minDisparity=d_min, numDisparities=n_disp, blockSize=bs, P1=8 * bs * bs, P2=32 * bs * bs,
-                                 disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
-                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)  # fmt: skip
-    disp = sgbm.compute(L, Rt).astype(np.float32) / 16.0
+    if opt.auto_disparity:
+        d_min, n_disp = disparity_range(L, Rt, d_min, n_disp, opt.block_size)
+    disp = _sgbm(L, Rt, d_min, n_disp, opt.block_size)
     ok = disp > d_min
     X = cv2.reprojectImageTo3D(disp, Q)[ok].astype(np.float64)  # rectified left camera frame
     X = X[np.isfinite(X).all(axis=1) & (X[:, 2] > z0) & (X[:, 2] < z1)]
@@ -225,18 +290,40 @@ def _rotation_to_z(n: np.ndarray) -> np.ndarray:
 
 def process_views(views: list[View], label: str, opt: CaptureOptions = CaptureOptions()) -> CaptureCloud:
     """Fuse the views and isolate the part (see the module docstring)."""
+    import time
+
     import open3d as o3d
 
     stats = {"views": len(views)}
-    fused = o3d.geometry.PointCloud()
-    cams = []
-    for v in views:
+    sec = stats["seconds"] = {}
+    t = time.perf_counter()
+
+    def one(v):
         X = view_points(v, opt)
+        if opt.floor_first:
+            return X
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X)).voxel_down_sample(opt.view_voxel_m)
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=opt.normal_radius_m, max_nn=30))
-        pc.orient_normals_towards_camera_location(v.camera_pose[:3, 3])
+        if opt.view_normals:
+            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=opt.normal_radius_m, max_nn=30))
+            pc.orient_normals_towards_camera_location(v.camera_pose[:3, 3])
+        return pc
+
+    if opt.workers > 1 and len(views) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(opt.workers, len(views))) as ex:
+            clouds = list(ex.map(one, views))
+    else:
+        clouds = [one(v) for v in views]
+    cams = [v.camera_pose[:3, 3] for v in views]
+    if opt.floor_first:
+        sec["stereo_s"] = time.perf_counter() - t
+        return _floor_first(clouds, cams, label, opt, stats, t)
+    fused = o3d.geometry.PointCloud()
+    for pc in clouds:
         fused += pc
-        cams.append(v.camera_pose[:3, 3])
+    sec["stereo_s"] = time.perf_counter() - t
+    t = time.perf_counter()
     stats["points_stereo"] = len(fused.points)
     if len(fused.points) < opt.min_part_points:
         raise CaptureError(
@@ -252,11 +339,57 @@ def process_views(views: list[View], label: str, opt: CaptureOptions = CaptureOp
     d = plane[3] / np.linalg.norm(plane[:3])
     if np.mean(np.asarray(cams) @ n + d) < 0:  # the normal points up, towards the cameras
         n, d = -n, -d
+    sec["fuse_s"] = time.perf_counter() - t
+    t = time.perf_counter()
     P = np.asarray(pc.points)
     scene = P.copy()  # what a hand reaching for the part can hit (the pick-time check)
     keep = np.flatnonzero(P @ n + d > opt.floor_margin_m)
     stats["points_floor"] = len(inl)
-    pc = pc.select_by_index(keep)
+    return _part_cluster(pc.select_by_index(keep), n, d, scene, label, opt, stats, t)
+
+
+def _floor_first(views_X: list, cams, label: str, opt: CaptureOptions, stats: dict, t: float) -> CaptureCloud:
+    """process_views with the floor found first (CaptureOptions.floor_first): a RANSAC plane on
+    a subsample of the raw points, the points above it gridded and cleaned, the scene gridded
+    coarser for the hand's check."""
+    import time
+
+    import open3d as o3d
+
+    sec = stats["seconds"]
+    t = time.perf_counter()
+    X = np.concatenate(views_X) if views_X else np.zeros((0, 3))
+    stats["points_stereo"] = len(X)
+    if len(X) < opt.min_part_points:
+        raise CaptureError(f"{label}: stereo matching found only {len(X)} points (check the images and calibration)")
+    rng = np.random.default_rng(0)  # the same capture gives the same cloud
+    sub = X[rng.choice(len(X), min(len(X), 40_000), replace=False)]
+    o3d.utility.random.seed(0)
+    plane, inl = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub)).segment_plane(opt.floor_threshold_m, 3, 1000)
+    plane = np.asarray(plane, float)
+    n = plane[:3] / np.linalg.norm(plane[:3])
+    d = plane[3] / np.linalg.norm(plane[:3])
+    if np.mean(np.asarray(cams) @ n + d) < 0:  # the normal points up, towards the cameras
+        n, d = -n, -d
+    stats["points_floor"] = int(round(len(inl) * len(X) / len(sub)))
+    scene = np.asarray(
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X)).voxel_down_sample(opt.scene_voxel_m).points
+    )
+    above = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X[X @ n + d > opt.floor_margin_m]))
+    pc = above.voxel_down_sample(opt.voxel_m)
+    if len(pc.points) > opt.outlier_neighbours:
+        pc, _ = pc.remove_statistical_outlier(opt.outlier_neighbours, opt.outlier_std)
+    stats["points_fused"] = len(pc.points)
+    sec["fuse_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    return _part_cluster(pc, n, d, scene, label, opt, stats, t)
+
+
+def _part_cluster(pc, n, d, scene, label: str, opt: CaptureOptions, stats: dict, t: float) -> CaptureCloud:
+    """The largest cluster of the points above the floor (pc: an Open3D cloud) as the part."""
+    import time
+
+    sec = stats["seconds"]
     if len(pc.points) < opt.min_part_points:
         raise CaptureError(f"{label}: only {len(pc.points)} points above the bucket floor: no part found")
     lab = np.asarray(pc.cluster_dbscan(opt.cluster_eps_m, opt.cluster_min_points))
@@ -269,9 +402,15 @@ def process_views(views: list[View], label: str, opt: CaptureOptions = CaptureOp
     if len(part.points) < opt.min_part_points:
         raise CaptureError(f"{label}: the part's cluster has only {len(part.points)} points")
     P = np.asarray(part.points).copy()
-    N = np.asarray(part.normals).copy()
-    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    if part.has_normals():
+        N = np.asarray(part.normals).copy()
+        N /= np.linalg.norm(N, axis=1, keepdims=True)
+    else:  # view_normals off: none (zeros)
+        N = np.zeros_like(P)
+    sec["segment_s"] = time.perf_counter() - t
+    t = time.perf_counter()
     com = _hull_com(P, n, d)
+    sec["com_s"] = time.perf_counter() - t
     R_rest = _rotation_to_z(n)
     T = np.eye(4)
     T[:3, 3] = com

@@ -166,3 +166,68 @@ def stable_poses(part: MeshPart, max_poses: int = 4, min_probability: float = 0.
             break
         out.append((np.asarray(T[k])[:3, :3].copy(), float(prob[k])))
     return out
+
+
+def _rz(t: float) -> np.ndarray:
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def pose_symmetry(V: np.ndarray, R_k: np.ndarray, R_j: np.ndarray, tol: float) -> np.ndarray | None:
+    """A rotation S of Σ_m that maps the vertex set V (n, 3) (Σ_m, origin at the centre of
+    mass) onto itself and takes resting pose R_j to R_k up to a yaw (S = R_kᵀ R_z(θ) R_j), or
+    None: then the two poses are different ways of landing, not one seen turned.
+
+    Why vertices: a symmetry of the mesh maps its vertex set onto itself whatever the
+    triangulation. The yaw θ comes from the footprints' principal axes (two candidates), or a
+    1° grid when the footprint is round; each candidate is checked point by point (tol [m])."""
+    from scipy.spatial import cKDTree
+
+    A, B = V @ R_k.T, V @ R_j.T
+    if not np.allclose(np.sort(A[:, 2]), np.sort(B[:, 2]), atol=tol):  # heights are yaw-invariant
+        return None
+
+    def axis(X):
+        w, v = np.linalg.eigh(np.cov(X[:, :2].T))
+        return np.arctan2(v[1, 1], v[0, 1]), w[1] > 1.01 * max(w[0], 1e-18)
+
+    (a, ok_a), (b, ok_b) = axis(A), axis(B)
+    thetas = [a - b, a - b + np.pi] if ok_a and ok_b else np.radians(np.arange(360.0))
+    tree = cKDTree(A)
+    for t in thetas:
+        d, _ = tree.query(B @ _rz(t).T)
+        if d.max() <= tol:
+            return R_k.T @ _rz(t) @ R_j
+    return None
+
+
+def stable_pose_classes(part: MeshPart, min_probability: float = 0.01, max_poses: int = 4) -> list[dict]:
+    """The part's distinct ways of landing: [{"rotation" R_wm (3, 3), "probability", "symmetries"
+    [S (3, 3), ...]}], most likely first.
+
+    trimesh lists every resting face; poses that a rotation symmetry of the part maps onto
+    each other (a box on its top or on its bottom face, a sleeve lying on its side at any of
+    its facets) look the same to a camera and take the same grasps, so they are one class:
+    its probability is the sum of its members', and ``symmetries`` holds, per other member j,
+    the S with R_j = R_z(θ)·R_wm·S (so S·(R_jᵀ e_z) = R_wmᵀ e_z). Classes less likely than
+    ``min_probability`` are dropped; at most ``max_poses`` are kept (the later members of kept
+    classes still count to their probability)."""
+    import trimesh
+
+    T, prob = trimesh.poses.compute_stable_poses(part.mesh, center_mass=np.zeros(3))
+    V = np.asarray(part.mesh.vertices, float)
+    tol = 1e-4 * max(float(np.linalg.norm(V.max(0) - V.min(0))), 1e-9)
+    classes, rest = [], []
+    for k in np.argsort(-np.asarray(prob), kind="stable"):
+        R = np.asarray(T[k])[:3, :3].copy()
+        for c in classes + rest:
+            S = pose_symmetry(V, c["rotation"], R, tol)
+            if S is not None:
+                c["symmetries"].append(S)
+                c["probability"] += float(prob[k])
+                break
+        else:
+            c = {"rotation": R, "probability": float(prob[k]), "symmetries": []}
+            (classes if len(classes) < max_poses else rest).append(c)
+    classes.sort(key=lambda c: -c["probability"])  # a class's members raise its probability
+    return [c for c in classes if c["probability"] >= min_probability]

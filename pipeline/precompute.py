@@ -49,7 +49,8 @@ class PrecomputeOptions:
     """The batch's parameters; all of them go into the inputs hash and the stored ``params``."""
 
     n_points: int = 4000  #: surface samples per part
-    max_poses: int = 4  #: stable poses kept per part (most likely first)
+    max_poses: int = 4  #: stable poses kept per part (most likely first): the cap
+    min_pose_probability: float = 0.01  #: stable poses (symmetric ones merged) at least this likely are kept
     yaws: tuple = (0.0, 1.5707963267948966)  #: rotations of the resting part about the vertical [rad]
     n_candidates: int = 3000  #: contact candidates per pose and yaw
     K: int = 8  #: friction-cone edges of the polyhedra (27)-(28)
@@ -61,6 +62,8 @@ class PrecomputeOptions:
     def __post_init__(self):
         if self.rank not in ("robust", "nominal"):
             raise ValueError(f"rank: expected robust or nominal, got {self.rank!r}")
+        if not 0.0 <= self.min_pose_probability <= 1.0:
+            raise ValueError(f"min_pose_probability: expected a value in [0, 1], got {self.min_pose_probability!r}")
 
     def params(self) -> dict:
         return dataclasses.asdict(self)
@@ -100,13 +103,16 @@ class LoadedPart:
     part_in_world: np.ndarray | None  #: (4, 4) captures only
     mass_properties: str = "solid"  #: "solid" (a closed mesh) | "estimated" (open mesh, capture: from the hull)
     floors: list | None = None  #: per pose, the floor in Σ_m: (up normal (3,), h), height = n·x - h
+    symmetries: list | None = (
+        None  #: per pose, the rotations S of Σ_m merging its symmetric twins (mesh.stable_pose_classes)
+    )
 
 
 def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
     """A catalog entry's geometry: a mesh (stable poses from trimesh) or a stereo capture (the
     observed resting pose, Σ_m at the estimated centre of mass with the world's axes)."""
     if spec.source == "mesh":
-        from pipeline.mesh import load_mesh_part, stable_poses
+        from pipeline.mesh import load_mesh_part, stable_pose_classes
 
         part = load_mesh_part(spec.id, spec.path, spec.scale, spec.mass_kg, spec.density_kg_m3, opt.n_points,
                               com_m=spec.com_m)  # fmt: skip
@@ -119,10 +125,12 @@ def load_part(spec, opt: PrecomputeOptions) -> LoadedPart:
         }
         from pipeline.clearance import mesh_floor
 
-        poses = stable_poses(part, opt.max_poses)
+        classes = stable_pose_classes(part, opt.min_pose_probability, opt.max_poses)
+        poses = [(c["rotation"], c["probability"]) for c in classes]
         floors = [mesh_floor(R, part.mesh.vertices) for R, _ in poses]
         return LoadedPart(part.points, part.normals, part.mass_kg, poses, geo, None,
-                          "estimated" if part.open_surface else "solid", floors)  # fmt: skip
+                          "estimated" if part.open_surface else "solid", floors,
+                          [c["symmetries"] for c in classes])  # fmt: skip
     from pipeline.capture import load_capture
 
     cap = load_capture(spec.path, spec.unit, spec.id)
@@ -213,7 +221,9 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
             stats.append({"pose": k, "seconds": time.perf_counter() - t_pose, **cstats, "grasps": len(pose_recs),
                           "removed_at_store": n_found - len(pose_recs), "best_xi_N": max(xi) if xi else None})  # fmt: skip
     _add_robust(hand, spec, obj, optimized, records, opt)
-    store_poses = [{"rotation": R.tolist(), "probability": p} for R, p in poses]
+    sym = part.symmetries or [[] for _ in poses]
+    store_poses = [{"rotation": R.tolist(), "probability": p, "symmetries": [np.asarray(S).tolist() for S in sym[k]]}
+                   for k, (R, p) in enumerate(poses)]  # fmt: skip
     return part, store_poses, records, n_eval, cands
 
 
@@ -367,7 +377,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """The arguments of ``graspdb precompute`` (and of ``python -m pipeline.precompute``)."""
     p.add_argument("catalog", help="catalog YAML (docs/contracts.md, Catalog)")
     p.add_argument("--db", required=True, help="SQLite file (created if missing)")
-    p.add_argument("--max-poses", type=int, default=4, help="stable poses per part (default 4)")
+    p.add_argument("--max-poses", type=int, default=4, help="at most this many stable poses per part (default 4)")
+    p.add_argument("--min-pose-probability", type=float, default=0.01,
+                   help="store every stable pose at least this likely (symmetric twins merged; default 0.01), up to --max-poses")  # fmt: skip
     p.add_argument("--candidates", type=int, default=3000, help="contact candidates per pose and yaw (default 3000)")
     p.add_argument("--rrd", default=None, help="also write a rerun recording of the run (FILE.rrd)")
     p.add_argument(
@@ -401,7 +413,8 @@ def print_summary(summary: dict, db_path) -> None:
 def run_command(args: argparse.Namespace) -> int:
     """``graspdb precompute``: the batch, its table, the optional recording; exit code 1 when a
     part failed. Bad input raises (ValueError, OSError) for the caller to report in one line."""
-    opt = PrecomputeOptions(max_poses=args.max_poses, n_candidates=args.candidates, rank=args.rank)
+    opt = PrecomputeOptions(max_poses=args.max_poses, n_candidates=args.candidates, rank=args.rank,
+                            min_pose_probability=args.min_pose_probability)  # fmt: skip
     summary = precompute(args.catalog, args.db, opt, run_id=args.run_id, executor=args.executor, address=args.address)
     print_summary(summary, args.db)
     if args.rrd:

@@ -44,6 +44,7 @@ import sqlite3
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +60,7 @@ import pipeline
 from db.store import SCHEMA_VERSION, Store, StoreError
 from service import models
 from service.plan import (
+    RECHECK_TOP,
     SCENE_MARGIN_M,
     TILT_TOL_DEG,
     PlanError,
@@ -66,6 +68,7 @@ from service.plan import (
     first_free,
     match_stable_pose,
     plan_grasp,
+    recheck,
 )
 
 log = logging.getLogger("graspdb.service")
@@ -78,6 +81,11 @@ MAX_BODY_BYTES = 64 * 1024
 #: Default smallest ICP fitness accepted for a capture's localization.
 MIN_FITNESS = 0.8
 MAX_ID = 2**62
+#: The stereo pipeline at pick time (pipeline.capture.CaptureOptions): views matched at half
+#: resolution over the depths a low-resolution pass finds, no per-view normals (the prior
+#: registration needs only the model's), the floor found and dropped first. The batch keeps
+#: the full-resolution defaults (its contact normals come from the cloud).
+PICK_CAPTURE_ARGS = {"match_scale": 0.5, "auto_disparity": True, "view_normals": False, "floor_first": True}
 #: Busy timeout of the read connections [s].
 READ_BUSY_TIMEOUT_S = 2.0
 #: Bounds of GET /v1/parts/{part_id}/grasps' parameters, shared by its FastAPI declaration (the
@@ -223,7 +231,8 @@ def _etag_matches(header: str | None, etag: str) -> bool:
 
 def create_app(db_path, *, token: str | None = None, capture_root=None, max_body_bytes: int = MAX_BODY_BYTES,
                tilt_tol_deg: float = TILT_TOL_DEG, min_fitness: float = MIN_FITNESS, catalog_root=None,
-               ray_address: str | None = None, scene_margin_m: float = SCENE_MARGIN_M, hand=None) -> FastAPI:  # fmt: skip
+               ray_address: str | None = None, scene_margin_m: float = SCENE_MARGIN_M, hand=None,
+               warm: bool = False) -> FastAPI:  # fmt: skip
     """The FastAPI app over the grasp database ``db_path`` (which must exist: StoreError otherwise).
 
     token : the bearer token for mutations (None: mutations are refused with 403)
@@ -234,6 +243,8 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
     ray_address : the Ray cluster of runs with ``executor: ray`` (None: a local Ray instance per run)
     scene_margin_m : the smallest clearance of a capture plan's hand to the captured scene [m];
     hand : the hand model of the stored grasps (default: the paper's hand).
+    warm : at start-up, warm the plan path in a thread (``graspdb serve`` does); /readyz answers
+    503 until it is done, so that the first plan is as fast as the next ones.
     """
     db_path = Path(db_path)
     with Store(db_path, readonly=True) as st:  # fails clearly for a missing or foreign file
@@ -337,7 +348,9 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     @app.get("/readyz", response_model=models.Ready, responses={503: _ERR}, tags=["health"])
     def readyz():
-        """The database can be read."""
+        """The database can be read and the plan path is warm (503 while it compiles)."""
+        if not ready["done"]:
+            raise ApiError(503, "readyz: warming up (compiling and loading the plan path)", None, {"Retry-After": "1"})
         with store().snapshot() as st:
             n = st.con.execute("SELECT COUNT(*) FROM parts").fetchone()[0]
         return {"status": "ready", "parts": n, "schema_version": SCHEMA_VERSION}
@@ -436,7 +449,8 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     # ------------------------------------------------------------------ plans
 
-    def capture_points(folder: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def capture_points(folder: str):
+        """The capture folder's CaptureCloud (pipeline.capture), or ApiError naming the field."""
         if root is None:
             raise ApiError(
                 422, "capture: this server has no capture root (graspdb serve --capture-root DIR)", "capture"
@@ -447,16 +461,28 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         if not path.is_dir():
             raise ApiError(422, f"capture.folder: no such capture folder {folder!r}", "capture.folder")
         try:
-            from pipeline.capture import capture_scene
+            from pipeline.capture import CaptureOptions, load_capture
         except ImportError:
             raise ApiError(
                 501, "capture: stereo capture input is not available in this build (pipeline.capture)", "capture"
             ) from None
         try:
-            pts, nrm, scene = capture_scene(path, unit="m")
+            return load_capture(path, unit="m", opt=CaptureOptions(**PICK_CAPTURE_ARGS))
         except (ValueError, OSError) as exc:
-            raise ApiError(422, f"capture.folder: {str(exc).splitlines()[0]}", "capture.folder") from None
-        return np.asarray(pts, dtype=float), np.asarray(nrm, dtype=float), np.asarray(scene, dtype=float)
+            raise ApiError(422, f"capture.folder: {str(exc).splitlines()[0]}", "capture.folder", fitness=0.0) from None
+
+    from service.localize import ModelCache
+
+    model_cache = ModelCache()  # registration models by part version (built once, at warm-up)
+    branch_cache: dict = {}  # grasp_id -> IK branches of its joint targets (service.plan.recheck)
+
+    def checked(h, grasps, R_am, part, params):
+        """The grasps re-evaluated at the observed pose (service.plan.recheck) with the part's own
+        engine settings; None when the grasps are for another hand than the server's."""
+        if not grasps or grasps[0].get("hand_model", h.name) != h.name:
+            return None
+        return recheck(h, grasps, R_am, part["mass_kg"], part["friction"], int(params.get("K", 8)),
+                       params.get("mode"), branch_cache)  # fmt: skip
 
     @app.post(
         "/v1/plan",
@@ -465,8 +491,13 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         tags=["plans"],
     )
     def plan(req: models.PlanRequest):
-        """A pick plan: the best stored grasp of the matching stable pose, placed at the observed
-        object pose (or at the pose localized in a stereo capture) by eq. (51)."""
+        """A pick plan: the best stored grasp of the matching stable pose that still holds at the
+        observed object pose (or at the pose localized in a stereo capture), placed by eq. (51)."""
+        return make_plan(req)
+
+    def make_plan(req: models.PlanRequest) -> dict:
+        t0 = time.perf_counter()
+        times = {}
         if (req.object_pose is None) == (req.capture is None):
             raise ApiError(422, "object_pose: give exactly one of object_pose or capture", "object_pose")
         R_am = p_am = None
@@ -480,50 +511,85 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
                     409, f"part_id: part {req.part_id!r} has no grasps yet (status {p['status']})", "part_id"
                 )
             poses = st.stable_poses(req.part_id)
+            params = st.params(req.part_id) or {}
+            version = st.con.execute("SELECT current_version FROM parts WHERE id = ?", (req.part_id,)).fetchone()[0]
             best = {}
             for sp in poses:  # a capture plan may skip grasps that hit the scene: all of the pose's
-                top = st.grasps(req.part_id, stable_pose=sp["stable_pose"], limit=None if req.capture else 1)
+                top = st.grasps(req.part_id, stable_pose=sp["stable_pose"], limit=None if req.capture else RECHECK_TOP)
                 if top:
                     best[sp["stable_pose"]] = top
-            geo = st.geometry(req.part_id) if req.capture is not None else None
+            model = model_cache.get(version)
+            if req.capture is not None and model is None:
+                geo = st.geometry(req.part_id)
+                if geo is None:
+                    raise ApiError(409, f"part_id: part {req.part_id!r} has no stored geometry to localize", "part_id")
+                model = model_cache.put(version, geo, poses)
+        times["store_s"] = time.perf_counter() - t0
         loc = None
+        cap = None
         if req.capture is not None:
-            if geo is None:
-                raise ApiError(409, f"part_id: part {req.part_id!r} has no stored geometry to localize", "part_id")
-            scene, scene_n, scene_all = capture_points(req.capture.folder)
+            t = time.perf_counter()
+            cap = capture_points(req.capture.folder)
+            times.update({f"capture_{k}": v for k, v in cap.stats.get("seconds", {}).items()})
+            times["capture_s"] = time.perf_counter() - t
+            scene, scene_n = cap.points_world, cap.normals_world
             if len(scene) < 30:
                 raise ApiError(
                     422, f"capture: only {len(scene)} points of the part in the capture", "capture", fitness=0.0
                 )
-            from service.localize import localize
+            from service.localize import localize_part
 
+            t = time.perf_counter()
             try:
-                T, fit, rmse = localize(geo["points"], geo["normals"], scene, scene_n)
+                res = localize_part(model, scene, scene_n, cap.floor)
             except ValueError as exc:
-                raise ApiError(422, f"capture: {exc}", "capture") from None
+                raise ApiError(422, f"capture: {exc}", "capture", fitness=0.0) from None
+            times["localize_s"] = time.perf_counter() - t
+            fit, rmse = res["fitness"], res["inlier_rmse_m"]
             if fit < min_fitness:
                 raise ApiError(422, f"capture: the part model does not match the capture (fitness {fit:.2f} < {min_fitness:.2f}, "
                                     f"inlier rmse {rmse * 1e3:.1f} mm)", "capture", fitness=fit, inlier_rmse_m=rmse)  # fmt: skip
+            T = res["T"]
             R_am, p_am = T[:3, :3], T[:3, 3]
-            loc = {"fitness": fit, "inlier_rmse_m": rmse, "points": int(len(scene))}
-        k, tilt = match_stable_pose(R_am, poses, req.stable_pose, tilt_tol_deg)
+            loc = {"fitness": fit, "inlier_rmse_m": rmse, "points": int(len(scene)), "method": res["method"],
+                   "hypotheses": res.get("hypotheses")}  # fmt: skip
+        k, tilt, R_am = match_stable_pose(R_am, poses, req.stable_pose, tilt_tol_deg)  # a twin: the same part turned
         if k not in best:
             raise ApiError(409, f"stable_pose: part {req.part_id!r} has no grasps for stable pose {k}", "stable_pose")
-        check = None
-        if req.capture is None:
-            g = best[k][0]
-            out = plan_grasp(g, p_am, R_am)
-        else:  # the planned hand against the captured scene: the first free grasp of the pose
-            h = the_hand()
-            if best[k][0].get("hand_model", h.name) != h.name:
+        h = the_hand()
+        t = time.perf_counter()
+        top = best[k][:RECHECK_TOP]
+        checks = checked(h, top, R_am, p, params)
+        times["recheck_s"] = time.perf_counter() - t
+        if checks is None:
+            if req.capture is not None:
                 raise ApiError(409, f"part_id: grasps of {req.part_id!r} are for hand model {best[k][0]['hand_model']!r}, "
                                     f"the server checks scenes for {h.name!r}", "part_id")  # fmt: skip
-            part_a = np.asarray(geo["points"], float) @ R_am.T + p_am
-            g, out, check = first_free(h, best[k], p_am, R_am, scene_all, part_a, scene_margin_m)
+            holding = [(g, None) for g in top]
+        else:
+            holding = [(g, c) for g, c in zip(top, checks) if c["holds"]]
+        if not holding:
+            m = max(c["margin_N"] for c in checks)
+            raise ApiError(422, f"object_pose: none of the {len(top)} best grasps of stable pose {k} holds at the observed pose "
+                                f"(tilt {tilt:.1f}°; best V* {m:.2f} N, a grasp holds while V* > 0)", "object_pose",
+                           rechecked=[dict(c, grasp_id=int(g["grasp_id"])) for g, c in zip(top, checks)])  # fmt: skip
+        check = None
+        if req.capture is None:
+            g, q = holding[0]
+            out = plan_grasp(g, p_am, R_am)
+        else:  # the planned hand against the captured scene: the first free grasp that holds
+            t = time.perf_counter()
+            part_a = model.points @ R_am.T + p_am
+            g, out, check = first_free(h, [g for g, _ in holding], p_am, R_am, cap.scene_world, part_a, scene_margin_m)
+            times["scene_check_s"] = time.perf_counter() - t
             if g is None:
-                raise ApiError(409, f"capture: none of the {len(best[k])} grasps of stable pose {k} clears the captured scene by "
-                                    f"{scene_margin_m * 1e3:g} mm (best {check['clearance_m'] * 1e3:.1f} mm)", "capture")  # fmt: skip
+                raise ApiError(409, f"capture: none of the {len(holding)} grasps of stable pose {k} that hold clears the captured "
+                                    f"scene by {scene_margin_m * 1e3:g} mm (best {check['clearance_m'] * 1e3:.1f} mm)", "capture")  # fmt: skip
+            q = next(c for gg, c in holding if gg is g)
+        times["total_s"] = time.perf_counter() - t0
+        at_pose = None if q is None else {"margin_N": q["margin_N"], "xi_N": q["xi_N"], "tilt_deg": tilt}
         return dict(out, grasp=g, stable_pose=k, tilt_deg=tilt, localization=loc, scene_check=check,
+                    quality_at_pose=at_pose, timings_s=times,
                     object_pose={"position_m": p_am.tolist(), "rotation": R_am.tolist()})  # fmt: skip
 
     # ------------------------------------------------------------------ runs
@@ -570,6 +636,67 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
     app.state.runs = {}
     app.state.cancelled = set()
+
+    # ------------------------------------------------------------------ warm-up
+
+    ready = {"done": not warm, "seconds": None, "error": None}
+    app.state.ready = ready
+
+    def warm_up() -> None:
+        """Everything a plan calls, once per part with grasps, before /readyz says ready: the
+        engine's re-evaluation at a few tilts (its kernels compiled or loaded from the JAX
+        cache), the scene check, the registration models of the part versions (dense cloud,
+        KD-tree, FPFH) and a prior registration on the model's own points; the slow imports."""
+        t0 = time.perf_counter()
+        try:
+            import cv2  # noqa: F401  (imported once here, not in the first request)
+            import open3d  # noqa: F401
+
+            from service.localize import localize_part
+
+            h = the_hand()
+            with store().snapshot() as st:
+                work = []
+                for p in st.parts():
+                    if not p["grasps"]:
+                        continue
+                    poses = st.stable_poses(p["id"])
+                    version = st.con.execute("SELECT current_version FROM parts WHERE id = ?", (p["id"],)).fetchone()[0]
+                    tops = {sp["stable_pose"]: st.grasps(p["id"], stable_pose=sp["stable_pose"], limit=RECHECK_TOP)
+                            for sp in poses}  # fmt: skip
+                    geo = st.geometry(p["id"]) if root is not None else None
+                    work.append((p, poses, st.params(p["id"]) or {}, version, tops, geo))
+            for p, poses, params, version, tops, geo in work:
+                for sp in poses:
+                    top = tops.get(sp["stable_pose"])
+                    if not top:
+                        continue
+                    R = np.asarray(sp["rotation"], float)
+                    for ax in ((0.0, 0.0, 0.0), (0.08, 0.0, 0.0), (0.0, -0.15, 0.0)):  # level and tilted
+                        from scipy.spatial.transform import Rotation
+
+                        checked(h, top, Rotation.from_rotvec(ax).as_matrix() @ R, p, params)
+                    floor = np.array([[x, y, -0.05] for x in (-0.1, 0.1) for y in (-0.1, 0.1)])
+                    first_free(h, top[:1], np.zeros(3), R, floor, floor[:1], scene_margin_m)
+                if geo is not None:
+                    model = model_cache.get(version) or model_cache.put(version, geo, poses)
+                    model.fpfh()
+                    R0, z0 = model.poses[0]
+                    X = model.points @ R0.T - [0.0, 0.0, z0]
+                    N = model.normals @ R0.T
+                    vis = N[:, 2] > -0.2  # what cameras above see
+                    localize_part(model, X[vis], N[vis], np.array([0.0, 0.0, 1.0, 0.0]))
+        except Exception as exc:  # a warm-up failure must not keep the server down: requests still work
+            log.warning("warm-up failed: %s", exc)
+            ready["error"] = str(exc)
+        ready["seconds"] = time.perf_counter() - t0
+        ready["done"] = True
+        log.info("plan path warm in %.1f s", ready["seconds"])
+
+    if warm:
+        app.router.on_startup.append(
+            lambda: threading.Thread(target=warm_up, name="graspdb-warm-up", daemon=True).start()
+        )
 
     @app.get("/v1/runs", response_model=list[models.Run], responses={422: _ERR, 503: _ERR}, tags=["runs"])
     def list_runs(response: Response, limit: int = Query(LIMIT_DEFAULT, ge=1, le=LIMIT_MAX),

@@ -62,6 +62,10 @@ class Part(BaseModel):
     status: str = Field(description="pending | ok | failed")
     message: str | None = None
     part_in_world: Mat4 | None = Field(None, description="captures only: world from Σ_m, 4×4")
+    covered_probability: Num | None = Field(
+        None,
+        description="the share of the ways the part lands that its stored stable poses cover (sum of their probabilities)",
+    )
     mass_properties: Literal["solid", "estimated"] | None = Field(
         None,
         description="solid: centre of mass of the closed mesh as a uniform solid; estimated: an open mesh or a capture "
@@ -72,7 +76,10 @@ class Part(BaseModel):
 class StablePose(BaseModel):
     stable_pose: int
     rotation: Mat3 = Field(description="world from Σ_m resting rotation (world +Z up)")
-    probability: Num
+    probability: Num = Field(description="probability of landing in this pose, its symmetric twins included")
+    symmetries: list[Mat3] = Field(
+        [], description="rotations S of Σ_m taking each merged twin to this pose (R_twin = R_z(θ)·rotation·S)"
+    )
 
 
 class PartDetail(Part):
@@ -179,6 +186,10 @@ class Localization(BaseModel):
     fitness: float = Field(description="share of the scene points matched by the model (open3d ICP fitness)")
     inlier_rmse_m: float
     points: int = Field(description="scene points used")
+    method: str | None = Field(
+        None, description="stable-pose prior (yaw and x-y searched per stored pose, then ICP) or 6-DoF (FPFH + RANSAC)"
+    )
+    hypotheses: int | None = Field(None, description="resting hypotheses the prior scored")
 
 
 class SkippedGrasp(BaseModel):
@@ -195,6 +206,12 @@ class SceneCheck(BaseModel):
     margin_m: float = Field(description="the smallest clearance accepted [m]")
     points: int = Field(description="scene points checked (the part's own points left out)")
     skipped: list[SkippedGrasp] = Field(description="better-ranked grasps of the pose whose hand would hit the scene")
+
+
+class QualityAtPose(BaseModel):
+    margin_N: float = Field(description="V* at the observed gravity [N] (> 0: it holds)")
+    xi_N: float = Field(description="ξ at the observed gravity [N]")
+    tilt_deg: float
 
 
 class Plan(BaseModel):
@@ -214,6 +231,10 @@ class Plan(BaseModel):
     tilt_deg: float = Field(description="angle between the observed up direction and the stable pose's, in Σ_m [deg]")
     localization: Localization | None = None
     scene_check: SceneCheck | None = Field(None, description="with a capture: the hand checked against the scene")
+    quality_at_pose: QualityAtPose | None = Field(
+        None, description="the grasp re-evaluated at the observed pose (beside the stored grasp.quality)"
+    )
+    timings_s: dict[str, float] | None = Field(None, description="seconds per stage of this plan")
 
 
 # ---------------------------------------------------------------------- runs

@@ -52,28 +52,38 @@ def up_in_part(R_am: np.ndarray) -> np.ndarray:
 
 def match_stable_pose(
     R_am, poses: list[dict], requested: int | None = None, tol_deg: float = TILT_TOL_DEG
-) -> tuple[int, float]:
-    """Choose a stable pose for an observed rotation R_am (3, 3): (pose index, tilt [deg]).
+) -> tuple[int, float, np.ndarray]:
+    """Choose a stable pose for an observed rotation R_am (3, 3): (pose index, tilt [deg], R_am').
 
-    poses : Store.stable_poses() records. ``requested`` forces the pose (422 naming
-    ``stable_pose`` if it does not exist). 422 naming ``object_pose.rotation`` when the
-    chosen pose's up direction is more than tol_deg from the observed one."""
+    poses : Store.stable_poses() records. A pose's merged symmetric twins (its "symmetries" S)
+    count as the pose: a part seen resting on a twin is the same part turned by S, so the
+    returned R_am' = R_am·Sᵀ (R_am itself without a twin) places the part the same way with
+    the stored pose's up. ``requested`` forces the pose (422 naming ``stable_pose`` if it does
+    not exist). 422 naming ``object_pose.rotation`` when the chosen pose's up direction is
+    more than tol_deg from the observed one."""
     if not poses:
         raise PlanError(409, "part has no stable poses stored yet (run a precompute)")
+    R_am = np.asarray(R_am, dtype=float)
     u = up_in_part(R_am)
-    ups = np.array([np.asarray(p["rotation"], dtype=float).T @ [0.0, 0.0, 1.0] for p in poses])
-    tilts = np.degrees(np.arccos(np.clip(ups @ u, -1.0, 1.0)))
     idx = [int(p["stable_pose"]) for p in poses]
+    best = []  # per pose: (tilt, S) of its closest member
+    for p in poses:
+        up = np.asarray(p["rotation"], dtype=float).T @ [0.0, 0.0, 1.0]
+        Ss = [np.eye(3)] + [np.asarray(S, dtype=float) for S in p.get("symmetries") or []]
+        tilts = [np.degrees(np.arccos(np.clip(float((S.T @ up) @ u), -1.0, 1.0))) for S in Ss]
+        m = int(np.argmin(tilts))
+        best.append((tilts[m], Ss[m]))
     if requested is not None:
         if requested not in idx:
             raise PlanError(422, f"stable_pose: {requested} is not one of the part's stable poses {idx}", "stable_pose")
         j = idx.index(requested)
     else:
-        j = int(np.argmin(tilts))
-    if tilts[j] > tol_deg:
-        raise PlanError(422, f"object_pose.rotation: the observed up direction is {tilts[j]:.1f}° from stable pose {idx[j]} "
+        j = int(np.argmin([t for t, _ in best]))
+    tilt, S = best[j]
+    if tilt > tol_deg:
+        raise PlanError(422, f"object_pose.rotation: the observed up direction is {tilt:.1f}° from stable pose {idx[j]} "
                              f"(tolerance {tol_deg:g}°); the part does not rest in a stored stable pose", "object_pose.rotation")  # fmt: skip
-    return idx[j], float(tilts[j])
+    return idx[j], float(tilt), R_am @ S.T
 
 
 def plan_grasp(grasp: dict, p_am, R_am) -> dict:
@@ -124,3 +134,46 @@ def first_free(hand, grasps: list[dict], p_am, R_am, scene_points, part_points, 
         best = max(best, chk["clearance_m"])
         skipped.append({"grasp_id": int(g["grasp_id"]), "clearance_m": chk["clearance_m"]})
     return None, None, {"clearance_m": best, "margin_m": margin, "points": 0, "skipped": skipped}
+
+
+#: How many of a pose's best stored grasps a plan re-evaluates at the observed pose (one batch).
+RECHECK_TOP = 8
+
+
+def recheck(hand, grasps: list[dict], R_am, mass_kg: float, mu: float, K: int = 8, mode: str | None = None,
+            branches: dict | None = None) -> list[dict]:  # fmt: skip
+    """The stored grasps (records of the matched pose, rank order) re-evaluated with the engine
+    at the observed pose: a part tilted within the tolerance turns gravity in Σ_h.
+
+    Gravity at the plan: the hand is placed by eq. (51), R_ah = R_am·R_hmᵀ, so the weight
+    m·g·(0, 0, −1) of Σ_a reads R_hm·R_amᵀ·(0, 0, −m g) in Σ_h (the stored record's
+    ``gravity_hand_N`` at zero tilt). Each grasp keeps the IK branches of its joint targets:
+    found once, at the stored gravity, and kept in ``branches`` (a dict by grasp_id, the
+    caller's cache: a grasp id is never reused for another grasp), so a request is one batch.
+    Returns per grasp {"margin_N" (V*), "xi_N", "holds" (V* > 0)}; -inf where unreachable."""
+    from jaxgrasp.robust import evaluate_rows, pose_of
+    from jaxgrasp.synthesis import G_MS2
+
+    if not grasps:
+        return []
+    ps = [pose_of(g) for g in grasps]
+    c = np.stack([p.p_m + p.contacts_m @ p.R_hm.T for p in ps])
+    n = np.stack([p.normals_m @ p.R_hm.T for p in ps])
+    pm = np.stack([p.p_m for p in ps])
+    qs = np.stack([p.q_s for p in ps])
+    mus = np.full(len(ps), float(mu))
+    keys = [g.get("grasp_id") for g in grasps]
+    if branches is None or None in keys:  # no cache, or records that are not the store's
+        branches, keys = {}, list(range(len(grasps)))
+    new = [k for k, key in enumerate(keys) if key not in branches]
+    if new:
+        mg0 = np.stack([np.asarray(grasps[k]["gravity_hand_N"], float) for k in new])
+        _, _, _, br = evaluate_rows(hand, c[new], n[new], qs[new], pm[new], mg0, mus[new], K, mode)
+        for j, k in enumerate(new):
+            branches[keys[k]] = np.asarray(br[j])
+    br = np.stack([branches[key] for key in keys])
+    w_m = np.array([0.0, 0.0, -float(mass_kg) * G_MS2]) @ np.asarray(R_am, float)  # R_amᵀ w: the weight in Σ_m
+    mg_obs = np.stack([p.R_hm @ w_m for p in ps])
+    _, m, xi, _ = evaluate_rows(hand, c, n, qs, pm, mg_obs, mus, K, mode, branches=br)
+    return [{"margin_N": float(m[k]), "xi_N": float(xi[k]), "holds": bool(np.isfinite(m[k]) and m[k] > 0)}
+            for k in range(len(ps))]  # fmt: skip

@@ -1,0 +1,179 @@
+"""Pick time (issue 16): every way a part lands is covered, the plan from a capture.
+
+* stable-pose classes: symmetric twins merged (checked against the mesh's own vertex set), mirror
+  images kept apart, the threshold and the cap; the covered probability in the store and the API;
+* a part seen resting on a merged twin plans against the stored pose with the contacts on the
+  same surface;
+* the demo's scene: the housing box rendered by the project's stereo rig resting on a face that
+  a two-pose batch did not store plans against the mesh part.
+"""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+HOUSING_MM = (150.0, 70.0, 110.0)  # the demo's housing box (pipeline.samples)
+
+
+def _part(tmp_path, name, mesh_mm):
+    from pipeline.mesh import load_mesh_part
+
+    mesh_mm.export(tmp_path / f"{name}.stl")
+    return load_mesh_part(name, tmp_path / f"{name}.stl", 1e-3, 1.0, None, 500)
+
+
+def _is_symmetry(S, V, tol=1e-6):
+    d, _ = cKDTree(V).query(V @ np.asarray(S).T)
+    return d.max() <= tol
+
+
+def test_box_poses_merge_into_three_classes_that_cover_every_landing(tmp_path):
+    import trimesh.poses
+
+    from pipeline.mesh import stable_pose_classes
+
+    part = _part(tmp_path, "housing-box", trimesh.creation.box(HOUSING_MM))
+    _, prob = trimesh.poses.compute_stable_poses(part.mesh, center_mass=np.zeros(3))
+    cls = stable_pose_classes(part, 0.01, 8)
+    assert len(prob) == 6 and len(cls) == 3
+    assert sum(c["probability"] for c in cls) == pytest.approx(float(np.sum(prob)), abs=1e-9)
+    V = np.asarray(part.mesh.vertices)
+    ups = set()
+    for c in cls:
+        R = np.asarray(c["rotation"])
+        (S,) = c["symmetries"]  # each face's opposite face
+        assert _is_symmetry(S, V) and np.linalg.det(S) == pytest.approx(1.0)
+        u = R.T @ [0, 0, 1]
+        # the twin's up is the opposite face's normal, and S takes it to this pose's up
+        assert np.allclose(S @ -u, u, atol=1e-9)
+        ups.add(tuple(np.round(np.abs(u), 6)))
+    assert len(ups) == 3  # three different faces down
+    # the cap keeps the likeliest classes; the threshold drops the unlikely ones
+    assert [c["probability"] for c in stable_pose_classes(part, 0.01, 2)] == [c["probability"] for c in cls[:2]]
+    assert len(stable_pose_classes(part, cls[1]["probability"] + 1e-6, 8)) == 1
+
+
+def test_mirror_images_are_not_merged_and_a_revolved_part_is(tmp_path):
+    from pipeline.mesh import stable_pose_classes
+    from pipeline.samples import sample_meshes
+
+    meshes = sample_meshes()
+    bracket = _part(tmp_path, "l-bracket", meshes["l-bracket"])
+    cls = stable_pose_classes(bracket, 0.01, 16)
+    # an L lying on either cap face is its mirror image seen from above: no rotation maps them
+    assert len(cls) == 5 and all(not c["symmetries"] for c in cls)
+    sleeve = _part(tmp_path, "flanged-sleeve", meshes["flanged-sleeve"])
+    cls = stable_pose_classes(sleeve, 0.01, 16)
+    assert len(cls) == 3 and sum(c["probability"] for c in cls) == pytest.approx(1.0, abs=1e-6)
+    V = np.asarray(sleeve.mesh.vertices)
+    side = max(cls, key=lambda c: len(c["symmetries"]))
+    assert len(side["symmetries"]) == 63  # lying on any of its 64 facets
+    assert all(_is_symmetry(S, V, 1e-6) for S in side["symmetries"][::9])
+
+
+def test_match_maps_a_twin_onto_the_stored_pose():
+    from service.plan import match_stable_pose, plan_grasp
+
+    Rx = np.diag([1.0, -1.0, -1.0])  # 180° about x: a box's top face down
+    poses = [{"stable_pose": 0, "rotation": np.eye(3).tolist(), "probability": 0.3, "symmetries": [Rx.tolist()]}]
+    yaw = 0.7
+    Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1.0]])
+    R_obs = Rz @ Rx  # resting on the twin face
+    k, tilt, R = match_stable_pose(R_obs, poses)
+    assert k == 0 and tilt == pytest.approx(0.0, abs=1e-6)
+    assert np.allclose(R, R_obs @ Rx.T) and np.allclose(R.T @ [0, 0, 1], [0, 0, 1])
+    # a grasp's contacts on the box land on the same points of the real (symmetric) box
+    box = trimesh.creation.box((0.1, 0.06, 0.15))
+    X = box.sample(4, seed=1) if hasattr(box, "sample") else box.vertices[:4]
+    g = {"object_in_hand": {"rotation": np.eye(3).tolist(), "position_m": [0, 0, 0.1]},
+         "fingers": [{"contact_part_m": x.tolist(), "joints": [0] * 5, "force_hand_N": [0] * 3} for x in X]}  # fmt: skip
+    out = plan_grasp(g, [0.2, 0.1, 0.03], R)
+    placed = (np.asarray(box.vertices) @ R_obs.T) + [0.2, 0.1, 0.03]  # the real box
+    surf = trimesh.Trimesh(placed, box.faces)
+    d = np.abs(trimesh.proximity.signed_distance(surf, np.asarray(out["contacts_arm_m"])))
+    assert d.max() < 1e-9
+    # without a twin the up direction 180° off is refused, naming the field
+    from service.plan import PlanError
+
+    with pytest.raises(PlanError, match="object_pose.rotation"):
+        match_stable_pose(R_obs, [dict(poses[0], symmetries=[])])
+
+
+# ---------------------------------------------------------------------- the pick database
+
+
+@pytest.fixture(scope="module")
+def pick_db(tmp_path_factory):
+    """The demo's housing box as a mesh part with every stable pose (3 classes), its capture
+    (the demo's scene: resting on a 150 x 70 face, the least likely class) and the server."""
+    from pipeline.precompute import PrecomputeOptions, precompute
+    from pipeline.samples import SCAN_POSE
+    from pipeline.stereo_render import render_capture
+
+    d = tmp_path_factory.mktemp("pick")
+    trimesh.creation.box(HOUSING_MM).export(d / "housing-box.stl")
+    (d / "catalog.yaml").write_text(
+        "hand: paper\nparts:\n  - {id: housing-box, mesh: housing-box.stl, unit: mm, mass_kg: 0.9, friction: 1.2}\n"
+    )
+    summary = precompute(d / "catalog.yaml", d / "g.db", PrecomputeOptions(max_poses=8, yaws=(0.0,), n_candidates=400),
+                         out=io.StringIO())  # fmt: skip
+    assert summary["failed"] == 0
+    box = trimesh.creation.box(tuple(x * 1e-3 for x in HOUSING_MM))
+    render_capture(box, SCAN_POSE, d / "captures" / "housing-box-scan")
+    return {"dir": d, "db": d / "g.db", "mesh_m": box, "pose": SCAN_POSE}
+
+
+@pytest.fixture(scope="module")
+def client(pick_db):
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    with TestClient(create_app(pick_db["db"], capture_root=pick_db["dir"] / "captures")) as c:
+        yield c
+
+
+def test_parts_report_the_covered_probability(pick_db, client):
+    from db.store import Store
+
+    with Store(pick_db["db"], readonly=True) as st:
+        (p,) = st.parts()
+        poses = st.stable_poses("housing-box")
+    assert p["stable_poses"] == 3 and p["covered_probability"] == pytest.approx(1.0, abs=1e-6)
+    assert all(len(s["symmetries"]) == 1 for s in poses)
+    r = client.get("/v1/parts/housing-box").json()
+    assert r["covered_probability"] == pytest.approx(sum(s["probability"] for s in r["poses"]))
+    assert len(r["poses"][0]["symmetries"]) == 1
+
+
+def _contact_error(plan, mesh_m, pose):
+    """Largest distance [m] of the planned contacts to the true surface at the true pose."""
+    X = np.asarray(plan["contacts_arm_m"])
+    Xm = (X - pose[:3, 3]) @ pose[:3, :3]
+    return float(np.abs(trimesh.proximity.signed_distance(mesh_m, Xm)).max())
+
+
+def _compose_error(plan):
+    R_ah, p_ah = np.asarray(plan["hand_pose"]["rotation"]), np.asarray(plan["hand_pose"]["position_m"])
+    oih = plan["grasp"]["object_in_hand"]
+    R = R_ah @ np.asarray(oih["rotation"])
+    p = R_ah @ np.asarray(oih["position_m"]) + p_ah
+    op = plan["object_pose"]
+    return max(np.abs(R - np.asarray(op["rotation"])).max(), np.abs(p - np.asarray(op["position_m"])).max())
+
+
+def test_the_demo_capture_plans_against_the_mesh_part(pick_db, client):
+    r = client.post("/v1/plan", json={"part_id": "housing-box", "capture": {"folder": "housing-box-scan"}})
+    assert r.status_code == 200, r.text
+    plan = r.json()
+    # it rests on a 150 x 70 face: the class whose up is ±z of the box
+    poses = client.get("/v1/parts/housing-box").json()["poses"]
+    up = np.asarray(next(s for s in poses if s["stable_pose"] == plan["stable_pose"])["rotation"]).T @ [0, 0, 1]
+    assert abs(up[2]) == pytest.approx(1.0, abs=1e-6)
+    assert _contact_error(plan, pick_db["mesh_m"], pick_db["pose"]) <= 3e-3
+    assert _compose_error(plan) <= 1e-9
