@@ -570,9 +570,20 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
             holding = [(g, c) for g, c in zip(top, checks) if c["holds"]]
         if not holding:
             m = max(c["margin_N"] for c in checks)
-            raise ApiError(422, f"object_pose: none of the {len(top)} best grasps of stable pose {k} holds at the observed pose "
-                                f"(tilt {tilt:.1f}°; best V* {m:.2f} N, a grasp holds while V* > 0)", "object_pose",
-                           rechecked=[dict(c, grasp_id=int(g["grasp_id"])) for g, c in zip(top, checks)])  # fmt: skip
+            raise ApiError(
+                422,
+                f"object_pose: none of the {len(top)} best grasps of stable pose {k} holds at the observed pose "
+                f"(tilt {tilt:.1f}°; best V* {m:.2f} N, a grasp holds while V* > 0)",
+                "object_pose",
+                rechecked=[
+                    {
+                        "grasp_id": int(g["grasp_id"]),
+                        "holds": c["holds"],
+                        **{k: (c[k] if np.isfinite(c[k]) else None) for k in ("margin_N", "xi_N")},
+                    }
+                    for g, c in zip(top, checks)
+                ],
+            )  # fmt: skip  (JSON has no -inf: unreachable is null)
         check = None
         if req.capture is None:
             g, q = holding[0]
@@ -686,6 +697,17 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
                     N = model.normals @ R0.T
                     vis = N[:, 2] > -0.2  # what cameras above see
                     localize_part(model, X[vis], N[vis], np.array([0.0, 0.0, 1.0, 0.0]))
+            if root is not None:  # the rig's rectification maps (one calibration per rig, kept by pipeline.capture)
+                import itertools
+
+                from pipeline.capture import _rectification, load_views
+
+                for cal in itertools.islice(root.rglob("calibration.yaml"), 6):
+                    try:
+                        for v in load_views(cal.parent.parent if cal.parent.name.startswith("view-") else cal.parent):
+                            _rectification(v)
+                    except (ValueError, OSError):
+                        continue
         except Exception as exc:  # a warm-up failure must not keep the server down: requests still work
             log.warning("warm-up failed: %s", exc)
             ready["error"] = str(exc)

@@ -100,6 +100,8 @@ def test_demo(capsys, xi_ours, tmp_path):
         "housing-box-scan",
     }
     assert all(p["status"] == "ok" and p["grasps"] > 0 for p in parts)
+    # every stable pose of the meshes (issue 16): the mirror shell's 0.8 % poses are below the threshold
+    assert all(p["covered_probability"] >= 0.99 for p in parts if p["source"] == "mesh")
     from pipeline.samples import SCAN_POSE
 
     (scan,) = [p for p in parts if p["source"] == "capture"]  # the rendered multi-view capture

@@ -177,3 +177,173 @@ def test_the_demo_capture_plans_against_the_mesh_part(pick_db, client):
     assert abs(up[2]) == pytest.approx(1.0, abs=1e-6)
     assert _contact_error(plan, pick_db["mesh_m"], pick_db["pose"]) <= 3e-3
     assert _compose_error(plan) <= 1e-9
+
+
+def test_readyz_waits_for_the_warm_up_and_the_first_plan_is_not_slower(pick_db):
+    import time
+
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    app = create_app(pick_db["db"], capture_root=pick_db["dir"] / "captures", warm=True)
+    with TestClient(app) as c:
+        codes = []
+        t0 = time.perf_counter()
+        while True:
+            r = c.get("/readyz")
+            codes.append(r.status_code)
+            if r.status_code == 200 or time.perf_counter() - t0 > 600:
+                break
+            assert r.status_code == 503 and r.json()["detail"].startswith("readyz: warming up")
+            time.sleep(0.05)
+        assert codes[-1] == 200 and app.state.ready["error"] is None
+        poses = c.get("/v1/parts/housing-box").json()["poses"]
+        body = {
+            "part_id": "housing-box",
+            "object_pose": {"position_m": [0.3, 0.1, 0.05], "rotation": poses[1]["rotation"]},
+        }
+        times = []
+        for _ in range(15):
+            t = time.perf_counter()
+            assert c.post("/v1/plan", json=body).status_code == 200
+            times.append(time.perf_counter() - t)
+    # no compilation in the first request: it takes what the others take (noise allowed)
+    assert times[0] <= max(3 * float(np.median(times[1:])), float(np.median(times[1:])) + 0.05), times
+
+
+def _tilted(R, deg, axis=(1.0, 0.0, 0.0)):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.radians(deg) * np.asarray(axis)).as_matrix() @ np.asarray(R)
+
+
+def test_the_plan_is_rechecked_at_the_observed_gravity(pick_db, client):
+    import jaxgrasp as jg
+    from db.store import Store
+    from jaxgrasp.synthesis import G_MS2, evaluate
+    from service.plan import recheck
+
+    with Store(pick_db["db"], readonly=True) as st:
+        pose = st.stable_poses("housing-box")[0]
+        top = st.grasps("housing-box", stable_pose=0, limit=4)
+    R0 = np.asarray(pose["rotation"])
+    hand = jg.paper_hand()
+    level = recheck(hand, top, R0, 0.9, 1.2)
+    # level: the stored gravity, so the stored V* and ξ come back
+    for g, c in zip(top, level):
+        assert c["margin_N"] == pytest.approx(g["quality"]["margin_N"], rel=1e-6, abs=1e-9)
+        assert c["xi_N"] == pytest.approx(g["quality"]["xi_N"], rel=1e-6, abs=1e-9)
+        R_hm = np.asarray(g["object_in_hand"]["rotation"])
+        w = R_hm @ R0.T @ [0.0, 0.0, -0.9 * G_MS2]  # the weight in Σ_h, by hand
+        assert np.allclose(w, g["gravity_hand_N"], atol=1e-9)
+    # tilted 8°: gravity turns in Σ_h; the engine's own evaluate() at that gravity agrees
+    R8 = _tilted(R0, 8.0)
+    cache: dict = {}
+    tilt = recheck(hand, top, R8, 0.9, 1.2, branches=cache)
+    g = top[0]
+    R_hm = np.asarray(g["object_in_hand"]["rotation"])
+    p_m = np.asarray(g["object_in_hand"]["position_m"])
+    X = np.array([f["contact_part_m"] for f in g["fingers"]]) @ R_hm.T + p_m
+    N = np.array([f["normal_part"] for f in g["fingers"]]) @ R_hm.T
+    mg = R_hm @ R8.T @ [0.0, 0.0, -0.9 * G_MS2]
+    qs = np.asarray(g["prismatic_m"])[None]
+    ev = evaluate(hand, X[None], N[None], qs, p_m[None], mg, 1.2, branches=cache[g["grasp_id"]][None])
+    assert abs(tilt[0]["margin_N"] - level[0]["margin_N"]) > 1e-6  # it did change
+    assert tilt[0]["margin_N"] == pytest.approx(float(ev.margin[0]), rel=1e-6, abs=1e-9)
+    # the joint targets stay those of the stored grasp (the branches of its joints)
+    assert np.allclose(ev.joints[0], [f["joints"] for f in g["fingers"]], atol=1e-6)
+    # the service reports both, and the response says which grasp it took
+    body = {"part_id": "housing-box", "object_pose": {"position_m": [0.3, 0.1, 0.05], "rotation": R8.tolist()}}
+    r = client.post("/v1/plan", json=body).json()
+    q = r["quality_at_pose"]
+    assert q["tilt_deg"] == pytest.approx(8.0, abs=1e-6) and q["margin_N"] > 0
+    assert r["grasp"]["quality"]["margin_N"] > 0 and "recheck_s" in r["timings_s"]
+
+
+def test_none_holding_at_the_observed_pose_is_a_422_naming_why(pick_db):
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    with TestClient(create_app(pick_db["db"], tilt_tol_deg=89.0)) as c:
+        poses = c.get("/v1/parts/housing-box").json()["poses"]
+        bad = None
+        for p in poses:
+            for ax in ((1, 0, 0), (0, 1, 0), (-1, 0, 0), (0, -1, 0)):
+                R = _tilted(p["rotation"], 85.0, ax)
+                r = c.post("/v1/plan", json={"part_id": "housing-box", "stable_pose": p["stable_pose"],
+                                             "object_pose": {"position_m": [0.3, 0.1, 0.05], "rotation": R.tolist()}})  # fmt: skip
+                assert r.status_code in (200, 422), r.text
+                if r.status_code == 422:
+                    bad = r.json()
+                    break
+            if bad:
+                break
+    assert bad is not None, "some grasp should fail when the part is nearly on its side"
+    assert bad["field"] == "object_pose" and "holds at the observed pose" in bad["detail"]
+    assert all(not x["holds"] for x in bad["rechecked"])
+
+
+def test_capture_plan_uses_the_prior_and_reports_its_stages(pick_db, client):
+    r = client.post("/v1/plan", json={"part_id": "housing-box", "capture": {"folder": "housing-box-scan"}}).json()
+    assert r["localization"]["method"] == "stable-pose prior" and r["localization"]["hypotheses"] >= 36
+    assert r["localization"]["fitness"] >= 0.9
+    for k in ("capture_s", "localize_s", "recheck_s", "scene_check_s", "total_s"):
+        assert r["timings_s"][k] >= 0
+    assert r["quality_at_pose"]["margin_N"] > 0
+
+
+def test_the_general_path_without_a_floor(pick_db):
+    """No floor: the 6-DoF registration, on the model's own visible side turned and moved."""
+    from scipy.spatial.transform import Rotation
+
+    from db.store import Store
+    from service.localize import ModelCache, localize_part
+
+    with Store(pick_db["db"], readonly=True) as st:
+        geo, poses = st.geometry("housing-box"), st.stable_poses("housing-box")
+    m = ModelCache().put(1, geo, poses)
+    R = Rotation.from_rotvec([0.4, -0.9, 0.3]).as_matrix()
+    p = np.array([0.2, -0.1, 0.3])
+    vis = (m.normals @ R.T)[:, 2] > 0.1
+    res = localize_part(m, m.points[vis] @ R.T + p, m.normals[vis] @ R.T, None)
+    assert res["method"].startswith("6-DoF") and res["fitness"] > 0.9
+    X = m.points[::50]
+    placed = X @ res["T"][:3, :3].T + res["T"][:3, 3]
+    # symmetry-proof: the placed model's points lie on the true placed surface
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(m.points @ R.T + p).query(placed)
+    assert np.quantile(d, 0.95) < 2e-3
+
+
+@pytest.mark.parametrize("case", ["empty bucket", "another part", "too dark"])
+def test_bad_captures_are_422_with_the_fitness(pick_db, client, case):
+    import cv2
+
+    from pipeline.samples import sample_meshes
+    from pipeline.stereo_render import render_capture
+
+    d = pick_db["dir"] / "captures" / case.replace(" ", "-")
+    if case == "empty bucket":  # a part hidden under the floor: the bucket and the bolt only
+        box = trimesh.creation.box((0.02, 0.02, 0.02))
+        T = np.eye(4)
+        T[:3, 3] = [0.0, 0.0, -0.05]
+        render_capture(box, T, d)
+    elif case == "another part":
+        sleeve = sample_meshes()["flanged-sleeve"]
+        sleeve.apply_scale(1e-3)
+        sleeve.apply_translation(-sleeve.center_mass)
+        T = np.eye(4)
+        T[:3, 3] = [0.0, 0.0, -sleeve.vertices[:, 2].min()]
+        render_capture(sleeve, T, d)
+    else:
+        render_capture(pick_db["mesh_m"], pick_db["pose"], d)
+        for f in d.rglob("*.png"):
+            img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+            cv2.imwrite(str(f), (img // 40).astype(np.uint8))
+    r = client.post("/v1/plan", json={"part_id": "housing-box", "capture": {"folder": d.name}})
+    assert r.status_code == 422, r.text
+    body = r.json()
+    assert body["field"].startswith("capture") and "fitness" in body and 0 <= body["fitness"] < 0.8

@@ -241,10 +241,13 @@ def _T(p, R):
 
 def test_plans_eq51_and_contacts_on_the_surface(client, data):
     rng = np.random.default_rng(51)
-    _, poses = _store_records(data["db"])
+    recs, poses = _store_records(data["db"])
     mesh = box_mesh_m()
     n = 0
+    with_grasps = {g["stable_pose"] for g in recs}  # a pose whose synthesis found nothing is a 409 (tested below)
     for k, sp in enumerate(poses):
+        if k not in with_grasps:
+            continue
         for _ in range(4):
             R_wm = np.asarray(sp["rotation"])
             tilt_axis = np.array([*rng.normal(size=2), 0.0])
@@ -282,7 +285,7 @@ def test_plans_eq51_and_contacts_on_the_surface(client, data):
             best = client.get(f"/v1/parts/{PART}/grasps", params={"stable_pose": k, "limit": 1}).json()[0]
             assert best["grasp_id"] == g["grasp_id"]
             n += 1
-    assert n == 8
+    assert n == 4 * len(with_grasps) and n >= 4
 
 
 def test_plan_requested_pose_and_refusals(client, data):
