@@ -93,7 +93,9 @@ def drops(n: int, seed: int) -> list[dict]:
         pose = np.eye(4)
         pose[:3, :3] = R
         pose[:3, 3] = [rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), -zmin]
-        out.append({"part": k, "pose_index": j, "probability": float(p[j]), "pose": pose, "folder": f"cap-{i:02d}"})
+        out.append(
+            {"part": k, "pose_index": j, "probability": float(p[j]), "pose": pose, "folder": f"cap-{i:02d}-{k}-s{seed}"}
+        )
     return out
 
 
@@ -104,7 +106,7 @@ def render(root: Path, items: list[dict]) -> None:
     for it in items:
         d = root / it["folder"]
         if not (d / "ground_truth.yaml").is_file():
-            render_capture(ms[it["part"]], it["pose"], d, seed=int(it["folder"][-2:]))
+            render_capture(ms[it["part"]], it["pose"], d, seed=int(it["folder"][4:6]))
 
 
 def contact_error(plan: dict, mesh, pose) -> float:
@@ -188,11 +190,15 @@ def main(argv=None) -> int:
     ap.add_argument("--pose-repeats", type=int, default=4, help="pose plans per capture's true pose")
     ap.add_argument("--before", type=int, default=0, help="captures on which to time the previous path too")
     ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--parts", default=",".join(PARTS), help="comma-separated subset of the parts dropped")
+    ap.add_argument("--skip-build", action="store_true", help="use the database already in --out as it is")
     args = ap.parse_args(argv)
     import httpx
 
     out = Path(args.out)
-    db = build(out, args.candidates)
+    for k in [k for k in PARTS if k not in args.parts.split(",")]:
+        PARTS.pop(k)
+    db = out / "grasps.db" if args.skip_build else build(out, args.candidates)
     items = drops(args.captures, args.seed)
     render(out / "captures", items)
     ms = meshes_m()

@@ -86,6 +86,8 @@ MAX_ID = 2**62
 #: registration needs only the model's), the floor found and dropped first. The batch keeps
 #: the full-resolution defaults (its contact normals come from the cloud).
 PICK_CAPTURE_ARGS = {"match_scale": 0.5, "auto_disparity": True, "view_normals": False, "floor_first": True}
+#: Default smallest share of the localized model's upward faces that the capture must show.
+MIN_COVERAGE = 0.5
 #: Busy timeout of the read connections [s].
 READ_BUSY_TIMEOUT_S = 2.0
 #: Bounds of GET /v1/parts/{part_id}/grasps' parameters, shared by its FastAPI declaration (the
@@ -232,13 +234,14 @@ def _etag_matches(header: str | None, etag: str) -> bool:
 def create_app(db_path, *, token: str | None = None, capture_root=None, max_body_bytes: int = MAX_BODY_BYTES,
                tilt_tol_deg: float = TILT_TOL_DEG, min_fitness: float = MIN_FITNESS, catalog_root=None,
                ray_address: str | None = None, scene_margin_m: float = SCENE_MARGIN_M, hand=None,
-               warm: bool = False) -> FastAPI:  # fmt: skip
+               warm: bool = False, min_coverage: float = MIN_COVERAGE) -> FastAPI:  # fmt: skip
     """The FastAPI app over the grasp database ``db_path`` (which must exist: StoreError otherwise).
 
     token : the bearer token for mutations (None: mutations are refused with 403)
     capture_root : folder under which plan requests may name stereo capture folders (None: off)
     max_body_bytes : request body limit; tilt_tol_deg : stable-pose match tolerance [deg];
-    min_fitness : the smallest localization fitness accepted for a capture plan.
+    min_fitness : the smallest localization fitness accepted for a capture plan; min_coverage : the
+    smallest share of the localized model's upward faces that the capture shows (service.localize.coverage).
     catalog_root : folder that run requests' catalogs must lie in (None: any file the server can read)
     ray_address : the Ray cluster of runs with ``executor: ray`` (None: a local Ray instance per run)
     scene_margin_m : the smallest clearance of a capture plan's hand to the captured scene [m];
@@ -549,10 +552,15 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
             if fit < min_fitness:
                 raise ApiError(422, f"capture: the part model does not match the capture (fitness {fit:.2f} < {min_fitness:.2f}, "
                                     f"inlier rmse {rmse * 1e3:.1f} mm)", "capture", fitness=fit, inlier_rmse_m=rmse)  # fmt: skip
+            cov = res["coverage"]
+            if cov < min_coverage:
+                raise ApiError(422, f"capture: the part model does not match the capture (fitness {fit:.2f}, but only {cov:.0%} of "
+                                    f"its upward faces are seen, < {min_coverage:.0%}): another or no part", "capture",
+                               fitness=fit, inlier_rmse_m=rmse, coverage=cov)  # fmt: skip
             T = res["T"]
             R_am, p_am = T[:3, :3], T[:3, 3]
             loc = {"fitness": fit, "inlier_rmse_m": rmse, "points": int(len(scene)), "method": res["method"],
-                   "hypotheses": res.get("hypotheses")}  # fmt: skip
+                   "hypotheses": res.get("hypotheses"), "coverage": cov}  # fmt: skip
         k, tilt, R_am = match_stable_pose(R_am, poses, req.stable_pose, tilt_tol_deg)  # a twin: the same part turned
         if k not in best:
             raise ApiError(409, f"stable_pose: part {req.part_id!r} has no grasps for stable pose {k}", "stable_pose")

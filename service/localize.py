@@ -328,4 +328,21 @@ def localize_part(model: PartModel, scene_points, scene_normals, floor=None, acc
                 break
     T = np.linalg.inv(np.asarray(best.transformation, dtype=float))
     return {"T": T, "fitness": float(best.fitness), "inlier_rmse_m": float(best.inlier_rmse), "method": method,
-            "hypotheses": hyps}  # fmt: skip
+            "hypotheses": hyps, "coverage": coverage(model, T, sp)}  # fmt: skip
+
+
+def coverage(model: PartModel, T, scene_points, up=(0.0, 0.0, 1.0), dist_m: float = 0.003) -> float:
+    """Share of the placed model's upward faces (outward normal within 60° of ``up``) with a
+    scene point within ``dist_m``: cameras above the bucket always see those, so a fit of the
+    model onto something much smaller (a bolt, a corner of another part) leaves most of them
+    unseen, however well the few scene points it explains fit (the ICP fitness counts only
+    those). 1.0 when the placed model has no upward face."""
+    from scipy.spatial import cKDTree
+
+    R, p = np.asarray(T, float)[:3, :3], np.asarray(T, float)[:3, 3]
+    top = (model.normals @ R.T) @ np.asarray(up, float) > 0.5
+    if not top.any():
+        return 1.0
+    X = model.points[top][:: max(1, int(top.sum()) // 2000)] @ R.T + p
+    d, _ = cKDTree(np.asarray(scene_points, float)).query(X, distance_upper_bound=dist_m)
+    return float(np.mean(np.isfinite(d)))

@@ -190,6 +190,7 @@ class Localization(BaseModel):
         None, description="stable-pose prior (yaw and x-y searched per stored pose, then ICP) or 6-DoF (FPFH + RANSAC)"
     )
     hypotheses: int | None = Field(None, description="resting hypotheses the prior scored")
+    coverage: float | None = Field(None, description="share of the placed model's upward faces seen in the capture")
 
 
 class SkippedGrasp(BaseModel):

@@ -57,6 +57,7 @@ def test_ranked_reads(tmp_path):
             "stable_poses": 2,
             "grasps": 4,
             "status": "ok",
+            "covered_probability": 1.0,  # the stored poses' probabilities, 0.6 + 0.4
         }
         gs = st.grasps("door-mirror-l")
         assert [(g["stable_pose"], g["rank"], g["quality"]["xi_N"]) for g in gs] == [
