@@ -36,6 +36,7 @@ Frames of a plan: see :mod:`service.plan` (eq. (51); the arm base's +Z is taken 
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import hmac
 import logging
@@ -45,6 +46,7 @@ import subprocess
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -88,6 +90,8 @@ MAX_ID = 2**62
 PICK_CAPTURE_ARGS = {"match_scale": 0.5, "auto_disparity": True, "view_normals": False, "floor_first": True}
 #: Default smallest share of the localized model's upward faces that the capture must show.
 MIN_COVERAGE = 0.5
+#: Threads that compute plans (their own pool, warmed at start-up).
+PLAN_THREADS = 2
 #: Busy timeout of the read connections [s].
 READ_BUSY_TIMEOUT_S = 2.0
 #: Bounds of GET /v1/parts/{part_id}/grasps' parameters, shared by its FastAPI declaration (the
@@ -493,10 +497,12 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         responses={404: _ERR, 409: _ERR, 413: _ERR, 422: _ERR, 501: _ERR, 503: _ERR},
         tags=["plans"],
     )
-    def plan(req: models.PlanRequest):
+    async def plan(req: models.PlanRequest):
         """A pick plan: the best stored grasp of the matching stable pose that still holds at the
         observed object pose (or at the pose localized in a stereo capture), placed by eq. (51)."""
-        return make_plan(req)
+        # the plan pool's threads are the ones the warm-up ran in: the engine's first dispatch in
+        # a new thread is slow (measured: 70-110 ms, then 12 ms), so plans never meet a new thread
+        return await asyncio.get_running_loop().run_in_executor(plan_pool, make_plan, req)
 
     def make_plan(req: models.PlanRequest) -> dict:
         t0 = time.perf_counter()
@@ -659,6 +665,8 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
     # ------------------------------------------------------------------ warm-up
 
     ready = {"done": not warm, "seconds": None, "error": None}
+    plan_pool = ThreadPoolExecutor(PLAN_THREADS, thread_name_prefix="graspdb-plan")
+    app.state.plan_pool = plan_pool
     app.state.ready = ready
 
     def warm_up() -> None:
@@ -720,13 +728,44 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
             log.warning("warm-up failed: %s", exc)
             ready["error"] = str(exc)
         ready["seconds"] = time.perf_counter() - t0
-        ready["done"] = True
-        log.info("plan path warm in %.1f s", ready["seconds"])
+
+    def warm_threads() -> None:
+        """warm_up in one of the plan pool's threads, the pose-plan path in each of the others
+        (each thread has its read connection and its engine dispatch state)."""
+        barrier = threading.Barrier(PLAN_THREADS)
+
+        def one(k):
+            barrier.wait()  # every task in its own thread of the pool
+            if k == 0:
+                warm_up()
+            barrier.wait()
+            if k > 0:
+                try:
+                    warm_pose_plans()
+                except Exception as exc:  # as warm_up: requests still work
+                    log.warning("warm-up: %s", exc)
+            barrier.wait()
+            if k == 0:
+                ready["done"] = True
+                log.info("plan path warm in %.1f s", ready["seconds"])
+
+        for k in range(PLAN_THREADS):
+            plan_pool.submit(one, k)
+
+    def warm_pose_plans() -> None:
+        h = the_hand()
+        with store().snapshot() as st:
+            for p in st.parts():
+                if not p["grasps"]:
+                    continue
+                params = st.params(p["id"]) or {}
+                for sp in st.stable_poses(p["id"]):
+                    top = st.grasps(p["id"], stable_pose=sp["stable_pose"], limit=RECHECK_TOP)
+                    if top:
+                        checked(h, top, np.asarray(sp["rotation"], float), p, params)
 
     if warm:
-        app.router.on_startup.append(
-            lambda: threading.Thread(target=warm_up, name="graspdb-warm-up", daemon=True).start()
-        )
+        app.router.on_startup.append(warm_threads)
 
     @app.get("/v1/runs", response_model=list[models.Run], responses={422: _ERR, 503: _ERR}, tags=["runs"])
     def list_runs(response: Response, limit: int = Query(LIMIT_DEFAULT, ge=1, le=LIMIT_MAX),

@@ -261,29 +261,34 @@ def test_the_plan_is_rechecked_at_the_observed_gravity(pick_db, client):
     assert r["grasp"]["quality"]["margin_N"] > 0 and "recheck_s" in r["timings_s"]
 
 
-def test_none_holding_at_the_observed_pose_is_a_422_naming_why(pick_db):
+def test_none_holding_at_the_observed_pose_is_a_422_naming_why(pick_db, tmp_path):
+    """The stored grasps hold this box in any tilt (force closure), so the case is made with a
+    part a hundred times heavier than the one they were computed for: the re-evaluation at the
+    observed gravity finds that none holds."""
+    import sqlite3
+
     from fastapi.testclient import TestClient
 
     from service.app import create_app
+    from tests.service_data import db_copy
 
-    with TestClient(create_app(pick_db["db"], tilt_tol_deg=89.0)) as c:
-        poses = c.get("/v1/parts/housing-box").json()["poses"]
-        with_grasps = {g["stable_pose"] for g in c.get("/v1/parts/housing-box/grasps", params={"limit": 500}).json()}
-        bad = None
-        for p in [p for p in poses if p["stable_pose"] in with_grasps]:  # a pose without grasps: 409
-            for ax in ((1, 0, 0), (0, 1, 0), (-1, 0, 0), (0, -1, 0)):
-                R = _tilted(p["rotation"], 85.0, ax)
-                r = c.post("/v1/plan", json={"part_id": "housing-box", "stable_pose": p["stable_pose"],
-                                             "object_pose": {"position_m": [0.3, 0.1, 0.05], "rotation": R.tolist()}})  # fmt: skip
-                assert r.status_code in (200, 422), r.text
-                if r.status_code == 422:
-                    bad = r.json()
-                    break
-            if bad:
-                break
-    assert bad is not None, "some grasp should fail when the part is nearly on its side"
+    db = db_copy(pick_db["db"], tmp_path / "heavy.db")
+    con = sqlite3.connect(db)
+    with con:
+        con.execute("UPDATE parts SET mass_kg = mass_kg * 100")
+    con.close()
+    with TestClient(create_app(db)) as c:
+        grasps = c.get("/v1/parts/housing-box/grasps", params={"limit": 500}).json()
+        poses = {p["stable_pose"]: p for p in c.get("/v1/parts/housing-box").json()["poses"]}
+        k = grasps[0]["stable_pose"]
+        R = _tilted(poses[k]["rotation"], 5.0)
+        r = c.post("/v1/plan", json={"part_id": "housing-box",
+                                     "object_pose": {"position_m": [0.3, 0.1, 0.05], "rotation": R.tolist()}})  # fmt: skip
+    assert r.status_code == 422, r.text
+    bad = r.json()
     assert bad["field"] == "object_pose" and "holds at the observed pose" in bad["detail"]
-    assert all(not x["holds"] for x in bad["rechecked"])
+    n = sum(g["stable_pose"] == k for g in grasps)
+    assert len(bad["rechecked"]) == min(n, 8) and all(not x["holds"] for x in bad["rechecked"])
 
 
 def test_capture_plan_uses_the_prior_and_reports_its_stages(pick_db, client):

@@ -57,11 +57,13 @@ def server(tmp_path_factory):
     t0 = time.monotonic()
     while True:
         try:
-            if httpx.get(url + "/healthz", timeout=1.0).status_code == 200:
+            # ready: graspdb serve warms the plan path first (readyz 503 meanwhile), which would
+            # otherwise compete with the tests' requests
+            if httpx.get(url + "/readyz", timeout=1.0).status_code == 200:
                 break
         except httpx.HTTPError:
             pass
-        if proc.poll() is not None or time.monotonic() - t0 > 60:
+        if proc.poll() is not None or time.monotonic() - t0 > 600:
             proc.kill()
             raise RuntimeError(f"server did not start: {proc.stdout.read().decode()[-2000:]}")
         time.sleep(0.2)
