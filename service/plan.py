@@ -118,13 +118,19 @@ def first_free(hand, grasps: list[dict], p_am, R_am, scene_points, part_points, 
     :func:`pipeline.clearance.scene_clearance`. Returns (grasp or None, its plan or None,
     {"clearance_m", "margin_m", "points", "skipped": [{"grasp_id", "clearance_m"}]}); without a
     free grasp the first element is None and "clearance_m" is the best one seen."""
+    from scipy.spatial import cKDTree
+
     from pipeline.clearance import scene_clearance
 
+    S = np.asarray(scene_points, float).reshape(-1, 3)
+    if part_points is not None and len(S) and len(grasps):  # the part's own points, left out once for all grasps
+        d, _ = cKDTree(np.asarray(part_points, float)).query(S, distance_upper_bound=0.004)
+        S = S[~np.isfinite(d)]  # scene_clearance's exclude_m: farther than 4 mm from the part
     skipped, best = [], -np.inf
     for g in grasps:
         plan = plan_grasp(g, p_am, R_am)
         hp = plan["hand_pose"]
-        chk = scene_clearance(hand, g, hp["rotation"], hp["position_m"], scene_points, part_points)
+        chk = scene_clearance(hand, g, hp["rotation"], hp["position_m"], S, None)
         if chk["clearance_m"] >= margin:
             return (
                 g,
