@@ -32,7 +32,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp import (
+    _batch,
+    _jax,  # noqa: F401  (float64)
+)
 from jaxgrasp._validate import as_jax_float_array
 from jaxgrasp.hand import N_FINGERS, Hand
 from jaxgrasp.kinematics import _check_index, _finger
@@ -113,7 +116,7 @@ def _links_h(hand: Hand, i: int, q):
     return hand.p_h_i0[i] + _links_i0(_finger(hand, i), q) @ hand.R_h_i0[i].T
 
 
-_links_h_jit = jax.jit(_links_h, static_argnums=1)
+_links_h_jit = jax.jit(_links_h)  # the finger index traced: one program for the four fingers
 
 
 def finger_links(hand: Hand, i: int, q) -> jax.Array:
@@ -125,7 +128,7 @@ def finger_links(hand: Hand, i: int, q) -> jax.Array:
     pad offsets Y45 (in the bending plane) and Z45 (across it). The last point is FK(q).
     """
     _check_index(hand, i)
-    return _links_h_jit(hand, i, as_jax_float_array("q", q, (5,)))
+    return _links_h_jit(hand, np.int32(i), as_jax_float_array("q", q, (5,)))
 
 
 def finger_capsules(hand: Hand, i: int, q) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -200,7 +203,7 @@ def capsule_samples(hand: Hand, i: int, q) -> tuple[np.ndarray, np.ndarray, np.n
     """Where finger i's capsules are checked at joints q (…, 5): points (…, S, 3) in Σ_h [m],
     their capsule radii (S,) [m], and (…, S) True inside the pad patch (exempt from the part)."""
     _check_index(hand, i)
-    x, r, patch, _ = _samples_jit(hand, i, as_jax_float_array("q", q, (5,)))
+    x, r, patch, _ = _samples_jit(hand, np.int32(i), as_jax_float_array("q", q, (5,)))
     return np.asarray(x), np.asarray(r), np.asarray(patch)
 
 
@@ -214,7 +217,7 @@ def _finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
     return part, floor
 
 
-_samples_jit = jax.jit(_samples, static_argnums=1)
+_samples_jit = jax.jit(_samples)
 
 
 def _boxes(hand: Hand, q1s):
@@ -261,27 +264,15 @@ _body_exact_kernel = jax.jit(jax.vmap(_body_exact, in_axes=(None, 0, 0, 0, None)
 BODY_EXACT_BELOW_M = 0.05
 
 
-#: Largest batch of one kernel call; larger ones are split (so the compiled shapes are the
-#: powers of two from 64 to this: the raster checks come in every size).
-MAX_CHUNK = 16384
-
-
-def _bucket(n: int) -> int:
-    return max(64, 1 << (max(n, 1) - 1).bit_length())
-
-
-def _pad(x: np.ndarray, nb: int) -> np.ndarray:
-    return np.concatenate([x, np.broadcast_to(x[:1], (nb - len(x),) + x.shape[1:])]) if nb > len(x) else x
+#: Largest batch of one kernel call; larger ones are split, and each call is padded to 64,
+#: 256 or 1024 (:func:`jaxgrasp._batch.sliced`): the raster checks come in every size, and
+#: each size would be a program of each kernel.
+MAX_CHUNK = 1024
 
 
 def _run(kernel, hand, arrays, scene) -> list:
-    N = len(arrays[0])
-    if N > MAX_CHUNK:
-        parts = [_run(kernel, hand, [a[k : k + MAX_CHUNK] for a in arrays], scene) for k in range(0, N, MAX_CHUNK)]
-        return [np.concatenate(x) for x in zip(*parts)]
-    nb = _bucket(N)
-    out = kernel(hand, *[_pad(np.asarray(a), nb) for a in arrays], scene)
-    return [np.asarray(o)[:N] for o in (out if isinstance(out, tuple) else (out,))]
+    out = _batch.sliced(lambda *a: kernel(hand, *a, scene), arrays, 64, MAX_CHUNK)
+    return list(out) if isinstance(out, tuple) else [out]
 
 
 def branch_clearance(hand: Hand, q, R_hm, p_m, scene: PartScene, valid=None) -> dict:
