@@ -49,6 +49,7 @@ __all__ = [
     "capsule_samples",
     "grasp_clearance",
     "branch_clearance",
+    "raster_valid",
 ]
 
 #: Sample points along the four capsule segments (link 2, link 3, links 4-5, pad holder),
@@ -318,6 +319,123 @@ def finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene) -> tupl
     p_m = np.broadcast_to(np.asarray(p_m, float), (N, 3))
     part, floor = _run(_fingers_kernel, hand, (np.full(N, i, np.int32), q, R_hm, p_m), scene)
     return part, floor
+
+
+# --------------------------------------------------------------------------- reachable-area rasters
+#
+# A raster check (every IK-valid cell and branch of a reachable area, the finger's capsules
+# against the part placed at the cell) is exact and costs a full distance lookup (8 grid
+# values) at every sample point of every pair. Most pairs are far from any collision, and a
+# pair's sample points are close to those of the same branch at a nearby cell. The lookup is
+# Lipschitz (trilinear interpolation of a 1-Lipschitz grid: |∂/∂x_k| <= 1 per axis, sqrt(3)
+# inside the grid; outside it adds the distance to the grid, and the projection onto the grid
+# box is firmly nonexpansive: 2 overall). So one representative pair per block of
+# RASTER_BLOCK² cells (its centre, same branch) gives, per capsule k, a bound for every pair
+# of the block: min_j (lookup(x_j) - r_j) >= min_j (lookup(x_rep,j) - r_j) - 2·max_j |x_j - x_rep,j|
+# over the capsule's samples j. It needs the pair's points (FK, no lookup) and four numbers of
+# the representative; where it proves the pair clear, no lookup of its own is made, and the
+# floor clearance (linear in the points) is exact anyway. Only the pairs neither decides are
+# checked exactly, so the result is the exact check's, cell for cell (tests/test_collision.py).
+
+#: Cells per side of a raster block with one representative pair per branch (its centre).
+RASTER_BLOCK = 4
+#: Lipschitz constant of :func:`sdf_lookup` (2, see above) with room for the float32 grid.
+SDF_LIPSCHITZ = 2.0 * (1.0 + 1e-6)
+#: A bound decides a pair only with this much to spare [m] (the exact kernel rounds differently).
+BOUND_TOL_M = 1e-9
+_SEG_SLICES = tuple(slice(int(a), int(b)) for a, b in zip(np.cumsum((0,) + SAMPLES[:-1]), np.cumsum(SAMPLES)))
+
+
+def _points_m(hand: Hand, i: int, q, R_hm, p_m):
+    x_h, r, _, _ = _samples(hand, i, q)
+    return (x_h - p_m) @ R_hm, r
+
+
+def _rep_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
+    """A representative pair's part clearance per capsule (4,) [m], over all its samples (the
+    pad patch included: a lower bound of the patch-exempt value)."""
+    x_m, r = _points_m(hand, i, q, R_hm, p_m)
+    c = sdf_lookup(scene, x_m) - r
+    return jnp.stack([jnp.min(c[sl]) for sl in _SEG_SLICES])
+
+
+def _bounded(hand: Hand, i: int, q, p_m, q_rep, p_rep, c_rep, R_hm, scene: PartScene):
+    """A lower bound of a pair's part clearance from its representative's (q_rep, p_rep, c_rep
+    (4,)), and the pair's exact floor clearance [m]: no distance lookup."""
+    x_m, r = _points_m(hand, i, q, R_hm, p_m)
+    x_r, _ = _points_m(hand, i, q_rep, R_hm, p_rep)
+    d = jnp.sqrt(jnp.sum((x_m - x_r) ** 2, axis=-1))
+    lb = jnp.min(jnp.stack([c_rep[k] - SDF_LIPSCHITZ * jnp.max(d[sl]) for k, sl in enumerate(_SEG_SLICES)]))
+    return lb, jnp.min(x_m @ scene.floor_n - scene.floor_h - r)
+
+
+_rep_kernel = jax.jit(jax.vmap(_rep_clearance, in_axes=(None, 0, 0, 0, 0, None)))
+_bound_kernel = jax.jit(jax.vmap(_bounded, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, None)))
+
+
+def raster_valid(hand: Hand, i: int, X, Z, y_h, n_h, R_hm, c_m, collision: Collision, stats: dict | None = None):
+    """The reachable-area raster of finger i with the collision check: (nx, nz) bool.
+
+    X (nx,), Z (nz,) the raster in Σ_h [m], y_h its height, n_h (3,) the inward normal in Σ_h;
+    the part (orientation R_hm) is placed so that its point c_m (3,) of Σ_m is at the cell. A
+    cell is valid when some IK branch reaches it (q1 = 0) and clears the part and the floor by
+    ``collision.margin``: the same mask as checking every IK-valid (cell, branch) with
+    :func:`finger_clearance`, computed with the bound above, branch by branch for the cells no
+    branch has cleared yet. stats: if given, "pairs", "bounded" (proved clear by the bound),
+    "floor" (proved to collide by the exact floor clearance) and "exact" are added."""
+    from jaxgrasp.reach import _ik_raster_jit
+
+    X, Z = np.asarray(X, float), np.asarray(Z, float)
+    q, ok = (
+        np.asarray(a)
+        for a in _ik_raster_jit(hand, i, jnp.asarray(X), jnp.asarray(Z), jnp.asarray(y_h), jnp.asarray(n_h))
+    )
+    nx, nz, B = ok.shape
+    R = np.asarray(R_hm, float)
+    off = R @ np.asarray(c_m, float)
+    m, scene = float(collision.margin), collision.scene
+    valid = np.zeros((nx, nz), bool)
+    k = RASTER_BLOCK
+    count = {"pairs": 0, "bounded": 0, "floor": 0, "exact": 0}
+
+    def where(a, b):  # the part's position p_m when its point c_m is at cells (a, b)
+        return np.stack([X[a] - off[0], np.full(len(a), y_h - off[1]), Z[b] - off[2]], axis=1)
+
+    def rows(n):
+        return np.full(n, i, np.int32), np.broadcast_to(R, (n, 3, 3))
+
+    for br in range(B):
+        ix, iz = np.nonzero(ok[:, :, br] & ~valid)
+        if not len(ix):
+            continue
+        count["pairs"] += len(ix)
+        rx, rz = np.minimum((ix // k) * k + k // 2, nx - 1), np.minimum((iz // k) * k + k // 2, nz - 1)
+        has = ok[rx, rz, br]
+        keys, inv = np.unique((rx * nz + rz)[has], return_inverse=True)
+        a, b = np.divmod(keys, nz)
+        c_rep = np.full((len(ix), 4), -np.inf)  # no representative: no bound
+        if len(keys):
+            fi, Rs = rows(len(keys))
+            (c,) = _run(_rep_kernel, hand, (fi, q[a, b, br], Rs, where(a, b)), scene)
+            c_rep[has] = c[inv]
+        q_rep, p_rep = q[ix, iz, br].copy(), where(ix, iz)
+        q_rep[has], p_rep[has] = q[rx[has], rz[has], br], where(rx[has], rz[has])
+        fi, Rs = rows(len(ix))
+        lb, floor = _run(_bound_kernel, hand, (fi, q[ix, iz, br], where(ix, iz), q_rep, p_rep, c_rep, Rs), scene)
+        good = (lb >= m + BOUND_TOL_M) & (floor >= m + BOUND_TOL_M)
+        bad = floor < m - BOUND_TOL_M  # exact: a pair below the floor margin collides whatever the part
+        valid[ix[good], iz[good]] = True
+        j = np.flatnonzero(~good & ~bad)
+        if len(j):
+            part, fl = finger_clearance(hand, i, q[ix[j], iz[j], br], R, where(ix[j], iz[j]), scene)
+            valid[ix[j], iz[j]] |= (part >= m) & (fl >= m)
+        count["bounded"] += int(good.sum())
+        count["floor"] += int(bad.sum())
+        count["exact"] += len(j)
+    if stats is not None:
+        for name, v in count.items():
+            stats[name] = stats.get(name, 0) + v
+    return valid
 
 
 def grasp_clearance(hand: Hand, joints, R_hm, p_m, scene: PartScene) -> dict:

@@ -183,7 +183,8 @@ class SynthesisResult(NamedTuple):
     grasps: list  #: ranked :class:`Grasp` (best V first), over all orientations
     reason: str  #: "" or why nothing (or less than asked) came back
     #: grasps evaluated (LPs solved), seconds per stage, mode, K, and the best V after each
-    #: stage per orientation ("history", and "history_by_orientation" keyed by orientation)
+    #: stage per orientation ("history", and "history_by_orientation" keyed by orientation), and with a
+    #: collision check how the reachable-area raster pairs were decided ("raster_pairs")
     stats: dict
 
 
@@ -382,6 +383,7 @@ class _Problem:
         self.n_evals = 0
         self.times: dict[str, float] = {}
         self.area_cache: dict = {}
+        self.raster_stats: dict = {}
 
     def place(self, idx, R, p_y, x):
         """Contacts/normals in Σ_h, q_s, p_m for batches: idx (C,4), R (C,3,3), p_y (C,), x (C,4)."""
@@ -404,13 +406,11 @@ class _Problem:
         fc = _constraints(self.hand, ch, nh, qs, self.obj.mu, self.opt.K, self.opt.mode)
         return fc if self.collision is None else _collision_free(self.hand, fc, R, pm, self.collision)
 
-    def cell_clear(self, i: int, R, c_m, cells_h, q) -> np.ndarray:
-        """Reachable-area raster cells (N, 3) in Σ_h with finger i's joints there (N, 5): does the
-        finger clear the part (contact point c_m of Σ_m at the cell, orientation R) and its floor?"""
-        p = cells_h - np.asarray(R) @ np.asarray(c_m)
-        part, floor = CL.finger_clearance(self.hand, i, q, R, p, self.collision.scene)
-        m = self.collision.margin
-        return (part >= m) & (floor >= m)
+    def raster(self, i: int, R, c_m, X, Z, y_h, n_h) -> np.ndarray:
+        """A reachable-area raster (X (nx,), Z (nz,) at height y_h, normal n_h in Σ_h) of finger i
+        whose cells are valid when the finger also clears the part (its point c_m at the cell,
+        orientation R) and the floor (:func:`jaxgrasp.collision.raster_valid`)."""
+        return CL.raster_valid(self.hand, i, X, Z, y_h, n_h, R, c_m, self.collision, self.raster_stats)
 
     def tick(self, stage: str, t0: float) -> float:
         t = time.perf_counter()
@@ -433,9 +433,9 @@ def _areas(pb: _Problem, s: _Start) -> list:
         key = (i, int(s.idx[i]), s.R.tobytes(), float(s.p_y))
         area = pb.area_cache.get(key)
         if area is None or reach.containing(area, i, s.x, off[i]).size == 0:
-            clear = None if pb.collision is None else functools.partial(pb.cell_clear, i, s.R, pb.obj.points[s.idx[i]])
+            raster = None if pb.collision is None else functools.partial(pb.raster, i, s.R, pb.obj.points[s.idx[i]])
             area = reach.finger_area(pb.hand, i, ch[0, i], nh[0, i], pb.opt.reach_half_width, pb.opt.reach_step, q1[i],
-                                     cell_clear=clear)  # fmt: skip
+                                     raster=raster)  # fmt: skip
             pb.area_cache[key] = area
         out.append(area)
     return out
@@ -732,5 +732,6 @@ def synthesize(
         by_orientation[o] = history
     grasps.sort(key=lambda g: -g.margin)
     stats = {"grasps_evaluated": pb.n_evals, "seconds": dict(pb.times), "total_s": time.perf_counter() - t_all,
-             "mode": opt.mode, "K": opt.K, "history": histories, "history_by_orientation": by_orientation}  # fmt: skip
+             "mode": opt.mode, "K": opt.K, "history": histories, "history_by_orientation": by_orientation,
+             "raster_pairs": dict(pb.raster_stats)}  # fmt: skip
     return SynthesisResult(grasps, "; ".join(reasons), stats)
