@@ -1,7 +1,15 @@
-"""Shared test set-up: persistent compilation cache, strict dtype promotion, shared instances.
+"""Shared test set-up: persistent compilation cache, strict dtype promotion, shared instances,
+and the grouping of test modules for pytest-xdist.
 
-- The compilation cache lives in ``.jax_cache/`` at the repo root (git-ignored), so a second
-  test run skips XLA compilation.
+- The compilation cache is ``$GRASPDB_JAX_CACHE`` (test.sh sets it), else ``.jax_cache/`` at the
+  repo root (git-ignored), so a second test run skips XLA compilation. The folder is exported
+  in ``GRASPDB_JAX_CACHE`` so that every subprocess a test starts (the CLI, the server and its
+  runs, Ray's workers) reads and writes the same cache as the test processes.
+- test.sh runs the modules on two pytest-xdist workers (``--dist loadgroup``). Every test gets
+  an ``xdist_group``: its module's name, or the name of the shared set-up its module builds
+  with others (:data:`GROUPS`), so a module's and a group's fixtures are built once, on one
+  worker. The groups are handed out heaviest first (:data:`HEAVY_FIRST`), so that the last
+  group to start is a short one.
 - Strict dtype promotion (as equinox's tests do): an implicit int/float or f32/f64 mix in the
   engine raises instead of silently promoting.
 - Instance sets and their HiGHS references are session-scoped, so every test module shares
@@ -18,16 +26,81 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+# Two xdist workers and the subprocesses write the one cache at the same time. JAX writes an
+# entry with a plain (non-atomic) write and takes its file lock around reads and writes only
+# when the cache has a size bound: give it one, far above what the suite writes, so no process
+# reads a half-written entry or two write one entry into each other. Set before jax is
+# imported, so the subprocesses (which inherit the environment) lock as well.
+os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(16 << 30))
+
 import jax
 import numpy as np
 import pytest
 
 from jaxgrasp._jax import enable_compilation_cache
 
-enable_compilation_cache(ROOT / ".jax_cache")
+os.environ["GRASPDB_JAX_CACHE"] = str(
+    enable_compilation_cache(os.environ.get("GRASPDB_JAX_CACHE") or ROOT / ".jax_cache")
+)
+jax.config.update("jax_compilation_cache_max_size", int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"]))
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 from tests import instances as inst_mod
+
+#: Modules that share a set-up built once per process (a session fixture or a module-level
+#: cache) run in one xdist group, so one worker builds it. Every other module is its own group.
+GROUPS = {
+    "test_lp": "lp-set",  # lp_instances, lp_highs, lp_engine
+    "test_simplex": "lp-set",
+    "test_precompute": "box-batch",  # tests/_shared_box.py
+    "test_inspect": "box-batch",
+    "test_service": "service-db",  # tests/service_data.py
+    "test_service_server": "service-db",
+}
+#: Groups in the order they are handed to the workers, longest first (from --durations on a
+#: fresh cache; bench/README.md "The test suite"), and so that two groups that compile the same
+#: programs do not start together; groups not listed follow in file order.
+HEAVY_FIRST = (
+    "test_cli",  # the example3 tests, then the console script on the programs they cached
+    "test_ray",
+    "cli-demo",  # after test_cli has cached Example 3's programs
+    "service-db",
+    "box-batch",
+    "test_capture_batch",
+    "test_synthesis",
+    "test_examples",
+    "test_control",
+    "test_robust",
+    "test_collision",
+    "test_open_mesh",
+    "test_runs",
+)
+
+
+def pytest_configure(config):
+    # registered here too, so the marks below are known where pytest-xdist is not installed
+    config.addinivalue_line("markers", "xdist_group(name): run these tests on one xdist worker")
+
+
+def _group(item) -> str:
+    mark = item.get_closest_marker("xdist_group")
+    return str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist's own hook reads the marks
+def pytest_collection_modifyitems(config, items):
+    rank = {g: i for i, g in enumerate(HEAVY_FIRST)}
+    groups = {}
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:  # a module's own mark wins
+            mod = item.module.__name__.rpartition(".")[2] if getattr(item, "module", None) else item.nodeid
+            item.add_marker(pytest.mark.xdist_group(GROUPS.get(mod, mod)))
+        groups[item] = _group(item)
+    first = {}
+    for item in items:
+        first.setdefault(groups[item], len(first))
+    # stable: tests keep their order within a group, groups keep file order after the listed ones
+    items.sort(key=lambda it: (rank.get(groups[it], len(rank)), first[groups[it]]))
 
 
 def examples_json_path() -> Path:

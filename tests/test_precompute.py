@@ -129,7 +129,7 @@ _RUN = r"""
 import sys
 sys.path.insert(0, {root!r})
 from jaxgrasp._jax import enable_compilation_cache
-enable_compilation_cache({root!r} + "/.jax_cache")  # the tests' cache: no recompilation
+enable_compilation_cache()  # $GRASPDB_JAX_CACHE: the tests' cache (tests/conftest.py), no recompilation
 from pipeline.precompute import PrecomputeOptions, precompute
 precompute({cat!r}, {db!r}, PrecomputeOptions(max_poses=1, yaws=(0.0,), n_candidates=800))
 """
