@@ -9,7 +9,7 @@ export GRASPDB_JAX_CACHE="${GRASPDB_JAX_CACHE:-$(pwd)/.jax_cache}"
 # go to one worker (tests/conftest.py names them), heaviest first, in the order given there.
 workers=${GRASPDB_TEST_WORKERS:-2}
 xdist=()
-[ "$workers" != 0 ] && xdist=(-n "$workers" --dist loadgroup --no-loadscope-reorder)
+[ "$workers" != 0 ] && xdist=(-n "$workers" --dist loadgroup)
 .venv/bin/python -m pytest -q "${xdist[@]}" "$@"
 rc=$?
 # pytest exits 5 when it collected no test: that is a failure of the suite, not a pass.

@@ -5,11 +5,11 @@ and the grouping of test modules for pytest-xdist.
   repo root (git-ignored), so a second test run skips XLA compilation. The folder is exported
   in ``GRASPDB_JAX_CACHE`` so that every subprocess a test starts (the CLI, the server and its
   runs, Ray's workers) reads and writes the same cache as the test processes.
-- test.sh runs the modules on two pytest-xdist workers (``--dist loadgroup``). Every test gets
-  an ``xdist_group``: its module's name, or the name of the shared set-up its module builds
-  with others (:data:`GROUPS`), so a module's and a group's fixtures are built once, on one
-  worker. The groups are handed out heaviest first (:data:`HEAVY_FIRST`), so that the last
-  group to start is a short one.
+- test.sh runs the suite on two pytest-xdist workers (``--dist loadgroup``). Each test is in
+  a group (:func:`group_of`): its module, or the shared set-up its module builds with others
+  (:data:`GROUPS`); a whole group runs on one worker, so its module- and session-scoped
+  fixtures are built once. The groups are handed out heaviest first (:data:`HEAVY_FIRST`), so
+  that the last group to start is a short one.
 - Strict dtype promotion (as equinox's tests do): an implicit int/float or f32/f64 mix in the
   engine raises instead of silently promoting.
 - Instance sets and their HiGHS references are session-scoped, so every test module shares
@@ -48,7 +48,7 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 from tests import instances as inst_mod
 
 #: Modules that share a set-up built once per process (a session fixture or a module-level
-#: cache) run in one xdist group, so one worker builds it. Every other module is its own group.
+#: cache) run as one group, so one worker builds it. Every other module is a group of its own.
 GROUPS = {
     "test_lp": "lp-set",  # lp_instances, lp_highs, lp_engine
     "test_simplex": "lp-set",
@@ -56,6 +56,10 @@ GROUPS = {
     "test_inspect": "box-batch",
     "test_service": "service-db",  # tests/service_data.py
     "test_service_server": "service-db",
+}
+#: Single tests that share no set-up with their module: a group of their own (node id prefix).
+TEST_GROUPS = {
+    "tests/test_cli.py::test_demo": "cli-demo",  # the batch; the rest of test_cli is Example 3
 }
 #: Groups in the order they are handed to the workers, longest first (from --durations on a
 #: fresh cache; bench/README.md "The test suite"), and so that two groups that compile the same
@@ -77,30 +81,40 @@ HEAVY_FIRST = (
 )
 
 
-def pytest_configure(config):
-    # registered here too, so the marks below are known where pytest-xdist is not installed
-    config.addinivalue_line("markers", "xdist_group(name): run these tests on one xdist worker")
+def group_of(nodeid: str) -> str:
+    """The group a test runs in: TEST_GROUPS, else its module's entry in GROUPS, else its module."""
+    for prefix, group in TEST_GROUPS.items():
+        if nodeid == prefix or nodeid.startswith(prefix + "["):
+            return group
+    module = Path(nodeid.partition("::")[0]).stem
+    return GROUPS.get(module, module)
 
 
-def _group(item) -> str:
-    mark = item.get_closest_marker("xdist_group")
-    return str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    """``--dist loadgroup`` by :func:`group_of`. (pytest-xdist's own loadgroup reads
+    ``xdist_group`` marks by rewriting node ids, which pytest 9.2's node ids no longer allow:
+    every test went to any worker.) Groups go out in collection order (HEAVY_FIRST), not
+    xdist's largest-count-first."""
+    if config.getvalue("dist") != "loadgroup":
+        return None
+    from xdist.scheduler import LoadScopeScheduling
+
+    class GroupScheduling(LoadScopeScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            return group_of(nodeid)
+
+    config.option.loadscopereorder = False
+    return GroupScheduling(config, log)
 
 
-@pytest.hookimpl(tryfirst=True)  # before xdist's own hook reads the marks
 def pytest_collection_modifyitems(config, items):
     rank = {g: i for i, g in enumerate(HEAVY_FIRST)}
-    groups = {}
+    first: dict = {}
     for item in items:
-        if item.get_closest_marker("xdist_group") is None:  # a module's own mark wins
-            mod = item.module.__name__.rpartition(".")[2] if getattr(item, "module", None) else item.nodeid
-            item.add_marker(pytest.mark.xdist_group(GROUPS.get(mod, mod)))
-        groups[item] = _group(item)
-    first = {}
-    for item in items:
-        first.setdefault(groups[item], len(first))
+        first.setdefault(group_of(item.nodeid), len(first))
     # stable: tests keep their order within a group, groups keep file order after the listed ones
-    items.sort(key=lambda it: (rank.get(groups[it], len(rank)), first[groups[it]]))
+    items.sort(key=lambda it: (rank.get(g := group_of(it.nodeid), len(rank)), first[g]))
 
 
 def examples_json_path() -> Path:

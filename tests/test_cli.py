@@ -83,9 +83,6 @@ def test_example3_text(capsys, xi_ours):
     assert "Traceback" not in out + err
 
 
-# its own xdist group: it shares no set-up with the example3 tests (they compile other programs),
-# so the two can run on two workers
-@pytest.mark.xdist_group("cli-demo")
 def test_demo(capsys, xi_ours, tmp_path):
     rc, out, err = _run(capsys, ["demo", "--out", str(tmp_path)])
     assert rc == 0, err
