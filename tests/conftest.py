@@ -10,6 +10,11 @@ and the grouping of test modules for pytest-xdist.
   (:data:`GROUPS`); a whole group runs on one worker, so its module- and session-scoped
   fixtures are built once. The groups are handed out heaviest first (:data:`HEAVY_FIRST`), so
   that the last group to start is a short one.
+- A new module is a group of its own with nothing to do here. Add it to :data:`GROUPS` when it
+  uses a set-up another module builds (``service_db``, ``box_batch``, the ``lp_*`` fixtures),
+  and to :data:`HEAVY_FIRST` when it takes more than about a minute on an empty cache. A test
+  starts subprocesses with ``env=dict(os.environ, ...)`` (so they get the cache and its lock)
+  and never relies on another module having run before it in the same process.
 - Strict dtype promotion (as equinox's tests do): an implicit int/float or f32/f64 mix in the
   engine raises instead of silently promoting.
 - Instance sets and their HiGHS references are session-scoped, so every test module shares
