@@ -1,7 +1,20 @@
-"""Shared test set-up: persistent compilation cache, strict dtype promotion, shared instances.
+"""Shared test set-up: persistent compilation cache, strict dtype promotion, shared instances,
+and the grouping of test modules for pytest-xdist.
 
-- The compilation cache lives in ``.jax_cache/`` at the repo root (git-ignored), so a second
-  test run skips XLA compilation.
+- The compilation cache is ``$GRASPDB_JAX_CACHE`` (test.sh sets it), else ``.jax_cache/`` at the
+  repo root (git-ignored), so a second test run skips XLA compilation. The folder is exported
+  in ``GRASPDB_JAX_CACHE`` so that every subprocess a test starts (the CLI, the server and its
+  runs, Ray's workers) reads and writes the same cache as the test processes.
+- test.sh runs the suite on two pytest-xdist workers (``--dist loadgroup``). Each test is in
+  a group (:func:`group_of`): its module, or the shared set-up its module builds with others
+  (:data:`GROUPS`); a whole group runs on one worker, so its module- and session-scoped
+  fixtures are built once. The groups are handed out heaviest first (:data:`HEAVY_FIRST`), so
+  that the last group to start is a short one.
+- A new module is a group of its own with nothing to do here. Add it to :data:`GROUPS` when it
+  uses a set-up another module builds (``service_db``, ``box_batch``, the ``lp_*`` fixtures),
+  and to :data:`HEAVY_FIRST` when it takes more than about a minute on an empty cache. A test
+  starts subprocesses with ``env=dict(os.environ, ...)`` (so they get the cache and its lock)
+  and never relies on another module having run before it in the same process.
 - Strict dtype promotion (as equinox's tests do): an implicit int/float or f32/f64 mix in the
   engine raises instead of silently promoting.
 - Instance sets and their HiGHS references are session-scoped, so every test module shares
@@ -18,16 +31,95 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+# Two xdist workers and the subprocesses write the one cache at the same time. JAX writes an
+# entry with a plain (non-atomic) write and takes its file lock around reads and writes only
+# when the cache has a size bound: give it one, far above what the suite writes, so no process
+# reads a half-written entry or two write one entry into each other. Set before jax is
+# imported, so the subprocesses (which inherit the environment) lock as well.
+os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(16 << 30))
+
 import jax
 import numpy as np
 import pytest
 
 from jaxgrasp._jax import enable_compilation_cache
 
-enable_compilation_cache(ROOT / ".jax_cache")
+os.environ["GRASPDB_JAX_CACHE"] = str(
+    enable_compilation_cache(os.environ.get("GRASPDB_JAX_CACHE") or ROOT / ".jax_cache")
+)
+jax.config.update("jax_compilation_cache_max_size", int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"]))
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 from tests import instances as inst_mod
+
+#: Modules that share a set-up built once per process (a session fixture or a module-level
+#: cache) run as one group, so one worker builds it. Every other module is a group of its own.
+GROUPS = {
+    "test_lp": "lp-set",  # lp_instances, lp_highs, lp_engine
+    "test_simplex": "lp-set",
+    "test_precompute": "box-batch",  # tests/_shared_box.py
+    "test_inspect": "box-batch",
+    "test_service": "service-db",  # tests/service_data.py
+    "test_service_server": "service-db",
+}
+#: Single tests that share no set-up with their module: a group of their own (node id prefix).
+TEST_GROUPS = {
+    "tests/test_cli.py::test_demo": "cli-demo",  # the batch; the rest of test_cli is Example 3
+}
+#: Groups in the order they are handed to the workers, longest first (from --durations on a
+#: fresh cache; bench/README.md "The test suite"), and so that two groups that compile the same
+#: programs do not start together; groups not listed follow in file order.
+HEAVY_FIRST = (
+    "test_cli",  # the example3 tests, then the console script on the programs they cached
+    "test_ray",
+    "cli-demo",  # after test_cli has cached Example 3's programs
+    "service-db",
+    "box-batch",
+    "test_capture_batch",
+    "test_synthesis",
+    "test_examples",
+    "test_control",
+    "test_robust",
+    "test_collision",
+    "test_open_mesh",
+    "test_runs",
+)
+
+
+def group_of(nodeid: str) -> str:
+    """The group a test runs in: TEST_GROUPS, else its module's entry in GROUPS, else its module."""
+    for prefix, group in TEST_GROUPS.items():
+        if nodeid == prefix or nodeid.startswith(prefix + "["):
+            return group
+    module = Path(nodeid.partition("::")[0]).stem
+    return GROUPS.get(module, module)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    """``--dist loadgroup`` by :func:`group_of`. (pytest-xdist's own loadgroup reads
+    ``xdist_group`` marks by rewriting node ids, which pytest 9.2's node ids no longer allow:
+    every test went to any worker.) Groups go out in collection order (HEAVY_FIRST), not
+    xdist's largest-count-first."""
+    if config.getvalue("dist") != "loadgroup":
+        return None
+    from xdist.scheduler import LoadScopeScheduling
+
+    class GroupScheduling(LoadScopeScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            return group_of(nodeid)
+
+    config.option.loadscopereorder = False
+    return GroupScheduling(config, log)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {g: i for i, g in enumerate(HEAVY_FIRST)}
+    first: dict = {}
+    for item in items:
+        first.setdefault(group_of(item.nodeid), len(first))
+    # stable: tests keep their order within a group, groups keep file order after the listed ones
+    items.sort(key=lambda it: (rank.get(g := group_of(it.nodeid), len(rank)), first[g]))
 
 
 def examples_json_path() -> Path:
