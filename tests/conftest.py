@@ -74,6 +74,7 @@ HEAVY_FIRST = (
     "test_ray",
     "cli-demo",  # after test_cli has cached Example 3's programs
     "service-db",
+    "test_pick",  # a module precompute of the box at every stable pose
     "box-batch",
     "test_capture_batch",
     "test_synthesis",
