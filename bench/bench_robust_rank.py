@@ -99,7 +99,9 @@ def main(argv=None) -> int:
     for spec in specs:
         t0 = time.perf_counter()
         try:
-            _, _, records, _, _ = P._part_grasps(hand, spec, opt)
+            pstats: list = []
+            _, _, records, _, _ = P._part_grasps(hand, spec, opt, pstats)
+            sel = next((d["robust_selection"] for d in pstats if "robust_selection" in d), None)
         except ValueError as exc:
             print(f"[{spec.id}] skipped: {exc}", flush=True)
             continue
@@ -107,7 +109,7 @@ def main(argv=None) -> int:
         rw, rc, ng = timed.get(spec.id, (0.0, 0.0, 0))
         n = spec.uncertainty.samples if spec.uncertainty is not None else 256
         parts.append({"part": spec.id, "grasps": ng, "samples": n, "robust_wall_s": rw, "robust_cpu_s": rc,
-                      "part_wall_s": wall, "load": os.getloadavg()[0]})  # fmt: skip
+                      "part_wall_s": wall, "load": os.getloadavg()[0], "selection": sel})  # fmt: skip
         rows += pose_rows(spec.id, records)
         print(f"[{spec.id}] {ng} grasps, robust {rw:.2f} s wall ({rc:.2f} s CPU) of {wall:.1f} s", flush=True)
 
@@ -130,6 +132,16 @@ def main(argv=None) -> int:
     for p in parts:
         print(f"| {p['part']} | {p['grasps']} | {p['samples']} | {p['robust_wall_s']:.2f} | {p['robust_cpu_s']:.2f} | "
               f"{p['part_wall_s']:.1f} | {p['load']:.1f} |")  # fmt: skip
+    print("\nThe robust selection (the robust metric of every distinct optimum chooses the stored ones):")
+    print(
+        "| part | optima evaluated | stored | pose-orientations | changed | top-1 P(hold): nominal selection → robust |"
+    )
+    print("|---|---|---|---|---|---|")
+    for p in parts:
+        s = p["selection"]
+        if s:
+            t1 = ", ".join(f"{a:.2f}→{b:.2f}" for _, _, a, b in s["top1"])
+            print(f"| {p['part']} | {s['evaluated']} | {s['kept']} | {s['groups']} | {s['groups_changed']} | {t1} |")
     if args.json:
         args.json.write_text(json.dumps({"poses": rows, "parts": parts}, indent=1, default=float))
     return 0

@@ -40,7 +40,7 @@ import numpy as np
 
 from jaxgrasp.polyhedron import DEFAULT_MODE
 
-CODE_VERSION = "0.2.0"  #: part of the inputs hash: a new version recomputes every part (0.2: collision-free grasps)
+CODE_VERSION = "0.2.1"  #: part of the inputs hash: a new version recomputes every part (0.2.1: robust selection)
 KEEP_CANDIDATES = 1000  #: evaluated candidates stored per pose for inspection (best first)
 
 
@@ -168,6 +168,39 @@ def _add_robust(hand, spec, obj, optimized: list, records: list, opt: Precompute
         rec["robust"] = res.record(k)
 
 
+def _robust_selection(records: list, grasps: list, n_keep: int) -> tuple[list, dict]:
+    """Per stable pose and orientation, the n_keep records best in the robust order (P(hold),
+    then ξ_q05, then ξ) among the synthesis's distinct optima that passed the clearance check.
+
+    The nominal selection keeps the n_keep largest V* (the synthesis's own order): an optimum
+    at the edge of its object area has the largest V* and often the smallest P(hold), so the
+    robust metric, already computed for every optimum, chooses instead. records: the records
+    with "robust" (jaxgrasp.robust's record), grasps: their synthesis Grasps (same order).
+    Returns (the kept records in their input order, {"evaluated", "kept", "groups",
+    "groups_changed": groups whose kept set differs from the nominal selection's, "top1": per
+    group [pose, orientation, the robust top-1's P(hold) in the nominal set, in the kept set]}).
+    """
+    groups: dict = {}
+    for j, (rec, g) in enumerate(zip(records, grasps, strict=True)):
+        groups.setdefault((rec["stable_pose"], g.orientation), []).append(j)
+    keep, changed, top1 = [], 0, []
+    for (pose, o), js in groups.items():
+        rob = [records[j]["robust"] for j in js]
+        xi = [records[j]["quality"]["xi_N"] for j in js]
+        order = np.lexsort(
+            (-np.asarray(xi), -np.array([r["xi_q05_N"] for r in rob]), -np.array([r["p_hold"] for r in rob]))
+        )
+        kept = {js[i] for i in order[:n_keep]}
+        nominal = {js[i] for i in np.argsort([-grasps[j].margin for j in js], kind="stable")[:n_keep]}
+        changed += kept != nominal
+        keep += kept
+        best = lambda js: max(records[j]["robust"]["p_hold"] for j in js)
+        top1.append([int(pose), int(o), best(nominal), best(kept)])
+    keep.sort()
+    sel = {"evaluated": len(records), "kept": len(keep), "groups": len(groups), "groups_changed": changed, "top1": top1}
+    return [records[j] for j in keep], sel
+
+
 def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
     """(the loaded part, poses for the store, grasp records, candidates evaluated, candidates).
 
@@ -187,8 +220,14 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
     obj = S.ObjectModel(part.points, part.normals, part.mass_kg, spec.friction, name=spec.id)
     poses = part.poses
     records, n_eval, optimized = [], 0, []
+    n_keep = S.SynthesisOptions().n_results
     sopt = S.SynthesisOptions(
-        K=opt.K, mode=opt.mode, **({} if opt.extended else {"grid_y": (0.0,), "grid_psi": (0.0,)})
+        K=opt.K,
+        mode=opt.mode,
+        **({} if opt.extended else {"grid_y": (0.0,), "grid_psi": (0.0,)}),
+        # ranked robustly, the synthesis returns every distinct optimum and the robust metric
+        # chooses which n_keep of them are stored (_robust_selection)
+        **({"n_results": S.SynthesisOptions().n_starts} if opt.rank == "robust" else {}),
     )
     cands = {}
     for k, (R_wm, _prob) in enumerate(poses):
@@ -230,6 +269,10 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
             stats.append({"pose": k, "seconds": time.perf_counter() - t_pose, **cstats, "grasps": len(pose_recs),
                           "removed_at_store": n_found - len(pose_recs), "best_xi_N": max(xi) if xi else None})  # fmt: skip
     _add_robust(hand, spec, obj, optimized, records, opt)
+    if opt.rank == "robust":
+        records, sel = _robust_selection(records, [g for g, _ in optimized], n_keep)
+        if stats is not None:
+            stats.append({"robust_selection": sel})
     sym = part.symmetries or [[] for _ in poses]
     store_poses = [{"rotation": R.tolist(), "probability": p, "symmetries": [np.asarray(S).tolist() for S in sym[k]]}
                    for k, (R, p) in enumerate(poses)]  # fmt: skip

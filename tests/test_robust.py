@@ -286,6 +286,36 @@ def _rec(pose, xi, p_hold=None, xi_q05=0.0, tag=""):
     return r
 
 
+def test_robust_selection_keeps_the_robust_best_of_each_pose_and_orientation():
+    """The batch's choice of which optima to store (pipeline.precompute._robust_selection)
+    against a naive sort per (pose, orientation): the n_keep best by P(hold), ξ_q05, ξ."""
+    from types import SimpleNamespace
+
+    from pipeline.precompute import _robust_selection
+
+    rng = np.random.default_rng(7)
+    recs, gs = [], []
+    for pose, o, n in [(0, 0, 6), (0, 1, 4), (1, 0, 6)]:
+        for _ in range(n):
+            xi = float(rng.uniform(10, 30))
+            # coarse P(hold) values so that ties fall through to ξ_q05 and ξ
+            recs.append(_rec(pose, xi, float(rng.choice([0.25, 0.5, 0.75])), float(rng.choice([0.0, 1.0]))))
+            gs.append(SimpleNamespace(orientation=o, margin=xi / 2 + float(rng.normal(0, 2))))
+    kept, sel = _robust_selection(recs, gs, 5)
+    want, changed = [], 0
+    for pose, o in [(0, 0), (0, 1), (1, 0)]:
+        js = [j for j in range(len(recs)) if recs[j]["stable_pose"] == pose and gs[j].orientation == o]
+        key = lambda j: (-recs[j]["robust"]["p_hold"], -recs[j]["robust"]["xi_q05_N"], -recs[j]["quality"]["xi_N"])
+        best = sorted(js, key=key)[:5]
+        nominal = sorted(js, key=lambda j: -gs[j].margin)[:5]
+        changed += set(best) != set(nominal)
+        want += best
+    assert kept == [recs[j] for j in sorted(want)]  # the input order is kept
+    assert sel["evaluated"] == 16 and sel["kept"] == 14 and sel["groups"] == 3
+    assert sel["groups_changed"] == changed
+    assert all(b >= a for _, _, a, b in sel["top1"])  # the kept set's robust best is never worse
+
+
 def _store_part(st, records, rank_by="robust", h="h1"):
     st.upsert_part("p", "mesh", 1.0, 1.0)
     poses = [{"rotation": EYE3, "probability": 0.6}, {"rotation": EYE3, "probability": 0.4}]
