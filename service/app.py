@@ -647,7 +647,8 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
             row = wst.run(run_id)
         log_path = db_path.with_name(f"{db_path.name}.run-{run_id}.log")
         cmd = [sys.executable, "-m", "pipeline.precompute", str(cat), "--db", str(db_path.resolve()),
-               "--run-id", str(run_id), "--max-poses", str(req.max_poses), "--candidates", str(req.candidates)]  # fmt: skip
+               "--run-id", str(run_id), "--max-poses", str(req.max_poses), "--candidates", str(req.candidates),
+               "--min-pose-probability", repr(req.min_pose_probability), "--rank", req.rank]  # fmt: skip
         if req.executor == "ray":
             cmd += ["--executor", "ray"] + (["--address", ray_address] if ray_address else [])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")])))

@@ -247,7 +247,9 @@ class RunRequest(BaseModel):
         min_length=1, max_length=4096, description="path of a catalog YAML on the server, inside its --catalog-root"
     )
     max_poses: int = Field(4, ge=1, le=64)
+    min_pose_probability: float = Field(0.01, ge=0.0, le=1.0, description="stable poses at least this likely are kept")
     candidates: int = Field(3000, ge=10, le=1_000_000)
+    rank: Literal["robust", "nominal"] = Field("robust", description="order of each pose's grasps")
     executor: Literal["local", "ray"] = Field(
         "local", description="local: the server's machine; ray: the server's --ray-address cluster"
     )

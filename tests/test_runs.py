@@ -51,7 +51,13 @@ def test_list_cancel_and_the_token(setup):
     app = create_app(db, token=TOKEN, catalog_root=root)
     with TestClient(app) as c:
         assert c.get("/v1/runs").json() == [] and c.get("/v1/runs").headers["x-total-count"] == "0"
-        body = {"catalog": "cat.yaml", "max_poses": 3, "candidates": 777}  # relative to the root
+        body = {
+            "catalog": "cat.yaml",
+            "max_poses": 3,
+            "candidates": 777,
+            "min_pose_probability": 0.05,
+            "rank": "nominal",
+        }  # relative to the root
         assert c.post("/v1/runs", json=body).status_code == 401
         assert c.post("/v1/runs", json=body, headers={"Authorization": "Bearer wrong"}).status_code == 403
         r = c.post("/v1/runs", json=body, headers=AUTH)
@@ -59,6 +65,10 @@ def test_list_cancel_and_the_token(setup):
         run = r.json()
         assert run["status"] == "running" and run["catalog"] == str((root / "cat.yaml").resolve())
         proc = app.state.runs[run["id"]]
+        args = list(proc.args)  # the request's options reach the batch's command line
+        for flag, value in [("--max-poses", "3"), ("--candidates", "777"), ("--min-pose-probability", "0.05"),
+                            ("--rank", "nominal")]:  # fmt: skip
+            assert args[args.index(flag) + 1] == value
         log = db.with_name(f"{db.name}.run-{run['id']}.log")
         t0 = time.monotonic()
         while "-> slow-part" not in (log.read_text() if log.exists() else ""):  # the part is in flight
@@ -104,6 +114,9 @@ def test_catalog_outside_the_root_is_422(setup):
         (root / "link.yaml").symlink_to(tmp / "outside.yaml")  # a link out of the root is outside too
         assert c.post("/v1/runs", json={"catalog": "link.yaml"}, headers=AUTH).status_code == 422
         assert c.post("/v1/runs", json={"catalog": "nope.yaml"}, headers=AUTH).status_code == 422
+        for field, value in [("min_pose_probability", 1.5), ("rank", "best")]:
+            r = c.post("/v1/runs", json={"catalog": "cat.yaml", field: value}, headers=AUTH)
+            assert r.status_code == 422 and field in r.text, r.text
         assert c.get("/v1/runs").json() == []  # nothing was started
 
 
