@@ -134,17 +134,30 @@ def start_server(kind: str, db: Path, core: int | None) -> tuple[subprocess.Pope
         cmd = ["taskset", "-c", str(core)] + cmd
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    import urllib.error
+    import urllib.request
+
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 60:
+    while time.monotonic() - t0 < 600:
         try:
             socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-            return proc, port
+            if kind != "app":
+                return proc, port
+            # graspdb serve warms its plan path (the engine's programs) in the background and
+            # answers /readyz 503 until then: timing before that measures the warm-up too
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/readyz", timeout=5) as r:
+                    if r.status == 200:
+                        return proc, port
+            except urllib.error.HTTPError:
+                pass
+            time.sleep(0.5)
         except OSError:
             if proc.poll() is not None:
                 raise RuntimeError(f"{kind} server failed: {proc.stderr.read().decode()[-1000:]}") from None
             time.sleep(0.2)
     proc.kill()
-    raise RuntimeError(f"{kind} server did not start")
+    raise RuntimeError(f"{kind} server did not start (or /readyz stayed 503)")
 
 
 async def _client(port: int, path: str, t_end: float, lat: list, errors: list) -> None:
