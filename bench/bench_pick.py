@@ -59,7 +59,8 @@ def meshes_m() -> dict:
 
 
 def build(out: Path, candidates: int) -> Path:
-    """The parts' catalog and grasp database (every stable pose >= 1 %)."""
+    """The parts' catalog and grasp database (every stable pose >= 1 %; the batch's yaws and
+    fallback yaws, as ``graspdb precompute`` stores them)."""
     from pipeline.precompute import PrecomputeOptions, precompute
     from pipeline.samples import sample_meshes
 
@@ -70,7 +71,7 @@ def build(out: Path, candidates: int) -> Path:
     (out / "catalog.yaml").write_text("hand: paper\nparts:\n" + "".join(f"  - {v}\n" for v in PARTS.values()))
     t = time.perf_counter()
     s = precompute(out / "catalog.yaml", out / "grasps.db",
-                   PrecomputeOptions(max_poses=16, yaws=(0.0,), n_candidates=candidates), out=sys.stderr)  # fmt: skip
+                   PrecomputeOptions(max_poses=16, n_candidates=candidates), out=sys.stderr)  # fmt: skip
     print(f"database: {len(s['parts'])} parts, {s['failed']} failed, {time.perf_counter() - t:.0f} s", flush=True)
     return out / "grasps.db"
 

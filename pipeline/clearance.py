@@ -221,47 +221,102 @@ def independent_check(hand, records: list[dict], mesh, floors: dict, margin: flo
 # --------------------------------------------------------------------------- pick time
 
 
-def scene_clearance(hand, rec: dict, R_ah, p_ah, scene_points, part_points=None, exclude_m: float = 0.004) -> dict:
+def scene_clearance(hand, rec: dict, R_ah, p_ah, scene_points, part_points=None, exclude_m: float = 0.004,
+                    floor=None, floor_band_m: float = 0.003, tree=None) -> dict:  # fmt: skip
     """The planned hand against a scene point cloud, both in the arm frame Σ_a.
 
     rec : a grasp record (its joints); (R_ah (3, 3), p_ah (3,)) the hand pose in Σ_a (eq. 51);
     scene_points (S, 3) [m], e.g. a capture's fused cloud (the bucket, other parts, the part);
     part_points (M, 3): the part placed in Σ_a: scene points within ``exclude_m`` of it are the
     part itself (its clearance is the stored one) and are left out.
-    Returns {"clearance_m": the smallest distance of a capsule (outside the pad patch) or box
-    to a scene point minus its radius (inf without points), "finger": the finger (-1: palm or
-    base; None without points), "points": the scene points used}.
+    floor : optional (4,) plane n·x + d = 0 in Σ_a, n up (a capture's RANSAC floor): scene
+    points less than ``floor_band_m`` above it (or below it) are the floor and are measured as
+    the plane instead. Stereo puts the floor's points ~1 mm above and below the plane, so a
+    point-wise check would refuse a hand that clears the real floor by the margin; the plane
+    averages that noise out. tree : optional prebuilt cKDTree of the points left (the caller's,
+    when it checks several grasps against one scene; then ``scene_points`` must be those points).
+    Returns {"clearance_m": the smallest of: a capsule's (outside the pad patch) or box's
+    distance to a scene point minus its radius, and with ``floor`` every capsule's (pad included)
+    and box corner's height above the plane minus its radius (inf without either), "finger":
+    the finger (-1: palm or base; None without points or floor), "points": the scene points
+    used, "points_m": the clearance to the points alone (inf without any), "floor_m": to the
+    floor plane alone (None without it)}.
     """
     from scipy.spatial import cKDTree
 
     from jaxgrasp.collision import capsule_samples
 
     S = np.asarray(scene_points, float).reshape(-1, 3)
-    if part_points is not None and len(S):
-        d, _ = cKDTree(np.asarray(part_points, float)).query(S)
-        S = S[d > exclude_m]
-    if not len(S):
-        return {"clearance_m": float("inf"), "finger": None, "points": 0}
-    tree = cKDTree(S)
+    if tree is None:
+        S = scene_obstacles(S, part_points, exclude_m, floor, floor_band_m)
     j, _, _ = record_pose(rec)
     R_ah, p_ah = np.asarray(R_ah, float), np.asarray(p_ah, float)
-    best, who = np.inf, None
+    best, who, floor_best, points_best = np.inf, None, np.inf, np.inf
+    n_up, d_up = (None, None) if floor is None else (np.asarray(floor[:3], float), float(floor[3]))
+    if len(S) and tree is None:
+        tree = cKDTree(S)
     for i in range(4):
         x, r, patch = capsule_samples(hand, i, j[i])
-        d, _ = tree.query(x[~patch] @ R_ah.T + p_ah)
-        c = float(np.min(d - r[~patch]))
-        if c < best:
-            best, who = c, i
-    # boxes: scene points in the palm or a base box (box SDF of the scene points)
-    S_h = (S - p_ah) @ R_ah
+        x_a = x @ R_ah.T + p_ah
+        if len(S):
+            d, _ = tree.query(x_a[~patch])
+            c = float(np.min(d - r[~patch]))
+            points_best = min(points_best, c)
+            if c < best:
+                best, who = c, i
+        if n_up is not None:
+            c = float(np.min(x_a @ n_up + d_up - r))
+            floor_best = min(floor_best, c)
+            if c < best:
+                best, who = c, i
+    # boxes: scene points in the palm or a base box (box SDF of the scene points), their
+    # corners above the floor plane
     palm = np.asarray(hand.palm)
     boxes = [(palm[0], palm[1], np.eye(3), np.zeros(3))]
     for i in range(4):
         c = np.asarray(hand.base_box[i, 0]) + np.array([0.0, 0.0, j[i, 0]])
         boxes.append((c, np.asarray(hand.base_box[i, 1]), np.asarray(hand.R_h_i0[i]), np.asarray(hand.p_h_i0[i])))
+    S_h = (S - p_ah) @ R_ah
+    corners = np.array([[a, b, e] for a in (-1, 1) for b in (-1, 1) for e in (-1, 1)], float)
     for c, h, R, o in boxes:
-        dd = np.abs((S_h - o) @ R - c) - h
-        sd = np.linalg.norm(np.maximum(dd, 0.0), axis=1) + np.minimum(dd.max(axis=1), 0.0)
-        if sd.min() < best:
-            best, who = float(sd.min()), -1
-    return {"clearance_m": float(best), "finger": who, "points": int(len(S))}
+        if len(S):
+            dd = np.abs((S_h - o) @ R - c) - h
+            sd = np.linalg.norm(np.maximum(dd, 0.0), axis=1) + np.minimum(dd.max(axis=1), 0.0)
+            points_best = min(points_best, float(sd.min()))
+            if sd.min() < best:
+                best, who = float(sd.min()), -1
+        if n_up is not None:  # box frame x = (x_h - o) R: a corner c + h·s is x_h = o + (c + h·s) Rᵀ
+            x_a = (o + (c + corners * h) @ R.T) @ R_ah.T + p_ah
+            cf = float(np.min(x_a @ n_up + d_up))
+            floor_best = min(floor_best, cf)
+            if cf < best:
+                best, who = cf, -1
+    return {"clearance_m": float(best), "finger": who, "points": int(len(S)), "points_m": float(points_best),
+            "floor_m": None if n_up is None else float(floor_best)}  # fmt: skip
+
+
+def scene_obstacles(scene_points, part_points=None, exclude_m: float = 0.004, floor=None,
+                    floor_band_m: float = 0.003, part_cloud=None, smear_m: float = 0.015) -> np.ndarray:  # fmt: skip
+    """The scene points that :func:`scene_clearance` measures as points: (S', 3), without those
+    within ``exclude_m`` of the part (part_points (M, 3), the model placed at the found pose),
+    with ``floor`` (4,) those less than ``floor_band_m`` above the plane (the floor, measured as
+    the plane), and with ``part_cloud`` (C, 3) (the capture's own segmentation of the part, its
+    cluster) the scene points on that cluster (within 2 mm of one of its points) that are
+    within ``smear_m`` of the model: stereo smears a part's edges into points off its surface
+    (1 % of a box's cluster lies 4-15 mm from the registered model), and those are the part,
+    not an obstacle. A distractor stays an obstacle unless the capture merged it into the
+    part's cluster within ``smear_m`` of the part."""
+    from scipy.spatial import cKDTree
+
+    S = np.asarray(scene_points, float).reshape(-1, 3)
+    if floor is not None and len(S):
+        S = S[S @ np.asarray(floor[:3], float) + float(floor[3]) >= floor_band_m]
+    if part_points is not None and len(S):
+        tree_m = cKDTree(np.asarray(part_points, float))
+        d, _ = tree_m.query(S, distance_upper_bound=exclude_m)
+        S = S[~np.isfinite(d)]
+        if part_cloud is not None and len(part_cloud) and len(S):
+            dc, _ = cKDTree(np.asarray(part_cloud, float).reshape(-1, 3)).query(S, distance_upper_bound=0.002)
+            dm, _ = tree_m.query(S, distance_upper_bound=smear_m)
+            S = S[~(np.isfinite(dc) & np.isfinite(dm))]
+    return S

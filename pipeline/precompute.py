@@ -52,6 +52,9 @@ class PrecomputeOptions:
     max_poses: int = 4  #: stable poses kept per part (most likely first): the cap
     min_pose_probability: float = 0.01  #: stable poses (symmetric ones merged) at least this likely are kept
     yaws: tuple = (0.0, 1.5707963267948966)  #: rotations of the resting part about the vertical [rad]
+    #: yaws tried, those not in ``yaws``, for a stable pose that keeps no grasp at ``yaws``: the
+    #: part turned about the vertical shows the hand other faces (multiples of 45°) [rad]
+    fallback_yaws: tuple = tuple(k * 0.7853981633974483 for k in range(8))
     n_candidates: int = 3000  #: contact candidates per pose and yaw
     K: int = 8  #: friction-cone edges of the polyhedra (27)-(28)
     mode: str = DEFAULT_MODE  #: polyhedron (jaxgrasp.polyhedron.MODES); stored with the run's parameters
@@ -201,6 +204,41 @@ def _robust_selection(records: list, grasps: list, n_keep: int) -> tuple[list, d
     return [records[j] for j in keep], sel
 
 
+def _pose_attempt(hand, obj, opt: PrecomputeOptions, sopt, coll, R_wm, k: int, cstats: dict, yaws):
+    """One stable pose at the given yaws: candidates at each yaw, the synthesis over the yaws
+    that have a start, the clearance re-check before storing. Returns (records, [(Grasp,
+    R_hw)], the candidate evaluations per yaw, grasps found before the re-check, grasps evaluated)."""
+    from jaxgrasp import synthesis as S
+    from pipeline import candidates as C
+    from pipeline import clearance as CLR
+
+    Rs, idx, p0, evs, n_eval = [], [], [], [], 0
+    for yaw in yaws:
+        R_hm = S.rot_y(yaw) @ C.R_HW @ R_wm
+        starts, ne, ev = C.best_candidates(hand, obj, R_hm, opt.n_candidates, keep=1, K=opt.K, mode=opt.mode,
+                                           collision=coll, stats=cstats)  # fmt: skip
+        n_eval += ne
+        evs.append(ev)
+        if starts:
+            Rs.append(R_hm)
+            idx.append(starts[0][0])
+            p0.append(starts[0][1])
+    recs, gopt = [], []
+    if Rs:
+        res = S.synthesize(hand, obj, np.stack(Rs), np.stack(idx), np.stack(p0), (0.0, 0.0), sopt, collision=coll)
+        n_eval += res.stats["grasps_evaluated"]
+        hist = res.stats["history_by_orientation"]
+        recs = [dict(g.record(), stable_pose=k, history=hist.get(g.orientation)) for g in res.grasps]
+        gopt = [(g, g.R_hm @ R_wm.T) for g in res.grasps]
+    found = len(recs)
+    if coll is not None and recs:  # every grasp re-checked before it is stored
+        cl = CLR.record_clearance(hand, recs, coll.scene)
+        keep = [j for j, c in enumerate(cl) if c >= coll.margin]
+        recs = [dict(recs[j], clearance_m=float(cl[j])) for j in keep]
+        gopt = [gopt[j] for j in keep]
+    return recs, gopt, evs, found, n_eval
+
+
 def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
     """(the loaded part, poses for the store, grasp records, candidates evaluated, candidates).
 
@@ -208,7 +246,6 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
     found and removed by the final check, best ξ) and one {"sdf_s"} for the part's field."""
     from jaxgrasp import synthesis as S
     from jaxgrasp.collision import Collision
-    from pipeline import candidates as C
     from pipeline import clearance as CLR
 
     part = load_part(spec, opt)
@@ -234,34 +271,19 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
         t_pose = time.perf_counter()
         coll = None if scene0 is None else Collision(CLR.with_floor(scene0, part.floors[k]), float(margin))
         cstats: dict = {}
-        Rs, idx, p0, evs = [], [], [], []
-        for yaw in opt.yaws:
-            R_hm = S.rot_y(yaw) @ C.R_HW @ R_wm
-            starts, ne, ev = C.best_candidates(hand, obj, R_hm, opt.n_candidates, keep=1, K=opt.K, mode=opt.mode,
-                                               collision=coll, stats=cstats)  # fmt: skip
+        args = (hand, obj, opt, sopt, coll, R_wm, k, cstats)
+        pose_recs, pose_opt, evs, n_found, ne = _pose_attempt(*args, opt.yaws)
+        n_eval += ne
+        fallback = [y for y in opt.fallback_yaws if not any(abs(y - x) < 1e-9 for x in opt.yaws)]
+        if not pose_recs and fallback:  # an empty pose: the part turned by the other yaws
+            pose_recs, pose_opt, evs2, n_found, ne = _pose_attempt(*args, fallback)
             n_eval += ne
-            evs.append(ev)
-            if starts:
-                Rs.append(R_hm)
-                idx.append(starts[0][0])
-                p0.append(starts[0][1])
+            evs += evs2
+            cstats["fallback_yaws"] = len(fallback)
         X = np.concatenate([e["contacts_part_m"] for e in evs])
         m = np.concatenate([e["margin_N"] for e in evs])
         keep = np.argsort(-np.where(np.isfinite(m), m, -np.inf), kind="stable")[:KEEP_CANDIDATES]
         cands[k] = {"contacts_part_m": X[keep], "margin_N": m[keep]}
-        pose_recs, pose_opt = [], []
-        if Rs:
-            res = S.synthesize(hand, obj, np.stack(Rs), np.stack(idx), np.stack(p0), (0.0, 0.0), sopt, collision=coll)
-            n_eval += res.stats["grasps_evaluated"]
-            hist = res.stats["history_by_orientation"]
-            pose_recs = [dict(g.record(), stable_pose=k, history=hist.get(g.orientation)) for g in res.grasps]
-            pose_opt = [(g, g.R_hm @ R_wm.T) for g in res.grasps]
-        n_found = len(pose_recs)
-        if coll is not None and pose_recs:  # every grasp re-checked before it is stored
-            cl = CLR.record_clearance(hand, pose_recs, coll.scene)
-            keep = [j for j, c in enumerate(cl) if c >= coll.margin]
-            pose_recs = [dict(pose_recs[j], clearance_m=float(cl[j])) for j in keep]
-            pose_opt = [pose_opt[j] for j in keep]
         records += pose_recs
         optimized += pose_opt
         if stats is not None:

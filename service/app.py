@@ -605,7 +605,8 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
         else:  # the planned hand against the captured scene: the first free grasp that holds
             t = time.perf_counter()
             part_a = model.points @ R_am.T + p_am
-            g, out, check = first_free(h, [g for g, _ in holding], p_am, R_am, cap.scene_world, part_a, scene_margin_m)
+            g, out, check = first_free(h, [g for g, _ in holding], p_am, R_am, cap.scene_world, part_a, scene_margin_m,
+                                       floor=cap.floor, part_cloud=cap.points_world)  # fmt: skip
             times["scene_check_s"] = time.perf_counter() - t
             if g is None:
                 raise ApiError(409, f"capture: none of the {len(holding)} grasps of stable pose {k} that hold clears the captured "
@@ -705,7 +706,9 @@ def create_app(db_path, *, token: str | None = None, capture_root=None, max_body
 
                         checked(h, top, Rotation.from_rotvec(ax).as_matrix() @ R, p, params)
                     floor = np.array([[x, y, -0.05] for x in (-0.1, 0.1) for y in (-0.1, 0.1)])
-                    first_free(h, top[:1], np.zeros(3), R, floor, floor[:1], scene_margin_m)
+                    first_free(
+                        h, top[:1], np.zeros(3), R, floor, floor[:1], scene_margin_m, floor=[0.0, 0.0, 1.0, 0.06]
+                    )
                 if geo is not None:
                     model = model_cache.get(version) or model_cache.put(version, geo, poses)
                     model.fpfh()

@@ -196,6 +196,7 @@ class Localization(BaseModel):
 class SkippedGrasp(BaseModel):
     grasp_id: int
     clearance_m: float = Field(description="its hand's clearance to the captured scene [m] (below the margin)")
+    floor_m: float | None = Field(None, description="its hand's clearance to the captured floor plane [m]")
 
 
 class SceneCheck(BaseModel):
@@ -204,8 +205,11 @@ class SceneCheck(BaseModel):
     clearance_m: float = Field(
         description="smallest distance of the planned hand to a scene point [m] (the clearance used)"
     )
+    floor_m: float | None = Field(
+        None, description="the hand's clearance to the captured floor plane [m] (accepted down to margin_m - 1 mm)"
+    )
     margin_m: float = Field(description="the smallest clearance accepted [m]")
-    points: int = Field(description="scene points checked (the part's own points left out)")
+    points: int = Field(description="scene points checked (the part's own points and the floor's left out)")
     skipped: list[SkippedGrasp] = Field(description="better-ranked grasps of the pose whose hand would hit the scene")
 
 

@@ -110,36 +110,47 @@ def plan_grasp(grasp: dict, p_am, R_am) -> dict:
 SCENE_MARGIN_M = 0.003
 
 
-def first_free(hand, grasps: list[dict], p_am, R_am, scene_points, part_points, margin: float = SCENE_MARGIN_M):
+#: Allowance on the margin for the captured floor plane [m]: the batch already keeps every
+#: stored grasp ``margin`` above the resting pose's floor; at pick time the plane comes from
+#: stereo and the part's height on it from the registration (each ~0.5 mm), and issue 18's
+#: independent check allows 1 mm below a floor. The other scene points keep the full margin.
+FLOOR_TOLERANCE_M = 0.001
+
+
+def first_free(hand, grasps: list[dict], p_am, R_am, scene_points, part_points, margin: float = SCENE_MARGIN_M,
+               floor=None, part_cloud=None):  # fmt: skip
     """The first grasp (in the given order: by rank) whose planned hand clears the scene.
 
     grasps : records of one stable pose; (p_am, R_am) the object pose; scene_points (S, 3) and
-    part_points (M, 3) (the part model placed at the pose) in Σ_a. One check per grasp,
-    :func:`pipeline.clearance.scene_clearance`. Returns (grasp or None, its plan or None,
-    {"clearance_m", "margin_m", "points", "skipped": [{"grasp_id", "clearance_m"}]}); without a
-    free grasp the first element is None and "clearance_m" is the best one seen."""
+    part_points (M, 3) (the part model placed at the pose) in Σ_a; floor : optional (4,) plane
+    n·x + d = 0 in Σ_a (the capture's RANSAC floor), checked as a plane with ``margin`` less
+    FLOOR_TOLERANCE_M (its points are left out of the point check); part_cloud : optional
+    (C, 3), the capture's cluster of the part (its smeared edges are left out,
+    :func:`pipeline.clearance.scene_obstacles`). One check per grasp,
+    :func:`pipeline.clearance.scene_clearance`, on one KD-tree of the scene. Returns (grasp or
+    None, its plan or None, {"clearance_m", "floor_m", "margin_m", "points", "skipped":
+    [{"grasp_id", "clearance_m", "floor_m"}]}); without a free grasp the first element is None
+    and "clearance_m" is the best one seen."""
     from scipy.spatial import cKDTree
 
-    from pipeline.clearance import scene_clearance
+    from pipeline.clearance import scene_clearance, scene_obstacles
 
     S = np.asarray(scene_points, float).reshape(-1, 3)
-    if part_points is not None and len(S) and len(grasps):  # the part's own points, left out once for all grasps
-        d, _ = cKDTree(np.asarray(part_points, float)).query(S, distance_upper_bound=0.004)
-        S = S[~np.isfinite(d)]  # scene_clearance's exclude_m: farther than 4 mm from the part
+    if len(grasps):  # the part's own points and the floor's, left out once for all grasps
+        S = scene_obstacles(S, part_points, 0.004, floor, part_cloud=part_cloud)
+    tree = cKDTree(S) if len(S) else None
     skipped, best = [], -np.inf
     for g in grasps:
         plan = plan_grasp(g, p_am, R_am)
         hp = plan["hand_pose"]
-        chk = scene_clearance(hand, g, hp["rotation"], hp["position_m"], S, None)
-        if chk["clearance_m"] >= margin:
-            return (
-                g,
-                plan,
-                {"clearance_m": chk["clearance_m"], "margin_m": margin, "points": chk["points"], "skipped": skipped},
-            )
+        chk = scene_clearance(hand, g, hp["rotation"], hp["position_m"], S, None, floor=floor, tree=tree)
+        fl = chk["floor_m"]
+        if chk["points_m"] >= margin and (fl is None or fl >= margin - FLOOR_TOLERANCE_M):
+            return g, plan, {"clearance_m": chk["clearance_m"], "floor_m": fl, "margin_m": margin,
+                             "points": chk["points"], "skipped": skipped}  # fmt: skip
         best = max(best, chk["clearance_m"])
-        skipped.append({"grasp_id": int(g["grasp_id"]), "clearance_m": chk["clearance_m"]})
-    return None, None, {"clearance_m": best, "margin_m": margin, "points": 0, "skipped": skipped}
+        skipped.append({"grasp_id": int(g["grasp_id"]), "clearance_m": chk["clearance_m"], "floor_m": fl})
+    return None, None, {"clearance_m": best, "floor_m": None, "margin_m": margin, "points": 0, "skipped": skipped}
 
 
 #: How many of a pose's best stored grasps a plan re-evaluates at the observed pose (one batch).

@@ -370,3 +370,70 @@ def test_plan_skips_grasps_that_hit_the_scene(sample_batch):
         blocks.append((0.5 * (L[3] + L[4])) @ np.asarray(hp["rotation"]).T + np.asarray(hp["position_m"]))
     g3, plan3, chk3 = first_free(HAND, gs, p_am, R_wm, np.concatenate([scene, np.array(blocks)]), part_a)
     assert g3 is None and plan3 is None and len(chk3["skipped"]) == len(gs)
+
+
+def test_plan_measures_a_noisy_captured_floor_as_its_plane(sample_batch):
+    """Stereo puts a floor's points ~1 mm above and below its plane: point by point, a hand
+    that clears the floor by more than the margin would be refused. With the capture's floor
+    plane, its points are measured as the plane (margin less FLOOR_TOLERANCE_M); obstacles
+    above it keep the full margin."""
+    from db.store import Store
+    from service.plan import FLOOR_TOLERANCE_M, SCENE_MARGIN_M, first_free, plan_grasp
+
+    d, _, _ = sample_batch
+    with Store(d / "g.db") as st:
+        pid = next(p["id"] for p in st.parts() if p["grasps"] >= 2)
+        k = st.grasps(pid)[0]["stable_pose"]
+        gs = st.grasps(pid, stable_pose=k)[:1]
+        geo = st.geometry(pid)
+        R_wm = np.asarray(next(s["rotation"] for s in st.stable_poses(pid) if s["stable_pose"] == k))
+    n, h = CLR.mesh_floor(R_wm, geo["vertices"])
+    p_am = np.array([0.5, 0.1, -h])
+    part_a = np.asarray(geo["points"]) @ R_wm.T + p_am
+    # the hand's height above z = 0 (the resting floor): the plane alone, no points
+    _, _, c0 = first_free(HAND, gs, p_am, R_wm, np.zeros((0, 3)), part_a, floor=[0.0, 0.0, 1.0, 0.0])
+    f0 = c0["floor_m"]
+    assert f0 >= SCENE_MARGIN_M - 1e-9  # the batch keeps the margin to the resting floor
+    rng = np.random.default_rng(0)
+    xy = np.stack(np.meshgrid(np.linspace(0.3, 0.7, 60), np.linspace(-0.1, 0.3, 60)), -1).reshape(-1, 2)
+
+    def floor_at(z):  # a plane at height z and its stereo points, +-1 mm of noise
+        return [0.0, 0.0, 1.0, -z], np.c_[xy, z + rng.uniform(-0.001, 0.001, len(xy))]
+
+    # the plane 0.5 mm under the hand's margin: every noisy point is the floor's, measured as the plane
+    z = f0 - SCENE_MARGIN_M - 0.0005
+    plane, pts = floor_at(z)
+    g1, _, c1 = first_free(HAND, gs, p_am, R_wm, pts, part_a, floor=plane)
+    assert g1 is not None and c1["points"] == 0
+    assert c1["floor_m"] == pytest.approx(SCENE_MARGIN_M + 0.0005, abs=1e-9)
+    # the plane higher than the tolerance allows: refused, with the floor clearance reported
+    plane2, pts2 = floor_at(f0 - SCENE_MARGIN_M + FLOOR_TOLERANCE_M + 0.0005)
+    g2, _, c2 = first_free(HAND, gs, p_am, R_wm, pts2, part_a, floor=plane2)
+    assert g2 is None
+    assert c2["skipped"][0]["floor_m"] == pytest.approx(SCENE_MARGIN_M - FLOOR_TOLERANCE_M - 0.0005, abs=1e-9)
+    # within the tolerance: accepted
+    plane3, pts3 = floor_at(f0 - SCENE_MARGIN_M + FLOOR_TOLERANCE_M - 0.0002)
+    assert first_free(HAND, gs, p_am, R_wm, pts3, part_a, floor=plane3)[0] is not None
+    # a point above the floor's band is an obstacle with the full margin: one on finger 0's links 4-5 refuses
+    hp = plan_grasp(gs[0], p_am, R_wm)["hand_pose"]
+    L = np.asarray(jg.finger_links(HAND, 0, np.asarray(gs[0]["fingers"][0]["joints"])))
+    obst = (0.5 * (L[3] + L[4])) @ np.asarray(hp["rotation"]).T + np.asarray(hp["position_m"])
+    assert obst[2] > z + 0.003
+    g4, _, c4 = first_free(HAND, gs, p_am, R_wm, np.concatenate([pts, obst[None]]), part_a, floor=plane)
+    assert g4 is None and c4["skipped"][0]["clearance_m"] < 0
+    # stereo smear: a point of the capture's part cluster off the model's surface, on the hand's
+    # capsule sample nearest the part (outside the pad patch): an obstacle unless given as the part's
+    from jaxgrasp.collision import capsule_samples
+
+    x, _, patch = capsule_samples(HAND, 0, np.asarray(gs[0]["fingers"][0]["joints"]))
+    x_a = x[~patch] @ np.asarray(hp["rotation"]).T + np.asarray(hp["position_m"])
+    dm = np.min(np.linalg.norm(x_a[:, None] - part_a[None], axis=2), axis=1)
+    smear = x_a[np.argmin(dm)]
+    assert 0.004 < dm.min() < 0.015  # off the surface by more than the part's own exclusion, within the smear band
+    sc = np.concatenate([pts, smear[None]])
+    g5, _, c5 = first_free(HAND, gs, p_am, R_wm, sc, part_a, floor=plane)
+    assert g5 is None and c5["skipped"][0]["clearance_m"] < 0
+    g6, _, c6 = first_free(
+        HAND, gs, p_am, R_wm, sc, part_a, floor=plane, part_cloud=np.concatenate([part_a, smear[None]])
+    )
+    assert g6 is not None and c6["points"] == 0

@@ -44,6 +44,38 @@ def test_bad_part_reported_rest_kept(batch):
         assert p["id"] == "box-part" and p["status"] == "ok" and p["grasps"] > 0 and p["stable_poses"] == 1
 
 
+def test_an_empty_pose_is_tried_again_at_the_fallback_yaws(batch, monkeypatch):
+    """A stable pose that keeps no grasp at the batch's yaws is tried at its fallback yaws, and
+    what that finds is stored for the pose (the first attempt is made empty here)."""
+    import dataclasses
+
+    from jaxgrasp.synthesis import rot_y
+    from pipeline import candidates as C
+    from pipeline import precompute as P
+    from pipeline.catalog import load_catalog
+
+    d, _, _ = batch
+    spec = next(s for s in load_catalog(d / "catalog.yaml").parts if s.id == "box-part")
+    opt = dataclasses.replace(OPT, fallback_yaws=(0.0, np.pi / 2))  # 0 is the batch's: only 90° is new
+    calls, real = [], P._pose_attempt
+
+    def spy(*args):
+        calls.append(list(args[-1]))
+        recs, gopt, evs, found, ne = real(*args)
+        return ([], [], evs, 0, ne) if len(calls) == 1 else (recs, gopt, evs, found, ne)
+
+    monkeypatch.setattr(P, "_pose_attempt", spy)
+    stats: list = []
+    part, _, records, _, _ = P._part_grasps(jg.paper_hand(), spec, opt, stats)
+    assert calls == [[0.0], [np.pi / 2]]
+    assert records and {r["stable_pose"] for r in records} == {0}
+    R_wm = part.poses[0][0]
+    want = rot_y(np.pi / 2) @ C.R_HW @ R_wm  # the grasps' approach: the part turned by 90°
+    for r in records:
+        np.testing.assert_allclose(r["object_in_hand"]["rotation"], want, atol=1e-12)
+    assert next(x for x in stats if x.get("pose") == 0)["fallback_yaws"] == 1
+
+
 def test_geometry_candidates_and_history_are_stored(batch):
     d, _, _ = batch
     half = np.array(BOX_MM) * 1e-3 / 2
