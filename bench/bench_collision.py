@@ -15,12 +15,19 @@ and on every grasp found without it.
     python bench/bench_collision.py --meshes /tmp/meshes [--max-poses 2] [--candidates 600]
            [--yaws 1] [--json out.json]
     python bench/bench_collision.py --meshes . --representation   # grid vs surface samples
+
+``--profile`` also times, summed over the parts and apart for the runs without and with the
+check, the stages of a part (wrapped functions, each ended by ``block_until_ready``): the
+candidates' screen (IK + clearance of each draw), the LP batches, IK + polyhedra, the
+collision narrowing of the IK mask, the rasters' clearance, the envelope gradient, the
+re-check before storing, the distance field, and the rest (Python glue).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -119,6 +126,49 @@ def representation(n_query: int = 20000, repeat: int = 3) -> list[dict]:
     return out
 
 
+def _profile(spent: dict, phase: list) -> None:
+    """Wrap the stages of a part so that their wall time adds to spent[phase[0]][label].
+
+    Nested wrapped calls are counted once, in the outermost (the screen calls the IK and the
+    clearance itself; the LP batch of ``evaluate`` calls the narrowing)."""
+    import jax
+
+    from jaxgrasp import reach, synthesis
+    from pipeline import candidates, clearance, precompute
+
+    depth = [0]
+
+    def timed(mod, name, label):
+        fn = getattr(mod, name)
+
+        @functools.wraps(fn)
+        def wrapper(*a, **k):
+            if depth[0] or phase[0] not in spent:
+                return fn(*a, **k)
+            depth[0] += 1
+            t0 = time.perf_counter()
+            try:
+                return jax.block_until_ready(fn(*a, **k))
+            finally:
+                depth[0] -= 1
+                d = spent[phase[0]]
+                d[label] = d.get(label, 0.0) + time.perf_counter() - t0
+
+        setattr(mod, name, wrapper)
+
+    timed(candidates, "screen", "candidate screen (IK + clearance per draw)")
+    timed(candidates, "sample_candidates", "candidate sampling")
+    timed(synthesis, "solve_margin", "LP batches")
+    timed(synthesis, "_constraints", "IK + polyhedra")
+    timed(synthesis, "_collision_free", "collision narrowing of the IK mask")
+    timed(synthesis.CL, "raster_valid", "reach rasters (+ their clearance with the check)")
+    timed(reach, "_valid_raster_jit", "reach rasters (+ their clearance with the check)")
+    timed(synthesis, "margin_gradient", "envelope gradient")
+    timed(clearance, "record_clearance", "re-check before storing")
+    timed(clearance, "part_scene", "distance field")
+    timed(precompute, "_add_robust", "robust metric")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--meshes", type=Path, required=True, help="folder of public meshes (not committed)")
@@ -129,6 +179,7 @@ def main(argv=None) -> int:
     ap.add_argument("--only", default="", help="comma-separated part ids (default: all)")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--representation", action="store_true", help="only the grid-vs-samples measurement")
+    ap.add_argument("--profile", action="store_true", help="time the stages of a part without and with the check")
     args = ap.parse_args(argv)
 
     from jaxgrasp._jax import enable_compilation_cache
@@ -164,11 +215,17 @@ def main(argv=None) -> int:
     )
     for s in skipped:
         print(f"  skipped {s}", flush=True)
+    spent: dict = {"without": {}, "with": {}}
+    phase = ["without"]
+    if args.profile:
+        _profile(spent, phase)
+    walls: dict = {"without": 0.0, "with": 0.0}
     rows, checks, load = [], [], []
     for n, spec in enumerate(specs):
         load.append(os.getloadavg()[0])
         before = []
         t0 = time.perf_counter()
+        phase[0] = "without"
         try:
             part, poses, rec_off, _, _ = P._part_grasps(hand, spec, off, before)
         except ValueError as exc:
@@ -176,9 +233,13 @@ def main(argv=None) -> int:
             continue
         t_off = time.perf_counter() - t0
         after: list = []
+        phase[0] = "with"
         t0 = time.perf_counter()
         _, _, rec_on, _, _ = P._part_grasps(hand, spec, on, after)  # what precompute stores
         t_on = time.perf_counter() - t0
+        phase[0] = "off"  # the benchmark's own checks below are not timed
+        walls["without"] += t_off
+        walls["with"] += t_on
         # the optimized grasps found without the check that it would have removed
         scene0 = CLR.part_scene(part.geometry)
         removed = {}
@@ -240,9 +301,19 @@ def main(argv=None) -> int:
     print(f"\ntime per pose: {sb / max(1, len(rows)):.2f} s without, {sa / max(1, len(rows)):.2f} s with the check "
           f"(incl. the distance field), {100 * (sa / sb - 1) if sb else 0:+.0f} %; load average {np.mean(load):.1f} on {os.cpu_count()} cores")  # fmt: skip
     print(f"independent check: {fail} of {stored} grasps stored with the check fail; without it {fb} of {nb} fail")
+    if args.profile:
+        print("\n| stage (summed over the parts) | without [s] | with [s] |\n|---|---|---|")
+        labels = sorted(set(spent["without"]) | set(spent["with"]), key=lambda k: -spent["with"].get(k, 0.0))
+        for k in labels:
+            print(f"| {k} | {spent['without'].get(k, 0.0):.1f} | {spent['with'].get(k, 0.0):.1f} |")
+        for ph in ("without", "with"):
+            spent[ph]["rest (glue)"] = walls[ph] - sum(spent[ph].values())
+        print(f"| rest (glue) | {spent['without']['rest (glue)']:.1f} | {spent['with']['rest (glue)']:.1f} |")
+        print(f"| whole parts | {walls['without']:.1f} | {walls['with']:.1f} |")
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "checks": checks, "skipped": skipped, "load": load,
-                                         "options": on.params()}, indent=1, default=float))  # fmt: skip
+                                         "options": on.params(), "profile": spent if args.profile else None},
+                                        indent=1, default=float))  # fmt: skip
     return 0
 
 

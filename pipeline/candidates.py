@@ -29,10 +29,14 @@ many reachable, collision-free sets as a draw without the check has reachable on
 
 from __future__ import annotations
 
+import functools
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp import _batch, synthesis
 from jaxgrasp import collision as CL
-from jaxgrasp import synthesis
 from jaxgrasp.kinematics import finger_ik_hand, working_point
 from jaxgrasp.polyhedron import DEFAULT_MODE
 
@@ -79,14 +83,23 @@ def _place(hand, obj, R, cand):
     return p_m[:, None, :] + ch_rel, np.einsum("ij,ckj->cki", R, obj.normals[cand]), p_m
 
 
+@jax.jit
+def _ik_fingers(hand, ch, nh):
+    """Every finger's IK branches at q_s = 0: q (C, 4, B, 5), valid (C, 4, B)."""
+    sols = [finger_ik_hand(hand, i, ch[:, i], nh[:, i]) for i in range(4)]
+    return jnp.stack([s.q for s in sols], axis=1), jnp.stack([s.valid for s in sols], axis=1)
+
+
 def screen(hand, ch, nh, R, p_m, collision) -> tuple[np.ndarray, np.ndarray]:
     """(reachable (C,), clear (C,)): every finger has a valid IK branch at q_s = 0; and one
     that clears the part and its floor by the margin, the palm and bases too (the same
     :func:`jaxgrasp.collision.clear_mask` as the LP batch's). Clearances are computed for the
     reachable sets only."""
-    sols = [finger_ik_hand(hand, i, ch[:, i], nh[:, i]) for i in range(4)]
-    q = np.stack([np.asarray(s.q) for s in sols], axis=1)  # (C, 4, B, 5)
-    valid = np.stack([np.asarray(s.valid) for s in sols], axis=1)  # (C, 4, B)
+    if len(ch) == 0:
+        return np.zeros(0, bool), np.zeros(0, bool)
+    # Bucketed: each draw has its own number of new candidates, and unbucketed IK compiled a
+    # program (and its eager glue) per draw size (119 in a cold demo, issue 15).
+    q, valid = _batch.sliced(functools.partial(_ik_fingers, hand), [ch, nh], 64, 1024)
     reach = valid.any(axis=2).all(axis=1)
     clear = np.zeros(len(ch), bool)
     r = np.flatnonzero(reach)

@@ -149,6 +149,34 @@ def test_branch_clearance_masks_and_body(sleeve):
     assert out["body_part"][2] <= ref_palm + 1e-12
 
 
+def test_candidate_screen_matches_a_loop_over_candidates(sleeve):
+    """The bucketed screen (all fingers' IK in one padded batch) against one candidate at a
+    time: the same reachable and collision-free sets, over more than one bucket."""
+    from jaxgrasp.kinematics import finger_ik_hand
+    from pipeline import candidates as C
+
+    m, floor, scene = sleeve
+    pts, face = trimesh.sample.sample_surface(m, 3000, seed=1)
+    obj = jg.ObjectModel(pts, -m.face_normals[face], 0.5, 1.0, name="sleeve")
+    R = C.R_HW @ np.eye(3)
+    cand = C.sample_candidates(obj.points, obj.normals, R, 2000, 0)[:100]
+    ch, nh, p_m = C._place(HAND, obj, R, cand)
+    coll = CL.Collision(scene, 0.003)
+    reach, clear = C.screen(HAND, ch, nh, R, p_m, coll)
+    ref_reach, ref_clear = [], []
+    for c in range(len(cand)):
+        sols = [finger_ik_hand(HAND, i, ch[c, i], nh[c, i]) for i in range(4)]
+        q = np.stack([np.asarray(s.q) for s in sols])[None]  # (1, 4, B, 5)
+        valid = np.stack([np.asarray(s.valid) for s in sols])[None]
+        ok = bool(valid.any(axis=2).all())
+        ref_reach.append(ok)
+        cl = CL.branch_clearance(HAND, q, R, p_m[c : c + 1], scene, valid) if ok else None
+        ref_clear.append(ok and bool((valid & CL.clear_mask(cl, 0.003)).any(axis=2).all()))
+    assert len(cand) > 64 and 0 < reach.sum()  # two buckets, something to compare
+    np.testing.assert_array_equal(reach, ref_reach)
+    np.testing.assert_array_equal(clear, ref_clear)
+
+
 @pytest.mark.parametrize(
     "finger, height, hits", [(0, 0.09, "part"), (1, 0.115, "part"), (2, 0.004, "floor"), (3, 0.03, "")]
 )
