@@ -37,10 +37,16 @@ sys.path.insert(0, str(ROOT))
 
 def _stored(db: Path) -> dict:
     """{(part, pose): best stored ξ [N]} and the stable poses stored, from a database."""
+    import shutil
+
     from db.store import Store
 
+    # a copy opened for writing: an older checkout's store has an older schema, which the
+    # store migrates on open (readonly refuses it)
+    copy = db.with_suffix(".read.db")
+    shutil.copy(db, copy)
     best, poses = {}, 0
-    with Store(db, readonly=True) as st:
+    with Store(copy) as st:
         for p in st.parts():
             poses += p["stable_poses"]
             for g in st.grasps(p["id"]):
@@ -66,7 +72,9 @@ def compare(args) -> int:
         for label, root in roots.items():
             db = tmp / f"{label}{r}.db"
             env = dict(os.environ, PYTHONPATH=str(root), GRASPDB_JAX_CACHE=str(cache))
-            cmd = [sys.executable, "-m", "pipeline.precompute", str(args.catalog), "--db", str(db), *opts]
+            # the console script's module: graspdb.cli now, pipeline.cli in older checkouts
+            cli = "graspdb.cli" if (root / "graspdb" / "cli.py").exists() else "pipeline.cli"
+            cmd = [sys.executable, "-m", cli, "precompute", str(args.catalog), "--db", str(db), *opts]
             load = os.getloadavg()[0]
             t0 = time.perf_counter()
             proc = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True)
@@ -74,6 +82,9 @@ def compare(args) -> int:
             if proc.returncode not in (0, 1):
                 print(proc.stdout[-2000:], proc.stderr[-2000:])
                 raise SystemExit(f"{label}: precompute exited {proc.returncode}")
+            if not db.exists():
+                print(proc.stdout[-2000:], proc.stderr[-2000:])
+                raise SystemExit(f"{label}: {' '.join(cmd[1:4])} wrote no database")
             st = _stored(db)
             stored[label] = st
             per = wall / max(st["poses"], 1)

@@ -278,7 +278,8 @@ def main(argv=None) -> int:
                   f"optimized removed {r['opt_removed']}, s {r['s_before']:.1f} -> {r['s_after']}", flush=True)  # fmt: skip
         if args.json:  # after every part, so that a long run can be read before it ends
             args.json.write_text(json.dumps({"rows": rows, "checks": checks, "skipped": skipped, "load": load,
-                                             "options": on.params(), "partial": True}, indent=1, default=float))  # fmt: skip
+                                             "options": on.params(), "partial": True,
+                                             "profile": spent if args.profile else None}, indent=1, default=float))  # fmt: skip
         print(f"[{n + 1}/{len(specs)}] {spec.id}: {len(poses)} poses, without {t_off:.1f} s / with {t_on:.1f} s, "
               f"stored {c['stored']} (failing the independent check: {c['failing_with_check']}), "
               f"without the check {c['found_without']} found, {c['failing_without']} failing; load {load[-1]:.1f}", flush=True)  # fmt: skip
