@@ -173,6 +173,10 @@ def _rz(t: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+#: Sorted vertex heights compared first when stable poses are merged into classes.
+SIGNATURE_HEIGHTS = 32
+
+
 def pose_symmetry(V: np.ndarray, R_k: np.ndarray, R_j: np.ndarray, tol: float) -> np.ndarray | None:
     """A rotation S of Σ_m that maps the vertex set V (n, 3) (Σ_m, origin at the centre of
     mass) onto itself and takes resting pose R_j to R_k up to a yaw (S = R_kᵀ R_z(θ) R_j), or
@@ -217,10 +221,20 @@ def stable_pose_classes(part: MeshPart, min_probability: float = 0.01, max_poses
     T, prob = trimesh.poses.compute_stable_poses(part.mesh, center_mass=np.zeros(3))
     V = np.asarray(part.mesh.vertices, float)
     tol = 1e-4 * max(float(np.linalg.norm(V.max(0) - V.min(0))), 1e-9)
-    classes, rest = [], []
+    # A pose can only be a turned copy of a class whose sorted vertex heights match its own
+    # (pose_symmetry's first test); the same test on a few of those heights, against every
+    # class at once, leaves pose_symmetry only the classes that can match. A round part has
+    # thousands of resting faces (a 120 mm ball: 2,757), and testing each against every
+    # class one by one took minutes.
+    pick = np.unique(np.linspace(0, len(V) - 1, SIGNATURE_HEIGHTS).astype(int))
+    members, signatures = [], []  # the classes, then the rest, in order; their height samples
+    n_classes = 0
     for k in np.argsort(-np.asarray(prob), kind="stable"):
         R = np.asarray(T[k])[:3, :3].copy()
-        for c in classes + rest:
+        sig = np.sort(V @ R[2])[pick]
+        maybe = np.flatnonzero(np.isclose(np.asarray(signatures), sig, atol=tol).all(axis=1)) if members else []
+        for j in maybe:  # in order: the first class that matches takes the pose
+            c = members[j]
             S = pose_symmetry(V, c["rotation"], R, tol)
             if S is not None:
                 c["symmetries"].append(S)
@@ -228,6 +242,13 @@ def stable_pose_classes(part: MeshPart, min_probability: float = 0.01, max_poses
                 break
         else:
             c = {"rotation": R, "probability": float(prob[k]), "symmetries": []}
-            (classes if len(classes) < max_poses else rest).append(c)
+            if n_classes < max_poses:  # the kept classes come before the rest in the order
+                members.insert(n_classes, c)
+                signatures.insert(n_classes, sig)
+                n_classes += 1
+            else:
+                members.append(c)
+                signatures.append(sig)
+    classes = members[:n_classes]
     classes.sort(key=lambda c: -c["probability"])  # a class's members raise its probability
     return [c for c in classes if c["probability"] >= min_probability]

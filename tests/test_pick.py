@@ -58,6 +58,51 @@ def test_box_poses_merge_into_three_classes_that_cover_every_landing(tmp_path):
     assert len(stable_pose_classes(part, cls[1]["probability"] + 1e-6, 8)) == 1
 
 
+def _classes_one_by_one(part, min_probability, max_poses):
+    """stable_pose_classes as first written: every pose against every class, in order, by
+    pose_symmetry alone (the reference for the height prefilter)."""
+    import trimesh.poses
+
+    from pipeline.mesh import pose_symmetry
+
+    T, prob = trimesh.poses.compute_stable_poses(part.mesh, center_mass=np.zeros(3))
+    V = np.asarray(part.mesh.vertices, float)
+    tol = 1e-4 * max(float(np.linalg.norm(V.max(0) - V.min(0))), 1e-9)
+    classes, rest = [], []
+    for k in np.argsort(-np.asarray(prob), kind="stable"):
+        R = np.asarray(T[k])[:3, :3].copy()
+        for c in classes + rest:
+            S = pose_symmetry(V, c["rotation"], R, tol)
+            if S is not None:
+                c["symmetries"].append(S)
+                c["probability"] += float(prob[k])
+                break
+        else:
+            c = {"rotation": R, "probability": float(prob[k]), "symmetries": []}
+            (classes if len(classes) < max_poses else rest).append(c)
+    classes.sort(key=lambda c: -c["probability"])
+    return [c for c in classes if c["probability"] >= min_probability]
+
+
+@pytest.mark.parametrize(
+    "name, max_poses", [("flanged-sleeve", 16), ("housing-box", 2), ("l-bracket", 3), ("cylinder", 4)]
+)
+def test_pose_classes_equal_the_one_by_one_merge(tmp_path, name, max_poses):
+    from pipeline.mesh import stable_pose_classes
+    from pipeline.samples import sample_meshes
+
+    mesh = trimesh.creation.cylinder(30.0, 40.0, sections=24) if name == "cylinder" else sample_meshes()[name]
+    part = _part(tmp_path, name, mesh)
+    got, ref = stable_pose_classes(part, 0.0, max_poses), _classes_one_by_one(part, 0.0, max_poses)
+    assert len(got) == len(ref) > 0
+    for g, r in zip(got, ref):
+        assert g["probability"] == r["probability"]
+        np.testing.assert_array_equal(g["rotation"], r["rotation"])
+        assert len(g["symmetries"]) == len(r["symmetries"])
+        for a, b in zip(g["symmetries"], r["symmetries"]):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_mirror_images_are_not_merged_and_a_revolved_part_is(tmp_path):
     from pipeline.mesh import stable_pose_classes
     from pipeline.samples import sample_meshes
