@@ -10,7 +10,8 @@ export GRASPDB_JAX_CACHE="${GRASPDB_JAX_CACHE:-$(pwd)/.jax_cache}"
 workers=${GRASPDB_TEST_WORKERS:-2}
 xdist=()
 [ "$workers" != 0 ] && xdist=(-n "$workers" --dist loadgroup)
-.venv/bin/python -m pytest -q "${xdist[@]}" "$@"
+# The 15 slowest tests are listed at the end: the suite's wall time is a budget (bench/README.md).
+.venv/bin/python -m pytest -q --durations=15 "${xdist[@]}" "$@"
 rc=$?
 # pytest exits 5 when it collected no test: that is a failure of the suite, not a pass.
 [ $rc -eq 5 ] && echo "test.sh: no tests were collected" >&2
