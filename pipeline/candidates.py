@@ -98,7 +98,7 @@ def screen(hand, ch, nh, R, p_m, collision) -> tuple[np.ndarray, np.ndarray]:
     if len(ch) == 0:
         return np.zeros(0, bool), np.zeros(0, bool)
     # Bucketed: each draw has its own number of new candidates, and unbucketed IK compiled a
-    # program (and its eager glue) per draw size (119 in a cold demo, issue 15).
+    # program (and its eager glue) per draw size.
     q, valid = _batch.sliced(functools.partial(_ik_fingers, hand), [ch, nh], 64, 1024)
     reach = valid.any(axis=2).all(axis=1)
     clear = np.zeros(len(ch), bool)

@@ -223,32 +223,26 @@ def stable_pose_classes(part: MeshPart, min_probability: float = 0.01, max_poses
     tol = 1e-4 * max(float(np.linalg.norm(V.max(0) - V.min(0))), 1e-9)
     # A pose can only be a turned copy of a class whose sorted vertex heights match its own
     # (pose_symmetry's first test); the same test on a few of those heights, against every
-    # class at once, leaves pose_symmetry only the classes that can match. A round part has
-    # thousands of resting faces (a 120 mm ball: 2,757), and testing each against every
-    # class one by one took minutes.
+    # class at once, leaves pose_symmetry only the classes that can match (a round part has
+    # thousands of resting faces, and each one-by-one test costs a sort and a yaw search).
     pick = np.unique(np.linspace(0, len(V) - 1, SIGNATURE_HEIGHTS).astype(int))
-    members, signatures = [], []  # the classes, then the rest, in order; their height samples
-    n_classes = 0
-    for k in np.argsort(-np.asarray(prob), kind="stable"):
+    order = np.argsort(-np.asarray(prob), kind="stable")
+    members: list[dict] = []  # in order of creation: the first max_poses are the kept classes
+    signatures = np.empty((len(order), len(pick)))  # their height samples, row by row
+    for k in order:
         R = np.asarray(T[k])[:3, :3].copy()
         sig = np.sort(V @ R[2])[pick]
-        maybe = np.flatnonzero(np.isclose(np.asarray(signatures), sig, atol=tol).all(axis=1)) if members else []
-        for j in maybe:  # in order: the first class that matches takes the pose
-            c = members[j]
+        n = len(members)
+        for j in np.flatnonzero(np.isclose(signatures[:n], sig, atol=tol).all(axis=1)):
+            c = members[j]  # in order: the first class that matches takes the pose
             S = pose_symmetry(V, c["rotation"], R, tol)
             if S is not None:
                 c["symmetries"].append(S)
                 c["probability"] += float(prob[k])
                 break
         else:
-            c = {"rotation": R, "probability": float(prob[k]), "symmetries": []}
-            if n_classes < max_poses:  # the kept classes come before the rest in the order
-                members.insert(n_classes, c)
-                signatures.insert(n_classes, sig)
-                n_classes += 1
-            else:
-                members.append(c)
-                signatures.append(sig)
-    classes = members[:n_classes]
+            members.append({"rotation": R, "probability": float(prob[k]), "symmetries": []})
+            signatures[n] = sig
+    classes = members[:max_poses]
     classes.sort(key=lambda c: -c["probability"])  # a class's members raise its probability
     return [c for c in classes if c["probability"] >= min_probability]
