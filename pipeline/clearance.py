@@ -12,7 +12,9 @@ pose, the independent check of stored grasps, and the hand against a captured sc
   grid), the floor in the stable pose, and a dense capsule check: the benchmark's and the
   tests' reference.
 * :func:`scene_clearance`: a planned hand (a grasp record placed at a pose in the arm frame)
-  against a scene point cloud in the arm frame, the part's own points excluded.
+  against a scene point cloud in the arm frame and, given one, the capture's floor plane;
+  :func:`scene_obstacles`: the scene points it measures (the part's own points, its smeared
+  stereo edges and the floor's points left out).
 """
 
 from __future__ import annotations

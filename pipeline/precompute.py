@@ -14,7 +14,8 @@ For each part of the catalog:
    rasters and contact moves whose hand would come closer than ``clearance_margin_m`` to the
    part or to the pose's floor are invalid (:mod:`jaxgrasp.collision`, the part's distance
    field from :mod:`pipeline.clearance`), and every grasp is re-checked before it is stored,
-   with its smallest clearance as ``clearance_m``;
+   with its smallest clearance as ``clearance_m``; a pose that keeps no grasp at ``yaws`` is
+   tried again at ``fallback_yaws`` (3-4 once more);
 5. :meth:`db.store.Store.replace_part`: the part's new grasp set in one transaction.
 
 Steps 2-4 are :func:`compute_part`, which an executor (:mod:`pipeline.executors`: this
