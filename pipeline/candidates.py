@@ -13,10 +13,17 @@ Pre-filters (cheap, numpy) before the engine sees a candidate:
 * geometry of the hand: fingers 0/1 sit at +X_h of fingers 3/2 (L2 = 48..158 mm between the
   pairs), each pair's two contacts at about the same X_h and Y_h.
 
-Each candidate is placed so that its contacts' centroid sits at the hand's working point
-(:func:`jaxgrasp.kinematics.working_point`: the pads' centroid at the hand's nominal grasp
-posture, a pose it is known to reach), then evaluated exactly (IK of every branch,
-polyhedra, LP) in one batch by :func:`jaxgrasp.synthesis.evaluate`.
+Each candidate is placed so that its contacts' centroid sits at one of the hand's
+placements (:func:`placements`): the points where a contact set is tried, derived from the
+hand's working point (:func:`jaxgrasp.kinematics.working_point`, the pads' centroid at the
+nominal grasp posture) and the finger bases. A candidate takes the first placement at which
+every finger reaches it (and, with a collision check, clears the part and the floor); a set
+no placement reaches is dropped before the LP batch. One working point is not enough: the
+nominal posture (Example 3's grasp of a 120 mm wide part) has the contacts 24 mm off the
+mid-plane between the opposed fingers, so a thin part (an 8 mm plate pinched across its
+faces) or a set far from that depth is out of reach of one side's fingers there. The
+reachable sets are then evaluated exactly (IK of every branch, polyhedra, LP) in one batch by
+:func:`jaxgrasp.synthesis.evaluate`.
 
 With a collision check (issue 18) the candidates are screened before the LP batch, and drawn
 until the batch is filled: most drawn sets are not reachable by every finger at all, and of
@@ -45,6 +52,10 @@ R_WH = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 R_HW = R_WH.T
 
 PUSH = np.array([[0, 0, 1.0], [0, 0, -1.0], [0, 0, -1.0], [0, 0, 1.0]])  #: push direction of finger i in Σ_h
+#: Depths of the placements along Y_h (the fingers' direction) from the working point's: on the
+#: mid-plane, then deeper and shallower by 30 mm (about the tips' spread of a draw's sets,
+#: ``ptp(Y) < 30 mm``), so that low and high contact sets have a placement their fingers reach.
+PLACEMENT_DEPTHS_M = (0.0, 0.03, -0.03)
 #: With a collision check: at most this many draws of ``n`` candidates to fill the LP batch.
 MAX_DRAWS = 8
 #: ... and none after this many draws when none has passed the screen yet (a pose the hand
@@ -76,10 +87,24 @@ def sample_candidates(points_m, normals_m, R_hm, n: int = 4000, seed: int = 0, c
     return cand[:n]
 
 
-def _place(hand, obj, R, cand):
-    """Contacts (C, 4, 3), inward normals (C, 4, 3) and p_m (C, 3) in Σ_h, centroid at the working point."""
+def placements(hand) -> np.ndarray:
+    """The points (P, 3) in Σ_h where a candidate's contact centroid is put, in the order they
+    are tried: the working point (:func:`jaxgrasp.kinematics.working_point`) moved along Z_h
+    onto the mid-plane between the opposed finger pairs (midway between the bases of fingers 0
+    and 1, where both sides' fingers are equally extended), at the depths
+    :data:`PLACEMENT_DEPTHS_M`; then the working point itself."""
+    wp = np.asarray(working_point(hand), float)
+    base = np.asarray(hand.p_h_i0, float)
+    mid = np.array([wp[0], wp[1], 0.5 * (base[0, 2] + base[1, 2])])
+    return np.stack([mid + np.array([0.0, d, 0.0]) for d in PLACEMENT_DEPTHS_M] + [wp])
+
+
+def _place(hand, obj, R, cand, centre=None):
+    """Contacts (C, 4, 3), inward normals (C, 4, 3) and p_m (C, 3) in Σ_h, their centroid at
+    ``centre`` ((3,) or (C, 3); default the working point)."""
+    centre = working_point(hand) if centre is None else np.asarray(centre, float)
     ch_rel = np.einsum("ij,ckj->cki", R, obj.points[cand])  # contact offsets from p_m in Σ_h
-    p_m = working_point(hand) - ch_rel.mean(axis=1)
+    p_m = centre - ch_rel.mean(axis=1)
     return p_m[:, None, :] + ch_rel, np.einsum("ij,ckj->cki", R, obj.normals[cand]), p_m
 
 
@@ -94,13 +119,15 @@ def screen(hand, ch, nh, R, p_m, collision) -> tuple[np.ndarray, np.ndarray]:
     """(reachable (C,), clear (C,)): every finger has a valid IK branch at q_s = 0; and one
     that clears the part and its floor by the margin, the palm and bases too (the same
     :func:`jaxgrasp.collision.clear_mask` as the LP batch's). Clearances are computed for the
-    reachable sets only."""
+    reachable sets only; without a collision check (``collision`` None) clear is reachable."""
     if len(ch) == 0:
         return np.zeros(0, bool), np.zeros(0, bool)
     # Bucketed: each draw has its own number of new candidates, and unbucketed IK compiled a
     # program (and its eager glue) per draw size.
     q, valid = _batch.sliced(functools.partial(_ik_fingers, hand), [ch, nh], 64, 1024)
     reach = valid.any(axis=2).all(axis=1)
+    if collision is None:
+        return reach, reach.copy()
     clear = np.zeros(len(ch), bool)
     r = np.flatnonzero(reach)
     if len(r):
@@ -109,31 +136,56 @@ def screen(hand, ch, nh, R, p_m, collision) -> tuple[np.ndarray, np.ndarray]:
     return reach, clear
 
 
+def place_candidates(hand, obj, R, cand, collision=None) -> tuple[np.ndarray, np.ndarray]:
+    """The placement of each contact set cand (C, 4): (index into :func:`placements` (C,) of
+    the first one at which the set passes :func:`screen`, -1 where none does; reachable (C,):
+    some placement reaches it, collision or not). Each placement screens only the sets the
+    ones before it left."""
+    where = np.full(len(cand), -1)
+    reach_any = np.zeros(len(cand), bool)
+    left = np.arange(len(cand))
+    for k, centre in enumerate(placements(hand)):
+        if not len(left):
+            break
+        ch, nh, p_m = _place(hand, obj, R, cand[left], centre)
+        reach, ok = screen(hand, ch, nh, R, p_m, collision)
+        reach_any[left] |= reach
+        where[left[ok]] = k
+        left = left[~ok]
+    return where, reach_any
+
+
 def _screened_candidates(hand, obj, R, n: int, seed: int, collision, stats):
-    """Contact sets (C, 4) that every finger reaches without a collision: draws of ``n``
-    (seeds seed, seed + 1, …) until there are as many as the first draw has reachable sets
-    (the LP batch a draw without the check would have), at most :data:`MAX_DRAWS` draws
-    (:data:`GIVE_UP_DRAWS` while none passes)."""
-    keep, seen, target, drawn = [], set(), None, 0
-    for d in range(MAX_DRAWS):
+    """Contact sets (C, 4) that every finger reaches (and, with a collision check, without a
+    collision) at one of the hand's placements, and their centroids (C, 3) in Σ_h.
+
+    Without a collision check: one draw of ``n``. With one: draws of ``n`` (seeds seed,
+    seed + 1, …) until there are as many as the first draw has reachable sets (the LP batch a
+    draw without the check would have), at most :data:`MAX_DRAWS` draws
+    (:data:`GIVE_UP_DRAWS` while none passes). Returns (sets, centroids, candidates drawn)."""
+    P = placements(hand)
+    keep, where_kept, seen, target, drawn = [], [], set(), None, 0
+    for d in range(MAX_DRAWS if collision is not None else 1):
         cand = sample_candidates(obj.points, obj.normals, R, n, seed + d)
         cand = np.array([c for c in cand if tuple(c) not in seen], int).reshape(-1, 4)
         if not len(cand):
             break
         seen.update(map(tuple, cand))
         drawn += len(cand)
-        ch, nh, p_m = _place(hand, obj, R, cand)
-        reach, clear = screen(hand, ch, nh, R, p_m, collision)
+        where, reach = place_candidates(hand, obj, R, cand, collision)
         if target is None:
             target = max(1, int(reach.sum()))
-        keep.append(cand[clear])
+        keep.append(cand[where >= 0])
+        where_kept.append(where[where >= 0])
         got = sum(len(k) for k in keep)
         if got >= target or (got == 0 and d + 1 >= GIVE_UP_DRAWS):
             break
-    if stats is not None:
+    if stats is not None and collision is not None:
         stats["drawn"] = stats.get("drawn", 0) + drawn
-    out = np.concatenate(keep) if keep else np.zeros((0, 4), int)
-    return out[: target or 0], drawn
+    if not keep:
+        return np.zeros((0, 4), int), np.zeros((0, 3)), drawn
+    out, where = np.concatenate(keep)[: target or 0], np.concatenate(where_kept)[: target or 0]
+    return out, P[where], drawn
 
 
 def best_candidates(
@@ -152,21 +204,19 @@ def best_candidates(
     starts is a list of (contact idx (4,), p_m (3,), V*) for the ``keep`` best with V* > -inf,
     and evaluated is {"contacts_part_m" (C,4,3) in Σ_m, "margin_N" (C,)} for every candidate.
 
-    collision : a :class:`jaxgrasp.collision.Collision`: candidates are screened (reachable and
-    collision-free, :func:`screen`) and drawn until the LP batch is filled (see the module
-    docstring); a branch that collides is invalid in the LP batch too. n_evaluated counts the
-    candidates drawn, "evaluated" holds the screened ones.
+    Each candidate is placed at the first of the hand's :func:`placements` where every finger
+    reaches it; the sets no placement reaches are dropped (one draw of ``n``).
+    collision : a :class:`jaxgrasp.collision.Collision`: the placement must also be
+    collision-free (:func:`screen`), and candidates are drawn until the LP batch is filled
+    (see the module docstring); a branch that collides is invalid in the LP batch too.
+    n_evaluated counts the candidates drawn, "evaluated" holds the screened ones.
     stats : if given, the counts "sampled" (candidates in the LP batch), "feasible" (V* > -inf)
     and, with a collision check, "drawn" are added to it."""
     R = np.asarray(R_hm)
-    if collision is None:
-        cand = sample_candidates(obj.points, obj.normals, R_hm, n, seed)
-        n_drawn = len(cand)
-    else:
-        cand, n_drawn = _screened_candidates(hand, obj, R, n, seed, collision, stats)
+    cand, centre, n_drawn = _screened_candidates(hand, obj, R, n, seed, collision, stats)
     if len(cand) == 0:
         return [], n_drawn, {"contacts_part_m": np.zeros((0, 4, 3)), "margin_N": np.zeros(0)}
-    ch, nh, p_m = _place(hand, obj, R, cand)
+    ch, nh, p_m = _place(hand, obj, R, cand, centre)
     mg = obj.mass_kg * synthesis.G_MS2 * synthesis.GRAVITY_H
     ev = synthesis.evaluate(
         hand, ch, nh, np.zeros((len(cand), 2)), p_m, mg, obj.mu, K=K, mode=mode, collision=collision, R_hm=R

@@ -177,6 +177,50 @@ def test_candidate_screen_matches_a_loop_over_candidates(sleeve):
     np.testing.assert_array_equal(clear, ref_clear)
 
 
+def _plate_upright():
+    """An 8 mm steel plate (80 x 110 mm) standing on its 80 mm edge, faces along Z_h: pinched
+    across its faces, both sides' fingers must reach within 4 mm of the mid-plane."""
+    m = trimesh.creation.box((0.08, 0.11, 0.008))  # Σ_m: x along X_h, y up, z across the faces
+    m.apply_translation(-m.center_mass)
+    return m
+
+
+def test_placements_reach_sets_the_working_point_alone_does_not():
+    """A candidate takes the first of the hand's placements that passes the screen: the
+    same placement as trying every candidate at every placement one by one (the reference
+    loop), and a thin plate pinched across its faces, which the working point alone does not
+    reach with every finger, is reached on the mid-plane."""
+    from jaxgrasp.kinematics import working_point
+    from pipeline import candidates as C
+
+    m = _plate_upright()
+    pts, face = trimesh.sample.sample_surface(m, 3000, seed=2)
+    obj = jg.ObjectModel(pts, -m.face_normals[face], 0.5, 1.0, name="plate")
+    R_wm = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # Σ_m's y up in the world
+    R = C.R_HW @ R_wm
+    floor = CLR.mesh_floor(R_wm, m.vertices)
+    coll = CL.Collision(CLR.part_scene(_geometry(m), floor), 0.003)
+    cand = C.sample_candidates(obj.points, obj.normals, R, 2000, 0)[:120]
+    assert np.ptp((obj.points[cand] @ R.T)[:, :, 2], axis=1).max() < 0.009  # every set pinches the 8 mm faces
+    where, reach = C.place_candidates(HAND, obj, R, cand, coll)
+    P = C.placements(HAND)
+    ref_where, ref_reach = np.full(len(cand), -1), np.zeros(len(cand), bool)
+    for c in range(len(cand)):
+        for k, centre in enumerate(P):
+            ch, nh, p_m = C._place(HAND, obj, R, cand[c : c + 1], centre)
+            r, ok = C.screen(HAND, ch, nh, R, p_m, coll)
+            ref_reach[c] |= r[0]
+            if ok[0] and ref_where[c] < 0:
+                ref_where[c] = k
+    np.testing.assert_array_equal(where, ref_where)
+    np.testing.assert_array_equal(reach, ref_reach)
+    wp = len(P) - 1  # the working point is the last placement
+    np.testing.assert_allclose(P[wp], working_point(HAND))
+    ch, nh, p_m = C._place(HAND, obj, R, cand)
+    assert not C.screen(HAND, ch, nh, R, p_m, coll)[1].any()  # the working point alone: no set
+    assert (where >= 0).sum() >= 20 and (where != wp).all()  # the mid-plane placements: many
+
+
 @pytest.mark.parametrize(
     "finger, height, hits", [(0, 0.09, "part"), (1, 0.115, "part"), (2, 0.004, "floor"), (3, 0.03, "")]
 )
