@@ -137,6 +137,10 @@ def check_index(name: str, i, n: int, what: str = "finger index") -> int:
 # --------------------------------------------------------------------------- YAML files
 
 
+#: The C (libyaml) safe loader where PyYAML was built with it, else the Python one.
+_FAST_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def load_yaml_mapping(path: str | os.PathLike, what: str = "file", error: type[ValueError] = ValueError,
                       label: str | None = None) -> dict:  # fmt: skip
     """Read a YAML file whose top level must be a mapping.
@@ -161,9 +165,16 @@ def load_yaml_mapping(path: str | os.PathLike, what: str = "file", error: type[V
 
 
 def parse_yaml_mapping(text: str, where: str, error: type[ValueError] = ValueError) -> dict:
-    """Parse YAML text whose top level must be a mapping; ``where`` (the file) starts every message."""
+    """Parse YAML text whose top level must be a mapping; ``where`` (the file) starts every message.
+
+    Parsed by libyaml where PyYAML has it (about 10x faster: a capture's six calibration files
+    are read on every pick-time plan); a file it rejects is parsed again by the pure-Python
+    loader, whose error (line, column, problem) is the one reported."""
     try:
-        data = yaml.safe_load(text)
+        try:
+            data = yaml.load(text, Loader=_FAST_LOADER)
+        except yaml.YAMLError:
+            data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""

@@ -182,8 +182,13 @@ def load_views(folder, unit: str = "m", label: str | None = None) -> list[View]:
         raise CaptureError(f"{label}: {folder}: capture folder not found")
     scale = {"m": 1.0, "mm": 1e-3}[unit]
     subs = sorted(p for p in folder.iterdir() if p.is_dir() and p.name.startswith("view-"))
+    if len(subs) > 1:  # decoded at the same time (OpenCV's PNG decoder releases the GIL); errors in view order
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(len(subs), 3)) as ex:
+            return list(ex.map(lambda p: _view(p, label, scale, need_pose=True), subs))
     if subs:
-        return [_view(p, label, scale, need_pose=len(subs) > 1) for p in subs]
+        return [_view(subs[0], label, scale, need_pose=False)]
     if not any((folder / f).exists() for f in ("left.png", "right.png", "calibration.yaml")):
         raise CaptureError(
             f"{label}: {folder}: no view (expected left.png, right.png, calibration.yaml or view-NN/ folders)"

@@ -251,15 +251,18 @@ def prior_hypotheses(model: PartModel, scene_points, floor) -> list[tuple]:
         t[:, :2] = c_s[:2] - (R @ model.centroid)[:, :2]  # the whole model's centroid: a first guess
         t[:, 2] = -d - zmin
         for it in range(4):  # x-y only: the floor fixes the height; the last pass scores
-            Q = np.einsum("ynj,yjk->ynk", sub[None] - t[:, None], R)  # (Y, n, 3) in Σ_m
-            # bounded search: far points (a wrong hypothesis) would make each query slow
-            dist, j = model.coarse_tree.query(Q.reshape(-1, 3), distance_upper_bound=reach if it < 3 else tol)
+            Q = (sub[None] - t[:, None]) @ R  # (Y, n, 3) in Σ_m
+            # bounded search: far points (a wrong hypothesis) would make each query slow; on
+            # every core (the query is most of the prior's time)
+            dist, j = model.coarse_tree.query(
+                Q.reshape(-1, 3), distance_upper_bound=reach if it < 3 else tol, workers=-1
+            )
             dist, j = dist.reshape(Y, -1), j.reshape(Y, -1)
             if it == 3:
                 break
             near = np.isfinite(dist)
             jm = np.where(near, j, 0)
-            r = np.einsum("ynj,ykj->ynk", model.coarse[jm], R) + t[:, None] - sub[None]  # model − scene, floor frame
+            r = model.coarse[jm] @ R.transpose(0, 2, 1) + t[:, None] - sub[None]  # model − scene, floor frame
             cnt = np.maximum(near.sum(axis=1), 1)
             t[:, :2] -= (r[:, :, :2] * near[:, :, None]).sum(axis=1) / cnt[:, None]
         score = np.isfinite(dist).mean(axis=1)
