@@ -136,15 +136,15 @@ def screen(hand, ch, nh, R, p_m, collision) -> tuple[np.ndarray, np.ndarray]:
     return reach, clear
 
 
-def place_candidates(hand, obj, R, cand, collision=None) -> tuple[np.ndarray, np.ndarray]:
-    """The placement of each contact set cand (C, 4): (index into :func:`placements` (C,) of
-    the first one at which the set passes :func:`screen`, -1 where none does; reachable (C,):
-    some placement reaches it, collision or not). Each placement screens only the sets the
-    ones before it left."""
+def place_candidates(hand, obj, R, cand, collision=None, P=None) -> tuple[np.ndarray, np.ndarray]:
+    """The placement of each contact set cand (C, 4): (index into ``P`` (C,), default
+    :func:`placements`, of the first one at which the set passes :func:`screen`, -1 where none
+    does; reachable (C,): some placement reaches it, collision or not). Each placement screens
+    only the sets the ones before it left."""
     where = np.full(len(cand), -1)
     reach_any = np.zeros(len(cand), bool)
     left = np.arange(len(cand))
-    for k, centre in enumerate(placements(hand)):
+    for k, centre in enumerate(placements(hand) if P is None else P):
         if not len(left):
             break
         ch, nh, p_m = _place(hand, obj, R, cand[left], centre)
@@ -172,7 +172,7 @@ def _screened_candidates(hand, obj, R, n: int, seed: int, collision, stats):
             break
         seen.update(map(tuple, cand))
         drawn += len(cand)
-        where, reach = place_candidates(hand, obj, R, cand, collision)
+        where, reach = place_candidates(hand, obj, R, cand, collision, P)  # P: the hand's FK once per call
         if target is None:
             target = max(1, int(reach.sum()))
         keep.append(cand[where >= 0])
