@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 
 
@@ -44,16 +45,43 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 
+#: The cache's size bound [bytes] when ``JAX_COMPILATION_CACHE_MAX_SIZE`` does not set one. JAX
+#: takes its file lock around reads and writes only when the cache has a bound, and the
+#: processes of one run share a cache (the server's runs, Ray's workers, the test workers):
+#: a bound far above what a run writes gives every one of them the lock.
+CACHE_MAX_BYTES = 16 << 30
+
+
 def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:
     """Turn on JAX's persistent compilation cache (shared by the CLI, tests and benchmarks).
 
     path : folder for the cache; default ``$GRASPDB_JAX_CACHE`` or ``~/.cache/graspdb/jax``.
-    Returns the folder used.
+    The size bound is ``$JAX_COMPILATION_CACHE_MAX_SIZE`` (bytes; -1: none, no locking) or
+    :data:`CACHE_MAX_BYTES`. Returns the folder used.
     """
     folder = Path(path or os.environ.get("GRASPDB_JAX_CACHE") or Path.home() / ".cache" / "graspdb" / "jax")
     folder.mkdir(parents=True, exist_ok=True)
+    max_bytes = int(os.environ.get("JAX_COMPILATION_CACHE_MAX_SIZE") or CACHE_MAX_BYTES)
+    if max_bytes != -1:
+        _add_access_times(folder)
     jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_compilation_cache_max_size", max_bytes)
     # Cache everything that took noticeable time to compile; the engine's kernels all do.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return folder
+
+
+def _add_access_times(folder: Path) -> None:
+    """Give every entry an access-time file. A bounded cache reads one for every entry before
+    each write, and an entry written without a bound has none: JAX then fails every write
+    (a warning per program, nothing cached), so one unbounded run into a shared folder would
+    leave every later run compiling from scratch."""
+    stamp = time.time_ns().to_bytes(8, "little")
+    for entry in folder.glob("*-cache"):
+        atime = entry.with_name(entry.name[: -len("-cache")] + "-atime")
+        if not atime.exists():
+            try:
+                atime.write_bytes(stamp)
+            except OSError:  # a read-only shared cache: JAX reports its own write failures
+                pass

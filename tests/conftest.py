@@ -31,12 +31,6 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-# Two xdist workers and the subprocesses write the one cache at the same time. JAX writes an
-# entry with a plain (non-atomic) write and takes its file lock around reads and writes only
-# when the cache has a size bound: give it one, far above what the suite writes, so no process
-# reads a half-written entry or two write one entry into each other. Set before jax is
-# imported, so the subprocesses (which inherit the environment) lock as well.
-os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(16 << 30))
 
 import jax
 import numpy as np
@@ -47,7 +41,6 @@ from jaxgrasp._jax import enable_compilation_cache
 os.environ["GRASPDB_JAX_CACHE"] = str(
     enable_compilation_cache(os.environ.get("GRASPDB_JAX_CACHE") or ROOT / ".jax_cache")
 )
-jax.config.update("jax_compilation_cache_max_size", int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"]))
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 from tests import instances as inst_mod
