@@ -49,6 +49,7 @@ __all__ = [
     "capsule_samples",
     "grasp_clearance",
     "branch_clearance",
+    "free_branches",
     "raster_valid",
 ]
 
@@ -217,6 +218,12 @@ def _finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
     return part, floor
 
 
+def _finger_floor(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
+    """One finger, one pose: its capsules' floor clearance [m] (no distance lookup)."""
+    x_h, r, _, _ = _samples(hand, i, q)
+    return jnp.min(((x_h - p_m) @ R_hm) @ scene.floor_n - scene.floor_h - r)
+
+
 _samples_jit = jax.jit(_samples)
 
 
@@ -258,6 +265,7 @@ def _body_exact(hand: Hand, q1s, R_hm, p_m, scene: PartScene):
 _fingers_kernel = jax.jit(jax.vmap(_finger_clearance, in_axes=(None, 0, 0, 0, 0, None)))
 
 
+_floor_kernel = jax.jit(jax.vmap(_finger_floor, in_axes=(None, 0, 0, 0, 0, None)))
 _body_bound_kernel = jax.jit(jax.vmap(_body_bound, in_axes=(None, 0, 0, 0, None)))
 _body_exact_kernel = jax.jit(jax.vmap(_body_exact, in_axes=(None, 0, 0, 0, None)))
 #: Below this bound [m] the palm and bases are checked against the part's surface samples.
@@ -304,6 +312,47 @@ def branch_clearance(hand: Hand, q, R_hm, p_m, scene: PartScene, valid=None) -> 
         if len(near):
             (body_part[near],) = _run(_body_exact_kernel, hand, (q[near, :, 0, 0], R_hm[near], p_m[near]), scene)
     return {"part": part, "floor": floor, "body_part": body_part, "body_floor": body_floor}
+
+
+def free_branches(hand: Hand, q, R_hm, p_m, collision: Collision, valid) -> np.ndarray:
+    """The collision-free branches of C configurations whose fingers stay together (the
+    candidate screen): (C, 4, B) bool, :func:`clear_mask` of :func:`branch_clearance` for every
+    configuration in which each finger keeps a free branch, and all False for the others.
+
+    q (C, 4, B, 5), R_hm (C, 3, 3), p_m (C, 3), valid (C, 4, B) as for :func:`branch_clearance`.
+    Cheapest test first, and a configuration is dropped as soon as one finger has no free
+    branch left: the floor clearance of every valid branch (no distance lookup), then the
+    part finger by finger over the configurations still alive, then the palm and bases. So a
+    configuration's mask is partial when it is rejected; where fingers are recombined across
+    configurations (the contact search of (45)), use :func:`narrow_valid`."""
+    q = np.asarray(q, float)
+    C = q.shape[0]
+    R_hm = np.broadcast_to(np.asarray(R_hm, float), (C, 3, 3))
+    p_m = np.broadcast_to(np.asarray(p_m, float), (C, 3))
+    m, scene = float(collision.margin), collision.scene
+    ok = np.array(valid, bool)
+    ok &= ok.any(axis=2).all(axis=1)[:, None, None]
+    c, i, b = np.nonzero(ok)
+    if len(c):
+        (floor,) = _run(_floor_kernel, hand, (i.astype(np.int32), q[c, i, b], R_hm[c], p_m[c]), scene)
+        ok[c, i, b] = floor >= m
+    ok &= ok.any(axis=2).all(axis=1)[:, None, None]
+    c, i, b = np.nonzero(ok)
+    if len(c):  # one batch: finger by finger would pad four batches
+        part, _ = _run(_fingers_kernel, hand, (i.astype(np.int32), q[c, i, b], R_hm[c], p_m[c]), scene)
+        ok[c, i, b] = part >= m
+    live = np.flatnonzero(ok.any(axis=2).all(axis=1))
+    ok[np.setdiff1d(np.arange(C), live)] = False
+    if len(live):
+        q1s = q[live, :, 0, 0]
+        body_part, body_floor = (
+            np.array(a) for a in _run(_body_bound_kernel, hand, (q1s, R_hm[live], p_m[live]), scene)
+        )
+        near = body_part < BODY_EXACT_BELOW_M
+        if near.any():
+            (body_part[near],) = _run(_body_exact_kernel, hand, (q1s[near], R_hm[live[near]], p_m[live[near]]), scene)
+        ok[live[(body_part < m) | (body_floor < m)]] = False
+    return ok
 
 
 def finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene) -> tuple[np.ndarray, np.ndarray]:

@@ -293,6 +293,7 @@ def evaluate(
     max_combos: int = 64,
     collision: CL.Collision | None = None,
     R_hm=None,
+    free=None,
 ) -> _Eval:
     """V* of C grasp configurations, each at its best IK-branch combination (one LP batch;
     :func:`jaxgrasp.grasp.branch_combinations` and :func:`jaxgrasp.grasp.best_combination`).
@@ -302,9 +303,14 @@ def evaluate(
     ``max_combos`` valid combinations keep the first ones (in order of branch index).
     collision : with the part's orientations R_hm (C, 3, 3) or (3, 3), a branch that does not
     clear the part and its floor (:mod:`jaxgrasp.collision`) is invalid, like an IK failure.
+    free : (C, 4, B) bool, the collision-free branches of these configurations when the caller
+    has them already (:func:`jaxgrasp.collision.free_branches`, the candidate screen at the
+    same placement): the IK mask is narrowed by it instead of by a new clearance check.
     """
     fc = _constraints(hand, contacts_h, normals_h, q_s, mu, K, mode)
-    if collision is not None:
+    if free is not None:
+        fc = fc._replace(valid=np.asarray(fc.valid) & np.asarray(free, bool))
+    elif collision is not None:
         fc = _collision_free(hand, fc, R_hm, p_m, collision)
     C = len(contacts_h)
     return _solve_rows(fc, np.repeat(np.arange(C)[:, None], 4, axis=1), contacts_h, p_m, mg, branches, max_combos)

@@ -29,9 +29,11 @@ With a collision check (issue 18) the candidates are screened before the LP batc
 until the batch is filled: most drawn sets are not reachable by every finger at all, and of
 the reachable ones on a part near its floor or with a flange most collide, so a fixed draw
 would leave the LP batch (and the synthesis's choice of start) nearly empty. The screen is
-the exact IK (every branch) and, for the sets every finger reaches, the clearance of the
-reached branches (:func:`jaxgrasp.collision.branch_clearance`); the LP batch then gets as
-many reachable, collision-free sets as a draw without the check has reachable ones.
+the exact IK (every branch) and, for the sets every finger reaches, their collision-free
+branches (:func:`jaxgrasp.collision.free_branches`: the floor first, which needs no distance
+lookup, then the part, then the palm and bases, a set dropped at the first test it fails).
+The LP batch takes those branches as its collision mask instead of checking them again, and
+gets as many reachable, collision-free sets as a draw without the check has reachable ones.
 """
 
 from __future__ import annotations
@@ -115,56 +117,61 @@ def _ik_fingers(hand, ch, nh):
     return jnp.stack([s.q for s in sols], axis=1), jnp.stack([s.valid for s in sols], axis=1)
 
 
-def screen(hand, ch, nh, R, p_m, collision) -> tuple[np.ndarray, np.ndarray]:
-    """(reachable (C,), clear (C,)): every finger has a valid IK branch at q_s = 0; and one
-    that clears the part and its floor by the margin, the palm and bases too (the same
-    :func:`jaxgrasp.collision.clear_mask` as the LP batch's). Clearances are computed for the
-    reachable sets only; without a collision check (``collision`` None) clear is reachable."""
+def screen(hand, ch, nh, R, p_m, collision) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(reachable (C,), clear (C,), free (C, 4, B) or None): every finger has a valid IK branch
+    at q_s = 0; and one that clears the part and its floor by the margin, the palm and bases
+    too (:func:`jaxgrasp.collision.free_branches`: the same mask as the LP batch's
+    :func:`jaxgrasp.collision.narrow_valid` for the clear sets, whose ``free`` is passed on to
+    it). Clearances are computed for the reachable sets only; without a collision check
+    (``collision`` None) clear is reachable and free is None."""
     if len(ch) == 0:
-        return np.zeros(0, bool), np.zeros(0, bool)
+        return np.zeros(0, bool), np.zeros(0, bool), None
     # Bucketed: each draw has its own number of new candidates, and unbucketed IK compiled a
     # program (and its eager glue) per draw size.
     q, valid = _batch.sliced(functools.partial(_ik_fingers, hand), [ch, nh], 64, 1024)
     reach = valid.any(axis=2).all(axis=1)
     if collision is None:
-        return reach, reach.copy()
-    clear = np.zeros(len(ch), bool)
-    r = np.flatnonzero(reach)
-    if len(r):
-        cl = CL.branch_clearance(hand, q[r], R, p_m[r], collision.scene, valid[r])
-        clear[r] = (valid[r] & CL.clear_mask(cl, collision.margin)).any(axis=2).all(axis=1)
-    return reach, clear
+        return reach, reach.copy(), None
+    free = CL.free_branches(hand, q, R, p_m, collision, valid)
+    return reach, free.any(axis=2).all(axis=1), free
 
 
-def place_candidates(hand, obj, R, cand, collision=None, P=None) -> tuple[np.ndarray, np.ndarray]:
+def place_candidates(hand, obj, R, cand, collision=None, P=None):
     """The placement of each contact set cand (C, 4): (index into ``P`` (C,), default
     :func:`placements`, of the first one at which the set passes :func:`screen`, -1 where none
-    does; reachable (C,): some placement reaches it, collision or not). Each placement screens
-    only the sets the ones before it left."""
+    does; reachable (C,): some placement reaches it, collision or not; free (C, 4, B) or None
+    (without a collision check): the screen's collision-free branches at that placement).
+    Each placement screens only the sets the ones before it left."""
     where = np.full(len(cand), -1)
     reach_any = np.zeros(len(cand), bool)
+    free = None
     left = np.arange(len(cand))
     for k, centre in enumerate(placements(hand) if P is None else P):
         if not len(left):
             break
         ch, nh, p_m = _place(hand, obj, R, cand[left], centre)
-        reach, ok = screen(hand, ch, nh, R, p_m, collision)
+        reach, ok, fr = screen(hand, ch, nh, R, p_m, collision)
+        if fr is not None:
+            if free is None:
+                free = np.zeros((len(cand),) + fr.shape[1:], bool)
+            free[left[ok]] = fr[ok]
         reach_any[left] |= reach
         where[left[ok]] = k
         left = left[~ok]
-    return where, reach_any
+    return where, reach_any, free
 
 
 def _screened_candidates(hand, obj, R, n: int, seed: int, collision, stats):
     """Contact sets (C, 4) that every finger reaches (and, with a collision check, without a
-    collision) at one of the hand's placements, and their centroids (C, 3) in Σ_h.
+    collision) at one of the hand's placements, their centroids (C, 3) in Σ_h and, with the
+    check, their collision-free branches (C, 4, B) (else None).
 
     Without a collision check: one draw of ``n``. With one: draws of ``n`` (seeds seed,
     seed + 1, …) until there are as many as the first draw has reachable sets (the LP batch a
     draw without the check would have), at most :data:`MAX_DRAWS` draws
-    (:data:`GIVE_UP_DRAWS` while none passes). Returns (sets, centroids, candidates drawn)."""
+    (:data:`GIVE_UP_DRAWS` while none passes). Returns (sets, centroids, free, candidates drawn)."""
     P = placements(hand)
-    keep, where_kept, seen, target, drawn = [], [], set(), None, 0
+    keep, where_kept, free_kept, seen, target, drawn = [], [], [], set(), None, 0
     for d in range(MAX_DRAWS if collision is not None else 1):
         cand = sample_candidates(obj.points, obj.normals, R, n, seed + d)
         cand = np.array([c for c in cand if tuple(c) not in seen], int).reshape(-1, 4)
@@ -172,20 +179,24 @@ def _screened_candidates(hand, obj, R, n: int, seed: int, collision, stats):
             break
         seen.update(map(tuple, cand))
         drawn += len(cand)
-        where, reach = place_candidates(hand, obj, R, cand, collision, P)  # P: the hand's FK once per call
+        where, reach, free = place_candidates(hand, obj, R, cand, collision, P)  # P: the hand's FK once per call
         if target is None:
             target = max(1, int(reach.sum()))
         keep.append(cand[where >= 0])
         where_kept.append(where[where >= 0])
+        if free is not None:
+            free_kept.append(free[where >= 0])
         got = sum(len(k) for k in keep)
         if got >= target or (got == 0 and d + 1 >= GIVE_UP_DRAWS):
             break
     if stats is not None and collision is not None:
         stats["drawn"] = stats.get("drawn", 0) + drawn
     if not keep:
-        return np.zeros((0, 4), int), np.zeros((0, 3)), drawn
-    out, where = np.concatenate(keep)[: target or 0], np.concatenate(where_kept)[: target or 0]
-    return out, P[where], drawn
+        return np.zeros((0, 4), int), np.zeros((0, 3)), None, drawn
+    t = target or 0
+    out, where = np.concatenate(keep)[:t], np.concatenate(where_kept)[:t]
+    free = np.concatenate(free_kept)[:t] if free_kept else None
+    return out, P[where], free, drawn
 
 
 def best_candidates(
@@ -213,14 +224,14 @@ def best_candidates(
     stats : if given, the counts "sampled" (candidates in the LP batch), "feasible" (V* > -inf)
     and, with a collision check, "drawn" are added to it."""
     R = np.asarray(R_hm)
-    cand, centre, n_drawn = _screened_candidates(hand, obj, R, n, seed, collision, stats)
+    cand, centre, free, n_drawn = _screened_candidates(hand, obj, R, n, seed, collision, stats)
     if len(cand) == 0:
         return [], n_drawn, {"contacts_part_m": np.zeros((0, 4, 3)), "margin_N": np.zeros(0)}
     ch, nh, p_m = _place(hand, obj, R, cand, centre)
     mg = obj.mass_kg * synthesis.G_MS2 * synthesis.GRAVITY_H
-    ev = synthesis.evaluate(
-        hand, ch, nh, np.zeros((len(cand), 2)), p_m, mg, obj.mu, K=K, mode=mode, collision=collision, R_hm=R
-    )
+    # free: the screen's clearances at the same placements, not computed again
+    ev = synthesis.evaluate(hand, ch, nh, np.zeros((len(cand), 2)), p_m, mg, obj.mu, K=K, mode=mode,
+                            collision=collision, R_hm=R, free=free)  # fmt: skip
     if stats is not None:
         stats["sampled"] = stats.get("sampled", 0) + len(cand)
         stats["feasible"] = stats.get("feasible", 0) + int(np.isfinite(ev.margin).sum())

@@ -162,8 +162,8 @@ def test_candidate_screen_matches_a_loop_over_candidates(sleeve):
     cand = C.sample_candidates(obj.points, obj.normals, R, 2000, 0)[:100]
     ch, nh, p_m = C._place(HAND, obj, R, cand)
     coll = CL.Collision(scene, 0.003)
-    reach, clear = C.screen(HAND, ch, nh, R, p_m, coll)
-    ref_reach, ref_clear = [], []
+    reach, clear, free = C.screen(HAND, ch, nh, R, p_m, coll)
+    ref_reach, ref_clear, ref_free = [], [], []
     for c in range(len(cand)):
         sols = [finger_ik_hand(HAND, i, ch[c, i], nh[c, i]) for i in range(4)]
         q = np.stack([np.asarray(s.q) for s in sols])[None]  # (1, 4, B, 5)
@@ -172,9 +172,20 @@ def test_candidate_screen_matches_a_loop_over_candidates(sleeve):
         ref_reach.append(ok)
         cl = CL.branch_clearance(HAND, q, R, p_m[c : c + 1], scene, valid) if ok else None
         ref_clear.append(ok and bool((valid & CL.clear_mask(cl, 0.003)).any(axis=2).all()))
-    assert len(cand) > 64 and 0 < reach.sum()  # two buckets, something to compare
+        ref_free.append(valid[0] & CL.clear_mask(cl, 0.003)[0] if ref_clear[-1] else np.zeros_like(valid[0]))
+    assert len(cand) > 64 and 0 < clear.sum() < reach.sum()  # two buckets, both outcomes
     np.testing.assert_array_equal(reach, ref_reach)
     np.testing.assert_array_equal(clear, ref_clear)
+    # The early-exit mask: per branch, the full check's for every clear set (the LP batch
+    # takes it instead of checking again), all False for the others.
+    np.testing.assert_array_equal(free, np.stack(ref_free))
+    c = np.flatnonzero(clear)
+    mg = obj.mass_kg * jg.synthesis.G_MS2 * jg.synthesis.GRAVITY_H
+    args = (HAND, ch[c], nh[c], np.zeros((len(c), 2)), p_m[c], mg, obj.mu)
+    passed = jg.synthesis.evaluate(*args, free=free[c])
+    checked = jg.synthesis.evaluate(*args, collision=coll, R_hm=R)
+    np.testing.assert_array_equal(passed.margin, checked.margin)
+    np.testing.assert_array_equal(passed.branches, checked.branches)
 
 
 def _plate_upright():
@@ -202,13 +213,13 @@ def test_placements_reach_sets_the_working_point_alone_does_not():
     coll = CL.Collision(CLR.part_scene(_geometry(m), floor), 0.003)
     cand = C.sample_candidates(obj.points, obj.normals, R, 2000, 0)[:120]
     assert np.ptp((obj.points[cand] @ R.T)[:, :, 2], axis=1).max() < 0.009  # every set pinches the 8 mm faces
-    where, reach = C.place_candidates(HAND, obj, R, cand, coll)
+    where, reach, _ = C.place_candidates(HAND, obj, R, cand, coll)
     P = C.placements(HAND)
     ref_where, ref_reach = np.full(len(cand), -1), np.zeros(len(cand), bool)
     for c in range(len(cand)):
         for k, centre in enumerate(P):
             ch, nh, p_m = C._place(HAND, obj, R, cand[c : c + 1], centre)
-            r, ok = C.screen(HAND, ch, nh, R, p_m, coll)
+            r, ok, _ = C.screen(HAND, ch, nh, R, p_m, coll)
             ref_reach[c] |= r[0]
             if ok[0] and ref_where[c] < 0:
                 ref_where[c] = k
