@@ -26,6 +26,10 @@ from jaxgrasp import simplex
 MAX_SLICE = 4096
 #: Subsets (IPM stragglers, resumed passes) are padded to multiples of this.
 STRAGGLER_BUCKET = 128
+#: A whole batch of at most this many problems is padded to this size only, and runs on one
+#: device (:func:`batch_bucket`): a pick-time re-check of a few stored grasps would otherwise
+#: pay for the 256 LPs of the smallest bucket, pmapped (measured in bench/README.md, "Pick time").
+SMALL_BATCH = 16
 
 
 def bucket_size(n: int, minimum: int = 256) -> int:
@@ -36,6 +40,12 @@ def bucket_size(n: int, minimum: int = 256) -> int:
     if n <= 4096:
         return 1 << (n - 1).bit_length()
     return -(-n // 2048) * 2048
+
+
+def batch_bucket(n: int) -> int:
+    """The bucket of a whole engine batch of n problems: :data:`SMALL_BATCH` for a few, else
+    :func:`bucket_size`. Subsets of a small batch stay within it (``bucket_idx``'s ``cap``)."""
+    return SMALL_BATCH if n <= SMALL_BATCH else bucket_size(n)
 
 
 def ladder_bucket(n: int, minimum: int, maximum: int, growth: int = 4) -> int:
@@ -139,15 +149,18 @@ def take(tree, idx):
     return jax.tree_util.tree_map(lambda x: jax.device_put(np.asarray(x)[idx]), tree)
 
 
-def bucket_idx(left: np.ndarray, pow2: bool = False) -> np.ndarray:
+def bucket_idx(left: np.ndarray, pow2: bool = False, cap: int | None = None) -> np.ndarray:
     """Indices ``left`` (k,) padded (repeating the first) to a multiple of
     :data:`STRAGGLER_BUCKET`, or (pow2) to :func:`bucket_size`: fewer distinct shapes, for
-    subsets that can be large."""
+    subsets that can be large. ``cap``: at most this many (the subset's batch size, so that a
+    subset of a small batch is not padded beyond the batch itself)."""
     nb = (
         bucket_size(left.size, minimum=STRAGGLER_BUCKET)
         if pow2
         else -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
     )
+    if cap is not None:
+        nb = max(left.size, min(nb, cap))
     return np.concatenate([left, np.full(nb - left.size, left[0])])
 
 

@@ -94,7 +94,7 @@ def simplex_passes(run, n: int):
         left = np.flatnonzero(active & ~cert)  # in the last pass's rows
         if not left.size:
             break
-        idx = _batch.bucket_idx(left, pow2=True)
+        idx = _batch.bucket_idx(left, pow2=True, cap=n)
         o2, cert, active, resume = run(rows[idx], jax.tree_util.tree_map(lambda x: x[idx], resume), budget)
         rows = rows[idx]
         k = left.size
@@ -120,7 +120,7 @@ def solve(run, n: int, ipm):
     out, certified = simplex_passes(run, n)
     left = np.flatnonzero(~certified)
     if left.size:
-        out = _batch.merge(out, ipm(_batch.bucket_idx(left, pow2=True)), left)
+        out = _batch.merge(out, ipm(_batch.bucket_idx(left, pow2=True, cap=n)), left)
     return out
 
 

@@ -302,7 +302,7 @@ def solve(lp: LP):
     if left.size:
         # Stragglers (degenerate or badly scaled problems) continue in a batch of their own,
         # so that they do not hold the whole batch in the loop.
-        idx = _batch.bucket_idx(left, pow2=True)
+        idx = _batch.bucket_idx(left, pow2=True, cap=len(st.done))
         st2 = _ipm_more(_batch.take(lp, idx), _batch.take(st, idx))
         st = _batch.merge(st, _batch.host(st2), left)
     y, t, z, certified = _batch.host(_finish(lp, jax.device_put(st)))

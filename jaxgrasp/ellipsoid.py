@@ -135,7 +135,7 @@ def disturbance_ellipsoid(contacts, p_m, margin) -> Ellipsoid:
     parts = []
     for lo in range(0, n, _batch.MAX_SLICE):  # bounded working memory for large batches
         sl = [a[lo : lo + _batch.MAX_SLICE] for a in flat]
-        k, nb = sl[0].shape[0], _batch.bucket_size(sl[0].shape[0])
+        k, nb = sl[0].shape[0], _batch.batch_bucket(sl[0].shape[0])
         out = _batch.on_devices(
             _ellipsoid_kernel, _batch.pad_batch(sl, k, nb, device=False), nb
         )  # split across the cores

@@ -268,7 +268,8 @@ def solve_margin(A_e, b_e, A_f, b_f) -> MarginResult:
     A padding row has a = 0 and b = +inf. Leading shapes broadcast.
 
     Returns :class:`MarginResult` of numpy arrays. Batches are padded to bucketed sizes
-    (:func:`bucket_size`) so that repeated calls of similar size do not recompile.
+    (:func:`jaxgrasp._batch.batch_bucket`: 16 for a few grasps, on one device; else
+    :func:`bucket_size`) so that repeated calls of similar size do not recompile.
     Raises ValueError on NaN/inf input, mismatched shapes or malformed padding rows.
     """
     A_e, b_e, A_f, b_f, lead = _check_margin_inputs(A_e, b_e, A_f, b_f, padding=False)
@@ -288,7 +289,7 @@ def _solve_margin_checked(A_e, b_e, A_f, b_f, lead) -> MarginResult:
         sl = [a[lo : lo + MAX_SLICE] for a in flat]
         k = sl[0].shape[0]
         order = _batch.row_order(sl[3])
-        res = _solve_margin_flat(*_batch.pad_batch(sl, k, bucket_size(k), order, device=False))
+        res = _solve_margin_flat(*_batch.pad_batch(sl, k, _batch.batch_bucket(k), order, device=False))
         res = jax.tree_util.tree_map(lambda x: x[:k], res)
         if order is not None:  # back to the caller's order
             res = jax.tree_util.tree_map(lambda x: _batch.unpermute(x, order), res)

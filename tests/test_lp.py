@@ -282,6 +282,23 @@ def test_batch_shapes(lp_instances, lp_engine, shape, data):
     assert (conv == lp_engine["converged"][idx]).mean() >= 0.9
 
 
+def test_small_batch_matches_highs(lp_instances, lp_highs, lp_engine):
+    """A batch of a few grasps (a pick-time re-check) is padded to 16, not 256, and runs on
+    one device; its resumed passes and IPM stragglers stay within those 16. The 12 LPs that
+    took the most steps in the shared batch (resumed passes, the IPM) agree with HiGHS."""
+    from jaxgrasp import _batch, solve_margin
+
+    assert [_batch.batch_bucket(n) for n in (1, 12, 16, 17, 300)] == [16, 16, 16, 256, 512]
+    assert _batch.bucket_idx(np.array([3, 5]), pow2=True, cap=16).size == 16
+    idx = np.argsort(-lp_engine["iterations"], kind="stable")[:12]
+    assert lp_engine["iterations"][idx].min() > 13  # past the first pass's budget
+    sub = lp_instances.take(idx)
+    res = solve_margin(sub.A_e, sub.b_e, sub.A_f, sub.b_f)
+    V, V_ref = np.asarray(res.margin), lp_highs["V"][idx]
+    assert _within(V, V_ref).all(), _describe(np.flatnonzero(~_within(V, V_ref)), sub, V, V_ref, res.converged)
+    np.testing.assert_array_equal(np.asarray(res.converged), lp_engine["converged"][idx])
+
+
 def test_broadcast_shared_A_e(lp_instances, lp_engine):
     """Leading shapes broadcast: one A_e/b_e against a (3,) batch of identical polyhedra."""
     from jaxgrasp import solve_margin
