@@ -381,10 +381,10 @@ def finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene) -> tupl
 # box is firmly nonexpansive: 2 overall). So one representative pair per block of
 # RASTER_BLOCK² cells (its centre, same branch) gives, per capsule k, a bound for every pair
 # of the block: min_j (lookup(x_j) - r_j) >= min_j (lookup(x_rep,j) - r_j) - 2·max_j |x_j - x_rep,j|
-# over the capsule's samples j. It needs the pair's points (FK, no lookup) and four numbers of
-# the representative; where it proves the pair clear, no lookup of its own is made, and the
-# floor clearance (linear in the points) is exact anyway. Only the pairs neither decides are
-# checked exactly, so the result is the exact check's, cell for cell (tests/test_collision.py).
+# over the capsule's samples j. It needs the pair's points (FK, no lookup) and the
+# representative's points and four clearances (computed once per block); where it proves
+# the pair clear, no lookup of its own is made, and the floor clearance (linear in the
+# points) is exact anyway. Only the pairs neither decides are checked exactly, so the result is the exact check's, cell for cell (tests/test_collision.py).
 
 #: Cells per side of a raster block with one representative pair per branch (its centre).
 RASTER_BLOCK = 4
@@ -402,24 +402,25 @@ def _points_m(hand: Hand, i: int, q, R_hm, p_m):
 
 def _rep_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
     """A representative pair's part clearance per capsule (4,) [m], over all its samples (the
-    pad patch included: a lower bound of the patch-exempt value)."""
+    pad patch included: a lower bound of the patch-exempt value), and its sample points (S, 3)
+    in Σ_m (for its block's bounds)."""
     x_m, r = _points_m(hand, i, q, R_hm, p_m)
     c = sdf_lookup(scene, x_m) - r
-    return jnp.stack([jnp.min(c[sl]) for sl in _SEG_SLICES])
+    return jnp.stack([jnp.min(c[sl]) for sl in _SEG_SLICES]), x_m
 
 
-def _bounded(hand: Hand, i: int, q, p_m, q_rep, p_rep, c_rep, R_hm, scene: PartScene):
-    """A lower bound of a pair's part clearance from its representative's (q_rep, p_rep, c_rep
-    (4,)), and the pair's exact floor clearance [m]: no distance lookup."""
+def _bounded(hand: Hand, i: int, q, p_m, x_r, c_rep, R_hm, scene: PartScene):
+    """A lower bound of a pair's part clearance from its representative's sample points x_r
+    (S, 3) in Σ_m and clearances c_rep (4,), and the pair's exact floor clearance [m]: no
+    distance lookup."""
     x_m, r = _points_m(hand, i, q, R_hm, p_m)
-    x_r, _ = _points_m(hand, i, q_rep, R_hm, p_rep)
     d = jnp.sqrt(jnp.sum((x_m - x_r) ** 2, axis=-1))
     lb = jnp.min(jnp.stack([c_rep[k] - SDF_LIPSCHITZ * jnp.max(d[sl]) for k, sl in enumerate(_SEG_SLICES)]))
     return lb, jnp.min(x_m @ scene.floor_n - scene.floor_h - r)
 
 
 _rep_kernel = jax.jit(jax.vmap(_rep_clearance, in_axes=(None, 0, 0, 0, 0, None)))
-_bound_kernel = jax.jit(jax.vmap(_bounded, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, None)))
+_bound_kernel = jax.jit(jax.vmap(_bounded, in_axes=(None, 0, 0, 0, 0, 0, 0, None)))
 
 
 def raster_valid(hand: Hand, i: int, X, Z, y_h, n_h, R_hm, c_m, collision: Collision, stats: dict | None = None):
@@ -463,14 +464,13 @@ def raster_valid(hand: Hand, i: int, X, Z, y_h, n_h, R_hm, c_m, collision: Colli
         keys, inv = np.unique((rx * nz + rz)[has], return_inverse=True)
         a, b = np.divmod(keys, nz)
         c_rep = np.full((len(ix), 4), -np.inf)  # no representative: no bound
+        x_rep = np.zeros((len(ix), len(_SEG), 3))
         if len(keys):
             fi, Rs = rows(len(keys))
-            (c,) = _run(_rep_kernel, hand, (fi, q[a, b, br], Rs, where(a, b)), scene)
-            c_rep[has] = c[inv]
-        q_rep, p_rep = q[ix, iz, br].copy(), where(ix, iz)
-        q_rep[has], p_rep[has] = q[rx[has], rz[has], br], where(rx[has], rz[has])
+            c, x = _run(_rep_kernel, hand, (fi, q[a, b, br], Rs, where(a, b)), scene)
+            c_rep[has], x_rep[has] = c[inv], x[inv]
         fi, Rs = rows(len(ix))
-        lb, floor = _run(_bound_kernel, hand, (fi, q[ix, iz, br], where(ix, iz), q_rep, p_rep, c_rep, Rs), scene)
+        lb, floor = _run(_bound_kernel, hand, (fi, q[ix, iz, br], where(ix, iz), x_rep, c_rep, Rs), scene)
         good = (lb >= m + BOUND_TOL_M) & (floor >= m + BOUND_TOL_M)
         bad = floor < m - BOUND_TOL_M  # exact: a pair below the floor margin collides whatever the part
         valid[ix[good], iz[good]] = True
