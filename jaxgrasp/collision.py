@@ -430,9 +430,10 @@ def raster_valid(hand: Hand, i: int, X, Z, y_h, n_h, R_hm, c_m, collision: Colli
     the part (orientation R_hm) is placed so that its point c_m (3,) of Σ_m is at the cell. A
     cell is valid when some IK branch reaches it (q1 = 0) and clears the part and the floor by
     ``collision.margin``: the same mask as checking every IK-valid (cell, branch) with
-    :func:`finger_clearance`, computed with the bound above, branch by branch for the cells no
-    branch has cleared yet. stats: if given, "pairs", "bounded" (proved clear by the bound),
-    "floor" (proved to collide by the exact floor clearance) and "exact" are added."""
+    :func:`finger_clearance`, computed with the bound above for every branch at once, then
+    exactly branch by branch for the cells no branch has cleared yet. stats: if given,
+    "pairs", "bounded" (proved clear by the bound), "floor" (proved to collide by the exact
+    floor clearance) and "exact" are added."""
     from jaxgrasp.reach import _ik_raster_jit
 
     X, Z = np.asarray(X, float), np.asarray(Z, float)
@@ -454,33 +455,36 @@ def raster_valid(hand: Hand, i: int, X, Z, y_h, n_h, R_hm, c_m, collision: Colli
     def rows(n):
         return np.full(n, i, np.int32), np.broadcast_to(R, (n, 3, 3))
 
-    for br in range(B):
-        ix, iz = np.nonzero(ok[:, :, br] & ~valid)
-        if not len(ix):
-            continue
-        count["pairs"] += len(ix)
+    # The bound for every branch at once (two kernel calls per raster instead of two per
+    # branch); the exact check branch by branch, for the cells no branch has cleared yet.
+    ix, iz, br = np.nonzero(ok)
+    if len(ix):
         rx, rz = np.minimum((ix // k) * k + k // 2, nx - 1), np.minimum((iz // k) * k + k // 2, nz - 1)
         has = ok[rx, rz, br]
-        keys, inv = np.unique((rx * nz + rz)[has], return_inverse=True)
-        a, b = np.divmod(keys, nz)
+        keys, inv = np.unique(((br * nx + rx) * nz + rz)[has], return_inverse=True)
+        kb, ab = np.divmod(keys, nx * nz)
+        a, b = np.divmod(ab, nz)
         c_rep = np.full((len(ix), 4), -np.inf)  # no representative: no bound
         x_rep = np.zeros((len(ix), len(_SEG), 3))
         if len(keys):
             fi, Rs = rows(len(keys))
-            c, x = _run(_rep_kernel, hand, (fi, q[a, b, br], Rs, where(a, b)), scene)
+            c, x = _run(_rep_kernel, hand, (fi, q[a, b, kb], Rs, where(a, b)), scene)
             c_rep[has], x_rep[has] = c[inv], x[inv]
         fi, Rs = rows(len(ix))
         lb, floor = _run(_bound_kernel, hand, (fi, q[ix, iz, br], where(ix, iz), x_rep, c_rep, Rs), scene)
         good = (lb >= m + BOUND_TOL_M) & (floor >= m + BOUND_TOL_M)
         bad = floor < m - BOUND_TOL_M  # exact: a pair below the floor margin collides whatever the part
         valid[ix[good], iz[good]] = True
-        j = np.flatnonzero(~good & ~bad)
-        if len(j):
-            part, fl = finger_clearance(hand, i, q[ix[j], iz[j], br], R, where(ix[j], iz[j]), scene)
-            valid[ix[j], iz[j]] |= (part >= m) & (fl >= m)
+        count["pairs"] += len(ix)
         count["bounded"] += int(good.sum())
         count["floor"] += int(bad.sum())
-        count["exact"] += len(j)
+        undecided = ~good & ~bad
+        for b_ in range(B):
+            j = np.flatnonzero(undecided & (br == b_) & ~valid[ix, iz])
+            if len(j):
+                part, fl = finger_clearance(hand, i, q[ix[j], iz[j], b_], R, where(ix[j], iz[j]), scene)
+                valid[ix[j], iz[j]] |= (part >= m) & (fl >= m)
+                count["exact"] += len(j)
     if stats is not None:
         for name, v in count.items():
             stats[name] = stats.get(name, 0) + v
