@@ -322,7 +322,7 @@ def free_branches(hand: Hand, q, R_hm, p_m, collision: Collision, valid) -> np.n
     q (C, 4, B, 5), R_hm (C, 3, 3), p_m (C, 3), valid (C, 4, B) as for :func:`branch_clearance`.
     Cheapest test first, and a configuration is dropped as soon as one finger has no free
     branch left: the floor clearance of every valid branch (no distance lookup), then the
-    part finger by finger over the configurations still alive, then the palm and bases. So a
+    part for the configurations still alive (one batch), then the palm and bases. So a
     configuration's mask is partial when it is rejected; where fingers are recombined across
     configurations (the contact search of (45)), use :func:`narrow_valid`."""
     q = np.asarray(q, float)
@@ -384,7 +384,8 @@ def finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene) -> tupl
 # over the capsule's samples j. It needs the pair's points (FK, no lookup) and the
 # representative's points and four clearances (computed once per block); where it proves
 # the pair clear, no lookup of its own is made, and the floor clearance (linear in the
-# points) is exact anyway. Only the pairs neither decides are checked exactly, so the result is the exact check's, cell for cell (tests/test_collision.py).
+# points) is exact anyway. Only the pairs neither decides are checked exactly, so the result
+# is the exact check's, cell for cell (tests/test_collision.py).
 
 #: Cells per side of a raster block with one representative pair per branch (its centre).
 RASTER_BLOCK = 4
