@@ -28,7 +28,7 @@ MAX_SLICE = 4096
 STRAGGLER_BUCKET = 128
 #: A whole batch of at most this many problems is padded to this size only, and runs on one
 #: device (:func:`batch_bucket`): a pick-time re-check of a few stored grasps would otherwise
-#: pay for the 256 LPs of the smallest bucket, pmapped (measured in bench/README.md, "Pick time").
+#: pay for the 256 LPs of the smallest bucket, pmapped (bench/README.md, "Small engine batches").
 SMALL_BATCH = 16
 
 

@@ -303,15 +303,25 @@ def branch_clearance(hand: Hand, q, R_hm, p_m, scene: PartScene, valid=None) -> 
         part[c, i, b], floor[c, i, b] = _run(
             _fingers_kernel, hand, (i.astype(np.int32), q[c, i, b], R_hm[c], p_m[c]), scene
         )
+    live = valid.any(axis=2).all(axis=1)  # configurations every finger reaches
+    body_part, body_floor = _body_clearance(hand, q, R_hm, p_m, scene, live)
+    return {"part": part, "floor": floor, "body_part": body_part, "body_floor": body_floor}
+
+
+def _body_clearance(hand: Hand, q, R_hm, p_m, scene: PartScene, live) -> tuple[np.ndarray, np.ndarray]:
+    """The palm's and bases' (part, floor) clearances (C,), (C,) [m] of the configurations
+    ``live`` (C,) bool, +inf for the others: the bound, and the part's surface samples where
+    the bound is under :data:`BODY_EXACT_BELOW_M`."""
+    C = len(live)
     body_part, body_floor = np.full(C, np.inf), np.full(C, np.inf)
-    live = np.flatnonzero(valid.any(axis=2).all(axis=1))  # configurations every finger reaches
-    if len(live):
-        q1s = q[live, :, 0, 0]
-        body_part[live], body_floor[live] = _run(_body_bound_kernel, hand, (q1s, R_hm[live], p_m[live]), scene)
-        near = live[body_part[live] < BODY_EXACT_BELOW_M]
+    idx = np.flatnonzero(live)
+    if len(idx):
+        q1s = q[idx, :, 0, 0]
+        body_part[idx], body_floor[idx] = _run(_body_bound_kernel, hand, (q1s, R_hm[idx], p_m[idx]), scene)
+        near = idx[body_part[idx] < BODY_EXACT_BELOW_M]
         if len(near):
             (body_part[near],) = _run(_body_exact_kernel, hand, (q[near, :, 0, 0], R_hm[near], p_m[near]), scene)
-    return {"part": part, "floor": floor, "body_part": body_part, "body_floor": body_floor}
+    return body_part, body_floor
 
 
 def free_branches(hand: Hand, q, R_hm, p_m, collision: Collision, valid) -> np.ndarray:
@@ -341,18 +351,9 @@ def free_branches(hand: Hand, q, R_hm, p_m, collision: Collision, valid) -> np.n
     if len(c):  # one batch: finger by finger would pad four batches
         part, _ = _run(_fingers_kernel, hand, (i.astype(np.int32), q[c, i, b], R_hm[c], p_m[c]), scene)
         ok[c, i, b] = part >= m
-    live = np.flatnonzero(ok.any(axis=2).all(axis=1))
-    ok[np.setdiff1d(np.arange(C), live)] = False
-    if len(live):
-        q1s = q[live, :, 0, 0]
-        body_part, body_floor = (
-            np.array(a) for a in _run(_body_bound_kernel, hand, (q1s, R_hm[live], p_m[live]), scene)
-        )
-        near = body_part < BODY_EXACT_BELOW_M
-        if near.any():
-            (body_part[near],) = _run(_body_exact_kernel, hand, (q1s[near], R_hm[live[near]], p_m[live[near]]), scene)
-        ok[live[(body_part < m) | (body_floor < m)]] = False
-    return ok
+    live = ok.any(axis=2).all(axis=1)
+    body_part, body_floor = _body_clearance(hand, q, R_hm, p_m, scene, live)
+    return ok & (live & (body_part >= m) & (body_floor >= m))[:, None, None]
 
 
 def finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene) -> tuple[np.ndarray, np.ndarray]:
