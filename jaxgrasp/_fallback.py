@@ -129,8 +129,9 @@ def solve_lp(lp: LP, w0):
 
     lp: :class:`LP` leaves with leading axis B (B a multiple of :data:`simplex.CHUNK`, or
     smaller); w0 (B, 7) feasible points (y, t).
-    Returns numpy (y (B, 6), t (B,), z (B, 4, R), certified (B,), ipm_done (B,), steps (B,)):
-    steps are simplex pivots, or :data:`IPM_AFTER_PIVOTS` plus IPM iterations.
+    Returns numpy (y (B, 6), t (B,), z (B, 4, R), certified (B,), ipm_ok (B,), steps (B,)):
+    ipm_ok as :func:`jaxgrasp._ipm.solve` (False where the simplex certified), steps are
+    simplex pivots, or :data:`IPM_AFTER_PIVOTS` plus IPM iterations.
     """
 
     def run(idx, start, budget):
@@ -140,7 +141,7 @@ def solve_lp(lp: LP, w0):
         return (y, t, z, certified, np.zeros_like(certified), steps), certified, active, resume
 
     def ipm(idx):
-        y, t, z, certified, done, it = _ipm.solve(_batch.take(lp, idx))
-        return y, t, z, certified, done, it + IPM_AFTER_PIVOTS
+        y, t, z, certified, ipm_ok, it = _ipm.solve(_batch.take(lp, idx))
+        return y, t, z, certified, ipm_ok, it + IPM_AFTER_PIVOTS
 
     return solve(run, w0.shape[0], ipm)

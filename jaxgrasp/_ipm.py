@@ -285,17 +285,19 @@ def _ipm_more(lp: LP, st: _State):
 
 @jax.jit
 def _finish(lp: LP, st: _State):
-    return jax.vmap(_crossover)(lp, st)
+    """The crossover, and whether the IPM's last point meets :data:`TOL` (an LP is also frozen
+    at a step that would turn non-finite, which is no convergence)."""
+    return jax.vmap(_crossover)(lp, st), jax.vmap(_gap_ok)(lp, st)
 
 
 def solve(lp: LP):
     """Batched IPM + crossover. lp: :class:`LP`, leaves with leading axis B (one compile per B).
 
     Returns numpy (y (B, 6), t (B,), z (B, 4, R), certified (B,): crossover vertex with a
-    KKT certificate, ipm_done (B,): the IPM stopped, with gap and residuals below :data:`TOL`
-    or at a step that would have left finite values (the LP keeps its last finite point),
-    iterations (B,)).
-    Where certified is False, (y, t, z) is the IPM's last point.
+    KKT certificate, ipm_ok (B,): the IPM's last point has its gap and residuals below
+    :data:`TOL`, iterations (B,)).
+    Where certified is False, (y, t, z) is the IPM's last point: where the next step would have
+    left finite values the LP is frozen at its last finite point, with ipm_ok False.
     """
     st = _batch.host(_ipm_first(lp))
     left = np.flatnonzero(~st.done)
@@ -305,5 +307,5 @@ def solve(lp: LP):
         idx = _batch.bucket_idx(left, pow2=True, cap=len(st.done))
         st2 = _ipm_more(_batch.take(lp, idx), _batch.take(st, idx))
         st = _batch.merge(st, _batch.host(st2), left)
-    y, t, z, certified = _batch.host(_finish(lp, jax.device_put(st)))
-    return y, t, z, certified, st.done, st.it
+    (y, t, z, certified), ipm_ok = _batch.host(_finish(lp, jax.device_put(st)))
+    return y, t, z, certified, ipm_ok, st.it

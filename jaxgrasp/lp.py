@@ -20,10 +20,10 @@ thousands of grasps at once:
 4. What the simplex leaves uncertified goes to the interior-point method with crossover
    (:mod:`jaxgrasp._ipm`); :mod:`jaxgrasp._fallback` is that driver.
 
-``converged`` is true only with a KKT certificate (simplex or crossover) or when the IPM
-stopped (duality gap and residuals below :data:`_ipm.TOL`, 1e-10 relative, or, rarely, at a
-step that would turn non-finite: see :func:`_ipm.solve`); everything else reports
-``converged = False`` (status 2).
+``converged`` is true only with a KKT certificate (simplex or crossover) or when the IPM's
+last point has its duality gap and residuals below :data:`_ipm.TOL` (1e-10 relative; an IPM
+frozen at a step that would turn non-finite has not converged: see :func:`_ipm.solve`);
+everything else reports ``converged = False`` (status 2).
 
 :func:`disturbance_resistance` solves, per grasp and direction u, the LP of the largest
 force t·u at the centre of mass that admissible finger forces can balance, by the same driver.
@@ -118,14 +118,14 @@ def _margin_start(lp: LP):
 
 
 @jax.jit
-def _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_done, iters):
+def _margin_result(lp, N, f0, rank_ok, scale, y, t, z, certified, ipm_ok, iters):
     """The batch's :class:`MarginResult` (B, …) from the LP solution (y (B, 6), t (B,), z (B, 4, R))
     in scaled units, with the null space N (B, 12, 6), f0 (B, 12), rank_ok (B,), scale (B,)."""
     B = t.shape[0]
     V = t * scale
     f = f0 + _linalg.sum_minor(N * (y * scale[:, None])[:, None, :])
     unbounded = t >= 0.5 * V_CAP
-    converged = (certified | ipm_done) & rank_ok & ~unbounded
+    converged = (certified | ipm_ok) & rank_ok & ~unbounded
     status = jnp.where(
         ~rank_ok, DEGENERATE, jnp.where(unbounded, UNBOUNDED, jnp.where(converged, OPTIMAL, NOT_CONVERGED))
     )
@@ -207,9 +207,9 @@ def _solve_margin_flat(A_e, b_e, A_f, b_f) -> MarginResult:
     def ipm(idx):
         # Built again with the general null space, on the default device: few LPs get here.
         lp, N, f0, rank_ok, scale = _margin_lp_b(*_batch.take(list(inputs), idx))
-        y, t, z, cert, done, it = _ipm.solve(lp)
+        y, t, z, cert, ipm_ok, it = _ipm.solve(lp)
         return _batch.host(
-            _margin_result(lp, N, f0, rank_ok, scale, y, t, z, cert, done, it + _fallback.IPM_AFTER_PIVOTS)
+            _margin_result(lp, N, f0, rank_ok, scale, y, t, z, cert, ipm_ok, it + _fallback.IPM_AFTER_PIVOTS)
         )
 
     return _fallback.solve(run, B, ipm)
@@ -385,7 +385,7 @@ def disturbance_resistance(A_e, b_e, A_f, b_f, p_m, directions=None) -> Resistan
     # The margin LP first: its optimal forces are a feasible start (t = 0) of every
     # direction's LP whenever the grasp holds the object at all (V* >= 0).
     lp_m, _, _, _, _ = _margin_lp_b(*padded[:4])
-    y_m, t_m, _, cert_m, done_m, _ = _fallback.solve_lp(lp_m, _margin_start(lp_m))
+    y_m, t_m, _, cert_m, ipm_ok_m, _ = _fallback.solve_lp(lp_m, _margin_start(lp_m))
     holds = t_m >= 0
     lps, rank_ok, scale = _batch.host(_resistance_problems(*padded, jax.device_put(U)))
     w0 = np.repeat(np.concatenate([y_m, np.zeros((nb, 1))], axis=1), D, axis=0)
@@ -395,14 +395,14 @@ def disturbance_resistance(A_e, b_e, A_f, b_f, p_m, directions=None) -> Resistan
     if keep.size:
         idx = _batch.bucket_idx(keep, pow2=True)
         sub = _batch.take(lps, idx)
-        _, t_k, _, cert_k, done_k, _ = _fallback.solve_lp(sub, jax.device_put(w0[idx]))
+        _, t_k, _, cert_k, ipm_ok_k, _ = _fallback.solve_lp(sub, jax.device_put(w0[idx]))
         t[keep] = t_k[: keep.size]
-        ok[keep] = (cert_k | done_k)[: keep.size]
+        ok[keep] = (cert_k | ipm_ok_k)[: keep.size]
     sc = np.repeat(scale, D)
     t = (t * sc).reshape(nb, D)
     hit_cap = t >= 0.5 * V_CAP * sc.reshape(nb, D)
     ok = ok.reshape(nb, D) & ~hit_cap
-    holds_ok = (cert_m | done_m) & rank_ok
+    holds_ok = (cert_m | ipm_ok_m) & rank_ok
     resist = np.where(holds[:, None], np.where(ok, np.maximum(t, 0.0), 0.0), 0.0)
     conv = holds_ok & np.where(holds, np.all(ok, axis=1), True)
     return Resistance(resist[:n].reshape(lead + (D,)), resist.min(axis=1)[:n].reshape(lead), U, conv[:n].reshape(lead))

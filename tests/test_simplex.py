@@ -26,8 +26,8 @@ def test_simplex_equals_ipm(lp_instances):
     (y_s, t_s, z_s, cert_s, piv), _, _ = _batch.host(
         simplex_pass(lp, simplex.fresh(L._margin_start(lp)), sum(SIMPLEX_PIVOTS))
     )
-    y_i, t_i, z_i, cert_i, done_i, it = _ipm.solve(lp)
-    both = cert_s & (cert_i | done_i) & rank_ok
+    y_i, t_i, z_i, cert_i, ok_i, it = _ipm.solve(lp)
+    both = cert_s & (cert_i | ok_i) & rank_ok
     assert both.mean() > 0.95, f"only {both.mean():.3f} certified by both paths"
     V_s, V_i = t_s * scale, t_i * scale
     err = np.abs(V_s - V_i)[both] / np.maximum(1.0, np.abs(V_i[both]))
@@ -35,6 +35,24 @@ def test_simplex_equals_ipm(lp_instances):
     # The certified simplex duals are a distribution over the rows (Σz = 1 for the margin LP).
     assert np.allclose(z_s[cert_s].reshape(cert_s.sum(), -1).sum(axis=1), 1.0, atol=1e-8)
     assert (z_s[cert_s] >= -1e-9).all()
+
+
+def test_ipm_frozen_at_a_non_finite_step_has_not_converged(lp_instances):
+    """An LP with a row of norm 1e200 overflows the IPM's normal matrix, so its first step is
+    non-finite; the IPM freezes it at its last finite point (the start), and that is no
+    convergence: neither certified nor ipm_ok, and the regular LPs beside it are unaffected."""
+    import jax
+
+    lp, _, rank_ok = _lp(lp_instances)
+    lp = jax.tree_util.tree_map(lambda a: np.asarray(a)[:8].copy(), lp)
+    lp.Ah[0, 0, 0] = 1e200  # the first LP only
+    y, t, z, cert, ok, it = _ipm.solve(lp)
+    assert np.isfinite(t[0]) and not cert[0] and not ok[0]
+    assert (cert[1:] | ok[1:])[rank_ok[1:8]].all()
+    res = L._margin_result(
+        lp, *[np.zeros((8, 12, 6)), np.zeros((8, 12)), np.ones(8, bool), np.ones(8)], y, t, z, cert, ok, it
+    )
+    assert not bool(res.converged[0]) and int(res.status[0]) == L.NOT_CONVERGED
 
 
 def test_resumed_passes_equal_one_pass(lp_instances):
