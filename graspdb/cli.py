@@ -32,6 +32,7 @@ import time
 import numpy as np
 
 from pipeline.precompute import add_arguments as precompute_arguments
+from pipeline.precompute import run_reported
 
 
 def _fmt_vec(v, unit="", nd=2):
@@ -442,17 +443,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run one ``graspdb`` command (``argv`` default: the process's); returns its exit code:
     0, 1 (the command ran but a part failed), 2 (bad input, one line on stderr), 130 (Ctrl-C)."""
     args = build_parser().parse_args(argv)
-    try:
-        import jaxgrasp
-
-        jaxgrasp.enable_compilation_cache()
-        return args.func(args)
-    except (ValueError, FileNotFoundError, OSError) as exc:  # includes CatalogError, StoreError
-        print(f"graspdb: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("graspdb: interrupted", file=sys.stderr)
-        return 130
+    return run_reported(args.func, args)
 
 
 if __name__ == "__main__":

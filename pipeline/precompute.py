@@ -510,13 +510,20 @@ def main(argv: list[str] | None = None) -> int:
         prog="graspdb precompute", description="run the batch over a catalog into a grasp database"
     )
     add_arguments(ap)
-    args = ap.parse_args(argv)
+    return run_reported(run_command, ap.parse_args(argv))
+
+
+def run_reported(command, args: argparse.Namespace) -> int:
+    """Run ``command(args) -> exit code`` as both front ends (``graspdb``, this module's
+    :func:`main`) do: the compilation cache on; bad input (ValueError, OSError: CatalogError,
+    StoreError, missing files) one line on stderr and exit code 2; Ctrl-C exit code 130; never
+    a traceback for either."""
     try:
         import jaxgrasp
 
         jaxgrasp.enable_compilation_cache()
-        return run_command(args)
-    except (ValueError, OSError) as exc:  # CatalogError, StoreError, missing files: one line, no traceback
+        return command(args)
+    except (ValueError, OSError) as exc:
         print(f"graspdb: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
