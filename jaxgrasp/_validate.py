@@ -14,7 +14,6 @@ from __future__ import annotations
 import os
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import yaml
 
@@ -80,7 +79,8 @@ def as_jax_float_array(name: str, x, trailing: tuple[int | None, ...] | None = N
     a tracer passes through unchecked (the call is inside a caller's ``jit``)."""
     if not is_concrete(x):
         return x
-    return jnp.asarray(as_float_array(name, x, trailing))
+    # device_put, not jnp.asarray: that compiles a small "stage" program per shape and process
+    return jax.device_put(as_float_array(name, x, trailing))
 
 
 def batch_shape(name_shapes: dict[str, tuple[int, ...]]) -> tuple[int, ...]:

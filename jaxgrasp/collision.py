@@ -439,10 +439,8 @@ def raster_valid(hand: Hand, i: int, X, Z, y_h, n_h, R_hm, c_m, collision: Colli
     from jaxgrasp.reach import _ik_raster_jit
 
     X, Z = np.asarray(X, float), np.asarray(Z, float)
-    q, ok = (
-        np.asarray(a)
-        for a in _ik_raster_jit(hand, i, jnp.asarray(X), jnp.asarray(Z), jnp.asarray(y_h), jnp.asarray(n_h))
-    )
+    # host arrays into the jitted IK (jnp.asarray would compile a small program per shape)
+    q, ok = (np.asarray(a) for a in _ik_raster_jit(hand, i, X, Z, np.float64(y_h), np.asarray(n_h, float)))
     nx, nz, B = ok.shape
     R = np.asarray(R_hm, float)
     off = R @ np.asarray(c_m, float)

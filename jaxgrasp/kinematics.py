@@ -395,6 +395,12 @@ def working_point(hand: Hand) -> np.ndarray:
     It is a place all four fingers reach with margin; the batch centres its contact
     candidates there (:mod:`pipeline.candidates`). For the paper's hand the posture is Example
     3's initial grasp (see ``jaxgrasp/data/paper_hand.yaml``)."""
-    q = np.asarray(hand.q_nominal)
-    pads = np.stack([np.asarray(finger_fk_hand(hand, i, q[i])) for i in range(N_FINGERS)])
-    return pads.mean(axis=0)
+    return np.asarray(_pads_h(hand, hand.q_nominal)).mean(axis=0)
+
+
+@jax.jit
+def _pads_h(hand: Hand, q):
+    """The four pad origins (4, 3) in Σ_h at joints q (4, 5): :func:`finger_fk_hand` of each
+    finger in one program (finger by finger, eagerly, it was a dozen small programs to compile
+    in every process)."""
+    return jnp.stack([finger_fk_hand(hand, i, q[i]) for i in range(N_FINGERS)])

@@ -152,15 +152,10 @@ def finger_area(
         valid = np.asarray(raster(X, Z, float(c[1]), n), bool)
     elif cell_clear is None:
         valid = np.asarray(
-            _valid_raster_jit(hand, np.int32(i), jnp.asarray(X), jnp.asarray(Z), jnp.asarray(c[1]), jnp.asarray(n))
+            _valid_raster_jit(hand, np.int32(i), X, Z, c[1], n)  # host arrays: no eager programs
         )
     else:
-        q, ok = (
-            np.asarray(a)
-            for a in _ik_raster_jit(
-                hand, np.int32(i), jnp.asarray(X), jnp.asarray(Z), jnp.asarray(c[1]), jnp.asarray(n)
-            )
-        )
+        q, ok = (np.asarray(a) for a in _ik_raster_jit(hand, np.int32(i), X, Z, c[1], n))
         # branch by branch, only for the cells no earlier branch has cleared: a cell needs one
         valid = np.zeros(ok.shape[:2], bool)
         for br in range(ok.shape[2]):

@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
 
@@ -98,13 +99,17 @@ class Resume(NamedTuple):
 
 
 def fresh(w0) -> Resume:
-    """The start of phase 0 at the feasible points w0 (B, 7): all seven rows virtual."""
+    """The start of phase 0 at the feasible points w0 (B, 7): all seven rows virtual.
+
+    Outside a trace the fixed parts are host arrays: eager jnp ops would each compile a small
+    program per batch size in every process (none of them reaches the persistent cache)."""
     B = w0.shape[0]
+    xp = jnp if isinstance(w0, jax.core.Tracer) else np
     return Resume(
         w0,
-        jnp.broadcast_to(jnp.eye(N_VAR, dtype=w0.dtype), (B, N_VAR, N_VAR)),
-        jnp.full((B, N_VAR), -1, jnp.int32),
-        jnp.zeros((B,), jnp.int32),
+        xp.broadcast_to(xp.eye(N_VAR, dtype=w0.dtype), (B, N_VAR, N_VAR)),
+        xp.full((B, N_VAR), -1, xp.int32),
+        xp.zeros((B,), xp.int32),
     )
 
 

@@ -67,7 +67,7 @@ def part_scene(
     floor : (n (3,), h) the stable pose's floor in Σ_m (height = n·x - h), or None (no floor).
     The grid's flat length is bucketed (and ``points`` padded) so that parts share compiled kernels.
     """
-    import jax.numpy as jnp
+    import jax
 
     from jaxgrasp.collision import NO_FLOOR_M, PartScene
 
@@ -84,18 +84,19 @@ def part_scene(
     sub = np.concatenate([sub, np.broadcast_to(sub[:1], (box_points - len(sub), 3))]) if len(sub) < box_points else sub
     n, h = (np.array([0.0, 0.0, 1.0]), -NO_FLOOR_M) if floor is None else (np.asarray(floor[0], float), float(floor[1]))
     radius = float(np.max(np.linalg.norm(V, axis=1)))
-    return PartScene(jnp.asarray(vals), jnp.asarray(dims, jnp.int32), jnp.asarray(lo), jnp.float64(spacing),
-                     jnp.asarray(n), jnp.float64(h), jnp.asarray(sub), jnp.float64(radius))  # fmt: skip
+    # device_put of host arrays: jnp.asarray / jnp.float64 compile a small program per shape
+    leaves = (vals, np.asarray(dims, np.int32), lo, np.float64(spacing), n, np.float64(h), sub, np.float64(radius))
+    return PartScene(*jax.device_put([np.asarray(x) for x in leaves]))
 
 
 def with_floor(scene, floor):
     """The same part with another stable pose's floor (n (3,), h) or None."""
-    import jax.numpy as jnp
+    import jax
 
     from jaxgrasp.collision import NO_FLOOR_M
 
     n, h = (np.array([0.0, 0.0, 1.0]), -NO_FLOOR_M) if floor is None else (np.asarray(floor[0], float), float(floor[1]))
-    return scene._replace(floor_n=jnp.asarray(n), floor_h=jnp.float64(h))
+    return scene._replace(floor_n=jax.device_put(np.asarray(n, float)), floor_h=jax.device_put(np.float64(h)))
 
 
 def mesh_floor(R_wm, vertices) -> tuple[np.ndarray, float]:

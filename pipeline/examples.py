@@ -229,7 +229,7 @@ def motor_limits_hand(hand=None):
     literal = np.asarray(hand.tau_max).copy()
     literal[:, :3] = 1.4  # joints 2..4: motor torque, no gear
     literal[:, 3] = np.asarray(hand.tau_max)[:, 3] / 4.0  # joint 5: no 1:4 gear
-    return dataclasses.replace(hand, tau_max=jax.numpy.asarray(literal))
+    return dataclasses.replace(hand, tau_max=jax.device_put(literal))
 
 
 def example3_sensitivity(K: int = 8, mode: str = EXAMPLE3_MODE) -> dict:
