@@ -100,7 +100,9 @@ def _margin_lp(A_e, b_e, A_f, b_f, nullspace=_linalg.householder_nullspace):
     c = bh - _linalg.sum_minor(Ah * f0.reshape(4, 1, 3))
     # Work in units where |c| <= 1 so that the tolerances are relative.
     scale = jnp.maximum(jnp.max(jnp.where(mask, jnp.abs(c), 0.0)), 1e-3)
-    a_t = jnp.where(mask, 1.0, 0.0)
+    # a strong float, not jnp.where(mask, 1.0, 0.0): a weak-typed leaf made the passes of
+    # these LPs programs apart from those of the resistance LPs (same shapes, strong a_t)
+    a_t = mask.astype(c.dtype)
     lp = LP(Ah, N.reshape(4, 3, 6), a_t, jnp.where(mask, c / scale, 0.0), mask, jnp.asarray(V_CAP, c.dtype))
     return lp, N, f0, rank_ok, scale
 
