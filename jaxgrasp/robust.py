@@ -56,7 +56,7 @@ from jaxgrasp import _jax  # noqa: F401  (float64)
 from jaxgrasp._validate import as_float_array
 from jaxgrasp.ellipsoid import disturbance_ellipsoid
 from jaxgrasp.equilibrium import skew
-from jaxgrasp.grasp import FingerConstraints, finger_constraints
+from jaxgrasp.grasp import FingerConstraints
 from jaxgrasp.hand import Hand
 from jaxgrasp.kinematics import (
     IK_TOL,
@@ -426,17 +426,6 @@ def sample_configurations(poses, points_m, normals_m, mass_kg, mu, u: Uncertaint
 # The batched evaluation
 
 
-@functools.cache
-def _fc_batch_mu(K: int, mode: str):
-    """finger_constraints (every IK branch) over a batch with a per-row μ."""
-    return jax.jit(
-        jax.vmap(
-            lambda hand, c, n, qs, mu: finger_constraints(hand, c, n, qs, mu, K=K, mode=mode),
-            in_axes=(None, 0, 0, 0, 0),
-        )
-    )
-
-
 def _ik_branch(F, p, n, q1, k):
     """:func:`jaxgrasp.kinematics._ik` of one branch k (traced int): (q (5,), valid ()).
 
@@ -520,17 +509,17 @@ def evaluate_rows(
     branches (M, 4) int fixes every finger's IK branch (None: the best combination of all).
     Returns (reachable (M,) bool, margin (M,) [N], xi (M,) [N], branches (M, 4)); margin and
     xi are -inf where some finger has no valid IK branch (or not the fixed one)."""
-    from jaxgrasp.synthesis import SynthesisOptions, _pad_rows
+    from jaxgrasp.synthesis import SynthesisOptions, _constraints, _pad_rows
 
     mode = check_mode(SynthesisOptions.mode if mode is None else mode)
     M = len(contacts_h)
-    nb = bucket_size(M, minimum=8)
-    args = [_pad_rows(np.asarray(a, float), nb) for a in (contacts_h, normals_h, q_s, mu)]
-    if branches is None:
-        fc = _fc_batch_mu(K, mode)(hand, *args)
+    if branches is None:  # the synthesis's own kernel and sizes: no programs of its own
+        fc = _constraints(hand, contacts_h, normals_h, q_s, mu, K, mode)
     else:
+        nb = bucket_size(M, minimum=8)
+        args = [_pad_rows(np.asarray(a, float), nb) for a in (contacts_h, normals_h, q_s, mu)]
         fc = _fc_batch_branch(K, mode)(hand, *args, _pad_rows(np.asarray(branches, np.int64), nb))
-    fc = jax.tree_util.tree_map(lambda a: np.asarray(a)[:M], fc)
+        fc = jax.tree_util.tree_map(lambda a: np.asarray(a)[:M], fc)
     return _finish_rows(fc, np.asarray(contacts_h, float), np.asarray(com_h, float), mg_h, branches)
 
 

@@ -194,10 +194,12 @@ class SynthesisResult(NamedTuple):
 
 @functools.cache
 def _fc_batch(K: int, mode: str):
+    """finger_constraints (every IK branch) over a batch with a per-row μ: the synthesis (one
+    μ, repeated) and the robust metric's samples (one μ each) share its programs."""
     return jax.jit(
         jax.vmap(
             lambda hand, c, n, qs, mu: finger_constraints(hand, c, n, qs, mu, K=K, mode=mode),
-            in_axes=(None, 0, 0, 0, None),
+            in_axes=(None, 0, 0, 0, 0),
         )
     )
 
@@ -224,10 +226,11 @@ FC_SLICE = 512
 
 
 def _constraints(hand: Hand, contacts_h, normals_h, q_s, mu, K: int, mode: str):
-    """finger_constraints of C configurations as numpy (sliced and bucketed, so shapes repeat)."""
+    """finger_constraints of C configurations (contacts_h, normals_h (C, 4, 3), q_s (C, 2),
+    mu a scalar or (C,)) as numpy, sliced and bucketed so that shapes repeat."""
     args = [np.asarray(a, float) for a in (contacts_h, normals_h, q_s)]
-    kernel = functools.partial(_fc_batch(K, mode), hand)
-    return _batch.sliced(lambda c, n, qs: kernel(c, n, qs, np.float64(mu)), args, 8, FC_SLICE)
+    mu_rows = np.broadcast_to(np.asarray(mu, float), (len(args[0]),))
+    return _batch.sliced(functools.partial(_fc_batch(K, mode), hand), args + [mu_rows], 8, FC_SLICE)
 
 
 def _collision_free(hand: Hand, fc, R_hm, p_m, collision):
