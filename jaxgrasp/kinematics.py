@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import _jax  # noqa: F401  (float64)
-from jaxgrasp._validate import as_jax_float_array, batch_shape, check_index, check_nonzero
+from jaxgrasp._validate import as_jax_float_array, batch_shape, check_index, check_nonzero, is_concrete
 from jaxgrasp.hand import N_FINGERS, Hand
 
 __all__ = [
@@ -87,9 +87,15 @@ class _Finger(NamedTuple):
 
 
 def _finger(hand: Hand, i: int) -> _Finger:
+    # Outside a trace, index on the host: eager indexing of the hand's arrays compiles a small
+    # program per array shape (dynamic_slice, squeeze, cos) in every process.
+    if is_concrete(i, hand.z12):
+        at, cos = (lambda a: np.asarray(a)[i]), np.cos
+    else:
+        at, cos = (lambda a: a[i]), jnp.cos
     return _Finger(
-        hand.z12[i], hand.x34[i], hand.y34[i], hand.x45[i], hand.y45[i], hand.z45[i], hand.pad_sign[i],
-        hand.q_lower[i], hand.q_upper[i], hand.q34_max[i], hand.tau_max[i], jnp.cos(hand.theta_bar[i]),
+        at(hand.z12), at(hand.x34), at(hand.y34), at(hand.x45), at(hand.y45), at(hand.z45), at(hand.pad_sign),
+        at(hand.q_lower), at(hand.q_upper), at(hand.q34_max), at(hand.tau_max), cos(at(hand.theta_bar)),
     )  # fmt: skip
 
 

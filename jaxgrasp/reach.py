@@ -135,7 +135,7 @@ def finger_area(
     c = as_float_array("contact_h", contact_h, (3,), batch=False)
     n = as_float_array("normal_h", normal_h, (3,), batch=False)
     check_normals("normal_h", n)
-    z_b = np.asarray(hand.R_h_i0[i])[:, 2]
+    z_b = np.asarray(hand.R_h_i0)[i][:, 2]  # index on the host: eager indexing compiles
     q1_max = float(np.asarray(hand.q_upper)[i, 0])
     shift = np.array([z_b[0], z_b[2]]) if q1_max > 0 else np.zeros(2)
     anchor = c[[0, 2]] - q1 * shift  # the contact in the q1 = 0 area

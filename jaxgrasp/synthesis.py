@@ -354,7 +354,7 @@ def margin_gradient(hand, x, p_y, c_m, n_m, R_hm, branches, forces, duals, mu, K
     C = len(x)
     nb = bucket_size(C, minimum=8)
     a = [_pad_rows(np.asarray(v), nb) for v in (x, p_y, c_m, n_m, R_hm, branches, forces, duals)]
-    return np.asarray(_grad_batch(K, mode)(hand, *a, jnp.float64(mu)))[:C]
+    return np.asarray(_grad_batch(K, mode)(hand, *a, np.float64(mu)))[:C]  # numpy: jnp.float64 is a program
 
 
 # ----------------------------------------------------------------------------------------

@@ -278,7 +278,7 @@ def scene_clearance(hand, rec: dict, R_ah, p_ah, scene_points, part_points=None,
     boxes = [(palm[0], palm[1], np.eye(3), np.zeros(3))]
     for i in range(4):
         c = np.asarray(hand.base_box[i, 0]) + np.array([0.0, 0.0, j[i, 0]])
-        boxes.append((c, np.asarray(hand.base_box[i, 1]), np.asarray(hand.R_h_i0[i]), np.asarray(hand.p_h_i0[i])))
+        boxes.append((c, np.asarray(hand.base_box)[i, 1], np.asarray(hand.R_h_i0)[i], np.asarray(hand.p_h_i0)[i]))
     S_h = (S - p_ah) @ R_ah
     corners = np.array([[a, b, e] for a in (-1, 1) for b in (-1, 1) for e in (-1, 1)], float)
     for c, h, R, o in boxes:

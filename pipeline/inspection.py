@@ -227,7 +227,7 @@ def grasp_scenes(
     JT = np.zeros((N, 4, 4, 3))
     for i in range(4):
         J = np.asarray(jg.finger_jacobian(hand, i, joints[:, i]))  # (N, 3, 5) in Σ_i0
-        JT[:, i] = np.swapaxes(J[:, :, 1:], -1, -2) @ np.asarray(hand.R_h_i0[i]).T
+        JT[:, i] = np.swapaxes(J[:, :, 1:], -1, -2) @ np.asarray(hand.R_h_i0)[i].T
     A, b = constraint_polyhedron(normals, np.full((N, 4), float(mu)), K, JT, np.broadcast_to(tau_max, (N, 4, 4)), mode)
     A, b = np.asarray(A), np.asarray(b)
     ell = jg.disturbance_ellipsoid(contacts, p, margin)
