@@ -195,7 +195,8 @@ class SynthesisResult(NamedTuple):
 @functools.cache
 def _fc_batch(K: int, mode: str):
     """finger_constraints (every IK branch) over a batch with a per-row μ: the synthesis (one
-    μ, repeated) and the robust metric's samples (one μ each) share its programs."""
+    μ, repeated) and the robust metric's rows (:func:`jaxgrasp.robust.evaluate_rows`, one μ
+    each) share its programs."""
     return jax.jit(
         jax.vmap(
             lambda hand, c, n, qs, mu: finger_constraints(hand, c, n, qs, mu, K=K, mode=mode),
