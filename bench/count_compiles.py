@@ -14,7 +14,8 @@ through `jax.monitoring` and JAX's compile log:
     python bench/count_compiles.py                # cold: a fresh empty cache
     python bench/count_compiles.py --cache DIR    # DIR's cache (warm on the second run)
     python bench/count_compiles.py --json         # the counts as JSON
-    python bench/count_compiles.py --shapes NAME  # also list the signatures of programs named NAME*
+    python bench/count_compiles.py --shapes NAME  # also list the signatures of programs named NAME* ("all": every one)
+    python bench/count_compiles.py --command "example3 --json"   # another graspdb command instead
 
 The demo's own output goes to a log file beside the counts (--log), so the counts stay readable.
 """
@@ -29,6 +30,7 @@ import json
 import logging
 import os
 import re
+import shlex
 import sys
 import tempfile
 import time
@@ -52,6 +54,7 @@ def main(argv=None) -> int:
     ap.add_argument("--log", default=None, help="file for the demo's own output (default: beside --out)")
     ap.add_argument("--top", type=int, default=15, help="programs to list by compile time")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--command", default=None, help='a graspdb command line to count instead of "demo --out OUT"')
     ap.add_argument("--shapes", default=None, help="list the argument signatures of the programs whose name starts so")
     args = ap.parse_args(argv)
 
@@ -89,13 +92,23 @@ def main(argv=None) -> int:
     time_by_name: collections.Counter = collections.Counter()
     signatures: collections.defaultdict = collections.defaultdict(collections.Counter)
     pat = re.compile(r"Finished XLA compilation of (.+?) in ([0-9.eE+-]+) sec")
+    # Tracing and lowering are paid in every process, cache or not (a warm process's start-up).
+    pat_front = re.compile(
+        r"Finished (?:tracing (.+?) for jit|jaxpr to MLIR module conversion (.+?)) in ([0-9.eE+-]+) sec"
+    )
+    front_by_name: collections.Counter = collections.Counter()
 
     class _Names(logging.Handler):
         def emit(self, record):
             if record.msg.startswith("Compiling %s with global shapes"):  # lowering: name, avals
                 signatures[str(record.args[0])][str(record.args[1])] += 1
                 return
-            m = pat.search(record.getMessage())
+            msg = record.getMessage()
+            f = pat_front.search(msg)
+            if f:
+                front_by_name[f.group(1) or f.group(2)] += float(f.group(3))
+                return
+            m = pat.search(msg)
             if m:
                 by_name[m.group(1)] += 1
                 time_by_name[m.group(1)] += float(m.group(2))
@@ -109,7 +122,7 @@ def main(argv=None) -> int:
     log_path = Path(args.log) if args.log else tmp / "demo.log"
     t0 = time.perf_counter()
     with open(log_path, "w") as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(io.StringIO()):
-        rc = _graspdb_main()(["demo", "--out", str(out)])
+        rc = _graspdb_main()(shlex.split(args.command) if args.command else ["demo", "--out", str(out)])
     wall = time.perf_counter() - t0
 
     def sigs(name: str) -> int:  # the log names programs "jit(f)", the lowering "jit_f"
@@ -132,14 +145,21 @@ def main(argv=None) -> int:
             {"name": n, "compiles": by_name[n], "signatures": sigs(n), "seconds": round(time_by_name[n], 2)}
             for n, _ in time_by_name.most_common(args.top)
         ],
+        "trace_and_lower_by_name": [
+            {"name": n, "seconds": round(t, 2)} for n, t in front_by_name.most_common(args.top)
+        ],
         "programs_by_count": [{"name": n, "compiles": c} for n, c in by_name.most_common(args.top)],
     }
     if args.shapes:
-        rep["shapes"] = {n: sorted(v) for n, v in signatures.items() if n.startswith(args.shapes)}
+        rep["shapes"] = {
+            n: sorted(v) for n, v in signatures.items() if args.shapes == "all" or n.startswith(args.shapes)
+        }
     if args.json:
         print(json.dumps(rep, indent=2))
     else:
-        print(f"demo: rc {rc}, {wall:.1f} s (output in {log_path}); load average {rep['load_average']}")
+        print(
+            f"{args.command or 'demo'}: rc {rc}, {wall:.1f} s (output in {log_path}); load average {rep['load_average']}"
+        )
         print(f"XLA compilations: {rep['xla_compiles']} (backend-compile events {rep['backend_compiles']}, "
               f"{rep['backend_compile_s']} s, of which persistent-cache hits {rep['cache_hits']})")  # fmt: skip
         print(f"traces: {rep['traces']} ({rep['trace_s']} s)")
@@ -149,6 +169,9 @@ def main(argv=None) -> int:
         print(f"top {args.top} programs by compiles:")
         for p in rep["programs_by_count"]:
             print(f"  x{p['compiles']:<3d} {p['name']}")
+        print(f"top {args.top} by tracing + lowering (seconds, every process pays them):")
+        for p in rep["trace_and_lower_by_name"]:
+            print(f"  {p['seconds']:7.2f} s  {p['name']}")
         for n, v in rep.get("shapes", {}).items():
             print(f"{n}: {len(v)} signatures")
             for sig in v:
