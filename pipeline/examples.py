@@ -398,18 +398,18 @@ def _example3_optimized_summary(K: int, mode: str, initial_xi: float | None) -> 
         initial_xi = example3_forces(K=K, mode=mode)["ours"]["xi_N"]
     out = {}
     for key, ext in (("paper_scope", False), ("extended", True)):
-        r = example3_optimized(K=K, mode=mode, extended=ext)
+        r = _example3_run(K, mode, ext, False)
         out[key] = _summary(r["grasp"], initial_xi, r["stats"], hand)
     # The sensitivity cases, in the paper's scope, each gain from its own initial ξ: the motor
     # torques as the joint limits, and the other cap of eq. (28).
     lit = motor_limits_hand(hand)
-    r = example3_optimized(K=K, mode=mode, extended=False, hand=lit)
+    r = _example3_run(K, mode, False, True)
     out["paper_scope_motor_limits"] = _summary(
         r["grasp"], example3_forces(K=K, mode=mode, hand=lit)["ours"]["xi_N"], r["stats"], lit
     )
     other = _other_cap(mode)
     other_initial = example3_forces(K=K, mode=other)["ours"]
-    r = example3_optimized(K=K, mode=other, extended=False)
+    r = _example3_run(K, other, False, False)
     out["paper_scope_other_cap"] = dict(_summary(r["grasp"], other_initial["xi_N"], r["stats"], hand), mode=other)
     out["choices"] = {
         "point_set": "door-mirror-like (pipeline.examples.mirror_point_set): spherical caps "
@@ -420,6 +420,14 @@ def _example3_optimized_summary(K: int, mode: str, initial_xi: float | None) -> 
         "why_gain": _why_gain(K, mode, initial_xi, other_initial["xi_N"], out),
     }
     return out
+
+
+@lru_cache(maxsize=16)
+def _example3_run(K: int, mode: str, extended: bool, motor_limits: bool) -> dict:
+    """:func:`example3_optimized` with the default options, once per process: the summaries
+    of both caps share runs (the hull's paper scope is the printed cap's "other cap", and
+    the other way round), and the synthesis is deterministic."""
+    return example3_optimized(K=K, mode=mode, extended=extended, hand=motor_limits_hand() if motor_limits else None)
 
 
 def _why_gain(K: int, mode: str, initial_xi: float, other_initial_xi: float, out: dict) -> str:

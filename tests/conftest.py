@@ -56,16 +56,14 @@ GROUPS = {
     "test_service_server": "service-db",
 }
 #: Single tests that share no set-up with their module: a group of their own (node id prefix).
-TEST_GROUPS = {
-    "tests/test_cli.py::test_demo": "cli-demo",  # the batch; the rest of test_cli is Example 3
-}
+#: (test_cli's demo is not one: it reuses the Example 3 syntheses its module ran, in-process.)
+TEST_GROUPS: dict = {}
 #: Groups in the order they are handed to the workers, longest first (from --durations on a
 #: fresh cache; bench/README.md "The test suite"), and so that two groups that compile the same
 #: programs do not start together; groups not listed follow in file order.
 HEAVY_FIRST = (
-    "test_cli",  # the example3 tests, then the console script on the programs they cached
+    "test_cli",  # Example 3, then the demo on its programs and its syntheses (one process)
     "test_ray",
-    "cli-demo",  # after test_cli has cached Example 3's programs
     "service-db",
     "test_pick",  # a module precompute of the box at every stable pose
     "box-batch",

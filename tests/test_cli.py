@@ -129,11 +129,20 @@ def test_argparse_errors_exit_2(capsys, argv):
 
 
 def test_console_script(xi_ours):
+    # The installed entry point, its JSON alone on stdout; without the synthesis, which the
+    # in-process tests above run (a second process would only trace and run it again).
     script = Path(sys.executable).parent / "graspdb"
     assert script.exists(), f"{script} missing: install the package (bash install.sh)"
     proc = subprocess.run(
-        [str(script), "example3", "--json"], capture_output=True, text=True, timeout=300, cwd=ROOT, env=dict(os.environ)
-    )
+        [str(script), "example3", "--json", "--no-optimize"], capture_output=True, text=True, timeout=300, cwd=ROOT,
+        env=dict(os.environ),
+    )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
-    _check_report(json.loads(proc.stdout), xi_ours)
+    rep = json.loads(proc.stdout)
+    assert {"paper", "ours", "choices", "sensitivity"} <= set(rep)
+    init = rep["ours"]["initial"]
+    assert INITIAL_KEYS <= set(init)
+    assert init["xi_N"] == pytest.approx(xi_ours, rel=1e-12)
+    assert min(init["dmin_sigma_N"]) == pytest.approx(init["xi_N"], rel=1e-12)
+    assert rep["ours"]["optimized"] is None and rep["paper"]["optimized"]["xi_N"] == 22
