@@ -221,7 +221,7 @@ def solve(M, c, mask, start: Resume, cnorm, max_pivots: int, key_seed: int = 0) 
     split = lambda x: x.reshape((B // ch, ch) + x.shape[1:])
     merge = lambda x: x.reshape((B,) + x.shape[2:])
     chunks = jax.tree_util.tree_map(split, (M, mask, st))
-    st = jax.tree_util.tree_map(merge, jax.lax.map(lambda a: _chunk_loop(*a, max_pivots), chunks))
+    st = jax.tree_util.tree_map(merge, jax.lax.map(lambda a: _chunk_loop_jit(*a, max_pivots), chunks))
     return _certify(M, c, mask, cnorm, st)
 
 
@@ -251,6 +251,12 @@ def _chunk_loop(M, mask, st: _SState, max_pivots: int) -> _SState:
     k = jnp.sum(used > jnp.asarray(sizes[:-1]))  # the first size >= used
     branches = [functools.partial(_pivot_loop_rows, R_k=r, max_pivots=max_pivots) for r in sizes]
     return jax.lax.switch(k, branches, M, mask, st)
+
+
+# Jitted inside the traced pass: a chunk has the same shapes whatever the batch size, so its
+# pivot loops (four row-bucket variants) are traced once per process and reused by every
+# batch size's pass, instead of once per pass program (tracing is paid in every process).
+_chunk_loop_jit = jax.jit(_chunk_loop)
 
 
 def _pivot_loop_rows(M, mask, st: _SState, R_k: int, max_pivots: int) -> _SState:

@@ -199,10 +199,15 @@ def _fc_batch(K: int, mode: str):
     each) share its programs."""
     return jax.jit(
         jax.vmap(
-            lambda hand, c, n, qs, mu: finger_constraints(hand, c, n, qs, mu, K=K, mode=mode),
+            lambda hand, c, n, qs, mu: _fc_one(hand, c, n, qs, mu, K=K, mode=mode),
             in_axes=(None, 0, 0, 0, 0),
         )
     )
+
+
+# One configuration, jitted for the batch's vmap: traced once per process and (K, mode), not
+# once per slice size (tracing is paid in every process, warm cache or not).
+_fc_one = jax.jit(finger_constraints, static_argnames=("K", "mode"))
 
 
 class _Eval(NamedTuple):
