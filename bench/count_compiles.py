@@ -1,4 +1,4 @@
-"""Count the XLA compilations of a `graspdb demo` run (issue 15: the cold start).
+"""Count the XLA compilations of a `graspdb demo` run, or of another command (issue 15: the cold start).
 
 Runs the demo in this process with a compilation cache of its own (an empty temporary folder
 unless --cache names one: "cold"; run it twice with the same --cache for "warm") and counts,
@@ -10,6 +10,8 @@ through `jax.monitoring` and JAX's compile log:
 - the compile seconds, and the programs by name (the top ones with --top), each with how
   many distinct argument signatures (shapes, dtypes) it was compiled for: a function with
   many signatures is one whose callers do not share shape buckets.
+- the tracing and lowering seconds per program: paid in every process, warm cache or not
+  (the cache key is computed from the lowered module), so they are a warm process's start-up.
 
     python bench/count_compiles.py                # cold: a fresh empty cache
     python bench/count_compiles.py --cache DIR    # DIR's cache (warm on the second run)
