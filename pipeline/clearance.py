@@ -276,9 +276,11 @@ def scene_clearance(hand, rec: dict, R_ah, p_ah, scene_points, part_points=None,
     # corners above the floor plane
     palm = np.asarray(hand.palm)
     boxes = [(palm[0], palm[1], np.eye(3), np.zeros(3))]
+    # the hand's arrays on the host once: eager indexing of a device array compiles a program
+    base_box, R_h_i0, p_h_i0 = np.asarray(hand.base_box), np.asarray(hand.R_h_i0), np.asarray(hand.p_h_i0)
     for i in range(4):
-        c = np.asarray(hand.base_box[i, 0]) + np.array([0.0, 0.0, j[i, 0]])
-        boxes.append((c, np.asarray(hand.base_box)[i, 1], np.asarray(hand.R_h_i0)[i], np.asarray(hand.p_h_i0)[i]))
+        c = base_box[i, 0] + np.array([0.0, 0.0, j[i, 0]])
+        boxes.append((c, base_box[i, 1], R_h_i0[i], p_h_i0[i]))
     S_h = (S - p_ah) @ R_ah
     corners = np.array([[a, b, e] for a in (-1, 1) for b in (-1, 1) for e in (-1, 1)], float)
     for c, h, R, o in boxes:
