@@ -20,7 +20,9 @@ and on every grasp found without it.
 check, the stages of a part (wrapped functions, each ended by ``block_until_ready``): the
 candidates' screen (IK + clearance of each draw), the LP batches, IK + polyhedra, the
 collision narrowing of the IK mask, the rasters' clearance, the envelope gradient, the
-re-check before storing, the distance field, and the rest (Python glue).
+re-check before storing, the distance field, and the rest (Python glue). ``--warmup`` first runs
+every part both ways untimed, so that the figures are a warm process's (no compilation, no first
+calls): the steady cost of the check.
 """
 
 from __future__ import annotations
@@ -161,7 +163,7 @@ def _profile(spent: dict, phase: list) -> None:
     timed(synthesis, "solve_margin", "LP batches")
     timed(synthesis, "_constraints", "IK + polyhedra")
     timed(synthesis, "_collision_free", "collision narrowing of the IK mask")
-    timed(synthesis.CL, "raster_valid", "reach rasters (+ their clearance with the check)")
+    timed(synthesis.CL, "rasters_valid", "reach rasters (+ their clearance with the check)")
     timed(reach, "_valid_raster_jit", "reach rasters (+ their clearance with the check)")
     timed(synthesis, "margin_gradient", "envelope gradient")
     timed(clearance, "record_clearance", "re-check before storing")
@@ -180,6 +182,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--representation", action="store_true", help="only the grid-vs-samples measurement")
     ap.add_argument("--profile", action="store_true", help="time the stages of a part without and with the check")
+    ap.add_argument("--warmup", action="store_true",
+                    help="run every part both ways once first, untimed: the figures are then a warm process's")  # fmt: skip
     args = ap.parse_args(argv)
 
     from jaxgrasp._jax import enable_compilation_cache
@@ -221,6 +225,16 @@ def main(argv=None) -> int:
         _profile(spent, phase)
     walls: dict = {"without": 0.0, "with": 0.0}
     rows, checks, load = [], [], []
+    if args.warmup:  # the process's compilations and first calls, not counted
+        phase[0] = "off"
+        t0 = time.perf_counter()
+        for spec in specs:
+            for o in (off, on):
+                try:
+                    P._part_grasps(hand, spec, o, [])
+                except ValueError:
+                    break
+        print(f"warm-up (every part both ways, untimed): {time.perf_counter() - t0:.1f} s", flush=True)
     for n, spec in enumerate(specs):
         load.append(os.getloadavg()[0])
         before = []

@@ -51,6 +51,8 @@ __all__ = [
     "branch_clearance",
     "free_branches",
     "raster_valid",
+    "rasters_valid",
+    "RasterJob",
 ]
 
 #: Sample points along the four capsule segments (link 2, link 3, links 4-5, pad holder),
@@ -435,56 +437,110 @@ def raster_valid(hand: Hand, i: int, X, Z, y_h, n_h, R_hm, c_m, collision: Colli
     :func:`finger_clearance`, computed with the bound above for every branch at once, then
     exactly branch by branch for the cells no branch has cleared yet. stats: if given,
     "pairs", "bounded" (proved clear by the bound), "floor" (proved to collide by the exact
-    floor clearance) and "exact" are added."""
+    floor clearance) and "exact" are added. One raster of :func:`rasters_valid`."""
+    job = RasterJob(i, np.asarray(X, float), np.asarray(Z, float), float(y_h), np.asarray(n_h, float),
+                    np.asarray(R_hm, float), np.asarray(c_m, float))  # fmt: skip
+    return rasters_valid(hand, [job], collision, stats)[0]
+
+
+class RasterJob(NamedTuple):
+    """One raster of :func:`rasters_valid`: finger i, cells X (nx,) × Z (nz,) at height y_h
+    [m] in Σ_h, the contact's inward normal n_h (3,), the part's orientation R_hm (3, 3) and its
+    point c_m (3,) [m] that sits at the cell."""
+
+    finger: int
+    X: np.ndarray
+    Z: np.ndarray
+    y_h: float
+    n_h: np.ndarray
+    R_hm: np.ndarray
+    c_m: np.ndarray
+
+
+def rasters_valid(hand: Hand, jobs: list[RasterJob], collision: Collision, stats: dict | None = None) -> list:
+    """:func:`raster_valid` of several rasters (the reachable areas of every start of a
+    synthesis step), each kernel called once per stage over all of them: the rasters come a
+    few thousand IK-valid pairs and a few hundred representatives each, and checked one at a
+    time every call was padded (a representative batch of ~300 to 1,024) and paid its own
+    dispatch. Returns one (nx, nz) bool mask per job, each the same as the raster's alone."""
     from jaxgrasp.reach import _ik_raster_jit
 
-    X, Z = np.asarray(X, float), np.asarray(Z, float)
-    # host arrays into the jitted IK (jnp.asarray would compile a small program per shape)
-    q, ok = (np.asarray(a) for a in _ik_raster_jit(hand, i, X, Z, np.float64(y_h), np.asarray(n_h, float)))
-    nx, nz, B = ok.shape
-    R = np.asarray(R_hm, float)
-    off = R @ np.asarray(c_m, float)
     m, scene = float(collision.margin), collision.scene
-    valid = np.zeros((nx, nz), bool)
     k = RASTER_BLOCK
     count = {"pairs": 0, "bounded": 0, "floor": 0, "exact": 0}
-
-    def where(a, b):  # the part's position p_m when its point c_m is at cells (a, b)
-        return np.stack([X[a] - off[0], np.full(len(a), y_h - off[1]), Z[b] - off[2]], axis=1)
-
-    def rows(n):
-        return np.full(n, i, np.int32), np.broadcast_to(R, (n, 3, 3))
-
-    # The bound for every branch at once (two kernel calls per raster instead of two per
-    # branch); the exact check branch by branch, for the cells no branch has cleared yet.
-    ix, iz, br = np.nonzero(ok)
-    if len(ix):
+    valid, P = [], []  # per job: its mask and its IK-valid pairs
+    for j, w in enumerate(jobs):
+        # host arrays into the jitted IK (jnp.asarray would compile a small program per shape)
+        q, ok = (np.asarray(a) for a in _ik_raster_jit(hand, w.finger, w.X, w.Z, np.float64(w.y_h), w.n_h))
+        nx, nz, B = ok.shape
+        valid.append(np.zeros((nx, nz), bool))
+        off = w.R_hm @ w.c_m
+        ix, iz, br = np.nonzero(ok)
+        # the representative of a pair: its block's centre cell, the same branch, if IK-valid there
         rx, rz = np.minimum((ix // k) * k + k // 2, nx - 1), np.minimum((iz // k) * k + k // 2, nz - 1)
         has = ok[rx, rz, br]
         keys, inv = np.unique(((br * nx + rx) * nz + rz)[has], return_inverse=True)
         kb, ab = np.divmod(keys, nx * nz)
         a, b = np.divmod(ab, nz)
-        c_rep = np.full((len(ix), 4), -np.inf)  # no representative: no bound
-        x_rep = np.zeros((len(ix), len(_SEG), 3))
-        if len(keys):
-            fi, Rs = rows(len(keys))
-            c, x = _run(_rep_kernel, hand, (fi, q[a, b, kb], Rs, where(a, b)), scene)
-            c_rep[has], x_rep[has] = c[inv], x[inv]
-        fi, Rs = rows(len(ix))
-        lb, floor = _run(_bound_kernel, hand, (fi, q[ix, iz, br], where(ix, iz), x_rep, c_rep, Rs), scene)
-        good = (lb >= m + BOUND_TOL_M) & (floor >= m + BOUND_TOL_M)
-        bad = floor < m - BOUND_TOL_M  # exact: a pair below the floor margin collides whatever the part
-        valid[ix[good], iz[good]] = True
-        count["pairs"] += len(ix)
-        count["bounded"] += int(good.sum())
-        count["floor"] += int(bad.sum())
-        undecided = ~good & ~bad
-        for b_ in range(B):
-            j = np.flatnonzero(undecided & (br == b_) & ~valid[ix, iz])
-            if len(j):
-                part, fl = finger_clearance(hand, i, q[ix[j], iz[j], b_], R, where(ix[j], iz[j]), scene)
-                valid[ix[j], iz[j]] |= (part >= m) & (fl >= m)
-                count["exact"] += len(j)
+
+        def where(a, b, w=w, off=off):  # the part's position p_m when its point c_m is at cells (a, b)
+            return np.stack([w.X[a] - off[0], np.full(len(a), w.y_h - off[1]), w.Z[b] - off[2]], axis=1)
+
+        P.append({"ix": ix, "iz": iz, "br": br, "q": q[ix, iz, br], "p": where(ix, iz), "has": has, "inv": inv,
+                  "rep_q": q[a, b, kb], "rep_p": where(a, b), "B": B})  # fmt: skip
+    if not any(len(d["ix"]) for d in P):
+        return valid
+    # The pairs of every job as one batch (job j's rows, in order), their finger and orientation.
+    n_pairs = np.array([len(d["ix"]) for d in P])
+    n_reps = np.array([len(d["rep_q"]) for d in P])
+    job_of = np.repeat(np.arange(len(jobs)), n_pairs)
+    fingers = np.array([w.finger for w in jobs], np.int32)
+    R = np.stack([w.R_hm for w in jobs])
+    cat = lambda key: np.concatenate([d[key] for d in P])
+    ix, iz, br, q, p = cat("ix"), cat("iz"), cat("br"), cat("q"), cat("p")
+    # Representatives: one batch for every job.
+    rep_job = np.repeat(np.arange(len(jobs)), n_reps)
+    c_rep = np.full((len(ix), 4), -np.inf)  # no representative: no bound
+    rep_of = np.full(len(ix), -1)
+    base = np.concatenate([[0], np.cumsum(n_reps)[:-1]])
+    has = cat("has")
+    rep_of[has] = np.concatenate([d["inv"] + base[j] for j, d in enumerate(P)])
+    if len(rep_job):
+        c, x = _run(_rep_kernel, hand, (fingers[rep_job], cat("rep_q"), R[rep_job], cat("rep_p")), scene)
+        c_rep[has] = c[rep_of[has]]
+    else:
+        x = np.zeros((0, len(_SEG), 3))
+    # The bound, in slices of one kernel call each (the representative's points gathered per
+    # slice: the whole batch's would be ~1.4 kB a pair).
+    lb, floor = np.empty(len(ix)), np.empty(len(ix))
+    for lo in range(0, len(ix), MAX_CHUNK):
+        sl = slice(lo, lo + MAX_CHUNK)
+        r = rep_of[sl]
+        x_rep = np.where((r >= 0)[:, None, None], x[np.maximum(r, 0)], 0.0) if len(x) else np.zeros((len(r), len(_SEG), 3))
+        lb[sl], floor[sl] = _run(_bound_kernel, hand, (fingers[job_of[sl]], q[sl], p[sl], x_rep, c_rep[sl],
+                                                       R[job_of[sl]]), scene)  # fmt: skip
+    good = (lb >= m + BOUND_TOL_M) & (floor >= m + BOUND_TOL_M)
+    bad = floor < m - BOUND_TOL_M  # exact: a pair below the floor margin collides whatever the part
+    # Every job's mask in one flat array (views of it are returned): cell c of job j is at
+    # start[j] + c.
+    sizes = np.array([v.size for v in valid])
+    start = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    flat = np.zeros(int(sizes.sum()), bool)
+    nz_of = np.array([len(w.Z) for w in jobs])
+    cell = start[job_of] + ix * nz_of[job_of] + iz
+    flat[cell[good]] = True
+    count["pairs"] += len(ix)
+    count["bounded"] += int(good.sum())
+    count["floor"] += int(bad.sum())
+    undecided = ~good & ~bad
+    # Exactly, branch by branch over every job, for the cells no branch has cleared yet.
+    for b_ in range(max(d["B"] for d in P)):
+        sel = np.flatnonzero(undecided & (br == b_) & ~flat[cell])
+        if len(sel):
+            part, fl = _run(_fingers_kernel, hand, (fingers[job_of[sel]], q[sel], R[job_of[sel]], p[sel]), scene)
+            flat[cell[sel]] |= (part >= m) & (fl >= m)
+            count["exact"] += len(sel)
+    valid = [flat[a : a + n].reshape(v.shape) for a, n, v in zip(start, sizes, valid)]
     if stats is not None:
         for name, v in count.items():
             stats[name] = stats.get(name, 0) + v

@@ -103,6 +103,57 @@ def rectangles(valid: np.ndarray, widths=WIDTHS, min_cells: int = 1) -> np.ndarr
     return np.array(out, dtype=np.int64).reshape(-1, 4)
 
 
+class RasterWindow(NamedTuple):
+    """Where finger i's raster is evaluated around one contact (:func:`raster_window`).
+
+    X (nx,), Z (nz,) : the cell centres in Σ_h [m] (nx, nz multiples of 32); y_h : the
+    contact's height [m]; n_h (3,) its inward normal; shift (2,) as :class:`ReachArea`.
+    """
+
+    finger: int
+    X: np.ndarray
+    Z: np.ndarray
+    y_h: float
+    n_h: np.ndarray
+    shift: np.ndarray
+
+
+def raster_window(
+    hand: Hand, i: int, contact_h, normal_h, half_width: float = 0.06, step: float = 0.001, q1: float = 0.0
+) -> RasterWindow:
+    """The raster of finger i's reachable area (29) around a contact: see :func:`finger_area`."""
+    check_index("i", i, N_FINGERS)
+    c = as_float_array("contact_h", contact_h, (3,), batch=False)
+    n = as_float_array("normal_h", normal_h, (3,), batch=False)
+    check_normals("normal_h", n)
+    z_b = np.asarray(hand.R_h_i0)[i][:, 2]  # index on the host: eager indexing compiles
+    q1_max = float(np.asarray(hand.q_upper)[i, 0])
+    shift = np.array([z_b[0], z_b[2]]) if q1_max > 0 else np.zeros(2)
+    anchor = c[[0, 2]] - q1 * shift  # the contact in the q1 = 0 area
+    lo = c[[0, 2]] - half_width + np.minimum(0.0, -shift * q1_max)
+    hi = c[[0, 2]] + half_width + np.maximum(0.0, -shift * q1_max)
+    lo = anchor - np.ceil((anchor - lo) / step - 1e-9) * step
+    nx = int(np.ceil((hi[0] - lo[0]) / step - 1e-9)) + 1
+    nz = int(np.ceil((hi[1] - lo[1]) / step - 1e-9)) + 1
+    # Bucket the raster shape (fewer compilations): round up to a multiple of 32 cells.
+    nx, nz = -(-nx // 32) * 32, -(-nz // 32) * 32
+    return RasterWindow(int(i), lo[0] + step * np.arange(nx), lo[1] + step * np.arange(nz), float(c[1]), n, shift)
+
+
+def ik_valid(hand: Hand, w: RasterWindow) -> np.ndarray:
+    """The window's IK mask (nx, nz) bool: some branch reaches the cell (q1 = 0)."""
+    # host arrays into the jitted raster: no eager programs
+    return np.asarray(_valid_raster_jit(hand, np.int32(w.finger), w.X, w.Z, np.float64(w.y_h), w.n_h))
+
+
+def area_from_raster(w: RasterWindow, valid: np.ndarray) -> ReachArea:
+    """The rectangles covering a window's valid cells (nx, nz) bool."""
+    idx = rectangles(valid)
+    X, Z = w.X, w.Z
+    boxes = np.stack([X[idx[:, 0]], X[idx[:, 1]], Z[idx[:, 2]], Z[idx[:, 3]]], axis=1) if len(idx) else np.zeros((0, 4))
+    return ReachArea(boxes, w.shift, (X, Z, valid))
+
+
 def finger_area(
     hand: Hand,
     i: int,
@@ -128,44 +179,26 @@ def finger_area(
     reachable only through a collision. (At q_i1 > 0 the links past the slide and the part
     move together by q_i1 along z_b, so the q1 = 0 check holds for the shifted area.)
     raster : optional ``f(X (nx,), Z (nz,), y_h, n_h) -> (nx, nz) bool``, the whole raster's
-    validity at once in place of the IK mask and ``cell_clear`` (the synthesis passes
-    :func:`jaxgrasp.collision.raster_valid`, the same mask as ``cell_clear`` computed faster).
+    validity at once in place of the IK mask and ``cell_clear`` (for example
+    :func:`jaxgrasp.collision.raster_valid`, the same mask as ``cell_clear`` computed faster;
+    the synthesis checks the rasters of all its starts at once, :func:`jaxgrasp.collision.rasters_valid`).
     """
-    check_index("i", i, N_FINGERS)
-    c = as_float_array("contact_h", contact_h, (3,), batch=False)
-    n = as_float_array("normal_h", normal_h, (3,), batch=False)
-    check_normals("normal_h", n)
-    z_b = np.asarray(hand.R_h_i0)[i][:, 2]  # index on the host: eager indexing compiles
-    q1_max = float(np.asarray(hand.q_upper)[i, 0])
-    shift = np.array([z_b[0], z_b[2]]) if q1_max > 0 else np.zeros(2)
-    anchor = c[[0, 2]] - q1 * shift  # the contact in the q1 = 0 area
-    lo = c[[0, 2]] - half_width + np.minimum(0.0, -shift * q1_max)
-    hi = c[[0, 2]] + half_width + np.maximum(0.0, -shift * q1_max)
-    lo = anchor - np.ceil((anchor - lo) / step - 1e-9) * step
-    nx = int(np.ceil((hi[0] - lo[0]) / step - 1e-9)) + 1
-    nz = int(np.ceil((hi[1] - lo[1]) / step - 1e-9)) + 1
-    # Bucket the raster shape (fewer compilations): round up to a multiple of 32 cells.
-    nx, nz = -(-nx // 32) * 32, -(-nz // 32) * 32
-    X = lo[0] + step * np.arange(nx)
-    Z = lo[1] + step * np.arange(nz)
+    w = raster_window(hand, i, contact_h, normal_h, half_width, step, q1)
+    X, Z = w.X, w.Z
     if raster is not None:
-        valid = np.asarray(raster(X, Z, float(c[1]), n), bool)
+        valid = np.asarray(raster(X, Z, w.y_h, w.n_h), bool)
     elif cell_clear is None:
-        valid = np.asarray(
-            _valid_raster_jit(hand, np.int32(i), X, Z, c[1], n)  # host arrays: no eager programs
-        )
+        valid = ik_valid(hand, w)
     else:
-        q, ok = (np.asarray(a) for a in _ik_raster_jit(hand, np.int32(i), X, Z, c[1], n))
+        q, ok = (np.asarray(a) for a in _ik_raster_jit(hand, np.int32(i), X, Z, np.float64(w.y_h), w.n_h))
         # branch by branch, only for the cells no earlier branch has cleared: a cell needs one
         valid = np.zeros(ok.shape[:2], bool)
         for br in range(ok.shape[2]):
             ix, iz = np.nonzero(ok[:, :, br] & ~valid)
             if len(ix):
-                cells = np.stack([X[ix], np.full(len(ix), c[1]), Z[iz]], axis=1)
+                cells = np.stack([X[ix], np.full(len(ix), w.y_h), Z[iz]], axis=1)
                 valid[ix, iz] = cell_clear(cells, q[ix, iz, br])
-    idx = rectangles(valid)
-    boxes = np.stack([X[idx[:, 0]], X[idx[:, 1]], Z[idx[:, 2]], Z[idx[:, 3]]], axis=1) if len(idx) else np.zeros((0, 4))
-    return ReachArea(boxes, shift, (X, Z, valid))
+    return area_from_raster(w, valid)
 
 
 def box_rows(box: np.ndarray, shift: np.ndarray, finger: int, offset_xz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -421,11 +421,11 @@ class _Problem:
         fc = _constraints(self.hand, ch, nh, qs, self.obj.mu, self.opt.K, self.opt.mode)
         return fc if self.collision is None else _collision_free(self.hand, fc, R, pm, self.collision)
 
-    def raster(self, i: int, R, c_m, X, Z, y_h, n_h) -> np.ndarray:
-        """A reachable-area raster (X (nx,), Z (nz,) at height y_h, normal n_h in Σ_h) of finger i
-        whose cells are valid when the finger also clears the part (its point c_m at the cell,
-        orientation R) and the floor (:func:`jaxgrasp.collision.raster_valid`)."""
-        return CL.raster_valid(self.hand, i, X, Z, y_h, n_h, R, c_m, self.collision, self.raster_stats)
+    def rasters(self, jobs: list) -> list:
+        """Reachable-area rasters (:class:`jaxgrasp.collision.RasterJob`) whose cells are valid
+        when the finger also clears the part (its point c_m at the cell, orientation R) and the
+        floor (:func:`jaxgrasp.collision.rasters_valid`)."""
+        return CL.rasters_valid(self.hand, jobs, self.collision, self.raster_stats)
 
     def tick(self, stage: str, t0: float) -> float:
         t = time.perf_counter()
@@ -434,25 +434,53 @@ class _Problem:
 
 
 def _areas(pb: _Problem, s: _Start) -> list:
-    """The four reachable areas (29) of a start's contacts.
+    """The four reachable areas (29) of a start's contacts (:func:`_areas_of` of one start)."""
+    return _areas_of(pb, [s])[0]
+
+
+def _areas_of(pb: _Problem, starts: list[_Start]) -> list[list]:
+    """The four reachable areas (29) of each start's contacts.
 
     A finger's area depends on its contact point, the orientation and the height only (the
     object position just places the raster window), so areas are cached per (finger, point,
     R, p_y) and reused while the cached raster still covers the contact: starts share their
-    first contacts, and a single-finger move of (45) changes one area of four."""
-    ch, nh, _, _ = pb.place(s.idx[None], s.R[None], np.array([s.p_y]), s.x[None])
-    q1 = [s.x[2], s.x[3], 0.0, 0.0]
-    off = _offsets(pb, s)
-    out = []
-    for i in range(4):
-        key = (i, int(s.idx[i]), s.R.tobytes(), float(s.p_y))
-        area = pb.area_cache.get(key)
-        if area is None or reach.containing(area, i, s.x, off[i]).size == 0:
-            raster = None if pb.collision is None else functools.partial(pb.raster, i, s.R, pb.obj.points[s.idx[i]])
-            area = reach.finger_area(pb.hand, i, ch[0, i], nh[0, i], pb.opt.reach_half_width, pb.opt.reach_step, q1[i],
-                                     raster=raster)  # fmt: skip
-            pb.area_cache[key] = area
-        out.append(area)
+    first contacts, and a single-finger move of (45) changes one area of four. The rasters
+    the starts need are built together (with the collision check, one
+    :func:`jaxgrasp.collision.rasters_valid` call), in rounds that give each start the area
+    it would get if the starts were served one after another: a start whose key another start
+    of the round is building waits for that area and reuses it if it covers its contact."""
+    ch, nh, _, _ = pb.place(np.stack([s.idx for s in starts]), np.stack([s.R for s in starts]),
+                            np.array([s.p_y for s in starts]), np.stack([s.x for s in starts]))  # fmt: skip
+    out = [[None] * 4 for _ in starts]
+    pending = [(k, i) for k in range(len(starts)) for i in range(4)]
+    while pending:
+        build, wait = {}, []  # key -> (start, finger) building it; the (start, finger) waiting
+        for k, i in pending:
+            s = starts[k]
+            key = (i, int(s.idx[i]), s.R.tobytes(), float(s.p_y))
+            if key in build:  # served after it, as it would be one start after another
+                wait.append((k, i))
+                continue
+            area = pb.area_cache.get(key)
+            if area is not None and reach.containing(area, i, s.x, _offsets(pb, s)[i]).size:
+                out[k][i] = area
+            else:
+                build[key] = (k, i)
+        windows = []
+        for key, (k, i) in build.items():
+            s = starts[k]
+            q1 = (s.x[2], s.x[3], 0.0, 0.0)[i]
+            windows.append(reach.raster_window(pb.hand, i, ch[k, i], nh[k, i], pb.opt.reach_half_width,
+                                               pb.opt.reach_step, q1))  # fmt: skip
+        if pb.collision is None:
+            valids = [reach.ik_valid(pb.hand, w) for w in windows]
+        else:
+            jobs = [CL.RasterJob(i, w.X, w.Z, w.y_h, w.n_h, starts[k].R, pb.obj.points[starts[k].idx[i]])
+                    for (k, i), w in zip(build.values(), windows)]  # fmt: skip
+            valids = pb.rasters(jobs)
+        for (key, (k, i)), w, v in zip(build.items(), windows, valids):
+            pb.area_cache[key] = out[k][i] = reach.area_from_raster(w, v)
+        pending = wait
     return out
 
 
@@ -478,9 +506,10 @@ def _gradient_ascent(pb: _Problem, starts: list[_Start]) -> None:
     """Problem (44) for a batch of starts, in place: projected gradient with backtracking."""
     opt = pb.opt
     active = [s for s in starts if np.isfinite(s.V)]
-    for s in active:
-        if s.areas is None:
-            s.areas = _areas(pb, s)
+    todo = [s for s in active if s.areas is None]
+    if todo:
+        for s, areas in zip(todo, _areas_of(pb, todo)):
+            s.areas = areas
     step = {id(s): opt.pg_step_m for s in active}
     for _ in range(opt.pg_iters):
         active = [s for s in active if step[id(s)] >= opt.pg_min_step_m]

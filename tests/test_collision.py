@@ -273,6 +273,40 @@ def test_raster_bound_matches_the_exact_cell_check(sleeve, finger, height, hits)
         assert v_ref.sum() > 0 and stats["bounded"] > 0.6 * stats["pairs"]
 
 
+def test_rasters_checked_together_match_each_raster_alone(sleeve):
+    """collision.rasters_valid (the synthesis's rasters of all starts in one batch per stage)
+    gives each raster the mask of its exact per-(cell, branch) check, whatever it is batched
+    with: four fingers, contacts at four heights (part, floor and free cases), one call."""
+    from jaxgrasp import reach
+    from jaxgrasp.kinematics import finger_fk_hand
+    from pipeline.candidates import PUSH, R_HW
+
+    m, floor, scene = sleeve
+    geo = _geometry(m, 3000)
+    N = geo["normals"] @ R_HW.T
+    h = geo["points"] @ floor[0] - floor[1]
+    coll = CL.Collision(scene, 0.003)
+    jobs, refs = [], []
+    for finger, height in ((0, 0.09), (1, 0.115), (2, 0.004), (3, 0.03)):
+        j = int(np.argmin(np.where(N @ PUSH[finger] > 0.9, np.abs(h - height), np.inf)))
+        pad = np.asarray(finger_fk_hand(HAND, finger, np.asarray(HAND.q_nominal)[finger]))
+        w = reach.raster_window(HAND, finger, pad, N[j])
+        jobs.append(CL.RasterJob(finger, w.X, w.Z, w.y_h, w.n_h, R_HW, geo["points"][j]))
+
+        def naive(cells_h, q, finger=finger, j=j):
+            part, fl = CL.finger_clearance(HAND, finger, q, R_HW, cells_h - R_HW @ geo["points"][j], scene)
+            return (part >= coll.margin) & (fl >= coll.margin)
+
+        refs.append(reach.finger_area(HAND, finger, pad, N[j], cell_clear=naive).grid[2])
+    stats: dict = {}
+    together = CL.rasters_valid(HAND, jobs, coll, stats)
+    assert len(together) == len(jobs)
+    for job, v, ref in zip(jobs, together, refs):
+        np.testing.assert_array_equal(v, ref)
+        np.testing.assert_array_equal(CL.raster_valid(HAND, *job, collision=coll), ref)
+    assert sum(v.any() for v in together) == 3 and stats["pairs"] > stats["bounded"] > 0
+
+
 # --------------------------------------------------------------------------- bad hand files
 
 
