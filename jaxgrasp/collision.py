@@ -469,7 +469,7 @@ def rasters_valid(hand: Hand, jobs: list[RasterJob], collision: Collision, stats
     k = RASTER_BLOCK
     count = {"pairs": 0, "bounded": 0, "floor": 0, "exact": 0}
     valid, P = [], []  # per job: its mask and its IK-valid pairs
-    for j, w in enumerate(jobs):
+    for w in jobs:
         # host arrays into the jitted IK (jnp.asarray would compile a small program per shape)
         q, ok = (np.asarray(a) for a in _ik_raster_jit(hand, w.finger, w.X, w.Z, np.float64(w.y_h), w.n_h))
         nx, nz, B = ok.shape
@@ -516,7 +516,9 @@ def rasters_valid(hand: Hand, jobs: list[RasterJob], collision: Collision, stats
     for lo in range(0, len(ix), MAX_CHUNK):
         sl = slice(lo, lo + MAX_CHUNK)
         r = rep_of[sl]
-        x_rep = np.where((r >= 0)[:, None, None], x[np.maximum(r, 0)], 0.0) if len(x) else np.zeros((len(r), len(_SEG), 3))
+        x_rep = (
+            np.where((r >= 0)[:, None, None], x[np.maximum(r, 0)], 0.0) if len(x) else np.zeros((len(r), len(_SEG), 3))
+        )
         lb[sl], floor[sl] = _run(_bound_kernel, hand, (fingers[job_of[sl]], q[sl], p[sl], x_rep, c_rep[sl],
                                                        R[job_of[sl]]), scene)  # fmt: skip
     good = (lb >= m + BOUND_TOL_M) & (floor >= m + BOUND_TOL_M)

@@ -467,7 +467,7 @@ def _areas_of(pb: _Problem, starts: list[_Start]) -> list[list]:
             else:
                 build[key] = (k, i)
         windows = []
-        for key, (k, i) in build.items():
+        for k, i in build.values():
             s = starts[k]
             q1 = (s.x[2], s.x[3], 0.0, 0.0)[i]
             windows.append(reach.raster_window(pb.hand, i, ch[k, i], nh[k, i], pb.opt.reach_half_width,
