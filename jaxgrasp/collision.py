@@ -384,11 +384,15 @@ def finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene) -> tupl
 # box is firmly nonexpansive: 2 overall). So one representative pair per block of
 # RASTER_BLOCK² cells (its centre, same branch) gives, per capsule k, a bound for every pair
 # of the block: min_j (lookup(x_j) - r_j) >= min_j (lookup(x_rep,j) - r_j) - 2·max_j |x_j - x_rep,j|
-# over the capsule's samples j. It needs the pair's points (FK, no lookup) and the
-# representative's points and four clearances (computed once per block); where it proves
-# the pair clear, no lookup of its own is made, and the floor clearance (linear in the
-# points) is exact anyway. Only the pairs neither decides are checked exactly, so the result
-# is the exact check's, cell for cell (tests/test_collision.py).
+# over the capsule's samples j. A capsule's samples are fixed convex combinations of its two
+# ends (the pad holder's up to the patch boundary, a fixed fraction of its constant length),
+# so x_j - x_rep,j is an affine function of the sample's t and its norm is largest at an end:
+# max_j |x_j - x_rep,j| is the larger of the two ends' displacements, and the floor clearance
+# (affine in the points) is smallest at an end. So the bound and the exact floor clearance
+# need only the pair's five capsule ends (FK, no lookup) and the representative's ends and
+# four clearances (computed once per block); where it proves the pair clear, no lookup of its
+# own is made. Only the pairs neither decides are checked exactly, so the result is the exact
+# check's, cell for cell (tests/test_collision.py).
 
 #: Cells per side of a raster block with one representative pair per branch (its centre).
 RASTER_BLOCK = 4
@@ -399,28 +403,36 @@ BOUND_TOL_M = 1e-9
 _SEG_SLICES = tuple(slice(int(a), int(b)) for a, b in zip(np.cumsum((0,) + SAMPLES[:-1]), np.cumsum(SAMPLES)))
 
 
-def _points_m(hand: Hand, i: int, q, R_hm, p_m):
-    x_h, r, _, _ = _samples(hand, i, q)
-    return (x_h - p_m) @ R_hm, r
+def _ends_m(hand: Hand, i: int, q, R_hm, p_m):
+    """The five capsule ends (5, 3) in Σ_m [m]: capsule k spans ends k and k + 1 (the pad
+    holder's end is the patch boundary, where :func:`_samples` stops)."""
+    pts = _links_h(hand, i, q)  # (6, 3)
+    hold = pts[5] - pts[4]
+    L = jnp.sqrt(jnp.sum(hold * hold))
+    t_max = jnp.clip(1.0 - hand.pad_patch[i] / jnp.where(L > 0, L, 1.0), 0.0, 1.0)
+    ends = jnp.concatenate([pts[1:5], (pts[4] + t_max * hold)[None]])
+    return (ends - p_m) @ R_hm
 
 
 def _rep_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
     """A representative pair's part clearance per capsule (4,) [m], over all its samples (the
-    pad patch included: a lower bound of the patch-exempt value), and its sample points (S, 3)
+    pad patch included: a lower bound of the patch-exempt value), and its capsule ends (5, 3)
     in Σ_m (for its block's bounds)."""
-    x_m, r = _points_m(hand, i, q, R_hm, p_m)
-    c = sdf_lookup(scene, x_m) - r
-    return jnp.stack([jnp.min(c[sl]) for sl in _SEG_SLICES]), x_m
+    x_h, r, _, _ = _samples(hand, i, q)
+    c = sdf_lookup(scene, (x_h - p_m) @ R_hm) - r
+    return jnp.stack([jnp.min(c[sl]) for sl in _SEG_SLICES]), _ends_m(hand, i, q, R_hm, p_m)
 
 
-def _bounded(hand: Hand, i: int, q, p_m, x_r, c_rep, R_hm, scene: PartScene):
-    """A lower bound of a pair's part clearance from its representative's sample points x_r
-    (S, 3) in Σ_m and clearances c_rep (4,), and the pair's exact floor clearance [m]: no
-    distance lookup."""
-    x_m, r = _points_m(hand, i, q, R_hm, p_m)
-    d = jnp.sqrt(jnp.sum((x_m - x_r) ** 2, axis=-1))
-    lb = jnp.min(jnp.stack([c_rep[k] - SDF_LIPSCHITZ * jnp.max(d[sl]) for k, sl in enumerate(_SEG_SLICES)]))
-    return lb, jnp.min(x_m @ scene.floor_n - scene.floor_h - r)
+def _bounded(hand: Hand, i: int, q, p_m, e_r, c_rep, R_hm, scene: PartScene):
+    """A lower bound of a pair's part clearance from its representative's capsule ends e_r
+    (5, 3) in Σ_m and clearances c_rep (4,), and the pair's exact floor clearance [m]: no
+    distance lookup, five points of FK."""
+    e = _ends_m(hand, i, q, R_hm, p_m)
+    d = jnp.sqrt(jnp.sum((e - e_r) ** 2, axis=-1))  # (5,)
+    r = hand.link_radius[i]
+    lb = jnp.min(c_rep - SDF_LIPSCHITZ * jnp.maximum(d[:-1], d[1:]))
+    h = e @ scene.floor_n - scene.floor_h
+    return lb, jnp.min(jnp.minimum(h[:-1], h[1:]) - r)
 
 
 _rep_kernel = jax.jit(jax.vmap(_rep_clearance, in_axes=(None, 0, 0, 0, 0, None)))
@@ -509,18 +521,10 @@ def rasters_valid(hand: Hand, jobs: list[RasterJob], collision: Collision, stats
         c, x = _run(_rep_kernel, hand, (fingers[rep_job], cat("rep_q"), R[rep_job], cat("rep_p")), scene)
         c_rep[has] = c[rep_of[has]]
     else:
-        x = np.zeros((0, len(_SEG), 3))
-    # The bound, in slices of one kernel call each (the representative's points gathered per
-    # slice: the whole batch's would be ~1.4 kB a pair).
-    lb, floor = np.empty(len(ix)), np.empty(len(ix))
-    for lo in range(0, len(ix), MAX_CHUNK):
-        sl = slice(lo, lo + MAX_CHUNK)
-        r = rep_of[sl]
-        x_rep = (
-            np.where((r >= 0)[:, None, None], x[np.maximum(r, 0)], 0.0) if len(x) else np.zeros((len(r), len(_SEG), 3))
-        )
-        lb[sl], floor[sl] = _run(_bound_kernel, hand, (fingers[job_of[sl]], q[sl], p[sl], x_rep, c_rep[sl],
-                                                       R[job_of[sl]]), scene)  # fmt: skip
+        x = np.zeros((0, 5, 3))
+    # The bound for every pair (a pair without a representative gets c_rep = -inf: no bound).
+    e_rep = x[np.maximum(rep_of, 0)] if len(x) else np.zeros((len(ix), 5, 3))
+    lb, floor = _run(_bound_kernel, hand, (fingers[job_of], q, p, e_rep, c_rep, R[job_of]), scene)
     good = (lb >= m + BOUND_TOL_M) & (floor >= m + BOUND_TOL_M)
     bad = floor < m - BOUND_TOL_M  # exact: a pair below the floor margin collides whatever the part
     # Every job's mask in one flat array (views of it are returned): cell c of job j is at
