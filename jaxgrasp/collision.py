@@ -46,6 +46,7 @@ __all__ = [
     "finger_links",
     "finger_capsules",
     "sdf_lookup",
+    "sdf_lipschitz",
     "capsule_samples",
     "grasp_clearance",
     "branch_clearance",
@@ -80,6 +81,8 @@ class PartScene(NamedTuple):
               [m]: a point's height above the floor is ``floor_n · x_m - floor_h``
     points  : (P, 3) surface samples in Σ_m [m] (the box checks)
     radius  : () the part's radius about the origin of Σ_m (its centre of mass) [m]
+    lipschitz : () a Lipschitz constant of :func:`sdf_lookup` over this grid (2 for a true
+              distance field, more where the values change faster: the raster bound uses it)
     """
 
     values: jax.Array
@@ -90,6 +93,7 @@ class PartScene(NamedTuple):
     floor_h: jax.Array
     points: jax.Array
     radius: jax.Array
+    lipschitz: jax.Array
 
 
 # --------------------------------------------------------------------------- link chain
@@ -173,6 +177,22 @@ def sdf_lookup(scene: PartScene, x_m):
                 )
                 v = v + w * scene.values[idx]
     return v + out
+
+
+def sdf_lipschitz(grid: np.ndarray, spacing: float) -> float:
+    """A Lipschitz constant of :func:`jaxgrasp.collision.sdf_lookup` over a grid (nx, ny, nz).
+
+    Trilinear interpolation changes along an axis at most as fast as the grid's steepest edge
+    along it (slope s = max |Δv| / spacing, 1 for a distance field), so inside the grid its
+    gradient is at most sqrt(3)·s; outside, the lookup adds the distance to the grid, and the
+    projection onto the grid box being firmly nonexpansive, the two add up to sqrt(3 s² + 1):
+    2 for a true distance field. A field with sign errors (a free surface's nearest-sample
+    sign, a mesh the ray parity misreads) has steeper edges, and its constant says so: the
+    raster bound (:data:`jaxgrasp.collision.RASTER_BLOCK`) relies on it. With room for
+    rounding."""
+    s = max([float(np.abs(np.diff(grid, axis=a)).max()) for a in range(3) if grid.shape[a] > 1], default=0.0)
+    s = max(1.0, s / spacing)
+    return float(np.sqrt(3.0 * s * s + 1.0) * (1.0 + 1e-6))
 
 
 def _box_sdf(x, centre, half):
@@ -379,11 +399,11 @@ def finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene) -> tupl
 # against the part placed at the cell) is exact and costs a full distance lookup (8 grid
 # values) at every sample point of every pair. Most pairs are far from any collision, and a
 # pair's sample points are close to those of the same branch at a nearby cell. The lookup is
-# Lipschitz (trilinear interpolation of a 1-Lipschitz grid: |∂/∂x_k| <= 1 per axis, sqrt(3)
-# inside the grid; outside it adds the distance to the grid, and the projection onto the grid
-# box is firmly nonexpansive: 2 overall). So one representative pair per block of
-# RASTER_BLOCK² cells (its centre, same branch) gives, per capsule k, a bound for every pair
-# of the block: min_j (lookup(x_j) - r_j) >= min_j (lookup(x_rep,j) - r_j) - 2·max_j |x_j - x_rep,j|
+# Lipschitz with the constant L = ``scene.lipschitz`` (:func:`sdf_lipschitz`:
+# 2 for a true distance field, measured on each part's grid, since a field with sign errors
+# is steeper). So one representative pair per block of RASTER_BLOCK² cells (its centre, same
+# branch) gives, per capsule k, a bound for every pair of the block:
+# min_j (lookup(x_j) - r_j) >= min_j (lookup(x_rep,j) - r_j) - L·max_j |x_j - x_rep,j|
 # over the capsule's samples j. A capsule's samples are fixed convex combinations of its two
 # ends (the pad holder's up to the patch boundary, a fixed fraction of its constant length),
 # so x_j - x_rep,j is an affine function of the sample's t and its norm is largest at an end:
@@ -396,8 +416,6 @@ def finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene) -> tupl
 
 #: Cells per side of a raster block with one representative pair per branch (its centre).
 RASTER_BLOCK = 4
-#: Lipschitz constant of :func:`sdf_lookup` (2, see above) with room for the float32 grid.
-SDF_LIPSCHITZ = 2.0 * (1.0 + 1e-6)
 #: A bound decides a pair only with this much to spare [m] (the exact kernel rounds differently).
 BOUND_TOL_M = 1e-9
 _SEG_SLICES = tuple(slice(int(a), int(b)) for a, b in zip(np.cumsum((0,) + SAMPLES[:-1]), np.cumsum(SAMPLES)))
@@ -430,7 +448,7 @@ def _bounded(hand: Hand, i: int, q, p_m, e_r, c_rep, R_hm, scene: PartScene):
     e = _ends_m(hand, i, q, R_hm, p_m)
     d = jnp.sqrt(jnp.sum((e - e_r) ** 2, axis=-1))  # (5,)
     r = hand.link_radius[i]
-    lb = jnp.min(c_rep - SDF_LIPSCHITZ * jnp.maximum(d[:-1], d[1:]))
+    lb = jnp.min(c_rep - scene.lipschitz * jnp.maximum(d[:-1], d[1:]))
     h = e @ scene.floor_n - scene.floor_h
     return lb, jnp.min(jnp.minimum(h[:-1], h[1:]) - r)
 

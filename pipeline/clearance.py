@@ -39,12 +39,34 @@ def _grid(lo: np.ndarray, hi: np.ndarray, spacing: float, pad: float):
 
 
 def mesh_sdf(vertices, faces, query) -> np.ndarray:
-    """Exact signed distance (Q,) [m] of query points (Q, 3) to a closed mesh, positive outside."""
-    import open3d as o3d
+    """Exact signed distance (Q,) [m] of query points (Q, 3) to a closed mesh, positive outside.
 
+    A mesh of several closed bodies (an assembly exported as one file: trimesh's ``box.STL`` is
+    ten touching and overlapping panels) is the union of its bodies: one ray parity over every
+    face is wrong inside two bodies and where bodies share faces (on that file, grid points up
+    to 46 mm from any face were signed inside, and the field was no longer 1-Lipschitz). There
+    the sign is "inside some body" (each body's own parity, three rays), and the distance is
+    to the nearest face of any body: exact outside the union, and inside it at most the depth
+    (a face inside the union is nearer than its boundary), the safe side for a clearance."""
+    import open3d as o3d
+    import trimesh
+
+    V, F = np.asarray(vertices, np.float32), np.asarray(faces, np.int64)
+    Q = o3d.core.Tensor(np.asarray(query, np.float32))
     sc = o3d.t.geometry.RaycastingScene()
-    sc.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
-    return sc.compute_signed_distance(o3d.core.Tensor(np.asarray(query, np.float32))).numpy().astype(float)
+    sc.add_triangles(o3d.core.Tensor(V), o3d.core.Tensor(F.astype(np.uint32)))
+    labels = trimesh.graph.connected_component_labels(
+        trimesh.Trimesh(np.asarray(vertices, float), F, process=False).face_adjacency, node_count=len(F)
+    )
+    if labels.max(initial=0) == 0:  # one body: its parity is right
+        return sc.compute_signed_distance(Q).numpy().astype(float)
+    inside = np.zeros(len(Q), bool)
+    for b in range(int(labels.max()) + 1):
+        body = o3d.t.geometry.RaycastingScene()
+        body.add_triangles(o3d.core.Tensor(V), o3d.core.Tensor(F[labels == b].astype(np.uint32)))
+        inside |= body.compute_occupancy(Q, nsamples=3).numpy() > 0.5
+    d = sc.compute_distance(Q).numpy().astype(float)
+    return np.where(inside, -d, d)
 
 
 def cloud_sdf(points, normals_in, query) -> np.ndarray:
@@ -69,13 +91,14 @@ def part_scene(
     """
     import jax
 
-    from jaxgrasp.collision import NO_FLOOR_M, PartScene
+    from jaxgrasp.collision import NO_FLOOR_M, PartScene, sdf_lipschitz
 
     pts, nrm = np.asarray(geometry["points"], float), np.asarray(geometry["normals"], float)
     mesh = geometry["kind"] == "mesh" and len(geometry["faces"])
     V = np.asarray(geometry["vertices"], float) if mesh else pts
     lo, dims, G = _grid(V.min(axis=0), V.max(axis=0), spacing, pad)
     vals = mesh_sdf(V, geometry["faces"], G) if mesh else cloud_sdf(pts, nrm, G)
+    lipschitz = sdf_lipschitz(vals.reshape(dims), spacing)
     # A power of two: bucket_size's multiples of 2048 above 4096 gave every part a length of its
     # own, and each length is a program of every clearance kernel (issue 15).
     L = max(1 << 16, 1 << (len(vals) - 1).bit_length())
@@ -85,7 +108,8 @@ def part_scene(
     n, h = (np.array([0.0, 0.0, 1.0]), -NO_FLOOR_M) if floor is None else (np.asarray(floor[0], float), float(floor[1]))
     radius = float(np.max(np.linalg.norm(V, axis=1)))
     # device_put of host arrays: jnp.asarray / jnp.float64 compile a small program per shape
-    leaves = (vals, np.asarray(dims, np.int32), lo, np.float64(spacing), n, np.float64(h), sub, np.float64(radius))
+    leaves = (vals, np.asarray(dims, np.int32), lo, np.float64(spacing), n, np.float64(h), sub, np.float64(radius),
+              np.float64(lipschitz))  # fmt: skip
     return PartScene(*jax.device_put([np.asarray(x) for x in leaves]))
 
 

@@ -94,6 +94,42 @@ def test_sdf_grid_agrees_with_trimesh(sleeve):
     assert out[0] > 0.4
 
 
+def _box_sd(x, centre, half):  # the exact signed distance to an axis-aligned box, > 0 outside
+    d = np.abs(x - centre) - half
+    return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(d.max(axis=-1), 0.0)
+
+
+def test_sdf_of_an_assembly_of_overlapping_bodies_is_their_union():
+    """A mesh of three closed boxes that overlap and share faces, concatenated (how an
+    assembly comes out of CAD): one ray parity over every face signs the overlaps outside;
+    the field is the union's, measured against the analytic union (min of the boxes' exact
+    signed distances): exact outside, inside never deeper than the union, and 1-Lipschitz."""
+    boxes = [
+        ((0.0, 0.0, 0.0), (0.03, 0.02, 0.01)),
+        ((0.02, 0.0, 0.0), (0.03, 0.02, 0.01)),  # overlapping
+        ((0.0, 0.0, 0.02), (0.03, 0.02, 0.01)),
+    ]  # fmt: skip  (shares the face z = 0.01)
+    parts = [trimesh.creation.box(2 * np.array(h), trimesh.transformations.translation_matrix(c)) for c, h in boxes]
+    m = trimesh.util.concatenate(parts)
+    assert len(m.split(only_watertight=False)) == 3
+    rng = np.random.default_rng(5)
+    q = rng.uniform(m.bounds[0] - 0.02, m.bounds[1] + 0.02, (4000, 3))
+    ref = np.min([_box_sd(q, np.array(c), np.array(h)) for c, h in boxes], axis=0)
+    got = CLR.mesh_sdf(m.vertices, m.faces, q)
+    out = ref > 1e-4
+    np.testing.assert_allclose(got[out], ref[out], atol=2e-7)  # float32 in Open3D
+    assert (got[ref < -1e-4] < 0).all()  # the overlaps (inside two boxes) are inside
+    assert (got[ref < 0] >= ref[ref < 0] - 2e-7).all()  # an internal face: shallower, never deeper
+    # the grid's measured constant: 2 for this field, larger for one with a sign error
+    scene = CLR.part_scene({"kind": "mesh", "vertices": m.vertices, "faces": m.faces,
+                            "points": m.vertices, "normals": -m.vertex_normals})  # fmt: skip
+    assert float(scene.lipschitz) == pytest.approx(2.0, abs=1e-5)
+    g = np.add.outer(np.add.outer(np.arange(8.0), np.arange(8.0)), np.arange(8.0)) * 0.001  # slope 1
+    assert CL.sdf_lipschitz(g, 0.001) == pytest.approx(2.0, abs=1e-5)
+    g[4, 4, 4] = -g[4, 4, 4]  # a sign error: an edge of slope 2·0.012/0.001 + 1 = 25
+    assert CL.sdf_lipschitz(g, 0.001) == pytest.approx(np.sqrt(3 * 25.0**2 + 1), rel=1e-5)
+
+
 def test_jax_clearance_against_numpy_reference(sleeve):
     m, floor, scene = sleeve
     R = np.eye(3)
