@@ -212,7 +212,8 @@ def independent_check(hand, records: list[dict], mesh, floors: dict, margin: flo
     stable pose (floors {pose: (n, h)}), and the capsules (issue 18's acceptance).
 
     Per record: "inside_m" the deepest centreline point farther than ``pad_exclusion`` from
-    the pad inside the part (trimesh signed distance, > 0 inside), "below_floor_m" the lowest
+    the pad inside the part (trimesh signed distance, > 0 inside; of the deepest body where the
+    mesh has several), "below_floor_m" the lowest
     link point under the floor (> 0 below), "capsule_m" the smallest capsule clearance (every
     1 mm, outside the pad patch), and "ok": inside <= tol, below <= tol, capsule >= margin - tol.
     """
@@ -220,6 +221,10 @@ def independent_check(hand, records: list[dict], mesh, floors: dict, margin: flo
 
     from jaxgrasp.collision import finger_links
 
+    # A mesh of several bodies is their union (as in mesh_sdf): trimesh's sign is one parity
+    # over every face, wrong inside two bodies, so each body is measured alone and the deepest
+    # counts (outside the union: the distance to the nearest body).
+    bodies = mesh.split(only_watertight=False) if mesh.body_count > 1 else [mesh]
     out = []
     for rec in records:
         j, R, p = record_pose(rec)
@@ -233,7 +238,7 @@ def independent_check(hand, records: list[dict], mesh, floors: dict, margin: flo
             seg_all.append(seg)
         P, r, dp = np.concatenate(P_all), np.concatenate(rad), np.concatenate(dpad)
         X = (P - p) @ R  # Σ_m
-        sd_in = trimesh.proximity.signed_distance(mesh, X)  # > 0 inside
+        sd_in = np.max([trimesh.proximity.signed_distance(b, X) for b in bodies], axis=0)  # > 0 inside
         far = dp > pad_exclusion
         patch = dp > np.repeat(np.asarray(hand.pad_patch), [len(s) for s in seg_all])
         inside = float(np.max(sd_in[far], initial=-np.inf))
