@@ -76,6 +76,34 @@ def _ik_raster(hand: Hand, i: int, X, Z, y_h, n_h):
 _ik_raster_jit = jax.jit(_ik_raster)
 
 
+def rectangles(valid: np.ndarray, widths=WIDTHS, min_cells: int = 1) -> np.ndarray:
+    """Cover the True cells of ``valid`` (nx, nz) by rectangles of cell indices.
+
+    For each width w, columns [k, k+w) (stride max(1, w/2)) are intersected and each run of
+    at least ``min_cells`` cells becomes a rectangle (kx0, kx1, kz0, kz1), inclusive. Every
+    cell of a rectangle is valid. Returns (P, 4) int, ordered by width, then k, then the run's
+    start (the order of :func:`_rectangles_loop`, the reference: the synthesis breaks ties by
+    index). All windows of one width at once: a window is valid where its column count of
+    valid cells (a cumulative sum along x) is w.
+    """
+    valid = np.asarray(valid, bool)
+    nx, nz = valid.shape
+    cs = np.concatenate([np.zeros((1, nz), np.int32), np.cumsum(valid, axis=0, dtype=np.int32)])
+    out = []
+    for w in widths:
+        if w > nx:
+            break
+        k = np.arange(0, nx - w + 1, max(1, w // 2))
+        col = (cs[k + w] - cs[k]) == w  # (K, nz)
+        d = np.diff(np.pad(col.astype(np.int8), ((0, 0), (1, 1))), axis=1)
+        row, lo = np.nonzero(d == 1)  # row-major: by k, then by the run's start
+        hi = np.nonzero(d == -1)[1] - 1
+        keep = hi - lo + 1 >= min_cells
+        kk = k[row[keep]]
+        out.append(np.stack([kk, kk + w - 1, lo[keep], hi[keep]], axis=1))
+    return np.concatenate(out).astype(np.int64).reshape(-1, 4) if out else np.zeros((0, 4), np.int64)
+
+
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Maximal runs [a, b] (inclusive) of True in a 1-D mask."""
     d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
@@ -83,13 +111,8 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(starts.tolist(), ends.tolist()))
 
 
-def rectangles(valid: np.ndarray, widths=WIDTHS, min_cells: int = 1) -> np.ndarray:
-    """Cover the True cells of ``valid`` (nx, nz) by rectangles of cell indices.
-
-    For each width w, columns [k, k+w) (stride max(1, w/2)) are intersected and each run of
-    at least ``min_cells`` cells becomes a rectangle (kx0, kx1, kz0, kz1), inclusive. Every
-    cell of a rectangle is valid. Returns (P, 4) int.
-    """
+def _rectangles_loop(valid: np.ndarray, widths=WIDTHS, min_cells: int = 1) -> np.ndarray:
+    """:func:`rectangles` window by window (the reference it is tested against)."""
     nx = valid.shape[0]
     out = []
     for w in widths:

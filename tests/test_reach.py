@@ -39,6 +39,22 @@ def test_rectangles_cover_exactly_the_valid_cells():
     assert np.array_equal(covered, valid)  # width-1 columns cover every valid cell
 
 
+def test_rectangles_match_the_window_by_window_loop(example3):
+    """The vectorized cover (all windows of a width at once) is the loop's, rectangle for
+    rectangle and in its order (the synthesis breaks ties by index): on real rasters (Example
+    3's four areas), random masks of several densities, and the edge cases."""
+    rng = np.random.default_rng(2)
+    masks = [a.grid[2] for a in example3[3]]
+    masks += [rng.random((64, 96)) < p for p in (0.05, 0.5, 0.95)]
+    masks += [np.zeros((32, 32), bool), np.ones((32, 64), bool), np.ones((1, 5), bool), np.ones((3, 1), bool)]
+    for m in masks:
+        for min_cells in (1, 3):
+            got, ref = reach.rectangles(m, min_cells=min_cells), reach._rectangles_loop(m, min_cells=min_cells)
+            assert got.dtype == ref.dtype and got.shape == ref.shape
+            np.testing.assert_array_equal(got, ref)
+    assert sum(len(reach.rectangles(m)) for m in masks[:4]) > 1000  # the real areas have many
+
+
 def test_area_corners_pass_the_exact_ik(example3):
     ch, nh, _, areas = example3
     rng = np.random.default_rng(1)
