@@ -398,6 +398,7 @@ class _Problem:
         self.n_evals = 0
         self.times: dict[str, float] = {}
         self.area_cache: dict = {}
+        self.neighbours: dict = {}  # (point, k) -> _neighbours
         self.raster_stats: dict = {}
 
     def place(self, idx, R, p_y, x):
@@ -554,7 +555,15 @@ def _gradient_ascent(pb: _Problem, starts: list[_Start]) -> None:
 
 def _neighbours(pb: _Problem, centre: int, k: int) -> np.ndarray:
     """Up to k points of 𝒞 within r_contact of point ``centre`` (33), spread out (farthest-point
-    order from the centre), the centre first."""
+    order from the centre), the centre first. Cached per (centre, k): the starts share
+    contacts, and every contact round asks again for the contacts it kept."""
+    key = (centre, k)
+    if key not in pb.neighbours:
+        pb.neighbours[key] = _farthest_points(pb, centre, k)
+    return pb.neighbours[key]
+
+
+def _farthest_points(pb: _Problem, centre: int, k: int) -> np.ndarray:
     P = pb.obj.points
     d = np.linalg.norm(P - P[centre], axis=1)
     near = np.flatnonzero(d <= pb.opt.r_contact)
