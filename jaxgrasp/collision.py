@@ -180,7 +180,7 @@ def sdf_lookup(scene: PartScene, x_m):
 
 
 def sdf_lipschitz(grid: np.ndarray, spacing: float) -> float:
-    """A Lipschitz constant of :func:`jaxgrasp.collision.sdf_lookup` over a grid (nx, ny, nz).
+    """A Lipschitz constant of :func:`sdf_lookup` over a grid (nx, ny, nz) of step ``spacing`` [m].
 
     Trilinear interpolation changes along an axis at most as fast as the grid's steepest edge
     along it (slope s = max |Δv| / spacing, 1 for a distance field), so inside the grid its
@@ -188,8 +188,7 @@ def sdf_lipschitz(grid: np.ndarray, spacing: float) -> float:
     projection onto the grid box being firmly nonexpansive, the two add up to sqrt(3 s² + 1):
     2 for a true distance field. A field with sign errors (a free surface's nearest-sample
     sign, a mesh the ray parity misreads) has steeper edges, and its constant says so: the
-    raster bound (:data:`jaxgrasp.collision.RASTER_BLOCK`) relies on it. With room for
-    rounding."""
+    raster bound of :func:`rasters_valid` relies on it. With room for rounding."""
     s = max([float(np.abs(np.diff(grid, axis=a)).max()) for a in range(3) if grid.shape[a] > 1], default=0.0)
     s = max(1.0, s / spacing)
     return float(np.sqrt(3.0 * s * s + 1.0) * (1.0 + 1e-6))
@@ -489,10 +488,10 @@ class RasterJob(NamedTuple):
 
 def rasters_valid(hand: Hand, jobs: list[RasterJob], collision: Collision, stats: dict | None = None) -> list:
     """:func:`raster_valid` of several rasters (the reachable areas of every start of a
-    synthesis step), each kernel called once per stage over all of them: the rasters come a
-    few thousand IK-valid pairs and a few hundred representatives each, and checked one at a
-    time every call was padded (a representative batch of ~300 to 1,024) and paid its own
-    dispatch. Returns one (nx, nz) bool mask per job, each the same as the raster's alone."""
+    synthesis step), each kernel called once per stage over all of them: a raster has a few
+    thousand IK-valid pairs and a few hundred representatives, so checked one at a time every
+    call was padded (a representative batch of ~300 to 1,024) and paid its own dispatch.
+    Returns one (nx, nz) bool mask per job, each the same as the raster's alone."""
     from jaxgrasp.reach import _ik_raster_jit
 
     m, scene = float(collision.margin), collision.scene
