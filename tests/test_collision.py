@@ -343,6 +343,53 @@ def test_rasters_checked_together_match_each_raster_alone(sleeve):
     assert sum(v.any() for v in together) == 3 and stats["pairs"] > stats["bounded"] > 0
 
 
+def test_raster_bound_holds_on_a_field_with_sign_errors(sleeve):
+    """A field with sign errors (grid points outside the part signed inside, as one ray parity
+    signed trimesh's ten-body box.STL, or a capture's nearest-sample sign) is steeper than a
+    distance field: its measured constant keeps the raster bound the exact check's, where
+    the constant of a true field (2) calls cells clear that the exact check rejects."""
+    import jax
+
+    from jaxgrasp import reach
+    from jaxgrasp.kinematics import finger_fk_hand
+    from pipeline.candidates import PUSH, R_HW
+
+    m, floor, scene = sleeve
+    geo = _geometry(m, 3000)
+    vals = np.asarray(scene.values).copy()
+    dims = np.asarray(scene.dims)
+    g = vals[: int(np.prod(dims))]  # a view: the grid part of vals
+    flip = (g > 0.006) & (g < 0.03) & (np.random.default_rng(0).random(len(g)) < 0.02)
+    g[flip] = -g[flip]
+    L = CL.sdf_lipschitz(g.reshape(dims), float(scene.spacing))
+    assert L > 20.0
+    N = geo["normals"] @ R_HW.T
+    h = geo["points"] @ floor[0] - floor[1]
+    false_clear = {}
+    for L_used in (L, 2.0 * (1.0 + 1e-6)):
+        bad = scene._replace(values=jax.device_put(vals), lipschitz=jax.device_put(np.float64(L_used)))
+        coll = CL.Collision(bad, 0.003)
+        jobs, refs = [], []
+        for finger, height in ((0, 0.03), (3, 0.03), (1, 0.05)):
+            j = int(np.argmin(np.where(N @ PUSH[finger] > 0.9, np.abs(h - height), np.inf)))
+            pad = np.asarray(finger_fk_hand(HAND, finger, np.asarray(HAND.q_nominal)[finger]))
+
+            def naive(cells_h, q, finger=finger, j=j, bad=bad):
+                part, fl = CL.finger_clearance(HAND, finger, q, R_HW, cells_h - R_HW @ geo["points"][j], bad)
+                return (part >= coll.margin) & (fl >= coll.margin)
+
+            refs.append(reach.finger_area(HAND, finger, pad, N[j], cell_clear=naive).grid[2])
+            w = reach.raster_window(HAND, finger, pad, N[j])
+            jobs.append(CL.RasterJob(finger, w.X, w.Z, w.y_h, w.n_h, R_HW, geo["points"][j]))
+        got = CL.rasters_valid(HAND, jobs, coll)
+        assert all(r.sum() > 1000 for r in refs)
+        false_clear[L_used] = sum(int((v & ~r).sum()) for v, r in zip(got, refs))
+        if L_used == L:  # the measured constant: the exact check's masks
+            for v, r in zip(got, refs):
+                np.testing.assert_array_equal(v, r)
+    assert false_clear[L] == 0 and false_clear[2.0 * (1.0 + 1e-6)] > 0  # the constant matters here
+
+
 # --------------------------------------------------------------------------- bad hand files
 
 
