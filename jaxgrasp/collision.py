@@ -490,19 +490,19 @@ def rasters_valid(hand: Hand, jobs: list[RasterJob], collision: Collision, stats
     """:func:`raster_valid` of several rasters (the reachable areas of every start of a
     synthesis step), each kernel called once per stage over all of them: a raster has a few
     thousand IK-valid pairs and a few hundred representatives, so checked one at a time every
-    call was padded (a representative batch of ~300 to 1,024) and paid its own dispatch.
-    Returns one (nx, nz) bool mask per job, each the same as the raster's alone."""
+    call was padded to a bucket and paid its own dispatch. Returns one (nx, nz) bool mask per
+    job, each the same as the raster's alone."""
     from jaxgrasp.reach import _ik_raster_jit
 
     m, scene = float(collision.margin), collision.scene
     k = RASTER_BLOCK
     count = {"pairs": 0, "bounded": 0, "floor": 0, "exact": 0}
-    valid, P = [], []  # per job: its mask and its IK-valid pairs
+    shapes, P = [], []  # per job: its raster's shape and its IK-valid pairs
     for w in jobs:
         # host arrays into the jitted IK (jnp.asarray would compile a small program per shape)
         q, ok = (np.asarray(a) for a in _ik_raster_jit(hand, w.finger, w.X, w.Z, np.float64(w.y_h), w.n_h))
         nx, nz, B = ok.shape
-        valid.append(np.zeros((nx, nz), bool))
+        shapes.append((nx, nz))
         off = w.R_hm @ w.c_m
         ix, iz, br = np.nonzero(ok)
         # the representative of a pair: its block's centre cell, the same branch, if IK-valid there
@@ -518,7 +518,7 @@ def rasters_valid(hand: Hand, jobs: list[RasterJob], collision: Collision, stats
         P.append({"ix": ix, "iz": iz, "br": br, "q": q[ix, iz, br], "p": where(ix, iz), "has": has, "inv": inv,
                   "rep_q": q[a, b, kb], "rep_p": where(a, b), "B": B})  # fmt: skip
     if not any(len(d["ix"]) for d in P):
-        return valid
+        return [np.zeros(sh, bool) for sh in shapes]
     # The pairs of every job as one batch (job j's rows, in order), their finger and orientation.
     n_pairs = np.array([len(d["ix"]) for d in P])
     n_reps = np.array([len(d["rep_q"]) for d in P])
@@ -546,10 +546,10 @@ def rasters_valid(hand: Hand, jobs: list[RasterJob], collision: Collision, stats
     bad = floor < m - BOUND_TOL_M  # exact: a pair below the floor margin collides whatever the part
     # Every job's mask in one flat array (views of it are returned): cell c of job j is at
     # start[j] + c.
-    sizes = np.array([v.size for v in valid])
+    sizes = np.array([a * b for a, b in shapes])
     start = np.concatenate([[0], np.cumsum(sizes)[:-1]])
     flat = np.zeros(int(sizes.sum()), bool)
-    nz_of = np.array([len(w.Z) for w in jobs])
+    nz_of = np.array([b for _, b in shapes])
     cell = start[job_of] + ix * nz_of[job_of] + iz
     flat[cell[good]] = True
     count["pairs"] += len(ix)
@@ -563,7 +563,7 @@ def rasters_valid(hand: Hand, jobs: list[RasterJob], collision: Collision, stats
             part, fl = _run(_fingers_kernel, hand, (fingers[job_of[sel]], q[sel], R[job_of[sel]], p[sel]), scene)
             flat[cell[sel]] |= (part >= m) & (fl >= m)
             count["exact"] += len(sel)
-    valid = [flat[a : a + n].reshape(v.shape) for a, n, v in zip(start, sizes, valid)]
+    valid = [flat[a : a + n].reshape(sh) for a, n, sh in zip(start, sizes, shapes)]
     if stats is not None:
         for name, v in count.items():
             stats[name] = stats.get(name, 0) + v

@@ -452,6 +452,7 @@ def _areas_of(pb: _Problem, starts: list[_Start]) -> list[list]:
     of the round is building waits for that area and reuses it if it covers its contact."""
     ch, nh, _, _ = pb.place(np.stack([s.idx for s in starts]), np.stack([s.R for s in starts]),
                             np.array([s.p_y for s in starts]), np.stack([s.x for s in starts]))  # fmt: skip
+    off = [_offsets(pb, s) for s in starts]
     out = [[None] * 4 for _ in starts]
     pending = [(k, i) for k in range(len(starts)) for i in range(4)]
     while pending:
@@ -463,7 +464,7 @@ def _areas_of(pb: _Problem, starts: list[_Start]) -> list[list]:
                 wait.append((k, i))
                 continue
             area = pb.area_cache.get(key)
-            if area is not None and reach.containing(area, i, s.x, _offsets(pb, s)[i]).size:
+            if area is not None and reach.containing(area, i, s.x, off[k][i]).size:
                 out[k][i] = area
             else:
                 build[key] = (k, i)

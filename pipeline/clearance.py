@@ -3,8 +3,9 @@ pose, the independent check of stored grasps, and the hand against a captured sc
 
 * :func:`part_scene`: a part's :class:`jaxgrasp.collision.PartScene`, built once per part
   version: for a mesh, the exact signed distance (Open3D's ray-casting scene, the same value
-  as trimesh's ``signed_distance`` with the sign flipped) sampled on a regular grid in Σ_m that
-  extends ``pad_m`` past the part; for a point set with normals (a stereo capture, Example 3's
+  as trimesh's ``signed_distance`` with the sign flipped; for a mesh of several bodies, their
+  union's) sampled on a regular grid in Σ_m that extends ``pad_m`` past the part, with its
+  measured Lipschitz constant (:func:`jaxgrasp.collision.sdf_lipschitz`); for a point set with normals (a stereo capture, Example 3's
   free surface), the distance to the nearest sample, signed by that sample's normal.
 * :func:`mesh_floor`, :func:`plane_floor`: the floor a stable pose rests on, as a plane in Σ_m
   (the lowest vertex along the pose's up direction; for a capture, the RANSAC floor).
@@ -41,10 +42,10 @@ def _grid(lo: np.ndarray, hi: np.ndarray, spacing: float, pad: float):
 def mesh_sdf(vertices, faces, query) -> np.ndarray:
     """Exact signed distance (Q,) [m] of query points (Q, 3) to a closed mesh, positive outside.
 
-    A mesh of several closed bodies (an assembly exported as one file: trimesh's ``box.STL`` is
-    ten touching and overlapping panels) is the union of its bodies: one ray parity over every
-    face is wrong inside two bodies and where bodies share faces (on that file, grid points up
-    to 46 mm from any face were signed inside, and the field was no longer 1-Lipschitz). There
+    A mesh of several closed bodies (an assembly exported as one file, such as trimesh's
+    ``box.STL``: touching and overlapping panels) is the union of its bodies: one ray parity
+    over every face is wrong inside two bodies and where bodies share faces, and the field is
+    then no longer a distance field (bench/README.md, "After batching the rasters"). There
     the sign is "inside some body" (each body's own parity, three rays), and the distance is
     to the nearest face of any body: exact outside the union, and inside it at most the depth
     (a face inside the union is nearer than its boundary), the safe side for a clearance."""
