@@ -45,6 +45,16 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 
+#: Compiler options of the gather- and elementwise-heavy kernels (the clearance lookups, the
+#: rasters' IK, the envelope gradient): XLA:CPU's YNNPACK fusions off. XLA 0.10 hands the
+#: elementwise tail of a large batch to a YNN fusion and then emits each of the lookup's eight
+#: gathers as a loop of its own over the batch; without it they stay in one loop fusion (the
+#: clearance kernel 3-4x faster at 256-1024 elements, results within an ulp). Not for every
+#: kernel: the IK + polyhedra batch runs slower without it (bench/README.md, "YNN fusions").
+#: A field of XLA's DebugOptions that only the CPU compiler reads.
+NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
 #: The cache's size bound [bytes] when ``JAX_COMPILATION_CACHE_MAX_SIZE`` does not set one. JAX
 #: takes its file lock around reads and writes only when the cache has a bound, and the
 #: processes of one run share a cache (the server's runs, Ray's workers, the test workers):

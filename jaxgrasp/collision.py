@@ -32,10 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import (
-    _batch,
-    _jax,  # noqa: F401  (float64)
-)
+from jaxgrasp import _batch
+from jaxgrasp._jax import NO_YNN
 from jaxgrasp._validate import as_jax_float_array
 from jaxgrasp.hand import N_FINGERS, Hand
 from jaxgrasp.kinematics import _check_index, _finger
@@ -283,12 +281,12 @@ def _body_exact(hand: Hand, q1s, R_hm, p_m, scene: PartScene):
 
 # The finger index is data here (its parameters gathered per element): one program serves
 # all four fingers, so a batch mixing them compiles once per size.
-_fingers_kernel = jax.jit(jax.vmap(_finger_clearance, in_axes=(None, 0, 0, 0, 0, None)))
+_fingers_kernel = jax.jit(jax.vmap(_finger_clearance, in_axes=(None, 0, 0, 0, 0, None)), compiler_options=NO_YNN)
 
 
-_floor_kernel = jax.jit(jax.vmap(_finger_floor, in_axes=(None, 0, 0, 0, 0, None)))
-_body_bound_kernel = jax.jit(jax.vmap(_body_bound, in_axes=(None, 0, 0, 0, None)))
-_body_exact_kernel = jax.jit(jax.vmap(_body_exact, in_axes=(None, 0, 0, 0, None)))
+_floor_kernel = jax.jit(jax.vmap(_finger_floor, in_axes=(None, 0, 0, 0, 0, None)), compiler_options=NO_YNN)
+_body_bound_kernel = jax.jit(jax.vmap(_body_bound, in_axes=(None, 0, 0, 0, None)), compiler_options=NO_YNN)
+_body_exact_kernel = jax.jit(jax.vmap(_body_exact, in_axes=(None, 0, 0, 0, None)), compiler_options=NO_YNN)
 #: Below this bound [m] the palm and bases are checked against the part's surface samples.
 BODY_EXACT_BELOW_M = 0.05
 
@@ -452,8 +450,8 @@ def _bounded(hand: Hand, i: int, q, p_m, e_r, c_rep, R_hm, scene: PartScene):
     return lb, jnp.min(jnp.minimum(h[:-1], h[1:]) - r)
 
 
-_rep_kernel = jax.jit(jax.vmap(_rep_clearance, in_axes=(None, 0, 0, 0, 0, None)))
-_bound_kernel = jax.jit(jax.vmap(_bounded, in_axes=(None, 0, 0, 0, 0, 0, 0, None)))
+_rep_kernel = jax.jit(jax.vmap(_rep_clearance, in_axes=(None, 0, 0, 0, 0, None)), compiler_options=NO_YNN)
+_bound_kernel = jax.jit(jax.vmap(_bounded, in_axes=(None, 0, 0, 0, 0, 0, 0, None)), compiler_options=NO_YNN)
 
 
 def raster_valid(hand: Hand, i: int, X, Z, y_h, n_h, R_hm, c_m, collision: Collision, stats: dict | None = None):

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _jax  # noqa: F401  (float64)
+from jaxgrasp._jax import NO_YNN
 from jaxgrasp._validate import as_float_array, check_index, check_normals
 from jaxgrasp.hand import N_FINGERS, Hand
 from jaxgrasp.kinematics import _finger, _ik
@@ -61,7 +61,7 @@ def _valid_raster(hand: Hand, i: int, X, Z, y_h, n_h):
 
 # The finger index is traced (the hand's arrays are indexed by it), so the four fingers share
 # one program per raster shape.
-_valid_raster_jit = jax.jit(_valid_raster)
+_valid_raster_jit = jax.jit(_valid_raster, compiler_options=NO_YNN)
 
 
 def _ik_raster(hand: Hand, i: int, X, Z, y_h, n_h):
@@ -73,7 +73,7 @@ def _ik_raster(hand: Hand, i: int, X, Z, y_h, n_h):
     return sol.q, sol.valid
 
 
-_ik_raster_jit = jax.jit(_ik_raster)
+_ik_raster_jit = jax.jit(_ik_raster, compiler_options=NO_YNN)
 
 
 def rectangles(valid: np.ndarray, widths=WIDTHS, min_cells: int = 1) -> np.ndarray:

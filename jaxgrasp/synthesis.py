@@ -43,12 +43,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import (
-    _batch,
-    _jax,  # noqa: F401  (float64)
-    reach,
-)
+from jaxgrasp import _batch, reach
 from jaxgrasp import collision as CL
+from jaxgrasp._jax import NO_YNN
 from jaxgrasp._validate import as_float_array, check_K
 from jaxgrasp.ellipsoid import disturbance_ellipsoid
 from jaxgrasp.equilibrium import equilibrium_np
@@ -348,7 +345,10 @@ def _weighted_distance(hand, x, p_y, c_m, n_m, R_hm, branches, f, z, mu, K: int,
 @functools.cache
 def _grad_batch(K: int, mode: str):
     g = jax.grad(_weighted_distance, argnums=1)
-    return jax.jit(jax.vmap(lambda hand, *a: g(hand, *a, K=K, mode=mode), in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, None)))
+    return jax.jit(
+        jax.vmap(lambda hand, *a: g(hand, *a, K=K, mode=mode), in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, None)),
+        compiler_options=NO_YNN,
+    )
 
 
 def margin_gradient(hand, x, p_y, c_m, n_m, R_hm, branches, forces, duals, mu, K=8, mode=DEFAULT_MODE) -> np.ndarray:

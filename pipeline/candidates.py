@@ -46,6 +46,7 @@ import numpy as np
 
 from jaxgrasp import _batch, synthesis
 from jaxgrasp import collision as CL
+from jaxgrasp._jax import NO_YNN
 from jaxgrasp.kinematics import finger_ik_hand, working_point
 from jaxgrasp.polyhedron import DEFAULT_MODE
 
@@ -110,7 +111,7 @@ def _place(hand, obj, R, cand, centre=None):
     return p_m[:, None, :] + ch_rel, np.einsum("ij,ckj->cki", R, obj.normals[cand]), p_m
 
 
-@jax.jit
+@functools.partial(jax.jit, compiler_options=NO_YNN)
 def _ik_fingers(hand, ch, nh):
     """Every finger's IK branches at q_s = 0: q (C, 4, B, 5), valid (C, 4, B)."""
     sols = [finger_ik_hand(hand, i, ch[:, i], nh[:, i]) for i in range(4)]
