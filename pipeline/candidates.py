@@ -168,27 +168,59 @@ def _screened_candidates(hand, obj, R, n: int, seed: int, collision, stats):
     check, their collision-free branches (C, 4, B) (else None).
 
     Without a collision check: one draw of ``n``. With one: draws of ``n`` (seeds seed,
-    seed + 1, …) until there are as many as the first draw has reachable sets (the LP batch a
-    draw without the check would have), at most :data:`MAX_DRAWS` draws
-    (:data:`GIVE_UP_DRAWS` while none passes). Returns (sets, centroids, free, candidates drawn)."""
+    seed + 1, …, each without the sets of the draws before it) until there are as many as the
+    first draw has reachable sets (the LP batch a draw without the check would have), at most
+    :data:`MAX_DRAWS` draws (:data:`GIVE_UP_DRAWS` while none passes). Returns (sets,
+    centroids, free, candidates drawn).
+
+    After the first draw, the draws the first one's pass rate says are still needed are
+    screened as one batch (a set's placement does not depend on the others of its batch): one
+    IK and clearance call per placement for all of them instead of one per draw, each padded
+    to a bucket. The result is the one-draw-after-another result, draw by draw; a draw
+    screened past the one that fills the batch is not used (nor counted as drawn)."""
     P = placements(hand)
-    keep, where_kept, free_kept, seen, target, drawn = [], [], [], set(), None, 0
-    for d in range(MAX_DRAWS if collision is not None else 1):
-        cand = sample_candidates(obj.points, obj.normals, R, n, seed + d)
-        cand = np.array([c for c in cand if tuple(c) not in seen], int).reshape(-1, 4)
-        if not len(cand):
-            break
-        seen.update(map(tuple, cand))
-        drawn += len(cand)
-        where, reach, free = place_candidates(hand, obj, R, cand, collision, P)  # P: the hand's FK once per call
+    max_draws = MAX_DRAWS if collision is not None else 1
+    keep, where_kept, free_kept, seen, target, drawn, got, d = [], [], [], set(), None, 0, 0, 0
+    done = False
+    while not done and d < max_draws:
         if target is None:
-            target = max(1, int(reach.sum()))
-        keep.append(cand[where >= 0])
-        where_kept.append(where[where >= 0])
-        if free is not None:
-            free_kept.append(free[where >= 0])
-        got = sum(len(k) for k in keep)
-        if got >= target or (got == 0 and d + 1 >= GIVE_UP_DRAWS):
+            k = 1
+        else:  # the draws still needed at the pass rate so far, at least one
+            rate = got / max(drawn, 1)
+            k = max_draws - d if rate == 0 else int(np.ceil((target - got) / (rate * n) - 1e-9))
+            if got == 0:
+                k = min(k, max(1, GIVE_UP_DRAWS - d))
+            k = int(np.clip(k, 1, max_draws - d))
+        draws = []
+        for j in range(k):
+            cand = sample_candidates(obj.points, obj.normals, R, n, seed + d + j)
+            cand = np.array([c for c in cand if tuple(c) not in seen], int).reshape(-1, 4)
+            if not len(cand):
+                break
+            seen.update(map(tuple, cand))
+            draws.append(cand)
+        if not draws:
+            break
+        batch = np.concatenate(draws)
+        where_b, reach_b, free_b = place_candidates(hand, obj, R, batch, collision, P)  # P: the hand's FK once per call
+        lo = 0
+        for cand in draws:  # the draws in order, as if screened one after another
+            sl = slice(lo, lo + len(cand))
+            lo += len(cand)
+            where, reach = where_b[sl], reach_b[sl]
+            drawn += len(cand)
+            d += 1
+            if target is None:
+                target = max(1, int(reach.sum()))
+            keep.append(cand[where >= 0])
+            where_kept.append(where[where >= 0])
+            if free_b is not None:
+                free_kept.append(free_b[sl][where >= 0])
+            got += len(keep[-1])
+            if got >= target or (got == 0 and d >= GIVE_UP_DRAWS):
+                done = True
+                break
+        if len(draws) < k:  # a draw came out empty: no set is left to draw
             break
     if stats is not None and collision is not None:
         stats["drawn"] = stats.get("drawn", 0) + drawn

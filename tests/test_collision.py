@@ -268,6 +268,43 @@ def test_placements_reach_sets_the_working_point_alone_does_not():
     assert (where >= 0).sum() >= 20 and (where != wp).all()  # the mid-plane placements: many
 
 
+def test_draws_screened_together_are_the_draws_one_after_another(sleeve):
+    """With the collision check, the draws after the first are screened as one batch: the
+    same sets, placements, free branches and count as the reference loop that screens one
+    draw after another (each without the sets drawn before it) and stops once the first
+    draw's reachable count is filled."""
+    from pipeline import candidates as C
+
+    m, floor, scene = sleeve
+    pts, face = trimesh.sample.sample_surface(m, 3000, seed=3)
+    obj = jg.ObjectModel(pts, -m.face_normals[face], 0.5, 1.0, name="sleeve")
+    R = C.R_HW
+    n = 150
+    for margin in (0.003, 0.012):  # the larger margin leaves no set: the draws give up
+        coll = CL.Collision(scene, margin)
+        P = C.placements(HAND)
+        keep, seen, target, drawn, draws = [], set(), None, 0, 0
+        for d in range(C.MAX_DRAWS):
+            cand = C.sample_candidates(obj.points, obj.normals, R, n, 7 + d)
+            cand = np.array([c for c in cand if tuple(c) not in seen], int).reshape(-1, 4)
+            if not len(cand):
+                break
+            seen.update(map(tuple, cand))
+            drawn, draws = drawn + len(cand), draws + 1
+            where, reach, free = C.place_candidates(HAND, obj, R, cand, coll, P)
+            target = max(1, int(reach.sum())) if target is None else target
+            keep.append((cand[where >= 0], P[where[where >= 0]], free[where >= 0]))
+            got = sum(len(k[0]) for k in keep)
+            if got >= target or (got == 0 and d + 1 >= C.GIVE_UP_DRAWS):
+                break
+        sets, centre, free, n_drawn = C._screened_candidates(HAND, obj, R, n, 7, coll, None)
+        np.testing.assert_array_equal(sets, np.concatenate([k[0] for k in keep])[:target])
+        np.testing.assert_array_equal(centre, np.concatenate([k[1] for k in keep])[:target])
+        np.testing.assert_array_equal(free, np.concatenate([k[2] for k in keep])[:target])
+        assert n_drawn == drawn
+        assert draws > 2  # the batch of later draws was exercised (4 draws; 3 and none found)
+
+
 @pytest.mark.parametrize(
     "finger, height, hits", [(0, 0.09, "part"), (1, 0.115, "part"), (2, 0.004, "floor"), (3, 0.03, "")]
 )
