@@ -48,9 +48,10 @@ jax.config.update("jax_enable_x64", True)
 #: Compiler options of the gather- and elementwise-heavy kernels (the clearance lookups, the
 #: rasters' IK, the envelope gradient): XLA:CPU's YNNPACK fusions off. XLA 0.10 hands the
 #: elementwise tail of a large batch to a YNN fusion and then emits each of the lookup's eight
-#: gathers as a loop of its own over the batch; without it they stay in one loop fusion (the
-#: clearance kernel 3-4x faster at 256-1024 elements, results within an ulp). Not for every
-#: kernel: the IK + polyhedra batch runs slower without it (bench/README.md, "YNN fusions").
+#: gathers as a loop of its own over the batch; without it they stay in one loop fusion,
+#: several times faster, results within an ulp. Not for every kernel: the LP and the IK +
+#: polyhedra batch run slower without it (measured per kernel: bench/bench_ynn.py and
+#: bench/README.md, "YNN fusions").
 #: A field of XLA's DebugOptions that only the CPU compiler reads.
 NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
