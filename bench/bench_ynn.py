@@ -5,8 +5,8 @@ of their ``jax.jit``). This script shows why those: it runs the sample flanged s
 (``housing-box``, pose 0, 600 candidates) through ``pipeline.precompute._part_grasps`` with the
 collision check once, keeps the inputs of each kernel's largest call, then compiles every
 kernel twice (default options and ``NO_YNN``) and times both alternately at the batch sizes
-the batch calls them with (the inputs repeated to the size). Reports the best of ``--repeat``
-per kernel and size, the ratio, and the largest difference between the two outputs.
+the batch calls them with (the inputs repeated to the size). Reports the best of two
+alternations of ``--repeat`` runs per kernel and size, the ratio, and the largest difference between the two outputs.
 
     python bench/bench_ynn.py [--repeat 20] [--json out.json]
 
@@ -18,8 +18,8 @@ against none, ``bench/bench_engine.py``), see bench/README.md.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
+import inspect
 import json
 import sys
 import tempfile
@@ -77,11 +77,19 @@ def _capture(hand):
     wrap(CA, "screen", lambda hand, ch, nh, *a: keep("screen", len(ch), (ch, nh)))
     try:
         opt = P.PrecomputeOptions(max_poses=1, yaws=(0.0,), n_candidates=600)
-        P._part_grasps(hand, spec, dataclasses.replace(opt), [])
+        P._part_grasps(hand, spec, opt, [])
     finally:
         for mod, attr, orig in wrapped:
             setattr(mod, attr, orig)
     return {k: v[1] for k, v in seen.items()}
+
+
+def _bound(fn, hand, call) -> dict:
+    """A captured call (args without the hand, kwargs) of fn as {parameter: value}, defaults filled."""
+    a, k = call
+    b = inspect.signature(fn).bind(hand, *a, **k)
+    b.apply_defaults()
+    return b.arguments
 
 
 def _rows(a, n):
@@ -135,12 +143,10 @@ def main(argv=None) -> int:
     c, i, b = np.nonzero(valid)
     w = cap["raster"]
     (ch, nh) = cap["screen"]
-    ga, gk = cap["grad"]
-    fa, _ = cap["constraints"]
-    K, mode = fa[4], fa[5]
-    gK, gmode = (
-        (ga[9:] + (gk.get("K", 8), gk.get("mode", mode)))[:2] if len(ga) > 9 else (gk.get("K", 8), gk.get("mode", mode))
-    )
+    # the captured calls' arguments by name, however they were passed
+    ga = _bound(S.margin_gradient, hand, cap["grad"])
+    fa = _bound(S._constraints, hand, cap["constraints"])
+    K, mode, gK, gmode = fa["K"], fa["mode"], ga["K"], ga["mode"]
 
     def both(fn):  # (default options, NO_YNN) versions of one jitted function
         return jax.jit(fn), jax.jit(fn, compiler_options=NO_YNN)
@@ -165,12 +171,13 @@ def main(argv=None) -> int:
     for n in (256, 1024):
         cases.append(("candidate screen IK (candidates._ik_fingers)", n, both(CA._ik_fingers.__wrapped__),
                       (hand, _rows(ch, n), _rows(nh, n))))  # fmt: skip
+    g_names = ("x", "p_y", "c_m", "n_m", "R_hm", "branches", "forces", "duals")
     for n in (8, 32, 128):
-        a = [_rows(np.asarray(x), n) for x in ga[:8]]
-        cases.append(("envelope gradient (synthesis._grad_batch)", n, grad, (hand, *a, np.float64(ga[8]))))
+        a = [_rows(np.asarray(ga[k]), n) for k in g_names]
+        cases.append(("envelope gradient (synthesis._grad_batch)", n, grad, (hand, *a, np.float64(ga["mu"]))))
     for n in (8, 32, 128, 512):
-        a = [_rows(np.asarray(x, float), n) for x in fa[:3]]
-        mu = np.full(n, float(np.asarray(fa[3]).reshape(-1)[0]))
+        a = [_rows(np.asarray(fa[k], float), n) for k in ("contacts_h", "normals_h", "q_s")]
+        mu = np.full(n, float(np.asarray(fa["mu"]).reshape(-1)[0]))
         cases.append(("IK + polyhedra (synthesis._fc_batch, kept with YNN)", n, fcb, (hand, *a, mu)))
     out = []
     print(f"{'kernel':58s} {'batch':>6s} {'default [ms]':>12s} {'NO_YNN [ms]':>12s} {'ratio':>6s}  max |diff|")
