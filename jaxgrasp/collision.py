@@ -256,7 +256,8 @@ def _boxes(hand: Hand, q1s):
 
 
 def _body_bound(hand: Hand, q1s, R_hm, p_m, scene: PartScene):
-    """Palm and bases: (a lower bound of their clearance to the part, their floor clearance) [m].
+    """Palm and bases, one configuration: (a lower bound of their clearance to the part, their
+    floor clearance) [m]; the reference of :func:`_body_bound_np` (tests/test_collision.py).
 
     The bound is a box's distance to the centre of mass minus the part's radius about it
     (every point of the part is that close to it); :func:`branch_clearance` replaces it by the
@@ -268,6 +269,36 @@ def _body_bound(hand: Hand, q1s, R_hm, p_m, scene: PartScene):
         part = jnp.minimum(part, _box_sdf((p_m - o) @ R, c, h) - scene.radius)
         floor = jnp.minimum(floor, jnp.min((o + _corners(c, h) @ R.T) @ up_h - h0))
     return part, floor
+
+
+_SIGNS = np.array(np.meshgrid([-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], indexing="ij")).reshape(3, 8).T  # (8, 3)
+
+
+def _body_bound_np(hand: Hand, q1s, R_hm, p_m, scene: PartScene) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_body_bound` of C configurations on the host: q1s (C, 4), R_hm (C, 3, 3), p_m
+    (C, 3); returns (part (C,), floor (C,)) [m]. A few dozen numpy operations: a jitted call
+    of a few configurations (the synthesis narrows a few dozen at a time) paid more for its
+    dispatch and padding than for the boxes."""
+    palm = np.asarray(hand.palm)
+    box = np.asarray(hand.base_box)  # (4, 2, 3): centre at q1 = 0, half sizes
+    R_b, o_b = np.asarray(hand.R_h_i0), np.asarray(hand.p_h_i0)  # (4, 3, 3), (4, 3)
+    n, h_f, rad = np.asarray(scene.floor_n), float(scene.floor_h), float(scene.radius)
+    C = len(p_m)
+    # The five boxes' centres (C, 5, 3) and half sizes (5, 3) in their own frames, the frames
+    # (5, 3, 3) and origins (5, 3) in Σ_h: the palm's is Σ_h itself.
+    c = np.concatenate([np.broadcast_to(palm[0], (C, 1, 3)), box[None, :, 0] + q1s[:, :, None] * [0.0, 0.0, 1.0]],
+                       axis=1)  # fmt: skip
+    half = np.concatenate([palm[1][None], box[:, 1]])
+    R = np.concatenate([np.eye(3)[None], R_b])
+    o = np.concatenate([np.zeros((1, 3)), o_b])
+    x = np.einsum("cbj,bjk->cbk", p_m[:, None, :] - o[None], R)  # the centre of mass in each box's frame
+    d = np.abs(x - c) - half
+    sdf = np.sqrt(np.sum(np.maximum(d, 0.0) ** 2, axis=-1)) + np.minimum(np.max(d, axis=-1), 0.0)
+    up_h = np.einsum("cij,j->ci", R_hm, n)
+    h0 = h_f + np.einsum("ci,ci->c", up_h, p_m)
+    corners = o[None, :, None, :] + np.einsum("cbsj,bkj->cbsk", c[:, :, None, :] + _SIGNS * half[:, None, :], R)
+    height = np.einsum("cbsk,ck->cbs", corners, up_h) - h0[:, None, None]
+    return np.min(sdf, axis=1) - rad, np.min(height, axis=(1, 2))
 
 
 def _body_exact(hand: Hand, q1s, R_hm, p_m, scene: PartScene):
@@ -285,7 +316,6 @@ _fingers_kernel = jax.jit(jax.vmap(_finger_clearance, in_axes=(None, 0, 0, 0, 0,
 
 
 _floor_kernel = jax.jit(jax.vmap(_finger_floor, in_axes=(None, 0, 0, 0, 0, None)), compiler_options=NO_YNN)
-_body_bound_kernel = jax.jit(jax.vmap(_body_bound, in_axes=(None, 0, 0, 0, None)), compiler_options=NO_YNN)
 _body_exact_kernel = jax.jit(jax.vmap(_body_exact, in_axes=(None, 0, 0, 0, None)), compiler_options=NO_YNN)
 #: Below this bound [m] the palm and bases are checked against the part's surface samples.
 BODY_EXACT_BELOW_M = 0.05
@@ -335,8 +365,7 @@ def _body_clearance(hand: Hand, q, R_hm, p_m, scene: PartScene, live) -> tuple[n
     body_part, body_floor = np.full(C, np.inf), np.full(C, np.inf)
     idx = np.flatnonzero(live)
     if len(idx):
-        q1s = q[idx, :, 0, 0]
-        body_part[idx], body_floor[idx] = _run(_body_bound_kernel, hand, (q1s, R_hm[idx], p_m[idx]), scene)
+        body_part[idx], body_floor[idx] = _body_bound_np(hand, q[idx, :, 0, 0], R_hm[idx], p_m[idx], scene)
         near = idx[body_part[idx] < BODY_EXACT_BELOW_M]
         if len(near):
             (body_part[near],) = _run(_body_exact_kernel, hand, (q[near, :, 0, 0], R_hm[near], p_m[near]), scene)

@@ -185,6 +185,28 @@ def test_branch_clearance_masks_and_body(sleeve):
     assert out["body_part"][2] <= ref_palm + 1e-12
 
 
+def test_body_bound_on_the_host_is_the_traced_one(sleeve):
+    """The palm's and bases' bound in numpy (what the synthesis calls) against the traced
+    single-configuration reference, vmapped: random carriages, orientations, positions and
+    floors."""
+    import jax
+    from scipy.spatial.transform import Rotation
+
+    _, _, scene = sleeve
+    rng = np.random.default_rng(7)
+    C = 50
+    q1s = rng.uniform(0.0, 0.03, (C, 4))
+    R = Rotation.random(C, random_state=8).as_matrix()
+    p = rng.normal([0.0, 0.25, 0.05], 0.1, (C, 3))
+    up = rng.normal(size=3)
+    sc = CLR.with_floor(scene, (up / np.linalg.norm(up), -0.04))
+    ref = jax.vmap(CL._body_bound, in_axes=(None, 0, 0, 0, None))(HAND, q1s, R, p, sc)
+    got = CL._body_bound_np(HAND, q1s, R, p, sc)
+    for g, r in zip(got, ref):
+        np.testing.assert_allclose(g, np.asarray(r), rtol=0, atol=1e-12)
+    assert (got[0] < 0).any() and (got[0] > 0).any() and (got[1] < 0).any() and (got[1] > 0).any()
+
+
 def test_candidate_screen_matches_a_loop_over_candidates(sleeve):
     """The bucketed screen (all fingers' IK in one padded batch) against one candidate at a
     time: the same reachable and collision-free sets, over more than one bucket."""
