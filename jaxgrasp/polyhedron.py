@@ -84,8 +84,17 @@ def edge_maxima(JT: jnp.ndarray, tau_max: jnp.ndarray, v: jnp.ndarray) -> jnp.nd
     return jnp.minimum(jnp.min(ratio, axis=-1), F_MAX_CLIP)
 
 
+@functools.cache
 def _triples(K: int) -> np.ndarray:
     return np.array(list(itertools.combinations(range(K), 3)), dtype=np.int64)
+
+
+@functools.cache
+def _lower_others(K: int) -> np.ndarray:
+    """(K, T) bool: tip k is not in triple t and has a lower index than the triple's largest."""
+    tri, idx = _triples(K), np.arange(K)[:, None]
+    member = (idx == tri[None, :, 0]) | (idx == tri[None, :, 1]) | (idx == tri[None, :, 2])
+    return ~member & (idx < tri[None, :, 2])
 
 
 def _triple_planes(tips: jnp.ndarray, K: int):
@@ -112,20 +121,22 @@ def _cap_hull_one(tips: jnp.ndarray, K: int):
     Coplanar tips make several triples span one face: only the triple made of the three
     lowest-indexed tips on that plane is kept, so each face appears once.
     """
-    w, d, ok, tri, scale = _triple_planes(tips, K)
-    h = tips @ w.T - d[None, :]  # (K, T): > 0 beyond the plane
+    w, d, ok, _, scale = _triple_planes(tips, K)
+    # h[k, t] = tips[k]·w[t] - d[t] > 0: tip k beyond plane t. Written out: as a (K, 3) @
+    # (3, T) product per branch, XLA:CPU ran a batched matmul of tiny dots (the same values).
+    h = tips[:, None, 0] * w[None, :, 0] + tips[:, None, 1] * w[None, :, 1] + tips[:, None, 2] * w[None, :, 2]
+    h = h - d[None, :]
     tol = 1e-9 * scale
     valid = ok & jnp.all(h <= tol, axis=0)
     on_plane = jnp.abs(h) <= tol  # (K, T)
-    idx = jnp.arange(K)[:, None]
-    member = (idx == tri[None, :, 0]) | (idx == tri[None, :, 1]) | (idx == tri[None, :, 2])
     # Canonical: no other on-plane tip with a lower index than the triple's largest one.
-    lower = idx < tri[None, :, 2]
-    canonical = valid & ~jnp.any(on_plane & ~member & lower, axis=0)
+    canonical = valid & ~jnp.any(on_plane & _lower_others(K), axis=0)
+    # The first K - 2 canonical triples in index order (slot j: the triple of rank j), found
+    # by a running count: lax.top_k over the T scores cost most of the cap.
     n_cap = K - 2
-    score = jnp.where(canonical, 0, 1) * len(tri) + jnp.arange(len(tri))
-    _, pick = jax.lax.top_k(-score, n_cap)
-    keep = canonical[pick]
+    rank = jnp.cumsum(canonical.astype(jnp.int32)) - 1
+    slot = canonical[:, None] & (rank[:, None] == jnp.arange(n_cap, dtype=jnp.int32)[None, :])  # (T, n_cap)
+    pick, keep = jnp.argmax(slot, axis=0), jnp.any(slot, axis=0)
     A = jnp.where(keep[:, None], w[pick], 0.0)
     b = jnp.where(keep, d[pick], jnp.inf)
     return A, b
