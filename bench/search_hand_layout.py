@@ -103,7 +103,7 @@ def example_arrays(ex: dict, key: str, R_hm: np.ndarray):
 def contact_margins(hand, i, p_i0, n_i0):
     """(…, 4) margin per branch (deg or mm), -inf where not solvable. p_i0 (…, 3), n_i0 (3,)."""
     F = K._finger(hand, i)
-    q, ok, z5n, _, _ = K._ik_branches(F, p_i0, n_i0, 0.0)
+    q, ok, z5n, _, _, _ = K._ik_branches(F, p_i0, n_i0, 0.0)
     slack = jnp.minimum(q - F.lo, F.hi - q)
     tilt = jnp.degrees(jnp.arccos(jnp.clip(z5n, -1.0, 1.0)))
     parts = jnp.stack(

@@ -131,6 +131,44 @@ def _unit(v):
     return jnp.where(n > 0, v / jnp.where(n > 0, n, 1.0), 0.0)
 
 
+def _cs_atan2(y, x):
+    """(cos, sin) of :func:`_safe_atan2` (y, x) without evaluating an angle: (1, 0) at (0, 0)."""
+    sq = x * x + y * y
+    pos = sq > 0
+    h = jnp.sqrt(jnp.where(pos, sq, 1.0))  # safe where: a finite gradient at (0, 0) too
+    return jnp.where(pos, x / h, 1.0), jnp.where(pos, y / h, 0.0)
+
+
+def _cs_acos(x):
+    """(cos, sin) of :func:`_safe_acos` (x): (x, sqrt(1 - x²)) inside, (±1, 0) at the edges."""
+    inside = jnp.abs(x) < 1
+    c = jnp.where(inside, x, jnp.where(x > 0, 1.0, -1.0))
+    return c, jnp.where(inside, jnp.sqrt(jnp.where(inside, (1.0 - x) * (1.0 + x), 0.0)), 0.0)
+
+
+class _Trig(NamedTuple):
+    """cos and sin of a solution's q2, q3 and q3 + q4, each (…, 4) per branch: the IK builds
+    them from the same square roots and quotients as its angles (angle-sum identities), so its
+    checks need no trigonometric function (they cost most of a raster's IK)."""
+
+    c2: jax.Array
+    s2: jax.Array
+    c3: jax.Array
+    s3: jax.Array
+    c34: jax.Array
+    s34: jax.Array
+
+
+def _fk_trig(F: _Finger, q1, q5, t: _Trig):
+    """:func:`_fk` from the joints' cos/sin: q1, q5 (…), t (…) → (…, 3)."""
+    qb5 = F.x45 + q5
+    a = F.y45 * t.c34 + qb5 * t.s34 + F.x34 * t.s3 + F.y34 * t.c3
+    px = t.c2 * a + t.s2 * F.z45
+    py = qb5 * t.c34 - F.y45 * t.s34 + F.x34 * t.c3 - F.y34 * t.s3 + F.z12
+    pz = q1 + t.s2 * a - t.c2 * F.z45
+    return jnp.stack([px, py, pz], axis=-1)
+
+
 # --------------------------------------------------------------------------- traced core
 
 
@@ -161,8 +199,9 @@ def _jacobian(F: _Finger, q):
 def _ik_branches(F: _Finger, p, n, q1):
     """Closed-form IK of one finger, before the limit checks; p, n (…, 3), q1 (…) broadcast.
 
-    Returns (q (…, 4, 5), solvable (…, 4) bool, z5n (…, 4) = Z5·n̂, n̂ (…, 3)); q is finite
-    everywhere (safe primitives), and meaningful where ``solvable``.
+    Returns (q (…, 4, 5), solvable (…, 4) bool, z5n (…, 4) = Z5·n̂, n̂ (…, 3), p (…, 3),
+    :class:`_Trig` (…, 4)); q is finite everywhere (safe primitives), and meaningful where
+    ``solvable``.
 
     Derivation (errata items 1-4 applied, no division by cos(q3+q4)):
     - (15), 2nd row: s2 p_x - c2 (p_z - q1) = Z45  ->  q2 = ψ2 ± acos(Z45/r), ψ2 = atan2(p_x, q1 - p_z),
@@ -177,6 +216,9 @@ def _ik_branches(F: _Finger, p, n, q1):
       corrected l3 (errata item 3) multiplied by c34: q4 = -β ± acos(l/R), R = |(X34, Y34)|,
       β = atan2(X34, Y34); q3 = Q34 - q4 (eq. 13).
     - q̄5 = a s34 + (p_y - Z12) c34 - X34 cos q4 - Y34 sin q4 (eq. 14 without the 1/c34).
+    - cos and sin of q2, q4, q3 = Q34 - q4 and Q34 follow from the quotients and square roots
+      above by the angle-sum identities (:class:`_Trig`); only the angles themselves (for the
+      joint limits) take an atan2 or acos.
     """
     p = jnp.asarray(p)
     n = _unit(jnp.asarray(n))
@@ -192,15 +234,17 @@ def _ik_branches(F: _Finger, p, n, q1):
     r = _safe_norm(jnp.stack([px, dz], axis=-1))
     arg2 = F.z45 / jnp.where(r > 0, r, 1.0)
     ok2 = (r > 0) & (jnp.abs(arg2) <= 1.0)
-    psi2 = _safe_atan2(px, -dz)
     sign = jnp.array([1.0, -1.0])
-    q2 = _wrap(psi2[..., None] + sign * _safe_acos(arg2)[..., None])  # (…, 2)
+    q2 = _wrap(_safe_atan2(px, -dz)[..., None] + sign * _safe_acos(arg2)[..., None])  # (…, 2)
+    c_psi, s_psi = _cs_atan2(px, -dz)
+    c_a, s_a = _cs_acos(arg2)
+    c2 = (c_psi * c_a)[..., None] - sign * (s_psi * s_a)[..., None]  # cos(ψ2 ± α2)
+    s2 = (s_psi * c_a)[..., None] + sign * (c_psi * s_a)[..., None]
 
-    c2, s2 = jnp.cos(q2), jnp.sin(q2)
     w = nx[..., None] * c2 + nz[..., None] * s2
-    ny2 = ny[..., None]
+    ny2 = jnp.broadcast_to(ny[..., None], w.shape)
     q34 = _safe_atan2(-F.s * ny2, F.s * w)  # (…, 2)
-    c34, s34 = jnp.cos(q34), jnp.sin(q34)
+    c34, s34 = _cs_atan2(-F.s * ny2, F.s * w)
     a = c2 * px[..., None] + s2 * dz[..., None]
     yy = py[..., None] - F.z12
     l = a * c34 - yy * s34 - F.y45
@@ -209,28 +253,37 @@ def _ik_branches(F: _Finger, p, n, q1):
     arg4 = l / R
     ok4 = jnp.abs(arg4) <= 1.0
     q4 = _wrap(-beta + sign * _safe_acos(arg4)[..., None])  # (…, 2, 2)
+    c_g, s_g = _cs_acos(arg4)
+    c_b, s_b = F.y34 / R, F.x34 / R  # cos β, sin β
+    c4 = c_b * c_g[..., None] + sign * (s_b * s_g)[..., None]  # cos(-β ± γ)
+    s4 = -s_b * c_g[..., None] + sign * (c_b * s_g)[..., None]
     q3 = _wrap(q34[..., None] - q4)
-    q5 = (a * s34 + yy * c34)[..., None] - F.x34 * jnp.cos(q4) - F.y34 * jnp.sin(q4) - F.x45
+    c3 = c34[..., None] * c4 + s34[..., None] * s4  # cos(Q34 - q4)
+    s3 = s34[..., None] * c4 - c34[..., None] * s4
+    q5 = (a * s34 + yy * c34)[..., None] - F.x34 * c4 - F.y34 * s4 - F.x45
 
     shp = batch + (2, 2)
     q = jnp.stack(
         [jnp.broadcast_to(q1[..., None, None], shp), jnp.broadcast_to(q2[..., None], shp), q3, q4, q5], axis=-1
     ).reshape(batch + (4, 5))
     ok = (jnp.broadcast_to(ok2[..., None, None], shp) & jnp.broadcast_to(ok4[..., None], shp)).reshape(batch + (4,))
-    _, z5 = _frames(F, q)
+    per_q2 = lambda x: jnp.broadcast_to(x[..., None], shp).reshape(batch + (4,))
+    per_branch = lambda x: x.reshape(batch + (4,))
+    t = _Trig(per_q2(c2), per_q2(s2), per_branch(c3), per_branch(s3), per_q2(c34), per_q2(s34))
+    z5 = F.s[..., None] * jnp.stack([t.c2 * t.c34, -t.s34, t.s2 * t.c34], axis=-1)
     z5n = jnp.sum(z5 * n[..., None, :], axis=-1)
-    return q, ok, z5n, n, p
+    return q, ok, z5n, n, p, t
 
 
 def _ik(F: _Finger, p, n, q1) -> IKSolution:
     """:func:`_ik_branches` plus the validity mask and the finite filler for invalid branches."""
-    q, ok, z5n, n, p = _ik_branches(F, p, n, q1)
+    q, ok, z5n, n, p, t = _ik_branches(F, p, n, q1)
     tol = IK_TOL
     in_lim = jnp.all((q >= F.lo - tol) & (q <= F.hi + tol), axis=-1)
     q34_ok = jnp.abs(q[..., 2] + q[..., 3]) <= F.q34_max + tol
-    x5, _ = _frames(F, q)
+    x5 = jnp.stack([t.c2 * t.s34, t.c34, t.s2 * t.s34], axis=-1)  # _frames' X5
     x5n = jnp.sum(x5 * n[..., None, :], axis=-1)
-    resid = _safe_norm(_fk(F, q) - p[..., None, :])
+    resid = _safe_norm(_fk_trig(F, q[..., 0], q[..., 4], t) - p[..., None, :])
     valid = (
         ok
         & in_lim
