@@ -17,12 +17,17 @@ import itertools
 import numpy as np
 
 
+def _extends(A: np.ndarray, keep: list[int], r: int, tol: float = 1e-10) -> bool:
+    """Whether row r is independent of the linearly independent rows ``keep`` (one rank test)."""
+    M = A[keep + [r]]
+    return np.linalg.matrix_rank(M, tol=tol * max(1.0, np.abs(M).max())) == len(keep) + 1
+
+
 def _independent(A: np.ndarray, rows: list[int], tol: float = 1e-10) -> list[int]:
     """A maximal linearly independent subset of ``rows`` (greedy, in order)."""
     keep: list[int] = []
     for r in rows:
-        M = A[keep + [r]]
-        if np.linalg.matrix_rank(M, tol=tol * max(1.0, np.abs(M).max())) == len(keep) + 1:
+        if _extends(A, keep, r, tol):
             keep.append(r)
     return keep
 
@@ -70,7 +75,9 @@ def project_polytope(v, A, b, x0, tol: float = 1e-12, max_iter: int = 200) -> np
                 alpha, block = float(ratios[k]), int(cand[k])
         x = x + alpha * p
         if block >= 0:
-            if len(W) < n and len(_independent(A, W + [block])) == len(W) + 1:
+            # W is independent, and so is every subset of it: the greedy over W + [block] would
+            # keep W and decide on block alone, which is one rank test
+            if len(W) < n and _extends(A, W, block):
                 W.append(block)
             elif alpha <= tol:  # degenerate: no progress possible without a pivoting rule
                 return _feasible_or_raise(project_bruteforce(v, A, b), A, b, scale)
