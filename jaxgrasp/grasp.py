@@ -95,7 +95,7 @@ def branch_combinations(valid: np.ndarray, max_combos: int | None = None) -> tup
     valid = np.asarray(valid, bool)
     combos = _all_combos(valid.shape[2])
     ok = valid[:, np.arange(4), combos].all(axis=-1)  # (N, B**4)
-    if max_combos is not None:
+    if max_combos is not None and (ok.sum(axis=1) > max_combos).any():
         ok &= np.cumsum(ok, axis=1) <= max_combos
     owners, j = np.nonzero(ok)  # row-major: by configuration, then lexicographic
     return owners, combos[j]

@@ -27,6 +27,8 @@ def _independent(A: np.ndarray, rows: list[int], tol: float = 1e-10) -> list[int
     """A maximal linearly independent subset of ``rows`` (greedy, in order)."""
     keep: list[int] = []
     for r in rows:
+        if len(keep) == A.shape[1]:  # full rank: no further row is independent
+            break
         if _extends(A, keep, r, tol):
             keep.append(r)
     return keep
