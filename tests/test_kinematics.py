@@ -203,6 +203,28 @@ def test_ik_unreachable_is_invalid_and_finite():
     assert np.asarray(sol.valid).mean() < 0.05
 
 
+def test_ik_cos_sin_are_those_of_its_angles():
+    """The IK's checks use cos/sin built from its quotients and square roots (angle-sum
+    identities), not from its angles: on every branch, valid or not, they must be the cos/sin
+    of the angles it returns (numpy's), and its Z5·n that of :func:`finger_frames`."""
+    rng = np.random.default_rng(11)
+    for i in range(4):
+        q = sample_q(i, 400, rng)
+        p = np.array(fk(HAND, i, q))
+        n = touching_normals(i, q, rng)
+        p[:100] += rng.normal(0.0, 0.05, (100, 3))  # unreachable and degenerate ones too
+        p[100:110] = 0.0
+        F = kinematics._finger(HAND, i)
+        out = jax.jit(kinematics._ik_branches)(F, p, n, q[:, 0])
+        qq, z5n, nn, t = np.asarray(out[0]), np.asarray(out[2]), np.asarray(out[3]), out[5]
+        q2, q3, q34 = qq[..., 1], qq[..., 2], qq[..., 2] + qq[..., 3]
+        for got, ref in ((t.c2, np.cos(q2)), (t.s2, np.sin(q2)), (t.c3, np.cos(q3)), (t.s3, np.sin(q3)),
+                         (t.c34, np.cos(q34)), (t.s34, np.sin(q34))):  # fmt: skip
+            np.testing.assert_allclose(np.asarray(got), ref, rtol=0, atol=1e-12)
+        _, z5 = kinematics.finger_frames(HAND, i, qq)
+        np.testing.assert_allclose(z5n, np.sum(np.asarray(z5) * nn[:, None, :], axis=-1), rtol=0, atol=1e-12)
+
+
 def test_ik_gradients_are_nan_free():
     rng = np.random.default_rng(4)
     q = sample_q(2, 64, rng)
