@@ -196,12 +196,18 @@ def _jacobian(F: _Finger, q):
     return jnp.vectorize(jax.jacfwd(lambda qq: _fk(F, qq)), signature="(5)->(3,5)")(q)
 
 
-def _ik_branches(F: _Finger, p, n, q1):
+_SIGNS = np.array([1.0, -1.0])
+
+
+def _ik_branches(F: _Finger, p, n, q1, s2=_SIGNS, s4=_SIGNS):
     """Closed-form IK of one finger, before the limit checks; p, n (…, 3), q1 (…) broadcast.
 
-    Returns (q (…, 4, 5), solvable (…, 4) bool, z5n (…, 4) = Z5·n̂, n̂ (…, 3), p (…, 3),
-    :class:`_Trig` (…, 4)); q is finite everywhere (safe primitives), and meaningful where
-    ``solvable``.
+    s2 (B2,), s4 (B4,): the signs of ± in q2 and q4 to evaluate (default both of each: the
+    four branches, k = 2·b2 + b4); one of each gives the branch they name (B = 1).
+
+    Returns (q (…, B, 5), solvable (…, B) bool, z5n (…, B) = Z5·n̂, n̂ (…, 3), p (…, 3),
+    :class:`_Trig` (…, B)), B = B2·B4; q is finite everywhere (safe primitives), and
+    meaningful where ``solvable``.
 
     Derivation (errata items 1-4 applied, no division by cos(q3+q4)):
     - (15), 2nd row: s2 p_x - c2 (p_z - q1) = Z45  ->  q2 = ψ2 ± acos(Z45/r), ψ2 = atan2(p_x, q1 - p_z),
@@ -234,50 +240,52 @@ def _ik_branches(F: _Finger, p, n, q1):
     r = _safe_norm(jnp.stack([px, dz], axis=-1))
     arg2 = F.z45 / jnp.where(r > 0, r, 1.0)
     ok2 = (r > 0) & (jnp.abs(arg2) <= 1.0)
-    sign = jnp.array([1.0, -1.0])
-    q2 = _wrap(_safe_atan2(px, -dz)[..., None] + sign * _safe_acos(arg2)[..., None])  # (…, 2)
+    s2, s4 = jnp.asarray(s2, p.dtype), jnp.asarray(s4, p.dtype)
+    B2, B4 = s2.shape[0], s4.shape[0]
+    q2 = _wrap(_safe_atan2(px, -dz)[..., None] + s2 * _safe_acos(arg2)[..., None])  # (…, B2)
     c_psi, s_psi = _cs_atan2(px, -dz)
     c_a, s_a = _cs_acos(arg2)
-    c2 = (c_psi * c_a)[..., None] - sign * (s_psi * s_a)[..., None]  # cos(ψ2 ± α2)
-    s2 = (s_psi * c_a)[..., None] + sign * (c_psi * s_a)[..., None]
+    c2 = (c_psi * c_a)[..., None] - s2 * (s_psi * s_a)[..., None]  # cos(ψ2 ± α2)
+    sn2 = (s_psi * c_a)[..., None] + s2 * (c_psi * s_a)[..., None]
 
-    w = nx[..., None] * c2 + nz[..., None] * s2
+    w = nx[..., None] * c2 + nz[..., None] * sn2
     ny2 = jnp.broadcast_to(ny[..., None], w.shape)
-    q34 = _safe_atan2(-F.s * ny2, F.s * w)  # (…, 2)
+    q34 = _safe_atan2(-F.s * ny2, F.s * w)  # (…, B2)
     c34, s34 = _cs_atan2(-F.s * ny2, F.s * w)
-    a = c2 * px[..., None] + s2 * dz[..., None]
+    a = c2 * px[..., None] + sn2 * dz[..., None]
     yy = py[..., None] - F.z12
     l = a * c34 - yy * s34 - F.y45
     R = jnp.hypot(F.x34, F.y34)
     beta = jnp.arctan2(F.x34, F.y34)
     arg4 = l / R
     ok4 = jnp.abs(arg4) <= 1.0
-    q4 = _wrap(-beta + sign * _safe_acos(arg4)[..., None])  # (…, 2, 2)
+    q4 = _wrap(-beta + s4 * _safe_acos(arg4)[..., None])  # (…, B2, B4)
     c_g, s_g = _cs_acos(arg4)
     c_b, s_b = F.y34 / R, F.x34 / R  # cos β, sin β
-    c4 = c_b * c_g[..., None] + sign * (s_b * s_g)[..., None]  # cos(-β ± γ)
-    s4 = -s_b * c_g[..., None] + sign * (c_b * s_g)[..., None]
+    c4 = c_b * c_g[..., None] + s4 * (s_b * s_g)[..., None]  # cos(-β ± γ)
+    sn4 = -s_b * c_g[..., None] + s4 * (c_b * s_g)[..., None]
     q3 = _wrap(q34[..., None] - q4)
-    c3 = c34[..., None] * c4 + s34[..., None] * s4  # cos(Q34 - q4)
-    s3 = s34[..., None] * c4 - c34[..., None] * s4
-    q5 = (a * s34 + yy * c34)[..., None] - F.x34 * c4 - F.y34 * s4 - F.x45
+    c3 = c34[..., None] * c4 + s34[..., None] * sn4  # cos(Q34 - q4)
+    s3 = s34[..., None] * c4 - c34[..., None] * sn4
+    q5 = (a * s34 + yy * c34)[..., None] - F.x34 * c4 - F.y34 * sn4 - F.x45
 
-    shp = batch + (2, 2)
+    shp, B = batch + (B2, B4), B2 * B4
     q = jnp.stack(
         [jnp.broadcast_to(q1[..., None, None], shp), jnp.broadcast_to(q2[..., None], shp), q3, q4, q5], axis=-1
-    ).reshape(batch + (4, 5))
-    ok = (jnp.broadcast_to(ok2[..., None, None], shp) & jnp.broadcast_to(ok4[..., None], shp)).reshape(batch + (4,))
-    per_q2 = lambda x: jnp.broadcast_to(x[..., None], shp).reshape(batch + (4,))
-    per_branch = lambda x: x.reshape(batch + (4,))
-    t = _Trig(per_q2(c2), per_q2(s2), per_branch(c3), per_branch(s3), per_q2(c34), per_q2(s34))
+    ).reshape(batch + (B, 5))
+    ok = (jnp.broadcast_to(ok2[..., None, None], shp) & jnp.broadcast_to(ok4[..., None], shp)).reshape(batch + (B,))
+    per_q2 = lambda x: jnp.broadcast_to(x[..., None], shp).reshape(batch + (B,))
+    per_branch = lambda x: x.reshape(batch + (B,))
+    t = _Trig(per_q2(c2), per_q2(sn2), per_branch(c3), per_branch(s3), per_q2(c34), per_q2(s34))
     z5 = F.s[..., None] * jnp.stack([t.c2 * t.c34, -t.s34, t.s2 * t.c34], axis=-1)
     z5n = jnp.sum(z5 * n[..., None, :], axis=-1)
     return q, ok, z5n, n, p, t
 
 
-def _ik(F: _Finger, p, n, q1) -> IKSolution:
-    """:func:`_ik_branches` plus the validity mask and the finite filler for invalid branches."""
-    q, ok, z5n, n, p, t = _ik_branches(F, p, n, q1)
+def _ik(F: _Finger, p, n, q1, s2=_SIGNS, s4=_SIGNS) -> IKSolution:
+    """:func:`_ik_branches` plus the validity mask and the finite filler for invalid branches
+    (s2, s4: the branches, as there; the robust metric evaluates one)."""
+    q, ok, z5n, n, p, t = _ik_branches(F, p, n, q1, s2, s4)
     tol = IK_TOL
     in_lim = jnp.all((q >= F.lo - tol) & (q <= F.hi + tol), axis=-1)
     q34_ok = jnp.abs(q[..., 2] + q[..., 3]) <= F.q34_max + tol

@@ -58,18 +58,7 @@ from jaxgrasp.ellipsoid import disturbance_ellipsoid
 from jaxgrasp.equilibrium import skew
 from jaxgrasp.grasp import FingerConstraints
 from jaxgrasp.hand import Hand
-from jaxgrasp.kinematics import (
-    IK_TOL,
-    _finger,
-    _fk,
-    _frames,
-    _jacobian,
-    _safe_acos,
-    _safe_atan2,
-    _safe_norm,
-    _unit,
-    _wrap,
-)
+from jaxgrasp.kinematics import _finger, _ik, _jacobian
 from jaxgrasp.lp import bucket_size
 from jaxgrasp.polyhedron import ONE_FINGER, check_mode
 
@@ -427,46 +416,14 @@ def sample_configurations(poses, points_m, normals_m, mass_kg, mu, u: Uncertaint
 
 
 def _ik_branch(F, p, n, q1, k):
-    """:func:`jaxgrasp.kinematics._ik` of one branch k (traced int): (q (5,), valid ()).
+    """:func:`jaxgrasp.kinematics._ik` of one branch k = 2·b2 + b4 (traced int): (q (5,), valid ()).
 
-    The same closed form and checks, evaluated for branch k = 2·b2 + b4 only (the samples
-    keep their grasp's branch, and the four branches' checks were a third of the batch)."""
-    n = _unit(n)
-    px, py, pz = p[0], p[1], p[2]
-    nx, ny, nz = n[0], n[1], n[2]
-    s2_sign = jnp.where(k // 2 == 0, 1.0, -1.0)
-    s4_sign = jnp.where(k % 2 == 0, 1.0, -1.0)
-    dz = pz - q1
-    r = _safe_norm(jnp.stack([px, dz]))
-    arg2 = F.z45 / jnp.where(r > 0, r, 1.0)
-    ok2 = (r > 0) & (jnp.abs(arg2) <= 1.0)
-    q2 = _wrap(_safe_atan2(px, -dz) + s2_sign * _safe_acos(arg2))
-    c2, s2 = jnp.cos(q2), jnp.sin(q2)
-    w = nx * c2 + nz * s2
-    q34 = _safe_atan2(-F.s * ny, F.s * w)
-    c34, s34 = jnp.cos(q34), jnp.sin(q34)
-    a = c2 * px + s2 * dz
-    yy = py - F.z12
-    arg4 = (a * c34 - yy * s34 - F.y45) / jnp.hypot(F.x34, F.y34)
-    ok4 = jnp.abs(arg4) <= 1.0
-    q4 = _wrap(-jnp.arctan2(F.x34, F.y34) + s4_sign * _safe_acos(arg4))
-    q3 = _wrap(q34 - q4)
-    q5 = a * s34 + yy * c34 - F.x34 * jnp.cos(q4) - F.y34 * jnp.sin(q4) - F.x45
-    q = jnp.stack([q1, q2, q3, q4, q5])
-    x5, z5 = _frames(F, q)
-    tol = IK_TOL
-    valid = (
-        ok2
-        & ok4
-        & jnp.all((q >= F.lo - tol) & (q <= F.hi + tol))
-        & (jnp.abs(q[2] + q[3]) <= F.q34_max + tol)
-        & (jnp.abs(jnp.sum(x5 * n)) <= tol)
-        & (jnp.sum(z5 * n) >= F.cos_tb - 1e-12)
-        & (_safe_norm(_fk(F, q) - p) <= tol)
-        & jnp.all(jnp.isfinite(q))
-        & (_safe_norm(n) > 0)
-    )
-    return jnp.where(valid, q, 0.5 * (F.lo + F.hi)), valid
+    The samples keep their grasp's branch, and the four branches' checks were a third of the
+    batch: the same closed form and checks, evaluated for the signs of branch k only."""
+    s2 = jnp.where(k // 2 == 0, 1.0, -1.0)[None]
+    s4 = jnp.where(k % 2 == 0, 1.0, -1.0)[None]
+    sol = _ik(F, p, n, q1, s2, s4)
+    return sol.q[0], sol.valid[0]
 
 
 def _branch_constraints(hand: Hand, contacts_h, normals_h, q_s, mu, branches, K: int, mode: str) -> FingerConstraints:

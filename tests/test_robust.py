@@ -130,6 +130,30 @@ def test_zero_uncertainty_is_the_nominal_evaluation(mirror):
     assert res.xi_q05[0] == pytest.approx(xi0, abs=1e-9)
 
 
+def test_one_branch_ik_is_that_branch_of_the_full_ik():
+    """The robust rows' IK of one branch (kinematics._ik at that branch's signs) against the
+    four-branch IK, branch by branch: the same validity and the joints to rounding (XLA fuses
+    the one-branch program differently)."""
+    import jax
+
+    from jaxgrasp.kinematics import _finger, _fk, _frames, _ik
+
+    rng = np.random.default_rng(3)
+    for i in range(4):
+        F = _finger(HAND, i)
+        q = rng.uniform(np.asarray(F.lo), np.asarray(F.hi), (300, 5))
+        if i >= 2:
+            q[:, 0] = 0.0
+        p = np.asarray(_fk(F, q)) + rng.normal(0.0, 0.002, (300, 3)) * (rng.uniform(size=(300, 1)) < 0.3)
+        n = np.asarray(_frames(F, q)[1])
+        full = jax.jit(_ik)(F, p, n, q[:, 0])
+        for k in range(4):
+            one = jax.jit(jax.vmap(RB._ik_branch, in_axes=(None, 0, 0, 0, None)))(F, p, n, q[:, 0], k)
+            np.testing.assert_allclose(np.asarray(one[0]), np.asarray(full.q)[:, k], rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(np.asarray(one[1]), np.asarray(full.valid)[:, k])
+        assert np.asarray(full.valid).any()
+
+
 def test_edge_of_the_object_area_holds_less_often_than_its_centre(mirror):
     """Example 3's contacts admit the object in a region of a few mm (the object area in
     p_m,xz). Rastered at 0.25 mm, the cell deepest inside it (central) and a cell on its
