@@ -271,7 +271,7 @@ def _body_bound(hand: Hand, q1s, R_hm, p_m, scene: PartScene):
     return part, floor
 
 
-_SIGNS = np.array(np.meshgrid([-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], indexing="ij")).reshape(3, 8).T  # (8, 3)
+_CORNER_SIGNS = np.array(np.meshgrid([-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], indexing="ij")).reshape(3, 8).T  # (8, 3)
 
 
 def _body_bound_np(hand: Hand, q1s, R_hm, p_m, scene: PartScene) -> tuple[np.ndarray, np.ndarray]:
@@ -296,7 +296,7 @@ def _body_bound_np(hand: Hand, q1s, R_hm, p_m, scene: PartScene) -> tuple[np.nda
     sdf = np.sqrt(np.sum(np.maximum(d, 0.0) ** 2, axis=-1)) + np.minimum(np.max(d, axis=-1), 0.0)
     up_h = np.einsum("cij,j->ci", R_hm, n)
     h0 = h_f + np.einsum("ci,ci->c", up_h, p_m)
-    corners = o[None, :, None, :] + np.einsum("cbsj,bkj->cbsk", c[:, :, None, :] + _SIGNS * half[:, None, :], R)
+    corners = o[None, :, None, :] + np.einsum("cbsj,bkj->cbsk", c[:, :, None, :] + _CORNER_SIGNS * half[:, None, :], R)
     height = np.einsum("cbsk,ck->cbs", corners, up_h) - h0[:, None, None]
     return np.min(sdf, axis=1) - rad, np.min(height, axis=(1, 2))
 
