@@ -71,8 +71,9 @@ NO_FLOOR_M = 1e3
 class PartScene(NamedTuple):
     """A part's signed distance field in Σ_m, the floor of one stable pose, and surface samples.
 
-    values  : (L,) the grid's signed distances [m], row-major over ``dims``, positive outside
-              (padded past prod(dims) to a bucketed length so that kernels compile once)
+    values  : (L,) float32, the grid's signed distances [m], row-major over ``dims``, positive
+              outside (padded past prod(dims) to a bucketed length so that kernels compile
+              once); the lookup computes in float64 from them
     dims    : (3,) int32 grid size (nx, ny, nz); origin (3,) the position of cell (0, 0, 0) [m]
     spacing : () grid step [m]
     floor_n : (3,) unit up normal of the floor in Σ_m; floor_h : () the floor's height along it
@@ -163,17 +164,14 @@ def sdf_lookup(scene: PartScene, x_m):
     f = gc - i0
     i0 = i0.astype(jnp.int32)
     ny, nz = dims[1], dims[2]
+    base = (i0[..., 0] * ny + i0[..., 1]) * nz + i0[..., 2]  # the cell's first corner; the others at fixed offsets
+    wx, wy, wz = ((1.0 - f[..., k], f[..., k]) for k in range(3))
     v = 0.0
     for dx in (0, 1):
         for dy in (0, 1):
+            wxy = wx[dx] * wy[dy]
             for dz in (0, 1):
-                idx = ((i0[..., 0] + dx) * ny + (i0[..., 1] + dy)) * nz + (i0[..., 2] + dz)
-                w = (
-                    (f[..., 0] if dx else 1.0 - f[..., 0])
-                    * (f[..., 1] if dy else 1.0 - f[..., 1])
-                    * (f[..., 2] if dz else 1.0 - f[..., 2])
-                )
-                v = v + w * scene.values[idx]
+                v = v + (wxy * wz[dz]) * scene.values[base + ((dx * ny + dy) * nz + dz)].astype(x_m.dtype)
     return v + out
 
 

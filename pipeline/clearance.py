@@ -4,9 +4,11 @@ pose, the independent check of stored grasps, and the hand against a captured sc
 * :func:`part_scene`: a part's :class:`jaxgrasp.collision.PartScene`, built once per part
   version: for a mesh, the exact signed distance (Open3D's ray-casting scene, the same value
   as trimesh's ``signed_distance`` with the sign flipped; for a mesh of several bodies, their
-  union's) sampled on a regular grid in Σ_m that extends ``pad_m`` past the part, with its
-  measured Lipschitz constant (:func:`jaxgrasp.collision.sdf_lipschitz`); for a point set with normals (a stereo capture, Example 3's
-  free surface), the distance to the nearest sample, signed by that sample's normal.
+  union's) sampled on a regular grid in Σ_m that extends ``pad`` past the part
+  (:func:`grid_pad`), with its measured Lipschitz constant
+  (:func:`jaxgrasp.collision.sdf_lipschitz`); for a point set with normals (a stereo capture,
+  Example 3's free surface), the distance to the nearest sample, signed by that sample's
+  normal. The values are float32.
 * :func:`mesh_floor`, :func:`plane_floor`: the floor a stable pose rests on, as a plane in Σ_m
   (the lowest vertex along the pose's up direction; for a capture, the RANSAC floor).
 * :func:`independent_check`: trimesh's signed distance of link centreline points (not the
@@ -22,7 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
-#: Grid step of a part's distance field [m] and how far it extends past the part [m].
+#: Grid step of a part's distance field [m] and how far it extends past the part by default [m]
+#: (:func:`grid_pad` gives the least a hand and margin need; the batch builds its grids with it).
 SDF_SPACING_M = 0.0025
 SDF_PAD_M = 0.03
 #: Default clearance margin of the hand to the part and the floor [m].
@@ -37,6 +40,19 @@ def _grid(lo: np.ndarray, hi: np.ndarray, spacing: float, pad: float):
     axes = [lo[k] + spacing * np.arange(dims[k]) for k in range(3)]
     G = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     return lo, dims, G
+
+
+def grid_pad(hand, margin: float, spacing: float = SDF_SPACING_M) -> float:
+    """How far [m] a part's grid must extend past the part for the clearance decisions at
+    ``margin`` to be those of an unbounded field: the largest capsule radius plus the margin,
+    plus two grid steps.
+
+    Beyond the grid :func:`jaxgrasp.collision.sdf_lookup` reads at least the value at the grid's
+    edge, and a point at least ``pad`` from the part's bounding box is at least that far from
+    the part, so every point outside the grid (or in a cell with a corner there) clears every
+    capsule by more than the margin, as it does on a larger grid. A smaller grid is a smaller
+    table, and the lookups, gathers from it, run at the speed of the cache it fits in."""
+    return float(np.max(np.asarray(hand.link_radius))) + float(margin) + 2.0 * float(spacing)
 
 
 def mesh_sdf(vertices, faces, query) -> np.ndarray:
@@ -88,7 +104,12 @@ def part_scene(
 
     geometry : {"kind": "mesh" | "cloud", "vertices", "faces", "points", "normals" (inward)}
     floor : (n (3,), h) the stable pose's floor in Σ_m (height = n·x - h), or None (no floor).
-    The grid's flat length is bucketed (and ``points`` padded) so that parts share compiled kernels.
+    pad : how far the grid extends past the part [m]: at least :func:`grid_pad` of the hand and
+    margin it is checked with.
+    The grid's flat length is bucketed (and ``points`` padded) so that parts share compiled
+    kernels. Its values are stored as float32: a mesh's are Open3D's float32 distances, so
+    nothing is rounded (a point set's nearest-sample distances are rounded to float32, a few
+    nanometres), and the table the lookups gather from is half the size.
     """
     import jax
 
@@ -98,12 +119,12 @@ def part_scene(
     mesh = geometry["kind"] == "mesh" and len(geometry["faces"])
     V = np.asarray(geometry["vertices"], float) if mesh else pts
     lo, dims, G = _grid(V.min(axis=0), V.max(axis=0), spacing, pad)
-    vals = mesh_sdf(V, geometry["faces"], G) if mesh else cloud_sdf(pts, nrm, G)
-    lipschitz = sdf_lipschitz(vals.reshape(dims), spacing)
+    vals = (mesh_sdf(V, geometry["faces"], G) if mesh else cloud_sdf(pts, nrm, G)).astype(np.float32)
+    lipschitz = sdf_lipschitz(vals.astype(float).reshape(dims), spacing)  # of the values looked up
     # A power of two: bucket_size's multiples of 2048 above 4096 gave every part a length of its
     # own, and each length is a program of every clearance kernel (issue 15).
     L = max(1 << 16, 1 << (len(vals) - 1).bit_length())
-    vals = np.concatenate([vals, np.full(L - len(vals), pad)])
+    vals = np.concatenate([vals, np.full(L - len(vals), pad, np.float32)])
     sub = pts if len(pts) <= box_points else pts[np.random.default_rng(0).choice(len(pts), box_points, replace=False)]
     sub = np.concatenate([sub, np.broadcast_to(sub[:1], (box_points - len(sub), 3))]) if len(sub) < box_points else sub
     n, h = (np.array([0.0, 0.0, 1.0]), -NO_FLOOR_M) if floor is None else (np.asarray(floor[0], float), float(floor[1]))

@@ -252,7 +252,7 @@ def _part_grasps(hand, spec, opt: PrecomputeOptions, stats: list | None = None):
     part = load_part(spec, opt)
     margin = opt.clearance_margin_m
     t_sdf = time.perf_counter()
-    scene0 = None if margin is None else CLR.part_scene(part.geometry)
+    scene0 = None if margin is None else CLR.part_scene(part.geometry, pad=CLR.grid_pad(hand, margin))
     if stats is not None:
         stats.append({"sdf_s": time.perf_counter() - t_sdf})
     obj = S.ObjectModel(part.points, part.normals, part.mass_kg, spec.friction, name=spec.id)
