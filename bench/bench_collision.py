@@ -163,6 +163,7 @@ def _profile(spent: dict, phase: list) -> None:
     timed(synthesis, "solve_margin", "LP batches")
     timed(synthesis, "_constraints", "IK + polyhedra")
     timed(synthesis, "_collision_free", "collision narrowing of the IK mask")
+    timed(synthesis, "_fc_clear_small", "IK + polyhedra + narrowing in one program (<= 8 configurations)")
     timed(synthesis.CL, "rasters_valid", "reach rasters (+ their clearance with the check)")
     timed(reach, "_valid_raster_jit", "reach rasters (+ their clearance with the check)")
     timed(synthesis, "margin_gradient", "envelope gradient")

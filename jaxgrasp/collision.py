@@ -623,6 +623,30 @@ class Collision(NamedTuple):
     margin: float  #: smallest clearance accepted [m]
 
 
+def clear_branches(hand: Hand, q, valid, R_hm, p_m, scene: PartScene, margin):
+    """:func:`narrow_valid` of one configuration, traced (the synthesis calls it inside its
+    finger_constraints program for small batches, :func:`jaxgrasp.synthesis._constraints_clear`,
+    where a kernel call of its own cost more in dispatch than in work).
+
+    q (4, B, 5) joints, valid (4, B) the IK mask, R_hm (3, 3), p_m (3,), margin () [m].
+    Returns (4, B) bool: valid, and the finger's capsules clear the part and the floor by the
+    margin, and so do the palm and bases where every finger has a valid branch (as
+    :func:`branch_clearance` checks them only there). Every branch is checked, valid or not,
+    and the palm and bases at their surface samples where their bound is under
+    :data:`BODY_EXACT_BELOW_M`: the same decisions as the host path's."""
+    B = q.shape[1]
+    fingers = jnp.repeat(jnp.arange(N_FINGERS, dtype=jnp.int32), B)
+    part, floor = jax.vmap(_finger_clearance, in_axes=(None, 0, 0, None, None, None))(
+        hand, fingers, q.reshape(N_FINGERS * B, 5), R_hm, p_m, scene
+    )
+    ok = valid & (part >= margin).reshape(N_FINGERS, B) & (floor >= margin).reshape(N_FINGERS, B)
+    q1s = q[:, 0, 0]
+    bound, body_floor = _body_bound(hand, q1s, R_hm, p_m, scene)
+    body_part = jnp.where(bound < BODY_EXACT_BELOW_M, _body_exact(hand, q1s, R_hm, p_m, scene), bound)
+    live = jnp.all(jnp.any(valid, axis=1))
+    return ok & (~live | ((body_part >= margin) & (body_floor >= margin)))
+
+
 def narrow_valid(hand: Hand, fc, R_hm, p_m, collision: Collision | None):
     """A :class:`jaxgrasp.grasp.FingerConstraints` (numpy, batched (C, 4, B, …)) with its IK mask
     narrowed to the branches that clear the part and the floor by the margin (and whose palm

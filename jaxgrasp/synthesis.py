@@ -241,6 +241,50 @@ def _collision_free(hand: Hand, fc, R_hm, p_m, collision):
     return CL.narrow_valid(hand, fc, R_hm, p_m, collision)
 
 
+@functools.cache
+def _fc_clear_batch(K: int, mode: str):
+    """:func:`_fc_batch` with the IK mask narrowed to collision-free branches in the same
+    program (:func:`jaxgrasp.collision.clear_branches`): the part's orientation R_hm and
+    position p_m per row, the scene and margin shared."""
+
+    def one(hand, c, n, qs, mu, R_hm, p_m, scene, margin):
+        fc = _fc_one(hand, c, n, qs, mu, K=K, mode=mode)
+        return fc._replace(valid=CL.clear_branches(hand, fc.q, fc.valid, R_hm, p_m, scene, margin))
+
+    # Without YNN fusions: with them the lookups' gathers are loops of their own, and the
+    # check costs as much as the rest of the program (bench/bench_ynn.py).
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0, 0, None, None)), compiler_options=NO_YNN)
+
+
+#: Batches of at most this many configurations are narrowed inside their finger_constraints
+#: program (:func:`_fc_clear_batch`, one bucket): the projected gradient evaluates a few trial
+#: configurations at a time, hundreds of times per pose, and a clearance kernel call of its
+#: own per batch cost more in dispatch than the check itself.
+FUSED_MAX = 8
+
+
+def _constraints_clear(hand: Hand, contacts_h, normals_h, q_s, mu, K: int, mode: str, R_hm, p_m, collision):
+    """:func:`_constraints` with the IK mask narrowed to collision-free branches (the same
+    mask as :func:`_collision_free` of it): in one program for a batch of at most
+    :data:`FUSED_MAX` configurations, else the narrowing after it. R_hm (3, 3) or (C, 3, 3),
+    p_m (C, 3)."""
+    C = len(contacts_h)
+    if C > FUSED_MAX:
+        return _collision_free(hand, _constraints(hand, contacts_h, normals_h, q_s, mu, K, mode), R_hm, p_m, collision)
+    return _fc_clear_small(hand, contacts_h, normals_h, q_s, mu, K, mode, R_hm, p_m, collision)
+
+
+def _fc_clear_small(hand: Hand, contacts_h, normals_h, q_s, mu, K: int, mode: str, R_hm, p_m, collision):
+    """The one-program path of :func:`_constraints_clear` (a separate call: it is timed)."""
+    C = len(contacts_h)
+    rows = [np.asarray(a, float) for a in (contacts_h, normals_h, q_s)]
+    rows += [np.broadcast_to(np.asarray(mu, float), (C,)), np.broadcast_to(np.asarray(R_hm, float), (C, 3, 3)),
+             np.asarray(p_m, float)]  # fmt: skip
+    scene, margin = collision.scene, np.float64(collision.margin)
+    kernel = _fc_clear_batch(K, mode)
+    return _batch.sliced(lambda *a: kernel(hand, *a, scene, margin), rows, FUSED_MAX, FUSED_MAX)
+
+
 def _solve_rows(fc, pick, contacts_h, p_m, mg, branches=None, max_combos: int = 64) -> _Eval:
     """V* of N grasps whose finger i takes its IK branches and polyhedra from configuration
     ``pick[n, i]`` of ``fc`` (so per-finger results are shared between grasps), each at its
@@ -313,11 +357,12 @@ def evaluate(
     has them already (:func:`jaxgrasp.collision.free_branches`, the candidate screen at the
     same placement): the IK mask is narrowed by it instead of by a new clearance check.
     """
-    fc = _constraints(hand, contacts_h, normals_h, q_s, mu, K, mode)
-    if free is not None:
-        fc = fc._replace(valid=np.asarray(fc.valid) & np.asarray(free, bool))
-    elif collision is not None:
-        fc = _collision_free(hand, fc, R_hm, p_m, collision)
+    if free is None and collision is not None:
+        fc = _constraints_clear(hand, contacts_h, normals_h, q_s, mu, K, mode, R_hm, p_m, collision)
+    else:
+        fc = _constraints(hand, contacts_h, normals_h, q_s, mu, K, mode)
+        if free is not None:
+            fc = fc._replace(valid=np.asarray(fc.valid) & np.asarray(free, bool))
     C = len(contacts_h)
     return _solve_rows(fc, np.repeat(np.arange(C)[:, None], 4, axis=1), contacts_h, p_m, mg, branches, max_combos)
 
@@ -419,8 +464,9 @@ class _Problem:
 
     def constraints(self, ch, nh, qs, R, pm):
         """finger_constraints of a batch, its IK mask narrowed to collision-free branches."""
-        fc = _constraints(self.hand, ch, nh, qs, self.obj.mu, self.opt.K, self.opt.mode)
-        return fc if self.collision is None else _collision_free(self.hand, fc, R, pm, self.collision)
+        if self.collision is None:
+            return _constraints(self.hand, ch, nh, qs, self.obj.mu, self.opt.K, self.opt.mode)
+        return _constraints_clear(self.hand, ch, nh, qs, self.obj.mu, self.opt.K, self.opt.mode, R, pm, self.collision)
 
     def rasters(self, jobs: list) -> list:
         """Reachable-area rasters (:class:`jaxgrasp.collision.RasterJob`) whose cells are valid

@@ -242,8 +242,56 @@ def test_candidate_screen_matches_a_loop_over_candidates(sleeve):
     args = (HAND, ch[c], nh[c], np.zeros((len(c), 2)), p_m[c], mg, obj.mu)
     passed = jg.synthesis.evaluate(*args, free=free[c])
     checked = jg.synthesis.evaluate(*args, collision=coll, R_hm=R)
-    np.testing.assert_array_equal(passed.margin, checked.margin)
+    # A few sets: checked inside their finger_constraints program (compiled without YNN
+    # fusions), whose polyhedra round differently from the batch's at 1e-15.
+    np.testing.assert_allclose(passed.margin, checked.margin, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(passed.branches, checked.branches)
+
+
+def test_small_batches_narrowed_in_one_program_match_the_host_narrowing(sleeve):
+    """The synthesis narrows batches of up to FUSED_MAX configurations inside their
+    finger_constraints program: the same IK mask as the finger_constraints batch followed by
+    the host narrowing, on sets that reach and do not, whose fingers collide and do not, with
+    the part at the palm (the palm and bases decide) and with a floor above the hand."""
+    from pipeline import candidates as C
+
+    S = jg.synthesis
+    m, floor, scene = sleeve
+    pts, face = trimesh.sample.sample_surface(m, 3000, seed=1)
+    obj = jg.ObjectModel(pts, -m.face_normals[face], 0.5, 1.0, name="sleeve")
+    R = C.R_HW @ np.eye(3)
+    cand = C.sample_candidates(obj.points, obj.normals, R, 2000, 0)[:48]
+    ch, nh, p_m = C._place(HAND, obj, R, cand)
+    qs = np.zeros((len(cand), 2))
+    reach = np.asarray(S._constraints(HAND, ch, nh, qs, obj.mu, 8, "hull").valid).any(axis=2).all(axis=1)
+    r = np.flatnonzero(reach)  # the part behind the palm, away from the fingers: through it, then clear of it
+    behind = [np.broadcast_to(np.asarray(HAND.palm)[0] - [0.0, dy, 0.0], (len(r), 3)) for dy in (0.06, 0.1)]
+    noisy = p_m + np.random.default_rng(3).normal(0.0, 0.01, p_m.shape)  # some sets reach, some do not
+    everything = np.arange(len(cand))
+    seen = {"finger removes": 0, "body decides": 0, "unreachable": 0, "kept": 0}
+    cases = [(floor, everything, noisy), ((floor[0], floor[1] + 0.5), everything, noisy)]
+    cases += [(None, r, w) for w in behind]  # no floor: the part is off its pose
+    assert 0 < len(r) < len(cand)
+    for fl, rows, where in cases:
+        coll = CL.Collision(CLR.with_floor(scene, fl), 0.003)
+        for lo in range(0, len(rows), S.FUSED_MAX):
+            sl, at = rows[lo : lo + S.FUSED_MAX], where[lo : lo + S.FUSED_MAX]
+            plain = S._constraints(HAND, ch[sl], nh[sl], qs[sl], obj.mu, 8, "hull")
+            ref = S._collision_free(HAND, plain, R, at, coll)
+            got = S._constraints_clear(HAND, ch[sl], nh[sl], qs[sl], obj.mu, 8, "hull", R, at, coll)
+            np.testing.assert_array_equal(got.valid, ref.valid)
+            for field in ("q", "JT", "A", "b"):
+                np.testing.assert_allclose(getattr(got, field), getattr(plain, field), rtol=0, atol=1e-12)
+            cl = CL.branch_clearance(HAND, plain.q, R, at, coll.scene, valid=plain.valid)
+            v = np.asarray(plain.valid)
+            fingers_ok = v & (cl["part"] >= 0.003) & (cl["floor"] >= 0.003)
+            live = v.any(axis=2).all(axis=1)
+            seen["unreachable"] += int((~live).sum())
+            seen["finger removes"] += int((v & ~fingers_ok).sum())
+            kept = np.asarray(ref.valid).any(axis=(1, 2))
+            seen["body decides"] += int((live & fingers_ok.any(axis=(1, 2)) & ~kept).sum())
+            seen["kept"] += int(np.asarray(ref.valid).sum())
+    assert min(seen.values()) > 0, seen
 
 
 def _plate_upright():
