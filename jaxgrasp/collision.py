@@ -231,14 +231,22 @@ def _finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
     x_m = (x_h - p_m) @ R_hm  # Σ_h -> Σ_m
     d_part = sdf_lookup(scene, x_m) - r
     part = jnp.min(jnp.where(near_pad, jnp.inf, d_part))
-    floor = jnp.min(x_m @ scene.floor_n - scene.floor_h - r)
+    floor = jnp.min(_height(x_m, scene) - r)
     return part, floor
+
+
+def _height(x_m, scene: PartScene):
+    """Height (…,) [m] of points x_m (…, 3) above the floor. Written out: as a dot product XLA
+    materialized x_m once more for it, and the clearance kernel ran at half speed
+    (bench/README.md, "The representatives' minima")."""
+    n = scene.floor_n
+    return x_m[..., 0] * n[0] + x_m[..., 1] * n[1] + x_m[..., 2] * n[2] - scene.floor_h
 
 
 def _finger_floor(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
     """One finger, one pose: its capsules' floor clearance [m] (no distance lookup)."""
     x_h, r, _, _ = _samples(hand, i, q)
-    return jnp.min(((x_h - p_m) @ R_hm) @ scene.floor_n - scene.floor_h - r)
+    return jnp.min(_height((x_h - p_m) @ R_hm, scene) - r)
 
 
 _samples_jit = jax.jit(_samples)
@@ -325,8 +333,8 @@ BODY_EXACT_BELOW_M = 0.05
 MAX_CHUNK = 1024
 
 
-def _run(kernel, hand, arrays, scene) -> list:
-    out = _batch.sliced(lambda *a: kernel(hand, *a, scene), arrays, 64, MAX_CHUNK)
+def _run(kernel, hand, arrays, scene, minimum: int = 64, maximum: int = MAX_CHUNK) -> list:
+    out = _batch.sliced(lambda *a: kernel(hand, *a, scene), arrays, minimum, maximum)
     return list(out) if isinstance(out, tuple) else [out]
 
 
@@ -438,11 +446,13 @@ def finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene) -> tupl
 # own is made. Only the pairs neither decides are checked exactly, so the result is the exact
 # check's, cell for cell (tests/test_collision.py).
 
+#: Slices of the raster bound's batch (five points of FK per pair, so a slice of 4096 costs
+#: less per pair than one of 1024 and pays a quarter of the dispatches).
+BOUND_CHUNK = 4096
 #: Cells per side of a raster block with one representative pair per branch (its centre).
 RASTER_BLOCK = 4
 #: A bound decides a pair only with this much to spare [m] (the exact kernel rounds differently).
 BOUND_TOL_M = 1e-9
-_SEG_SLICES = tuple(slice(int(a), int(b)) for a, b in zip(np.cumsum((0,) + SAMPLES[:-1]), np.cumsum(SAMPLES)))
 
 
 def _ends_m(hand: Hand, i: int, q, R_hm, p_m):
@@ -462,7 +472,10 @@ def _rep_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
     in Σ_m (for its block's bounds)."""
     x_h, r, _, _ = _samples(hand, i, q)
     c = sdf_lookup(scene, (x_h - p_m) @ R_hm) - r
-    return jnp.stack([jnp.min(c[sl]) for sl in _SEG_SLICES]), _ends_m(hand, i, q, R_hm, p_m)
+    # one segmented reduction: four mins over slices of c each recomputed the lookups
+    # (bench/README.md, "The representatives' minima")
+    per_capsule = jax.ops.segment_min(c, jnp.asarray(_SEG), num_segments=len(SAMPLES), indices_are_sorted=True)
+    return per_capsule, _ends_m(hand, i, q, R_hm, p_m)
 
 
 def _bounded(hand: Hand, i: int, q, p_m, e_r, c_rep, R_hm, scene: PartScene):
@@ -566,7 +579,8 @@ def rasters_valid(hand: Hand, jobs: list[RasterJob], collision: Collision, stats
         x = np.zeros((0, 5, 3))
     # The bound for every pair (a pair without a representative gets c_rep = -inf: no bound).
     e_rep = x[np.maximum(rep_of, 0)] if len(x) else np.zeros((len(ix), 5, 3))
-    lb, floor = _run(_bound_kernel, hand, (fingers[job_of], q, p, e_rep, c_rep, R[job_of]), scene)
+    # every pair of every raster: tens of thousands, in slices of BOUND_CHUNK (1024 or 4096 each)
+    lb, floor = _run(_bound_kernel, hand, (fingers[job_of], q, p, e_rep, c_rep, R[job_of]), scene, 1024, BOUND_CHUNK)
     good = (lb >= m + BOUND_TOL_M) & (floor >= m + BOUND_TOL_M)
     bad = floor < m - BOUND_TOL_M  # exact: a pair below the floor margin collides whatever the part
     # Every job's mask in one flat array (views of it are returned): cell c of job j is at
