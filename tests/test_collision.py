@@ -207,6 +207,19 @@ def test_body_bound_on_the_host_is_the_traced_one(sleeve):
     assert (got[0] < 0).any() and (got[0] > 0).any() and (got[1] < 0).any() and (got[1] > 0).any()
 
 
+def _sleeve_sets(m, n: int):
+    """The sleeve as an object, its orientation in Σ_h, n drawn contact sets and their
+    contacts, normals and p_m at the working point."""
+    from pipeline import candidates as C
+
+    pts, face = trimesh.sample.sample_surface(m, 3000, seed=1)
+    obj = jg.ObjectModel(pts, -m.face_normals[face], 0.5, 1.0, name="sleeve")
+    R = C.R_HW @ np.eye(3)
+    cand = C.sample_candidates(obj.points, obj.normals, R, 2000, 0)[:n]
+    ch, nh, p_m = C._place(HAND, obj, R, cand)
+    return obj, R, cand, ch, nh, p_m
+
+
 def test_candidate_screen_matches_a_loop_over_candidates(sleeve):
     """The bucketed screen (all fingers' IK in one padded batch) against one candidate at a
     time: the same reachable and collision-free sets, over more than one bucket."""
@@ -214,11 +227,7 @@ def test_candidate_screen_matches_a_loop_over_candidates(sleeve):
     from pipeline import candidates as C
 
     m, floor, scene = sleeve
-    pts, face = trimesh.sample.sample_surface(m, 3000, seed=1)
-    obj = jg.ObjectModel(pts, -m.face_normals[face], 0.5, 1.0, name="sleeve")
-    R = C.R_HW @ np.eye(3)
-    cand = C.sample_candidates(obj.points, obj.normals, R, 2000, 0)[:100]
-    ch, nh, p_m = C._place(HAND, obj, R, cand)
+    obj, R, cand, ch, nh, p_m = _sleeve_sets(m, 100)
     coll = CL.Collision(scene, 0.003)
     reach, clear, free = C.screen(HAND, ch, nh, R, p_m, coll)
     ref_reach, ref_clear, ref_free = [], [], []
@@ -252,16 +261,10 @@ def test_small_batches_narrowed_in_one_program_match_the_host_narrowing(sleeve):
     """The synthesis narrows batches of up to FUSED_MAX configurations inside their
     finger_constraints program: the same IK mask as the finger_constraints batch followed by
     the host narrowing, on sets that reach and do not, whose fingers collide and do not, with
-    the part at the palm (the palm and bases decide) and with a floor above the hand."""
-    from pipeline import candidates as C
-
+    the part behind the palm (the palm and bases decide) and with a floor above the hand."""
     S = jg.synthesis
     m, floor, scene = sleeve
-    pts, face = trimesh.sample.sample_surface(m, 3000, seed=1)
-    obj = jg.ObjectModel(pts, -m.face_normals[face], 0.5, 1.0, name="sleeve")
-    R = C.R_HW @ np.eye(3)
-    cand = C.sample_candidates(obj.points, obj.normals, R, 2000, 0)[:48]
-    ch, nh, p_m = C._place(HAND, obj, R, cand)
+    obj, R, cand, ch, nh, p_m = _sleeve_sets(m, 48)
     qs = np.zeros((len(cand), 2))
     reach = np.asarray(S._constraints(HAND, ch, nh, qs, obj.mu, 8, "hull").valid).any(axis=2).all(axis=1)
     r = np.flatnonzero(reach)  # the part behind the palm, away from the fingers: through it, then clear of it
