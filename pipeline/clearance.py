@@ -30,6 +30,9 @@ SDF_SPACING_M = 0.0025
 SDF_PAD_M = 0.03
 #: Default clearance margin of the hand to the part and the floor [m].
 MARGIN_M = 0.003
+#: The smallest flat length of a part's grid (2 MB of float32): a part of up to ~200 mm on
+#: the batch's pad fits in it, so such parts share one program of every clearance kernel.
+GRID_MIN_LENGTH = 1 << 19
 #: Surface samples kept for the palm and base boxes (they are far from the part in practice).
 BOX_POINTS = 1024
 
@@ -122,8 +125,10 @@ def part_scene(
     vals = (mesh_sdf(V, geometry["faces"], G) if mesh else cloud_sdf(pts, nrm, G)).astype(np.float32)
     lipschitz = sdf_lipschitz(vals.astype(float).reshape(dims), spacing)  # of the values looked up
     # A power of two: bucket_size's multiples of 2048 above 4096 gave every part a length of its
-    # own, and each length is a program of every clearance kernel (issue 15).
-    L = max(1 << 16, 1 << (len(vals) - 1).bit_length())
+    # own, and each length is a program of every clearance kernel (issue 15). At least
+    # GRID_MIN_LENGTH: the padding is never read (the lookups stay inside dims), and the
+    # 120 mm parts' grids straddled 2^18 and 2^19 cells, two programs of every kernel.
+    L = max(GRID_MIN_LENGTH, 1 << (len(vals) - 1).bit_length())
     vals = np.concatenate([vals, np.full(L - len(vals), pad, np.float32)])
     sub = pts if len(pts) <= box_points else pts[np.random.default_rng(0).choice(len(pts), box_points, replace=False)]
     sub = np.concatenate([sub, np.broadcast_to(sub[:1], (box_points - len(sub), 3))]) if len(sub) < box_points else sub
