@@ -47,14 +47,16 @@ def _grid(lo: np.ndarray, hi: np.ndarray, spacing: float, pad: float):
 
 def grid_pad(hand, margin: float, spacing: float = SDF_SPACING_M) -> float:
     """How far [m] a part's grid must extend past the part for the clearance decisions at
-    ``margin`` to be those of an unbounded field: the largest capsule radius plus the margin,
-    plus two grid steps.
+    ``margin`` to be those of a larger grid: the largest capsule radius plus the margin, plus
+    two grid steps.
 
-    Beyond the grid :func:`jaxgrasp.collision.sdf_lookup` reads at least the value at the grid's
-    edge, and a point at least ``pad`` from the part's bounding box is at least that far from
-    the part, so every point outside the grid (or in a cell with a corner there) clears every
-    capsule by more than the margin, as it does on a larger grid. A smaller grid is a smaller
-    table, and the lookups, gathers from it, run at the speed of the cache it fits in."""
+    Inside the grid :func:`jaxgrasp.collision.sdf_lookup` reads the same node values as on a
+    larger grid. Beyond it, it reads the nearest edge node's value plus the distance to it, at
+    least ``pad`` (the edge is that far from the part's bounding box); a larger grid reads
+    there an interpolation of nodes at least ``pad`` minus a cell's diagonal (sqrt(3) steps,
+    less than the two) from the part. Both clear every capsule by more than the margin, so every
+    decision is the same. A smaller grid is a smaller table, and the lookups, gathers from it,
+    run at the speed of the cache it fits in."""
     return float(np.max(np.asarray(hand.link_radius))) + float(margin) + 2.0 * float(spacing)
 
 
