@@ -237,8 +237,7 @@ def _finger_clearance(hand: Hand, i: int, q, R_hm, p_m, scene: PartScene):
 
 def _height(x_m, scene: PartScene):
     """Height (…,) [m] of points x_m (…, 3) above the floor. Written out: as a dot product XLA
-    materialized x_m once more for it, and the clearance kernel ran at half speed
-    (bench/README.md, "The representatives' minima")."""
+    materialized x_m once more for it (bench/README.md, "The representatives' minima")."""
     n = scene.floor_n
     return x_m[..., 0] * n[0] + x_m[..., 1] * n[1] + x_m[..., 2] * n[2] - scene.floor_h
 
