@@ -175,16 +175,20 @@ def _rz(t: float) -> np.ndarray:
 
 #: Sorted vertex heights compared first when stable poses are merged into classes.
 SIGNATURE_HEIGHTS = 32
+#: Points of a pose with which :func:`pose_symmetry` screens every candidate yaw at once.
+SCREEN_POINTS = 16
 
 
-def pose_symmetry(V: np.ndarray, R_k: np.ndarray, R_j: np.ndarray, tol: float) -> np.ndarray | None:
+def pose_symmetry(V: np.ndarray, R_k: np.ndarray, R_j: np.ndarray, tol: float, screen: bool = True) -> np.ndarray | None:
     """A rotation S of Σ_m that maps the vertex set V (n, 3) (Σ_m, origin at the centre of
     mass) onto itself and takes resting pose R_j to R_k up to a yaw (S = R_kᵀ R_z(θ) R_j), or
     None: then the two poses are different ways of landing, not one seen turned.
 
     Why vertices: a symmetry of the mesh maps its vertex set onto itself whatever the
     triangulation. The yaw θ comes from the footprints' principal axes (two candidates), or a
-    1° grid when the footprint is round; each candidate is checked point by point (tol [m])."""
+    1° grid when the footprint is round; each candidate is checked point by point (tol [m]).
+    screen : False checks every candidate yaw with every point, one after another (the
+    reference the screened search is tested against; the same answer)."""
     from scipy.spatial import cKDTree
 
     A, B = V @ R_k.T, V @ R_j.T
@@ -196,8 +200,16 @@ def pose_symmetry(V: np.ndarray, R_k: np.ndarray, R_j: np.ndarray, tol: float) -
         return np.arctan2(v[1, 1], v[0, 1]), w[1] > 1.01 * max(w[0], 1e-18)
 
     (a, ok_a), (b, ok_b) = axis(A), axis(B)
-    thetas = [a - b, a - b + np.pi] if ok_a and ok_b else np.radians(np.arange(360.0))
+    thetas = np.array([a - b, a - b + np.pi]) if ok_a and ok_b else np.radians(np.arange(360.0))
     tree = cKDTree(A)
+    # Every point must land within tol, so a yaw that fails for a few points fails: the yaws
+    # are screened at once with the points farthest from the yaw axis (where a wrong yaw
+    # moves a point most), and only the survivors are checked point by point, in order.
+    if screen:
+        sub = B[np.argsort(-np.hypot(B[:, 0], B[:, 1]), kind="stable")[:SCREEN_POINTS]]
+        Rz = np.stack([_rz(t) for t in thetas])
+        d, _ = tree.query(np.einsum("tij,pj->tpi", Rz, sub).reshape(-1, 3))
+        thetas = thetas[d.reshape(len(thetas), -1).max(axis=1) <= tol]
     for t in thetas:
         d, _ = tree.query(B @ _rz(t).T)
         if d.max() <= tol:

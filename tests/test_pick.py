@@ -60,7 +60,8 @@ def test_box_poses_merge_into_three_classes_that_cover_every_landing(tmp_path):
 
 def _classes_one_by_one(part, min_probability, max_poses):
     """stable_pose_classes as first written: every pose against every class, in order, by
-    pose_symmetry alone (the reference for the height prefilter)."""
+    pose_symmetry alone with every yaw checked point by point (the reference for the height
+    prefilter and for the yaw screen)."""
     import trimesh.poses
 
     from pipeline.mesh import pose_symmetry
@@ -72,7 +73,7 @@ def _classes_one_by_one(part, min_probability, max_poses):
     for k in np.argsort(-np.asarray(prob), kind="stable"):
         R = np.asarray(T[k])[:3, :3].copy()
         for c in classes + rest:
-            S = pose_symmetry(V, c["rotation"], R, tol)
+            S = pose_symmetry(V, c["rotation"], R, tol, screen=False)
             if S is not None:
                 c["symmetries"].append(S)
                 c["probability"] += float(prob[k])
