@@ -677,24 +677,27 @@ def _contact_round(pb: _Problem, starts: list[_Start]) -> bool:
     return improved
 
 
-def _initial_starts(pb: _Problem, idx0: np.ndarray, R0: np.ndarray, p_m0: np.ndarray, q_s0) -> list[_Start]:
-    """The multi-start grid (one batch): offsets of p_m,xz, q_s values, p_m,y offsets, ψ."""
+def _initial_starts_of(pb: _Problem, idx0: np.ndarray, R0: np.ndarray, p_m0: np.ndarray, q_s0) -> list[list[_Start]]:
+    """The multi-start grid of each orientation (all in one batch): offsets of p_m,xz, q_s
+    values, p_m,y offsets, ψ. idx0 (O, 4), R0 (O, 3, 3), p_m0 (O, 3); one list per orientation."""
     opt = pb.opt
     q0 = np.asarray(q_s0, float)
     combos = list(itertools.product(opt.grid_psi, opt.grid_y, opt.grid_xz, opt.grid_xz, opt.grid_qs, opt.grid_qs))
-    R = np.stack([rot_y(c[0]) @ R0 for c in combos])
-    p_y = np.array([p_m0[1] + c[1] for c in combos])
-    x = np.array([[p_m0[0] + c[2], p_m0[2] + c[3], c[4], c[5]] for c in combos])
-    # The caller's own start is always one of them.
-    R = np.concatenate([R0[None], R])
-    p_y = np.concatenate([[p_m0[1]], p_y])
-    x = np.concatenate([[[p_m0[0], p_m0[2], q0[0], q0[1]]], x])
-    x[:, 2:] = np.clip(x[:, 2:], 0.0, pb.q_s_max)
+    # The caller's own start is always one of them (first).
     base = np.concatenate([[True], [c[0] == 0 and c[1] == 0 for c in combos]])
-    idx = np.broadcast_to(idx0, (len(x), 4))
+    n = len(combos) + 1
+    R, p_y, x = [], [], []
+    for Ro, po in zip(R0, p_m0):
+        R += [Ro[None], np.stack([rot_y(c[0]) @ Ro for c in combos])]
+        p_y += [[po[1]], [po[1] + c[1] for c in combos]]
+        x += [[[po[0], po[2], q0[0], q0[1]]], [[po[0] + c[2], po[2] + c[3], c[4], c[5]] for c in combos]]
+    R, p_y, x = np.concatenate(R), np.concatenate(p_y), np.concatenate(x)
+    x[:, 2:] = np.clip(x[:, 2:], 0.0, pb.q_s_max)
+    idx = np.repeat(np.asarray(idx0), n, axis=0)
     ev = pb.evaluate(idx, R, p_y, x)
-    return [_Start(idx[c].copy(), R[c], float(p_y[c]), x[c], float(ev.margin[c]), ev.branches[c], ev.forces[c], ev.duals[c], base=bool(base[c]))
-            for c in range(len(x))]  # fmt: skip
+    return [[_Start(idx[c].copy(), R[c], float(p_y[c]), x[c], float(ev.margin[c]), ev.branches[c], ev.forces[c], ev.duals[c],
+                    base=bool(base[c - o * n])) for c in range(o * n, (o + 1) * n)]
+            for o in range(len(R0))]  # fmt: skip
 
 
 def _distinct_best(starts: list[_Start], n: int) -> list[_Start]:
@@ -790,14 +793,12 @@ def synthesize(
     p_all = np.broadcast_to(as_float_array("p_m0", p_m0, (3,)), (O, 3))
     pb = _Problem(hand, obj, opt, collision)
     t_all = time.perf_counter()
-    grasps: list[Grasp] = []
+    t0 = time.perf_counter()
+    grid = _initial_starts_of(pb, idx_all, R_all, p_all, q_s0)
+    t0 = pb.tick("grid", t0)
     reasons: list[str] = []
-    histories: list = []
-    by_orientation: dict = {}
-    for o in range(O):
-        t0 = time.perf_counter()
-        starts = _initial_starts(pb, idx_all[o], R_all[o], p_all[o], q_s0)
-        t0 = pb.tick("grid", t0)
+    best_of: dict[int, list[_Start]] = {}  # orientation -> its optimized starts
+    for o, starts in enumerate(grid):
         # Half the optimized starts come from the caller's orientation and height (the
         # paper's scope), so the extended search never ends below the paper-scope one.
         # When the extended grid is empty (paper scope) or short, the base starts fill up.
@@ -812,24 +813,38 @@ def synthesize(
                 f"orientation {o}: no start reaches all four contacts with an admissible force ({_why_not(pb, starts[0])})"
             )
             continue
-        V_prev = max(s.V for s in best)
-        history = [("grid", V_prev)]
-        for _ in range(opt.rounds):
-            _gradient_ascent(pb, best)
-            t0 = pb.tick("gradient (44)", t0)
-            history.append(("gradient (44)", max(s.V for s in best)))
-            _contact_round(pb, best)
-            t0 = pb.tick("contacts (45)", t0)
-            V_now = max(s.V for s in best)
-            history.append(("contacts (45)", V_now))
-            if V_now - V_prev < opt.tol_N:
-                break
-            V_prev = V_now
+        best_of[o] = best
+    # The orientations' rounds run side by side, every batch holding the starts of all the
+    # orientations still improving: a start's steps depend on itself only (its own rasters,
+    # keyed by orientation, its own LP rows), so each orientation follows the rounds it would
+    # follow alone, with one batch per step instead of one per orientation.
+    by_orientation = {o: [("grid", max(s.V for s in b))] for o, b in best_of.items()}
+    V_prev = {o: h[0][1] for o, h in by_orientation.items()}
+    live = list(best_of)
+    for _ in range(opt.rounds):
+        if not live:
+            break
+        starts = [s for o in live for s in best_of[o]]
+        _gradient_ascent(pb, starts)
+        t0 = pb.tick("gradient (44)", t0)
+        for o in live:
+            by_orientation[o].append(("gradient (44)", max(s.V for s in best_of[o])))
+        _contact_round(pb, starts)
+        t0 = pb.tick("contacts (45)", t0)
+        still = []
+        for o in live:
+            V_now = max(s.V for s in best_of[o])
+            by_orientation[o].append(("contacts (45)", V_now))
+            if V_now - V_prev[o] >= opt.tol_N:
+                still.append(o)
+            V_prev[o] = V_now
+        live = still
+    grasps: list[Grasp] = []
+    for o, best in best_of.items():
         for s in _distinct_best(best, opt.n_results):
             grasps.append(_finish(pb, s, o))
-        pb.tick("finish", t0)
-        histories.append(history)
-        by_orientation[o] = history
+    pb.tick("finish", t0)
+    histories = list(by_orientation.values())
     grasps.sort(key=lambda g: -g.margin)
     stats = {"grasps_evaluated": pb.n_evals, "seconds": dict(pb.times), "total_s": time.perf_counter() - t_all,
              "mode": opt.mode, "K": opt.K, "history": histories, "history_by_orientation": by_orientation,

@@ -274,6 +274,19 @@ def test_several_orientations_are_ranked_together(mirror):
         assert np.allclose(g.R_hm, [EXAMPLE_R_HM, R2][g.orientation], atol=1e-12)
     V = [g.margin for g in res.grasps]
     assert V == sorted(V, reverse=True)
+    # the orientations' rounds run side by side: each ends where it ends alone
+    for o, R in enumerate([EXAMPLE_R_HM, R2]):
+        alone = S.synthesize(HAND, obj, R, idx, example_p_m("example_3_initial"), (0.0, 0.0), PAPER_SCOPE)
+        mine = [g for g in res.grasps if g.orientation == o]
+        assert len(mine) == len(alone.grasps)
+        assert res.stats["history_by_orientation"].get(o) is not None
+        h, h1 = res.stats["history_by_orientation"][o], alone.stats["history_by_orientation"][0]
+        assert [n for n, _ in h] == [n for n, _ in h1]
+        np.testing.assert_allclose([v for _, v in h], [v for _, v in h1], rtol=0, atol=1e-9)
+        for g, g1 in zip(mine, alone.grasps):
+            np.testing.assert_array_equal(g.contact_idx, g1.contact_idx)
+            assert g.margin == pytest.approx(g1.margin, abs=1e-9)
+            np.testing.assert_allclose(g.p_m, g1.p_m, rtol=0, atol=1e-12)
 
 
 def _start_at(pb, idx, x, p_y, R=EXAMPLE_R_HM):
@@ -348,7 +361,8 @@ def test_paper_scope_optimizes_n_starts(mirror, monkeypatch):
     opt = S.SynthesisOptions(grid_y=(0.0,), grid_psi=(0.0,), rounds=1)
     p0 = example_p_m("example_3_initial")
     distinct = S._distinct_best(
-        S._initial_starts(S._Problem(hand, obj, opt), idx, EXAMPLE_R_HM, p0, (0.0, 0.0)), opt.n_starts
+        S._initial_starts_of(S._Problem(hand, obj, opt), idx[None], EXAMPLE_R_HM[None], p0[None], (0.0, 0.0))[0],
+        opt.n_starts,
     )
     assert len(distinct) > -(-opt.n_starts // 2)
     seen = []
