@@ -175,8 +175,35 @@ def _rz(t: float) -> np.ndarray:
 
 #: Sorted vertex heights compared first when stable poses are merged into classes.
 SIGNATURE_HEIGHTS = 32
-#: Points of a pose with which :func:`pose_symmetry` screens every candidate yaw at once.
+#: Points of a pose with which :func:`pose_symmetry` screens the candidate yaws at once.
 SCREEN_POINTS = 16
+
+
+#: The rotations of the yaws tried when a footprint is round (no principal axis): a 1° grid.
+_RZ_GRID = np.stack([_rz(t) for t in np.radians(np.arange(360.0))])
+
+
+class _PoseView:
+    """A resting pose's vertex set as pose_symmetry compares it: the vertices rotated by R
+    (n, 3), their sorted heights, the footprint's principal axis (angle, whether it has one)
+    and, built when first needed, a KD-tree of the vertices (a class is compared with many
+    poses, and its tree is the same every time)."""
+
+    def __init__(self, V: np.ndarray, R: np.ndarray):
+        self.R = R
+        self.X = V @ R.T
+        self.heights = np.sort(self.X[:, 2])
+        w, v = np.linalg.eigh(np.cov(self.X[:, :2].T))
+        self.angle, self.elongated = np.arctan2(v[1, 1], v[0, 1]), w[1] > 1.01 * max(w[0], 1e-18)
+        self._tree = None
+
+    @property
+    def tree(self):
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.X)
+        return self._tree
 
 
 def pose_symmetry(V: np.ndarray, R_k: np.ndarray, R_j: np.ndarray, tol: float, screen: bool = True) -> np.ndarray | None:
@@ -189,31 +216,34 @@ def pose_symmetry(V: np.ndarray, R_k: np.ndarray, R_j: np.ndarray, tol: float, s
     1° grid when the footprint is round; each candidate is checked point by point (tol [m]).
     screen : False checks every candidate yaw with every point, one after another (the
     reference the screened search is tested against; the same answer)."""
-    from scipy.spatial import cKDTree
+    return _symmetry(_PoseView(V, R_k), _PoseView(V, R_j), tol, screen)
 
-    A, B = V @ R_k.T, V @ R_j.T
-    if not np.allclose(np.sort(A[:, 2]), np.sort(B[:, 2]), atol=tol):  # heights are yaw-invariant
+
+def _symmetry(a: _PoseView, b: _PoseView, tol: float, screen: bool = True) -> np.ndarray | None:
+    """:func:`pose_symmetry` of two views (a: the class, b: the pose)."""
+    if not np.allclose(a.heights, b.heights, atol=tol):  # heights are yaw-invariant
         return None
-
-    def axis(X):
-        w, v = np.linalg.eigh(np.cov(X[:, :2].T))
-        return np.arctan2(v[1, 1], v[0, 1]), w[1] > 1.01 * max(w[0], 1e-18)
-
-    (a, ok_a), (b, ok_b) = axis(A), axis(B)
-    thetas = np.array([a - b, a - b + np.pi]) if ok_a and ok_b else np.radians(np.arange(360.0))
-    tree = cKDTree(A)
+    if a.elongated and b.elongated:
+        Rz = np.stack([_rz(a.angle - b.angle), _rz(a.angle - b.angle + np.pi)])
+    else:
+        Rz = _RZ_GRID
+    B = b.X
     # Every point must land within tol, so a yaw that fails for a few points fails: the yaws
-    # are screened at once with the points farthest from the yaw axis (where a wrong yaw
-    # moves a point most), and only the survivors are checked point by point, in order.
+    # are screened at once with the point farthest from the yaw axis (where a wrong yaw moves
+    # a point most), the survivors with the next ones, and only theirs are checked point by
+    # point, in order.
     if screen:
         sub = B[np.argsort(-np.hypot(B[:, 0], B[:, 1]), kind="stable")[:SCREEN_POINTS]]
-        Rz = np.stack([_rz(t) for t in thetas])
-        d, _ = tree.query(np.einsum("tij,pj->tpi", Rz, sub).reshape(-1, 3))
-        thetas = thetas[d.reshape(len(thetas), -1).max(axis=1) <= tol]
-    for t in thetas:
-        d, _ = tree.query(B @ _rz(t).T)
+        for pts in (sub[:1], sub[1:]):
+            if not len(Rz) or not len(pts):
+                break
+            d, _ = a.tree.query(np.einsum("tij,pj->tpi", Rz, pts).reshape(-1, 3))
+            # with a hair of slack: the screen's rounding must not reject what the check accepts
+            Rz = Rz[d.reshape(len(Rz), -1).max(axis=1) <= tol * (1.0 + 1e-6)]
+    for Rz_t in Rz:
+        d, _ = a.tree.query(B @ Rz_t.T)
         if d.max() <= tol:
-            return R_k.T @ _rz(t) @ R_j
+            return a.R.T @ Rz_t @ b.R
     return None
 
 
@@ -240,20 +270,24 @@ def stable_pose_classes(part: MeshPart, min_probability: float = 0.01, max_poses
     pick = np.unique(np.linspace(0, len(V) - 1, SIGNATURE_HEIGHTS).astype(int))
     order = np.argsort(-np.asarray(prob), kind="stable")
     members: list[dict] = []  # in order of creation: the first max_poses are the kept classes
+    views: list[_PoseView] = []  # theirs, for pose_symmetry
     signatures = np.empty((len(order), len(pick)))  # their height samples, row by row
     for k in order:
         R = np.asarray(T[k])[:3, :3].copy()
         sig = np.sort(V @ R[2])[pick]
         n = len(members)
+        view = None
         for j in np.flatnonzero(np.isclose(signatures[:n], sig, atol=tol).all(axis=1)):
             c = members[j]  # in order: the first class that matches takes the pose
-            S = pose_symmetry(V, c["rotation"], R, tol)
+            view = view or _PoseView(V, R)
+            S = _symmetry(views[j], view, tol)
             if S is not None:
                 c["symmetries"].append(S)
                 c["probability"] += float(prob[k])
                 break
         else:
             members.append({"rotation": R, "probability": float(prob[k]), "symmetries": []})
+            views.append(view or _PoseView(V, R))
             signatures[n] = sig
     classes = members[:max_poses]
     classes.sort(key=lambda c: -c["probability"])  # a class's members raise its probability
