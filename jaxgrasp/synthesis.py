@@ -20,7 +20,9 @@ max–min margin V* (34)-(36):
   of the first ``n_candidates`` of them, and every move of one finger to any of them, is
   evaluated as one batch of LPs (each with its IK-branch combinations). The current
   combination is in the batch, so V never decreases.
-* Rounds of (44) and (45) alternate until V improves by less than ``tol_N``.
+* Rounds of (44) and (45) alternate until V improves by less than ``tol_N``. With several
+  approach orientations, their rounds run side by side (each batch holds the starts of every
+  orientation still improving); each orientation stops where it would stop alone.
 * **Past the paper** (its Sec. 6 names the fixed orientation and height as limitations): the
   starts also range over p_m,y (the height along the approach axis) and a rotation ψ of the
   object about the approach axis Y_h, and the caller passes any number of approach
