@@ -80,12 +80,15 @@ def sample_candidates(points_m, normals_m, R_hm, n: int = 4000, seed: int = 0, c
         tries += 1
         m = 4 * n
         idx = np.stack([rng.choice(pool[i], m) for i in range(4)], axis=1)
-        X, Y = P[idx, 0], P[idx, 1]
+        X = P[idx, 0]
         ok = (np.abs(X[:, 0] - X[:, 1]) < 0.03) & (np.abs(X[:, 3] - X[:, 2]) < 0.03)
         dx = 0.5 * (X[:, 0] + X[:, 1]) - 0.5 * (X[:, 3] + X[:, 2])
         ok &= (dx > 0.03) & (dx < 0.16)
-        ok &= np.ptp(Y, axis=1) < 0.03
-        out.append(idx[ok])
+        idx = idx[ok]  # the spread along Y_h for the survivors only, written out (a reduction
+        Y = P[idx, 1]  # over an axis of 4 costs more than the four columns' max and min)
+        top = np.maximum(np.maximum(Y[:, 0], Y[:, 1]), np.maximum(Y[:, 2], Y[:, 3]))
+        low = np.minimum(np.minimum(Y[:, 0], Y[:, 1]), np.minimum(Y[:, 2], Y[:, 3]))
+        out.append(idx[top - low < 0.03])
     cand = np.unique(np.concatenate(out), axis=0)
     return cand[:n]
 
@@ -180,7 +183,8 @@ def _screened_candidates(hand, obj, R, n: int, seed: int, collision, stats):
     screened past the one that fills the batch is not used (nor counted as drawn)."""
     P = placements(hand)
     max_draws = MAX_DRAWS if collision is not None else 1
-    keep, where_kept, free_kept, seen, target, drawn, got, d = [], [], [], set(), None, 0, 0, 0
+    keep, where_kept, free_kept, target, drawn, got, d = [], [], [], None, 0, 0, 0
+    seen = np.zeros(0, np.int64)  # the drawn sets' keys
     done = False
     while not done and d < max_draws:
         if target is None:
@@ -194,10 +198,12 @@ def _screened_candidates(hand, obj, R, n: int, seed: int, collision, stats):
         draws = []
         for j in range(k):
             cand = sample_candidates(obj.points, obj.normals, R, n, seed + d + j)
-            cand = np.array([c for c in cand if tuple(c) not in seen], int).reshape(-1, 4)
+            key = np.ravel_multi_index(cand.T, (len(obj.points),) * 4)  # a set's one integer
+            new = ~np.isin(key, seen)
+            cand = cand[new]
             if not len(cand):
                 break
-            seen.update(map(tuple, cand))
+            seen = np.concatenate([seen, key[new]])
             draws.append(cand)
         if not draws:
             break

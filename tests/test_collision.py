@@ -341,6 +341,34 @@ def test_placements_reach_sets_the_working_point_alone_does_not():
     assert (where >= 0).sum() >= 20 and (where != wp).all()  # the mid-plane placements: many
 
 
+def test_sampled_sets_are_the_prefilter_written_out(sleeve):
+    """sample_candidates filters the spread along Y_h on the survivors of the X tests only,
+    with the four columns' max and min: the same sets as every test on every drawn set with
+    numpy's ptp (the reference, the same random stream)."""
+    from pipeline import candidates as C
+
+    m, _, _ = sleeve
+    pts, face = trimesh.sample.sample_surface(m, 3000, seed=3)
+    N = -m.face_normals[face]
+    turned = np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]]) @ C.R_HW  # 90 deg about Y_h
+    for R, seed in ((C.R_HW, 0), (C.R_HW, 5), (turned, 2)):
+        rng = np.random.default_rng(seed)
+        P, Nh = pts @ R.T, N @ R.T
+        pool = [np.flatnonzero(Nh @ C.PUSH[i] >= 0.5) for i in range(4)]
+        out, n = [], 300
+        while sum(len(o) for o in out) < n and len(out) < 20:
+            idx = np.stack([rng.choice(pool[i], 4 * n) for i in range(4)], axis=1)
+            X, Y = P[idx, 0], P[idx, 1]
+            dx = 0.5 * (X[:, 0] + X[:, 1]) - 0.5 * (X[:, 3] + X[:, 2])
+            ok = (np.abs(X[:, 0] - X[:, 1]) < 0.03) & (np.abs(X[:, 3] - X[:, 2]) < 0.03)
+            ok &= (dx > 0.03) & (dx < 0.16) & (np.ptp(Y, axis=1) < 0.03)
+            out.append(idx[ok])
+        ref = np.unique(np.concatenate(out), axis=0)[:n]
+        got = C.sample_candidates(pts, N, R, n, seed)
+        assert len(got) > 0
+        np.testing.assert_array_equal(got, ref)
+
+
 def test_draws_screened_together_are_the_draws_one_after_another(sleeve):
     """With the collision check, the draws after the first are screened as one batch: the
     same sets, placements, free branches and count as the reference loop that screens one
