@@ -206,7 +206,9 @@ class _PoseView:
         return self._tree
 
 
-def pose_symmetry(V: np.ndarray, R_k: np.ndarray, R_j: np.ndarray, tol: float, screen: bool = True) -> np.ndarray | None:
+def pose_symmetry(
+    V: np.ndarray, R_k: np.ndarray, R_j: np.ndarray, tol: float, screen: bool = True
+) -> np.ndarray | None:
     """A rotation S of Σ_m that maps the vertex set V (n, 3) (Σ_m, origin at the centre of
     mass) onto itself and takes resting pose R_j to R_k up to a yaw (S = R_kᵀ R_z(θ) R_j), or
     None: then the two poses are different ways of landing, not one seen turned.
