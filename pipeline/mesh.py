@@ -186,8 +186,9 @@ _RZ_GRID = np.stack([_rz(t) for t in np.radians(np.arange(360.0))])
 class _PoseView:
     """A resting pose's vertex set as pose_symmetry compares it: the vertices rotated by R
     (n, 3), their sorted heights, the footprint's principal axis (angle, whether it has one)
-    and, built when first needed, a KD-tree of the vertices (a class is compared with many
-    poses, and its tree is the same every time)."""
+    and, built when first needed, the rim the yaws are screened with and a KD-tree of the
+    vertices (a pose is compared with several classes and a class with many poses; each
+    needs them once)."""
 
     def __init__(self, V: np.ndarray, R: np.ndarray):
         self.R = R
@@ -196,6 +197,16 @@ class _PoseView:
         w, v = np.linalg.eigh(np.cov(self.X[:, :2].T))
         self.angle, self.elongated = np.arctan2(v[1, 1], v[0, 1]), w[1] > 1.01 * max(w[0], 1e-18)
         self._tree = None
+        self._rim = None
+
+    @property
+    def rim(self) -> np.ndarray:
+        """The :data:`SCREEN_POINTS` vertices farthest from the yaw axis (k, 3), farthest first:
+        where a wrong yaw moves a point most."""
+        if self._rim is None:
+            X = self.X
+            self._rim = X[np.argsort(-np.hypot(X[:, 0], X[:, 1]), kind="stable")[:SCREEN_POINTS]]
+        return self._rim
 
     @property
     def tree(self):
@@ -231,11 +242,10 @@ def _symmetry(a: _PoseView, b: _PoseView, tol: float, screen: bool = True) -> np
         Rz = _RZ_GRID
     B = b.X
     # Every point must land within tol, so a yaw that fails for a few points fails: the yaws
-    # are screened at once with the point farthest from the yaw axis (where a wrong yaw moves
-    # a point most), the survivors with the next ones, and only theirs are checked point by
-    # point, in order.
+    # are screened at once with the point farthest from the yaw axis, the survivors with the
+    # next ones of the pose's rim, and only theirs are checked point by point, in order.
     if screen:
-        sub = B[np.argsort(-np.hypot(B[:, 0], B[:, 1]), kind="stable")[:SCREEN_POINTS]]
+        sub = b.rim
         for pts in (sub[:1], sub[1:]):
             if not len(Rz) or not len(pts):
                 break
