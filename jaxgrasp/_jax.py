@@ -38,7 +38,36 @@ def _cpu_devices() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={int(n)}".strip()
 
 
+#: XLA:CPU flags the process gets unless XLA_FLAGS already names them, on the jaxlib versions
+#: they were measured on (an unknown flag in XLA_FLAGS aborts the process). The loop emitters
+#: instead of the MLIR fusion emitters: every kernel of the engine compiles in about two thirds
+#: of the time and runs as fast or faster, so a cold start (empty compilation cache) is
+#: shorter; results agree to rounding (bench/README.md, "The loop emitters").
+CPU_COMPILER_FLAGS = {"xla_cpu_use_fusion_emitters": "false"}
+CPU_COMPILER_FLAGS_JAXLIB = ((0, 10),)
+
+
+def _cpu_compiler_flags() -> None:
+    """Add :data:`CPU_COMPILER_FLAGS` to XLA_FLAGS (read once, when JAX's backends start).
+    ``GRASPDB_XLA_DEFAULTS=1`` leaves XLA's own defaults."""
+    if os.environ.get("GRASPDB_XLA_DEFAULTS") == "1":
+        return
+    try:
+        from importlib.metadata import version
+
+        major_minor = tuple(int(x) for x in version("jaxlib").split(".")[:2])
+    except Exception:  # no metadata (a source build): leave XLA's defaults
+        return
+    if major_minor not in CPU_COMPILER_FLAGS_JAXLIB:
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    add = [f"--{k}={v}" for k, v in CPU_COMPILER_FLAGS.items() if k not in flags]
+    if add:
+        os.environ["XLA_FLAGS"] = " ".join([flags, *add]).strip()
+
+
 _cpu_devices()
+_cpu_compiler_flags()
 
 import jax  # noqa: E402
 
