@@ -178,16 +178,17 @@ def _margin_fast(parallel: bool, resume: bool):
     the fused one worse. The first pass runs the resume pass's program from the set-up's
     fresh start, and the budget is an argument: a batch size compiles one pass program for
     the first pass and every resumed one. ``resume``: the call takes (A_e, b_e, A_f, b_f,
-    start) and sets the batch up again (:func:`_margin_setup`); else the set-up's start."""
+    start) and sets the batch up again with the same set-up program, whose fresh start (a
+    few cheap arrays) it leaves unused: a batch size then compiles one set-up, not two."""
     pas = _margin_pass_fns[parallel]
-    if resume:
-        setup = _margin_setup_fns[parallel]
-        return lambda budget: lambda A_e, b_e, A_f, b_f, start: pas(*setup(A_e, b_e, A_f, b_f), start, np.int32(budget))
     setup = _margin_setup_start_fns[parallel]
+    if resume:
+        return lambda budget: (
+            lambda A_e, b_e, A_f, b_f, start: pas(*setup(A_e, b_e, A_f, b_f)[:2], start, np.int32(budget))
+        )
     return lambda budget: lambda A_e, b_e, A_f, b_f: pas(*setup(A_e, b_e, A_f, b_f), np.int32(budget))
 
 
-_margin_setup_fns = {False: jax.jit(_margin_setup), True: jax.pmap(_margin_setup)}
 _margin_setup_start_fns = {False: jax.jit(_margin_setup_start), True: jax.pmap(_margin_setup_start)}
 _margin_pass_fns = {False: jax.jit(_margin_pass), True: jax.pmap(_margin_pass, in_axes=(0, 0, 0, None))}
 
