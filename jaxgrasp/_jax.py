@@ -40,9 +40,9 @@ def _cpu_devices() -> None:
 
 #: XLA:CPU flags the process gets unless XLA_FLAGS already names them, on the jaxlib versions
 #: they were measured on (an unknown flag in XLA_FLAGS aborts the process). The loop emitters
-#: instead of the MLIR fusion emitters: every kernel of the engine compiles in about two thirds
-#: of the time and runs as fast or faster, so a cold start (empty compilation cache) is
-#: shorter; results agree to rounding (bench/README.md, "The loop emitters").
+#: instead of the MLIR fusion emitters: the engine's kernels compile faster and run as fast,
+#: so a cold start (empty compilation cache) is shorter; results agree to rounding (the
+#: figures: bench/README.md, "The loop emitters").
 CPU_COMPILER_FLAGS = {"xla_cpu_use_fusion_emitters": "false"}
 CPU_COMPILER_FLAGS_JAXLIB = ((0, 10),)
 
