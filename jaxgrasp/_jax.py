@@ -1,8 +1,10 @@
-"""JAX set-up shared by the whole engine: float64 and the persistent compilation cache.
+"""JAX set-up shared by the whole engine: XLA's flags, float64 and the persistent compilation cache.
 
-The force LP needs float64: the acceptance bar (|V - V_HiGHS| <= 1e-6, equilibrium to 1e-9
-relative) is out of reach in float32. Importing :mod:`jaxgrasp` therefore turns on
-``jax_enable_x64`` for the process.
+Importing :mod:`jaxgrasp` adds to XLA_FLAGS, before JAX's backends start, one CPU device per
+core (:func:`_cpu_devices`) and XLA:CPU's loop emitters (:func:`_cpu_compiler_flags`). The
+force LP needs float64: the acceptance bar (|V - V_HiGHS| <= 1e-6, equilibrium to 1e-9
+relative) is out of reach in float32, so the import also turns on ``jax_enable_x64`` for the
+process.
 """
 
 from __future__ import annotations
@@ -47,18 +49,20 @@ CPU_COMPILER_FLAGS = {"xla_cpu_use_fusion_emitters": "false"}
 CPU_COMPILER_FLAGS_JAXLIB = ((0, 10),)
 
 
-def _cpu_compiler_flags() -> None:
-    """Add :data:`CPU_COMPILER_FLAGS` to XLA_FLAGS (read once, when JAX's backends start).
-    ``GRASPDB_XLA_DEFAULTS=1`` leaves XLA's own defaults."""
-    if os.environ.get("GRASPDB_XLA_DEFAULTS") == "1":
-        return
+def _jaxlib_major_minor() -> tuple[int, ...] | None:
+    """The installed jaxlib's (major, minor), or None without package metadata (a source build)."""
     try:
         from importlib.metadata import version
 
-        major_minor = tuple(int(x) for x in version("jaxlib").split(".")[:2])
-    except Exception:  # no metadata (a source build): leave XLA's defaults
-        return
-    if major_minor not in CPU_COMPILER_FLAGS_JAXLIB:
+        return tuple(int(x) for x in version("jaxlib").split(".")[:2])
+    except Exception:
+        return None
+
+
+def _cpu_compiler_flags() -> None:
+    """Add :data:`CPU_COMPILER_FLAGS` to XLA_FLAGS (read once, when JAX's backends start).
+    ``GRASPDB_XLA_DEFAULTS=1`` leaves XLA's own defaults."""
+    if os.environ.get("GRASPDB_XLA_DEFAULTS") == "1" or _jaxlib_major_minor() not in CPU_COMPILER_FLAGS_JAXLIB:
         return
     flags = os.environ.get("XLA_FLAGS", "")
     add = [f"--{k}={v}" for k, v in CPU_COMPILER_FLAGS.items() if k not in flags]

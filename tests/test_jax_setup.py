@@ -49,8 +49,6 @@ def test_loop_emitters_left_out(monkeypatch, jaxlib_version, version, env, flags
 
 
 def test_this_process_compiles_with_them():
-    if tuple(int(x) for x in importlib.metadata.version("jaxlib").split(".")[:2]) not in _jax.CPU_COMPILER_FLAGS_JAXLIB:
+    if _jax._jaxlib_major_minor() not in _jax.CPU_COMPILER_FLAGS_JAXLIB:
         pytest.skip("jaxlib without the measured flags")
-    assert FLAG in _jax.os.environ.get("XLA_FLAGS", "") or "xla_cpu_use_fusion_emitters" in _jax.os.environ.get(
-        "XLA_FLAGS", ""
-    )
+    assert "xla_cpu_use_fusion_emitters" in _jax.os.environ.get("XLA_FLAGS", "")  # ours, or the user's
