@@ -27,7 +27,7 @@ from jaxgrasp import _jax  # noqa: F401  (float64)
 from jaxgrasp._validate import check_K
 from jaxgrasp.equilibrium import equilibrium_np
 from jaxgrasp.hand import Hand
-from jaxgrasp.kinematics import _finger, _ik, _jacobian
+from jaxgrasp.kinematics import _finger, _ik, _ik_branch, _jacobian
 from jaxgrasp.polyhedron import DEFAULT_MODE, ONE_FINGER, check_mode
 
 N_BRANCHES = 4
@@ -74,6 +74,23 @@ def finger_constraints(
     for i in range(4):
         q1 = q_s[i] if i < 2 else jnp.zeros((), contacts_h.dtype)
         parts.append(_one_finger(hand, i, contacts_h[i], normals_h[i], q1, mu, K, mode))
+    return FingerConstraints(*(jnp.stack(x) for x in zip(*parts)))
+
+
+def branch_constraints(hand: Hand, contacts_h, normals_h, q_s, mu, branches, K: int, mode: str) -> FingerConstraints:
+    """:func:`finger_constraints` of one configuration at one given IK branch per finger
+    (branches (4,) int, traced): the IK, the Jacobian and the polyhedron of that branch only
+    (the polyhedra are most of the cost). The branch axis has length 1. For the callers that
+    keep a configuration's branches: the robust metric's samples and the envelope gradient."""
+    parts = []
+    for i in range(4):
+        F = _finger(hand, i)
+        R, o = hand.R_h_i0[i], hand.p_h_i0[i]
+        q1 = q_s[i] if i < 2 else jnp.zeros((), contacts_h.dtype)
+        q, valid = _ik_branch(F, (contacts_h[i] - o) @ R, normals_h[i] @ R, q1, branches[i])
+        JT = _jacobian(F, q)[:, 1:].T @ R.T  # (4, 3): τ from f in Σ_h
+        A, b = ONE_FINGER[mode](normals_h[i], mu, JT, F.tau_max, K)
+        parts.append((q[None], valid[None], JT[None], A[None], b[None]))
     return FingerConstraints(*(jnp.stack(x) for x in zip(*parts)))
 
 

@@ -306,6 +306,16 @@ def _ik(F: _Finger, p, n, q1, s2=_SIGNS, s4=_SIGNS) -> IKSolution:
     return IKSolution(q=jnp.where(valid[..., None], q, filler), valid=valid)
 
 
+def _ik_branch(F: _Finger, p, n, q1, k):
+    """:func:`_ik` of one branch k = 2·b2 + b4 (traced int): (q (5,), valid ()), for the
+    callers that keep a configuration's branch (the robust metric's samples, the envelope
+    gradient): the same closed form and checks, evaluated for the signs of branch k only."""
+    s2 = jnp.where(k // 2 == 0, 1.0, -1.0)[None]
+    s4 = jnp.where(k % 2 == 0, 1.0, -1.0)[None]
+    sol = _ik(F, p, n, q1, s2, s4)
+    return sol.q[0], sol.valid[0]
+
+
 def _torques(F: _Finger, q, f):
     J = _jacobian(F, q)[..., :, 1:]
     return jnp.einsum("...ij,...i->...j", J, f)

@@ -56,11 +56,10 @@ from jaxgrasp import _jax  # noqa: F401  (float64)
 from jaxgrasp._validate import as_float_array
 from jaxgrasp.ellipsoid import disturbance_ellipsoid
 from jaxgrasp.equilibrium import skew
-from jaxgrasp.grasp import FingerConstraints
+from jaxgrasp.grasp import branch_constraints
 from jaxgrasp.hand import Hand
-from jaxgrasp.kinematics import _finger, _ik, _jacobian
 from jaxgrasp.lp import bucket_size
-from jaxgrasp.polyhedron import ONE_FINGER, check_mode
+from jaxgrasp.polyhedron import check_mode
 
 #: World → hand rotation of the cell (fingers pointing down: X_h = X_w, Y_h = -Z_w), the
 #: default R_hw (pipeline.candidates.R_HW is the same matrix).
@@ -329,11 +328,11 @@ def surface_patches(points_m, normals_m, contacts_m, normals_plan):
 
 def _row(hand, stack, patch_p, patch_n, spacing, R_hw, branches, mass_mg, mu, sig, z, g, s, K: int, mode: str):
     """Sample s of grasp g (traceable): its configuration (:func:`_sample_one`) and the
-    finger constraints at the grasp's nominal IK branches (:func:`_branch_constraints`)."""
+    finger constraints at the grasp's nominal IK branches (:func:`jaxgrasp.grasp.branch_constraints`)."""
     pose = jax.tree_util.tree_map(lambda a: a[g], stack)
     cfg = _sample_one(pose, patch_p[g], patch_n[g], spacing[g], R_hw[g], mass_mg, mu, sig, z[s])
     ch, nh, _, _, _, mu_s = cfg
-    return cfg, _branch_constraints(hand, ch, nh, pose.q_s, mu_s, branches[g], K, mode)
+    return cfg, branch_constraints(hand, ch, nh, pose.q_s, mu_s, branches[g], K, mode)
 
 
 @functools.cache
@@ -415,33 +414,6 @@ def sample_configurations(poses, points_m, normals_m, mass_kg, mu, u: Uncertaint
 # The batched evaluation
 
 
-def _ik_branch(F, p, n, q1, k):
-    """:func:`jaxgrasp.kinematics._ik` of one branch k = 2·b2 + b4 (traced int): (q (5,), valid ()).
-
-    The samples keep their grasp's branch, and the four branches' checks were a third of the
-    batch: the same closed form and checks, evaluated for the signs of branch k only."""
-    s2 = jnp.where(k // 2 == 0, 1.0, -1.0)[None]
-    s4 = jnp.where(k % 2 == 0, 1.0, -1.0)[None]
-    sol = _ik(F, p, n, q1, s2, s4)
-    return sol.q[0], sol.valid[0]
-
-
-def _branch_constraints(hand: Hand, contacts_h, normals_h, q_s, mu, branches, K: int, mode: str) -> FingerConstraints:
-    """:func:`finger_constraints` of one configuration at one IK branch per finger (branches
-    (4,) int, traced): the IK of all branches (cheap), the Jacobian and the polyhedron of the
-    chosen one only (the polyhedra are most of the cost). The branch axis has length 1."""
-    parts = []
-    for i in range(4):
-        F = _finger(hand, i)
-        R, o = hand.R_h_i0[i], hand.p_h_i0[i]
-        q1 = q_s[i] if i < 2 else jnp.zeros((), contacts_h.dtype)
-        q, valid = _ik_branch(F, (contacts_h[i] - o) @ R, normals_h[i] @ R, q1, branches[i])
-        JT = _jacobian(F, q)[:, 1:].T @ R.T  # (4, 3): τ from f in Σ_h
-        A, b = ONE_FINGER[mode](normals_h[i], mu, JT, F.tau_max, K)
-        parts.append((q[None], valid[None], JT[None], A[None], b[None]))
-    return FingerConstraints(*(jnp.stack(x) for x in zip(*parts)))
-
-
 def _finish_rows(fc, contacts_h, com_h, mg_h, branches=None):
     """V* (one LP batch over the reachable rows) and ξ of M configurations whose constraints
     ``fc`` are built. Returns (reachable, margin, xi, branches) as :func:`evaluate_rows`."""
@@ -484,7 +456,7 @@ def evaluate_rows(
 def _fc_batch_branch(K: int, mode: str):
     return jax.jit(
         jax.vmap(
-            lambda hand, c, n, qs, mu, br: _branch_constraints(hand, c, n, qs, mu, br, K, mode),
+            lambda hand, c, n, qs, mu, br: branch_constraints(hand, c, n, qs, mu, br, K, mode),
             in_axes=(None, 0, 0, 0, 0, 0),
         )
     )

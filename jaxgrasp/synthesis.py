@@ -51,9 +51,9 @@ from jaxgrasp._jax import NO_YNN
 from jaxgrasp._validate import as_float_array, check_K
 from jaxgrasp.ellipsoid import disturbance_ellipsoid
 from jaxgrasp.equilibrium import equilibrium_np
-from jaxgrasp.grasp import best_combination, branch_combinations, finger_constraints
+from jaxgrasp.grasp import best_combination, branch_combinations, branch_constraints, finger_constraints
 from jaxgrasp.hand import Hand
-from jaxgrasp.lp import bucket_size, disturbance_resistance, solve_margin
+from jaxgrasp.lp import disturbance_resistance, solve_margin
 from jaxgrasp.polyhedron import DEFAULT_MODE, check_mode
 from jaxgrasp.qp import project_polytope
 
@@ -374,19 +374,24 @@ def evaluate(
 
 
 def _weighted_distance(hand, x, p_y, c_m, n_m, R_hm, branches, f, z, mu, K: int, mode: str):
-    """Σ_r z_r (b_r - a_r·f)/||a_r|| at x with f, z held fixed (one grasp)."""
+    """Σ_r z_r (b_r - a_r·f)/||a_r|| at x with f, z held fixed (one grasp), the polyhedra those
+    of the grasp's IK branches (the other branches' rows have no dual weight)."""
     p_m = jnp.stack([x[0], p_y, x[1]])
     contacts = p_m + c_m @ R_hm.T
     normals = n_m @ R_hm.T
-    fc = finger_constraints(hand, contacts, normals, x[2:], mu, K=K, mode=mode)
-    A = fc.A[jnp.arange(4), branches]  # (4, R, 3)
-    b = fc.b[jnp.arange(4), branches]
+    fc = branch_constraints(hand, contacts, normals, x[2:], mu, branches, K=K, mode=mode)
+    A, b = fc.A[:, 0], fc.b[:, 0]  # (4, R, 3), (4, R)
     nrm = jnp.sqrt(jnp.sum(A * A, axis=-1))
     live = (nrm > 0) & jnp.isfinite(b)
     d = jnp.where(
         live, (jnp.where(live, b, 0.0) - jnp.sum(A * f[:, None, :], axis=-1)) / jnp.where(live, nrm, 1.0), 0.0
     )
     return jnp.sum(z * d)
+
+
+#: The envelope gradient's batches: slices of GRAD_SLICE grasps, each padded to GRAD_SLICE (one
+#: program per (K, mode)); the projected gradient steps a few starts at a time.
+GRAD_SLICE = 16
 
 
 @functools.cache
@@ -404,10 +409,10 @@ def margin_gradient(hand, x, p_y, c_m, n_m, R_hm, branches, forces, duals, mu, K
     x (C, 4), p_y (C,), c_m, n_m (C, 4, 3) contacts/normals in Σ_m, R_hm (C, 3, 3), branches
     (C, 4), forces (C, 4, 3) and duals (C, 4, R) from :func:`jaxgrasp.solve_margin`.
     """
-    C = len(x)
-    nb = bucket_size(C, minimum=8)
-    a = [_pad_rows(np.asarray(v), nb) for v in (x, p_y, c_m, n_m, R_hm, branches, forces, duals)]
-    return np.asarray(_grad_batch(K, mode)(hand, *a, np.float64(mu)))[:C]  # numpy: jnp.float64 is a program
+    a = [np.asarray(v) for v in (x, p_y, c_m, n_m, R_hm, branches, forces, duals)]
+    kernel = functools.partial(_grad_batch(K, mode), hand)
+    mu = np.float64(mu)  # numpy: jnp.float64 is a program
+    return _batch.sliced(lambda *b: kernel(*b, mu), a, GRAD_SLICE, GRAD_SLICE)
 
 
 # ----------------------------------------------------------------------------------------

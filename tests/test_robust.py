@@ -131,12 +131,12 @@ def test_zero_uncertainty_is_the_nominal_evaluation(mirror):
 
 
 def test_one_branch_ik_is_that_branch_of_the_full_ik():
-    """The robust rows' IK of one branch (kinematics._ik at that branch's signs) against the
+    """The IK of one branch (kinematics._ik_branch: the robust rows, the envelope gradient) against the
     four-branch IK, branch by branch: the same validity and the joints to rounding (XLA fuses
     the one-branch program differently)."""
     import jax
 
-    from jaxgrasp.kinematics import _finger, _fk, _frames, _ik
+    from jaxgrasp.kinematics import _finger, _fk, _frames, _ik, _ik_branch
 
     rng = np.random.default_rng(3)
     for i in range(4):
@@ -148,7 +148,7 @@ def test_one_branch_ik_is_that_branch_of_the_full_ik():
         n = np.asarray(_frames(F, q)[1])
         full = jax.jit(_ik)(F, p, n, q[:, 0])
         for k in range(4):
-            one = jax.jit(jax.vmap(RB._ik_branch, in_axes=(None, 0, 0, 0, None)))(F, p, n, q[:, 0], k)
+            one = jax.jit(jax.vmap(_ik_branch, in_axes=(None, 0, 0, 0, None)))(F, p, n, q[:, 0], k)
             np.testing.assert_allclose(np.asarray(one[0]), np.asarray(full.q)[:, k], rtol=0, atol=1e-12)
             np.testing.assert_array_equal(np.asarray(one[1]), np.asarray(full.valid)[:, k])
         assert np.asarray(full.valid).any()
