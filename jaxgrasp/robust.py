@@ -353,43 +353,53 @@ def _pad_lead(x: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([x, np.broadcast_to(x[:1], (n - len(x),) + x.shape[1:])]) if n > len(x) else x
 
 
-def _sampled_rows(hand, stack: GraspPose, points_m, normals_m, branches, mass_kg, mu, u: Uncertainty, R_hw, K, mode):
-    """Every sample of G grasps as one device batch: (configurations, finger constraints), as
-    numpy with leading axis G·N (row g·N + s), the constraints' branch axis of length 1.
+#: The sampled rows are built GRASP_CHUNK grasps at a time, each chunk padded to GRASP_CHUNK
+#: grasps: one program per (K, mode, N) whatever a part's grasp count.
+GRASP_CHUNK = 8
 
-    Shapes are bucketed (grasps and samples to :func:`bucket_size`, the rows too) so parts
-    with other grasp counts reuse the compiled program; padding repeats the first element."""
+
+def _sampled_rows(hand, stack: GraspPose, points_m, normals_m, branches, mass_kg, mu, u: Uncertainty, R_hw, K, mode):
+    """Every sample of G grasps: (configurations, finger constraints), as numpy with leading
+    axis G·N (row g·N + s), the constraints' branch axis of length 1.
+
+    Built on the device in chunks of :data:`GRASP_CHUNK` grasps, each padded to that many (by
+    repeating its first grasp: a valid problem), with the samples bucketed to
+    :func:`bucket_size`: parts with other grasp counts reuse the compiled program."""
     from jaxgrasp.synthesis import G_MS2
 
     G, N = len(stack.p_m), u.samples
     patch_p, patch_n, spacing = surface_patches(points_m, normals_m, stack.contacts_m, stack.normals_m)
     R_hw = np.broadcast_to(np.asarray(R_HW_CELL if R_hw is None else R_hw, float), (G, 3, 3))
-    gb, sb = bucket_size(G, minimum=8), bucket_size(N, minimum=8)
-    shared = (
-        jax.tree_util.tree_map(lambda a: _pad_lead(np.asarray(a, float), gb), stack),
-        *(_pad_lead(np.asarray(a), gb) for a in (patch_p, patch_n, spacing, R_hw, np.asarray(branches, np.int64))),
+    per_grasp = (stack, patch_p, patch_n, spacing, R_hw, np.asarray(branches, np.int64))
+    common = (
         np.float64(mass_kg * G_MS2),
         np.float64(mu),
         tuple(
             np.asarray(v, np.float64)
             for v in (u.position_m, u.rotation_rad, u.friction_rel, u.mass_rel, u.com_m, u.contact_m)
         ),
-        _pad_lead(draws(u), sb),
+        _pad_lead(draws(u), bucket_size(N, minimum=8)),
     )
-    M = G * N
-    mb = bucket_size(M, minimum=8)
-    g_idx = _pad_lead(np.repeat(np.arange(G), N), mb)
-    s_idx = _pad_lead(np.tile(np.arange(N), G), mb)
+    gb = GRASP_CHUNK
+    mb = bucket_size(gb * N, minimum=8)
+    g_idx = _pad_lead(np.repeat(np.arange(gb), N), mb)
+    s_idx = _pad_lead(np.tile(np.arange(N), gb), mb)
     devs = jax.local_devices()
     nd = len(devs)
-    if nd > 1 and devs[0].platform == "cpu" and mb % nd == 0 and mb >= 256:
-        out = _rows_batch(K, mode, True)(hand, *shared, g_idx.reshape(nd, -1), s_idx.reshape(nd, -1))
-        out = jax.tree_util.tree_map(lambda a: np.asarray(a).reshape((mb,) + a.shape[2:])[:M], out)
-    else:
-        out = jax.tree_util.tree_map(
-            lambda a: np.asarray(a)[:M], _rows_batch(K, mode, False)(hand, *shared, g_idx, s_idx)
-        )
-    return out
+    parallel = nd > 1 and devs[0].platform == "cpu" and mb % nd == 0 and mb >= 256
+    kernel = _rows_batch(K, mode, parallel)
+    if parallel:
+        g_idx, s_idx = g_idx.reshape(nd, -1), s_idx.reshape(nd, -1)
+    flat = (lambda a: np.asarray(a).reshape((mb,) + a.shape[2:])) if parallel else np.asarray
+    outs = []
+    for lo in range(0, G, gb):
+        k = min(gb, G - lo)
+        chunk = jax.tree_util.tree_map(lambda a: _pad_lead(np.asarray(a)[lo : lo + k], gb), per_grasp)
+        out = kernel(hand, *chunk, *common, g_idx, s_idx)
+        outs.append(jax.tree_util.tree_map(lambda a: flat(a)[: k * N], out))
+    if len(outs) == 1:
+        return outs[0]
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, 0), *outs)
 
 
 def sample_configurations(poses, points_m, normals_m, mass_kg, mu, u: Uncertainty, R_hw=None) -> dict:

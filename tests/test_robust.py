@@ -117,6 +117,25 @@ def test_batched_equals_a_naive_loop_over_the_samples(mirror):
         assert res.nominal_xi[g] == pytest.approx(xi0, abs=1e-9)
 
 
+def test_grasps_in_chunks_equal_one_grasp_at_a_time(mirror):
+    """More grasps than one device chunk (RB.GRASP_CHUNK): every grasp's samples as when it is
+    evaluated alone (the chunks' padding and order change nothing but rounding)."""
+    pts, nrm, idx, mass, mu = mirror
+    rng = np.random.default_rng(5)
+    G = RB.GRASP_CHUNK + 3
+    poses = [_pose(pts, nrm, idx, dp=rng.normal(0.0, 0.001, 3) * (g > 0), q_s=np.abs(rng.normal(0.0, 0.002, 2)) * (g > 0))
+             for g in range(G)]  # fmt: skip
+    u = RB.uncertainty(position_m=[0.001] * 3, rotation_deg=1.0, friction_rel=0.2, samples=16, seed=3)
+    res = RB.robust_evaluate(HAND, poses, pts, nrm, mass, mu, u)
+    assert res.p_hold.min() < res.p_hold.max()  # the grasps differ, and some hold
+    for g, pose in enumerate(poses):
+        one = RB.robust_evaluate(HAND, [pose], pts, nrm, mass, mu, u)
+        np.testing.assert_array_equal(res.reachable[g], one.reachable[0])
+        np.testing.assert_allclose(res.contacts_h[g], one.contacts_h[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(res.margin[g], one.margin[0], rtol=0, atol=1e-9)
+        assert res.p_hold[g] == one.p_hold[0]
+
+
 def test_zero_uncertainty_is_the_nominal_evaluation(mirror):
     pts, nrm, idx, mass, mu = mirror
     pose = _pose(pts, nrm, idx)
