@@ -238,6 +238,13 @@ def _constraints(hand: Hand, contacts_h, normals_h, q_s, mu, K: int, mode: str):
     return _batch.sliced(functools.partial(_fc_batch(K, mode), hand), args + [mu_rows], 8, FC_SLICE)
 
 
+def finger_constraints_batch(hand: Hand, contacts_h, normals_h, q_s, mu, K: int = 8, mode: str = DEFAULT_MODE):
+    """:func:`jaxgrasp.finger_constraints` of C configurations (contacts_h, normals_h (C, 4, 3),
+    q_s (C, 2), mu a scalar or (C,)), as numpy, with the synthesis's compiled programs (a
+    caller evaluating a few configurations compiles nothing of its own)."""
+    return _constraints(hand, contacts_h, normals_h, q_s, mu, K, check_mode(mode))
+
+
 def _collision_free(hand: Hand, fc, R_hm, p_m, collision):
     """The IK mask of ``fc`` narrowed to collision-free branches (a separate call: it is timed)."""
     return CL.narrow_valid(hand, fc, R_hm, p_m, collision)

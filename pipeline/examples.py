@@ -23,7 +23,7 @@ import jax
 import numpy as np
 
 import jaxgrasp as jg
-from jaxgrasp.grasp import best_combination, branch_combinations, branch_problems, finger_constraints
+from jaxgrasp.grasp import best_combination, branch_combinations, branch_problems
 from jaxgrasp.polyhedron import DEFAULT_MODE
 
 G_MS2 = 9.81
@@ -100,14 +100,13 @@ def example3_contacts_m() -> tuple[np.ndarray, np.ndarray]:
     return c_m, n_m / np.linalg.norm(n_m, axis=1, keepdims=True)
 
 
-_constraints = jax.jit(finger_constraints, static_argnames=("K", "mode"))
-
-
 def evaluate_configuration(hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, mode=DEFAULT_MODE):
     """Best IK-branch combination of one grasp configuration: dict of arrays (SI, Σ_h)."""
-    fc = _constraints(
-        hand, np.asarray(contacts_h), np.asarray(normals_h), np.asarray(q_s), np.float64(mu), K=K, mode=mode
-    )
+    from jaxgrasp.synthesis import finger_constraints_batch
+
+    fc = finger_constraints_batch(hand, np.asarray(contacts_h)[None], np.asarray(normals_h)[None],
+                                  np.asarray(q_s)[None], float(mu), K, mode)  # fmt: skip
+    fc = jax.tree_util.tree_map(lambda a: a[0], fc)
     valid = np.asarray(fc.valid)
     _, combos = branch_combinations(valid[None])
     if len(combos) == 0:
