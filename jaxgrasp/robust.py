@@ -4,8 +4,10 @@ A stored grasp is optimal at its nominal configuration: the exact pose, the cata
 and mass, the centre of mass where the model puts it. At the cell none of these is exact, and
 a grasp at the edge of its object area loses reach or balance with the smallest error. This
 module draws N seeded samples of that uncertainty (:class:`Uncertainty`) and evaluates every
-sample exactly, the way the nominal grasp was evaluated (IK of every branch with its validity
-mask, the polyhedra, the max-min LP, the ellipsoid), all samples of all grasps as one batch.
+sample exactly, the way the nominal grasp was evaluated (the IK with its validity mask, at
+the grasp's branches; the polyhedra, the max-min LP, the ellipsoid): the samples'
+configurations and polyhedra built on the device :data:`GRASP_CHUNK` grasps at a time, the
+LPs of all samples of all grasps as one engine batch.
 
 One sample s of grasp g (draws z ~ N(0, 1), see :func:`draws` for their layout):
 
@@ -403,7 +405,7 @@ def _sampled_rows(hand, stack: GraspPose, points_m, normals_m, branches, mass_kg
 
 
 def sample_configurations(poses, points_m, normals_m, mass_kg, mu, u: Uncertainty, R_hw=None) -> dict:
-    """The sampled configurations of G grasps (one batch), as numpy:
+    """The sampled configurations of G grasps, as numpy:
     contacts_h, normals_h (G, N, 4, 3), on_surface (G, N, 4), com_h (G, N, 3), mg_h (G, N, 3),
     mu (G, N). ``poses``: a list of :class:`GraspPose` (or grasps/records, see :func:`pose_of`);
     R_hw (3, 3) or (G, 3, 3) world → hand per grasp (default :data:`R_HW_CELL`). (Computed
@@ -485,7 +487,7 @@ def robust_evaluate(
     mode: str | None = None,
 ) -> RobustResult:
     """The robust metric of G grasps of one part: the G nominal configurations in one engine
-    batch, then every sample of every grasp in one (see the module docstring for the model).
+    batch, then every sample of every grasp in another (see the module docstring for the model).
 
     poses : G grasps (:class:`GraspPose`, :class:`jaxgrasp.Grasp` or stored records);
     points_m, normals_m (P, 3) the part's surface samples in Σ_m (inward normals);

@@ -8,7 +8,8 @@ max–min margin V* (34)-(36):
   the object area (32) (:mod:`jaxgrasp.reach`). The gradient is the envelope theorem on the
   force LP: with the optimal forces f and the duals z of the normalized rows (Σz = 1),
   ∂V*/∂x = Σ_r z_r ∂/∂x[(b_r(x) - a_r(x)·f)/||a_r(x)||]: the rows' dependence on x (IK →
-  Jacobian → joint-torque facets) is differentiated by JAX, the LP is not. The equalities do
+  Jacobian → joint-torque facets, at the grasp's IK branches) is differentiated by JAX, the
+  LP is not. The equalities do
   not contribute: translating the object leaves the set {f : A_e f = b_e} unchanged. The step
   is projected exactly (:func:`jaxgrasp.qp.project_polytope`) onto the product set β of the
   rectangles that hold the current contacts (re-chosen every step, the one with the longest run
