@@ -119,6 +119,13 @@ def _ellipsoid_kernel(parallel: bool):
     return _ellipsoid_pmap if parallel else _ellipsoid_flat
 
 
+def _bucket(n: int) -> int:
+    """The padded size of an ellipsoid batch of n <= MAX_SLICE: the engine's small batch, else
+    the ×4 ladder 256, 1,024, 4,096 (the kernel costs a few ms at any of them; each size is a
+    program)."""
+    return _batch.SMALL_BATCH if n <= _batch.SMALL_BATCH else _batch.ladder_bucket(n, 256, _batch.MAX_SLICE)
+
+
 def disturbance_ellipsoid(contacts, p_m, margin) -> Ellipsoid:
     """Eqs. (39)-(43): the disturbance ellipsoid of a grasp with margin d_min.
 
@@ -135,7 +142,8 @@ def disturbance_ellipsoid(contacts, p_m, margin) -> Ellipsoid:
     parts = []
     for lo in range(0, n, _batch.MAX_SLICE):  # bounded working memory for large batches
         sl = [a[lo : lo + _batch.MAX_SLICE] for a in flat]
-        k, nb = sl[0].shape[0], _batch.batch_bucket(sl[0].shape[0])
+        k = sl[0].shape[0]
+        nb = _bucket(k)
         out = _batch.on_devices(
             _ellipsoid_kernel, _batch.pad_batch(sl, k, nb, device=False), nb
         )  # split across the cores
