@@ -9,11 +9,11 @@ max–min margin V* (34)-(36):
   force LP: with the optimal forces f and the duals z of the normalized rows (Σz = 1),
   ∂V*/∂x = Σ_r z_r ∂/∂x[(b_r(x) - a_r(x)·f)/||a_r(x)||]: the rows' dependence on x (IK →
   Jacobian → joint-torque facets, at the grasp's IK branches) is differentiated by JAX, the
-  LP is not. The equalities do
-  not contribute: translating the object leaves the set {f : A_e f = b_e} unchanged. The step
-  is projected exactly (:func:`jaxgrasp.qp.project_polytope`) onto the product set β of the
-  rectangles that hold the current contacts (re-chosen every step, the one with the longest run
-  along the gradient), then the exact IK is re-checked and the step is accepted only when V*
+  LP is not. The equalities do not contribute: translating the object leaves the set
+  {f : A_e f = b_e} unchanged. The step is projected exactly
+  (:func:`jaxgrasp.qp.project_polytope`) onto the product set β of the rectangles that hold
+  the current contacts (re-chosen every step, the one with the longest run along the
+  gradient), then the exact IK is re-checked and the step is accepted only when V*
   does not decrease (backtracking otherwise): every iterate is feasible and V is monotone.
   Multi-start: a grid of starts is evaluated as one batch; the best few are optimized as a batch.
 * **(45)** over the contacts at fixed x: for each finger, up to ``n_single`` points of 𝒞
