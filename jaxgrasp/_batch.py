@@ -26,6 +26,10 @@ from jaxgrasp import simplex
 MAX_SLICE = 4096
 #: Subsets (IPM stragglers, resumed passes) are padded to multiples of this.
 STRAGGLER_BUCKET = 128
+#: Resumed simplex passes are padded to at least this (capped at their batch's size): the
+#: smallest first-pass bucket, whose programs a batch has compiled already; pmapped over two
+#: cores it takes about as long as STRAGGLER_BUCKET on one, which would be programs of its own.
+RESUME_BUCKET = 256
 #: A whole batch of at most this many problems is padded to this size only, and runs on one
 #: device (:func:`batch_bucket`): a pick-time re-check of a few stored grasps would otherwise
 #: pay for the 256 LPs of the smallest bucket, pmapped (bench/README.md, "Small engine batches").
@@ -149,16 +153,14 @@ def take(tree, idx):
     return jax.tree_util.tree_map(lambda x: jax.device_put(np.asarray(x)[idx]), tree)
 
 
-def bucket_idx(left: np.ndarray, pow2: bool = False, cap: int | None = None) -> np.ndarray:
+def bucket_idx(
+    left: np.ndarray, pow2: bool = False, cap: int | None = None, minimum: int = STRAGGLER_BUCKET
+) -> np.ndarray:
     """Indices ``left`` (k,) padded (repeating the first) to a multiple of
-    :data:`STRAGGLER_BUCKET`, or (pow2) to :func:`bucket_size`: fewer distinct shapes, for
-    subsets that can be large. ``cap``: at most this many (the subset's batch size, so that a
-    subset of a small batch is not padded beyond the batch itself)."""
-    nb = (
-        bucket_size(left.size, minimum=STRAGGLER_BUCKET)
-        if pow2
-        else -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
-    )
+    :data:`STRAGGLER_BUCKET`, or (pow2) to :func:`bucket_size` (at least ``minimum``): fewer
+    distinct shapes, for subsets that can be large. ``cap``: at most this many (the subset's
+    batch size, so that a subset of a small batch is not padded beyond the batch itself)."""
+    nb = bucket_size(left.size, minimum=minimum) if pow2 else -(-left.size // STRAGGLER_BUCKET) * STRAGGLER_BUCKET
     if cap is not None:
         nb = max(left.size, min(nb, cap))
     return np.concatenate([left, np.full(nb - left.size, left[0])])

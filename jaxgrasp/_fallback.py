@@ -94,7 +94,7 @@ def simplex_passes(run, n: int):
         left = np.flatnonzero(active & ~cert)  # in the last pass's rows
         if not left.size:
             break
-        idx = _batch.bucket_idx(left, pow2=True, cap=n)
+        idx = _batch.bucket_idx(left, pow2=True, cap=n, minimum=_batch.RESUME_BUCKET)
         o2, cert, active, resume = run(rows[idx], jax.tree_util.tree_map(lambda x: x[idx], resume), budget)
         rows = rows[idx]
         k = left.size
