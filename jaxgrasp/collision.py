@@ -326,13 +326,15 @@ _body_exact_kernel = jax.jit(jax.vmap(_body_exact, in_axes=(None, 0, 0, 0, None)
 BODY_EXACT_BELOW_M = 0.05
 
 
-#: Largest batch of one kernel call; larger ones are split, and each call is padded to 64,
-#: 256 or 1024 (:func:`jaxgrasp._batch.sliced`): the raster checks come in every size, and
-#: each size would be a program of each kernel.
+#: Largest batch of one kernel call; larger ones are split, and each call is padded to 256 or
+#: 1024 (:func:`jaxgrasp._batch.sliced`): the raster checks come in every size, and each size
+#: would be a program of each kernel. Not smaller than 256: below it a call's cost is mostly
+#: its dispatch.
 MAX_CHUNK = 1024
+MIN_CHUNK = 256
 
 
-def _run(kernel, hand, arrays, scene, minimum: int = 64, maximum: int = MAX_CHUNK) -> list:
+def _run(kernel, hand, arrays, scene, minimum: int = MIN_CHUNK, maximum: int = MAX_CHUNK) -> list:
     out = _batch.sliced(lambda *a: kernel(hand, *a, scene), arrays, minimum, maximum)
     return list(out) if isinstance(out, tuple) else [out]
 

@@ -121,9 +121,9 @@ def _ellipsoid_kernel(parallel: bool):
 
 def _bucket(n: int) -> int:
     """The padded size of an ellipsoid batch of n <= MAX_SLICE: the engine's small batch, else
-    the ×4 ladder 256, 1,024, 4,096 (the kernel costs a few ms at any of them; each size is a
-    program)."""
-    return _batch.SMALL_BATCH if n <= _batch.SMALL_BATCH else _batch.ladder_bucket(n, 256, _batch.MAX_SLICE)
+    MAX_SLICE itself. Two programs: the kernel costs a few ms even at MAX_SLICE, less than the
+    LPs whose margins it takes, and every further size would be a program to compile."""
+    return _batch.SMALL_BATCH if n <= _batch.SMALL_BATCH else _batch.MAX_SLICE
 
 
 def disturbance_ellipsoid(contacts, p_m, margin) -> Ellipsoid:

@@ -226,8 +226,11 @@ def _pad_rows(x: np.ndarray, nb: int) -> np.ndarray:
     return np.concatenate([x, np.broadcast_to(x[:1], (nb - len(x),) + x.shape[1:])]) if nb > len(x) else x
 
 
-#: finger_constraints batches: slices of FC_SLICE, padded to 8, 32, 128 or 512 configurations
-#: (four programs per (K, mode); 3,000 candidates are six slices instead of one 4,096 batch).
+#: finger_constraints batches: slices of FC_SLICE, padded to FC_MIN or FC_SLICE configurations
+#: (two programs per (K, mode); 3,000 candidates are six slices instead of one 4,096 batch).
+#: Two sizes, not the ×4 ladder: each size is a program that takes seconds to compile, and
+#: few of the batch's calls fall between the two (bench/README.md, "Cold start").
+FC_MIN = 32
 FC_SLICE = 512
 
 
@@ -236,7 +239,7 @@ def _constraints(hand: Hand, contacts_h, normals_h, q_s, mu, K: int, mode: str):
     mu a scalar or (C,)) as numpy, sliced and bucketed so that shapes repeat."""
     args = [np.asarray(a, float) for a in (contacts_h, normals_h, q_s)]
     mu_rows = np.broadcast_to(np.asarray(mu, float), (len(args[0]),))
-    return _batch.sliced(functools.partial(_fc_batch(K, mode), hand), args + [mu_rows], 8, FC_SLICE)
+    return _batch.sliced(functools.partial(_fc_batch(K, mode), hand), args + [mu_rows], FC_MIN, FC_SLICE, growth=16)
 
 
 def finger_constraints_batch(hand: Hand, contacts_h, normals_h, q_s, mu, K: int = 8, mode: str = DEFAULT_MODE):

@@ -131,8 +131,9 @@ def screen(hand, ch, nh, R, p_m, collision) -> tuple[np.ndarray, np.ndarray, np.
     if len(ch) == 0:
         return np.zeros(0, bool), np.zeros(0, bool), None
     # Bucketed: each draw has its own number of new candidates, and unbucketed IK compiled a
-    # program (and its eager glue) per draw size.
-    q, valid = _batch.sliced(functools.partial(_ik_fingers, hand), [ch, nh], 64, 1024)
+    # program (and its eager glue) per draw size. 256 or 1024: a call's cost below 256 is
+    # mostly its dispatch, and a size is a program.
+    q, valid = _batch.sliced(functools.partial(_ik_fingers, hand), [ch, nh], 256, 1024)
     reach = valid.any(axis=2).all(axis=1)
     if collision is None:
         return reach, reach.copy(), None
