@@ -116,6 +116,11 @@ def _wait_nodes(address: str, n: int, procs, tmp: Path, timeout_s: float = 180.0
         time.sleep(1.0)
 
 
+#: Seconds the ``ray start`` processes get after SIGTERM before SIGKILL. Short: Ray's daemons
+#: (gcs_server, raylet) outlive SIGTERM for longer than a teardown should wait.
+TERM_GRACE_S = 3.0
+
+
 def _stop(procs) -> None:
     """End the ``ray start`` processes and every descendant, by pid: SIGTERM, then SIGKILL."""
     tree = []
@@ -130,7 +135,7 @@ def _stop(procs) -> None:
                 q.send_signal(sig)
             except psutil.NoSuchProcess:
                 pass
-        _, alive = psutil.wait_procs(tree, timeout=15)
+        _, alive = psutil.wait_procs(tree, timeout=TERM_GRACE_S if sig == signal.SIGTERM else 15)
         if not alive:
             break
         tree = alive
