@@ -450,7 +450,7 @@ def evaluate_rows(
     branches (M, 4) int fixes every finger's IK branch (None: the best combination of all).
     Returns (reachable (M,) bool, margin (M,) [N], xi (M,) [N], branches (M, 4)); margin and
     xi are -inf where some finger has no valid IK branch (or not the fixed one)."""
-    from jaxgrasp.synthesis import SynthesisOptions, _constraints, _pad_rows
+    from jaxgrasp.synthesis import SynthesisOptions, _constraints
 
     mode = check_mode(SynthesisOptions.mode if mode is None else mode)
     M = len(contacts_h)
@@ -458,8 +458,8 @@ def evaluate_rows(
         fc = _constraints(hand, contacts_h, normals_h, q_s, mu, K, mode)
     else:
         nb = bucket_size(M, minimum=8)
-        args = [_pad_rows(np.asarray(a, float), nb) for a in (contacts_h, normals_h, q_s, mu)]
-        fc = _fc_batch_branch(K, mode)(hand, *args, _pad_rows(np.asarray(branches, np.int64), nb))
+        args = [_pad_lead(np.asarray(a, float), nb) for a in (contacts_h, normals_h, q_s, mu)]
+        fc = _fc_batch_branch(K, mode)(hand, *args, _pad_lead(np.asarray(branches, np.int64), nb))
         fc = jax.tree_util.tree_map(lambda a: np.asarray(a)[:M], fc)
     return _finish_rows(fc, np.asarray(contacts_h, float), np.asarray(com_h, float), mg_h, branches)
 

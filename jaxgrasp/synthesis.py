@@ -222,14 +222,11 @@ class _Eval(NamedTuple):
     n_lps: int
 
 
-def _pad_rows(x: np.ndarray, nb: int) -> np.ndarray:
-    return np.concatenate([x, np.broadcast_to(x[:1], (nb - len(x),) + x.shape[1:])]) if nb > len(x) else x
-
-
 #: finger_constraints batches: slices of FC_SLICE, padded to FC_MIN or FC_SLICE configurations
 #: (two programs per (K, mode); 3,000 candidates are six slices instead of one 4,096 batch).
 #: Two sizes, not the ×4 ladder: each size is a program that takes seconds to compile, and
-#: few of the batch's calls fall between the two (bench/README.md, "Cold start").
+#: few of the batch's calls fall between the two (bench/README.md, "Fewer batch sizes for the
+#: cheap kernels").
 FC_MIN = 32
 FC_SLICE = 512
 

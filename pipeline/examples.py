@@ -25,6 +25,7 @@ import numpy as np
 import jaxgrasp as jg
 from jaxgrasp.grasp import best_combination, branch_combinations, branch_problems
 from jaxgrasp.polyhedron import DEFAULT_MODE
+from jaxgrasp.synthesis import finger_constraints_batch
 
 G_MS2 = 9.81
 LETTERS = "ABCD"
@@ -102,8 +103,6 @@ def example3_contacts_m() -> tuple[np.ndarray, np.ndarray]:
 
 def evaluate_configuration(hand, contacts_h, normals_h, q_s, p_m, mg, mu, K=8, mode=DEFAULT_MODE):
     """Best IK-branch combination of one grasp configuration: dict of arrays (SI, Σ_h)."""
-    from jaxgrasp.synthesis import finger_constraints_batch
-
     fc = finger_constraints_batch(hand, np.asarray(contacts_h)[None], np.asarray(normals_h)[None],
                                   np.asarray(q_s)[None], float(mu), K, mode)  # fmt: skip
     fc = jax.tree_util.tree_map(lambda a: a[0], fc)
